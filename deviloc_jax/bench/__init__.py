@@ -1,0 +1,112 @@
+"""`deviloc-jax bench`: medians of repeated jitted runs, achieved GFLOP/s, JSON records.
+
+Each benchmark is `fn(runs) -> Record` in a module of this package; BENCHES
+lists them by record name.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import time
+from dataclasses import asdict, dataclass
+from typing import Callable
+
+import numpy as np
+
+# record name -> "module:function"
+BENCHES: dict[str, str] = {
+}
+
+
+@dataclass
+class Record:
+    name: str
+    median_ms: float
+    min_ms: float
+    max_ms: float
+    runs: int
+    gflops: float | None  # achieved GFLOP/s (XLA cost analysis FLOPs / median time)
+    device: str
+    note: str = ""
+
+
+def _block(x):
+    import jax
+
+    return jax.block_until_ready(x)
+
+
+def flops_of(jitted, *args, **kwargs) -> float | None:
+    """FLOPs of one call from XLA's cost analysis (None if unavailable)."""
+    try:
+        cost = jitted.lower(*args, **kwargs).compile().cost_analysis()
+        if isinstance(cost, (list, tuple)):
+            cost = cost[0]
+        return float(cost["flops"]) if cost and "flops" in cost else None
+    except Exception:
+        return None
+
+
+def time_call(name: str, fn: Callable[[], object], runs: int = 10, warmup: int = 2,
+              flops: float | None = None, note: str = "") -> Record:
+    """Times `fn()` (blocking on its result) `runs` times after `warmup` calls."""
+    import jax
+
+    for _ in range(warmup):
+        _block(fn())
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        _block(fn())
+        times.append((time.perf_counter() - t0) * 1e3)
+    med = float(np.median(times))
+    return Record(name, med, float(min(times)), float(max(times)), runs,
+                  None if flops is None else flops / (med * 1e-3) / 1e9,
+                  f"{jax.default_backend()}:{jax.devices()[0].device_kind}", note)
+
+
+def sgemm_peak(runs: int = 10, n: int = 2048) -> Record:
+    """Measured float32 matmul throughput on this device: the FLOP ceiling to compare with."""
+    import jax
+    import jax.numpy as jnp
+
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    return time_call("sgemm_peak", lambda: f(a), runs=runs, flops=2.0 * n ** 3, note=f"{n}x{n} fp32 matmul")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="benchmark jitted components (medians, GFLOP/s, JSON)",
+                       description="Run benchmarks (median of repeated runs after warm-up) and "
+                                   "print a table; --json writes the records.")
+    p.add_argument("--only", default=None, help="comma-separated record names; known: " + ", ".join(BENCHES))
+    p.add_argument("--runs", type=int, default=10, help="timed runs per benchmark (default 10)")
+    p.add_argument("--json", default=None, help="write the records as a JSON list to this file")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    names = args.only.split(",") if args.only else list(BENCHES)
+    unknown = [n for n in names if n not in BENCHES and n != "sgemm_peak"]
+    if unknown:
+        raise SystemExit(f"unknown benchmark(s) {unknown}; known: {', '.join(BENCHES)}")
+    records = [sgemm_peak(args.runs)]
+    print(f"{'name':24s} {'median ms':>10s} {'min':>9s} {'max':>9s} {'GFLOP/s':>8s}")
+    print(_fmt(records[0]))
+    for n in names:
+        if n == "sgemm_peak":
+            continue
+        module, fn = BENCHES[n].split(":")
+        rec = getattr(importlib.import_module(module), fn)(args.runs)
+        records.append(rec)
+        print(_fmt(rec), flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump([asdict(r) for r in records], f, indent=1)
+    return 0
+
+
+def _fmt(r: Record) -> str:
+    g = f"{r.gflops:8.1f}" if r.gflops is not None else f"{'-':>8s}"
+    return f"{r.name:24s} {r.median_ms:10.2f} {r.min_ms:9.2f} {r.max_ms:9.2f} {g}  {r.note}"

@@ -1,0 +1,392 @@
+"""Torch-free, restricted reading of `torch.save` archives and strict conversion.
+
+A checkpoint is untrusted input. The unpickler here resolves only the globals a
+tensor checkpoint needs (tensor/storage rebuild functions, OrderedDict, plain
+containers); every other global becomes an inert `Placeholder` that records its
+arguments and is never called. No code from the file can run.
+
+    obj = load_torch_checkpoint("deviloc_weights.ckpt")   # tensors -> np.ndarray
+    sd = state_dict_from_checkpoint(obj, prefix="model.pts3d_infer.")
+    params = convert_state_dict(sd, key_map, template)     # strict, names every problem
+"""
+from __future__ import annotations
+
+import collections
+import io
+import os
+import pickle
+import zipfile
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+
+class CheckpointError(ValueError):
+    """A checkpoint could not be read or does not fit the model."""
+
+
+_STORAGE_DTYPES = {
+    "DoubleStorage": np.float64,
+    "FloatStorage": np.float32,
+    "HalfStorage": np.float16,
+    "BFloat16Storage": "bfloat16",
+    "LongStorage": np.int64,
+    "IntStorage": np.int32,
+    "ShortStorage": np.int16,
+    "CharStorage": np.int8,
+    "ByteStorage": np.uint8,
+    "BoolStorage": np.bool_,
+}
+_TORCH_DTYPES = {
+    "float64": np.float64, "double": np.float64, "float32": np.float32, "float": np.float32,
+    "float16": np.float16, "half": np.float16, "bfloat16": "bfloat16", "int64": np.int64,
+    "long": np.int64, "int32": np.int32, "int": np.int32, "int16": np.int16, "int8": np.int8,
+    "uint8": np.uint8, "bool": np.bool_,
+}
+
+
+def _np_dtype(d):
+    if isinstance(d, str) and d == "bfloat16":
+        import ml_dtypes  # shipped with jax
+
+        return np.dtype(ml_dtypes.bfloat16)
+    return np.dtype(d)
+
+
+class Placeholder:
+    """Stands in for an unknown global of a checkpoint (a class or a function).
+
+    Calling or instantiating it (pickle REDUCE / NEWOBJ / BUILD / SETITEMS) only
+    records what it was given, so `hyper_parameters` objects load while no code
+    from the file runs. `module` and `name` say what the global was.
+    """
+
+    module = ""
+    name = ""
+
+    def __new__(cls, *args, **kwargs):
+        obj = object.__new__(cls)
+        obj.args, obj.kwargs, obj.state, obj.items = args, kwargs, None, []
+        return obj
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def __setstate__(self, state):
+        self.state = state
+
+    def append(self, item):
+        self.items.append(item)
+
+    def extend(self, items):
+        self.items.extend(items)
+
+    def __setitem__(self, key, value):
+        self.items.append((key, value))
+
+    def __repr__(self):
+        return f"Placeholder({self.module}.{self.name})"
+
+
+def _placeholder(module: str, name: str) -> type[Placeholder]:
+    return type(name, (Placeholder,), {"module": module, "name": name, "__module__": __name__})
+
+
+@dataclass(frozen=True)
+class _StorageType:
+    dtype: Any
+
+
+@dataclass(frozen=True)
+class _DType:
+    dtype: Any
+
+
+def _rebuild_tensor(storage, offset, size, stride, *_unused):
+    if not isinstance(storage, np.ndarray):
+        raise CheckpointError(f"tensor refers to an unreadable storage ({storage!r})")
+    size, stride = tuple(size), tuple(stride)
+    if len(size) == 0:
+        return np.array(storage[offset])
+    itemsize = storage.dtype.itemsize
+    needed = offset + sum((s - 1) * st for s, st in zip(size, stride)) + 1 if all(size) else 0
+    if needed > storage.size:
+        raise CheckpointError(f"tensor of size {size} runs past its storage of {storage.size} elements")
+    view = np.lib.stride_tricks.as_strided(
+        storage[offset:], shape=size, strides=tuple(st * itemsize for st in stride), writeable=False)
+    return np.ascontiguousarray(view)
+
+
+def _rebuild_parameter(data, *_unused):
+    return data
+
+
+def _rebuild_from_type(func, _type, args, _state):
+    return func(*args)
+
+
+_SAFE_GLOBALS: dict[tuple[str, str], Any] = {
+    ("torch._utils", "_rebuild_tensor_v2"): _rebuild_tensor,
+    ("torch._utils", "_rebuild_tensor"): _rebuild_tensor,
+    ("torch._utils", "_rebuild_parameter"): _rebuild_parameter,
+    ("torch._utils", "_rebuild_parameter_with_state"): _rebuild_parameter,
+    ("torch._tensor", "_rebuild_from_type_v2"): _rebuild_from_type,
+    ("collections", "OrderedDict"): collections.OrderedDict,
+    ("builtins", "dict"): dict,
+    ("builtins", "list"): list,
+    ("builtins", "tuple"): tuple,
+    ("builtins", "set"): set,
+    ("builtins", "frozenset"): frozenset,
+    ("builtins", "int"): int,
+    ("builtins", "float"): float,
+    ("builtins", "bool"): bool,
+    ("builtins", "str"): str,
+    ("builtins", "bytes"): bytes,
+    ("builtins", "complex"): complex,
+    ("builtins", "slice"): slice,
+}
+
+
+class _RestrictedUnpickler(pickle.Unpickler):
+    def __init__(self, file, load_storage: Callable[[Any, str, int], np.ndarray]):
+        super().__init__(file)
+        self._load_storage = load_storage
+
+    def find_class(self, module, name):
+        if (module, name) in _SAFE_GLOBALS:
+            return _SAFE_GLOBALS[(module, name)]
+        if module == "torch" and name in _STORAGE_DTYPES:
+            return _StorageType(_STORAGE_DTYPES[name])
+        if module == "torch" and name in _TORCH_DTYPES:
+            return _DType(_TORCH_DTYPES[name])
+        if module == "torch" and name == "Size":
+            return tuple
+        return _placeholder(module, name)
+
+    def persistent_load(self, pid):
+        if not (isinstance(pid, tuple) and len(pid) >= 5 and pid[0] == "storage"):
+            raise CheckpointError(f"unsupported persistent id in checkpoint: {pid!r}")
+        storage_type, key, _location, numel = pid[1], pid[2], pid[3], pid[4]
+        if isinstance(storage_type, _StorageType):
+            dtype = storage_type.dtype
+        elif isinstance(storage_type, _DType):  # torch >= 2: UntypedStorage + dtype
+            dtype = storage_type.dtype
+        else:
+            raise CheckpointError(f"unsupported storage type {storage_type!r} for storage {key}")
+        return self._load_storage(_np_dtype(dtype), str(key), int(numel))
+
+
+def load_torch_checkpoint(path: str | os.PathLike) -> Any:
+    """Reads a `torch.save` zip archive without torch.
+
+    Returns the saved object with every tensor as a numpy array (same dtype and
+    shape). Raises CheckpointError naming what was found when the file is not a
+    readable torch zip archive (legacy tar/pickle formats included).
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise CheckpointError(f"checkpoint not found: {path}")
+    if not zipfile.is_zipfile(path):
+        with open(path, "rb") as f:
+            head = f.read(8)
+        kind = "a legacy (pre-1.6) torch pickle" if head[:2] == b"\x80\x02" else f"bytes {head!r}"
+        raise CheckpointError(
+            f"{path} is not a torch zip archive (found {kind}); re-save it with torch>=1.6 `torch.save`")
+    try:
+        zf = zipfile.ZipFile(path)
+        names = zf.namelist()
+    except (zipfile.BadZipFile, OSError) as e:
+        raise CheckpointError(f"{path}: corrupt zip archive ({e})") from e
+    pkl = [n for n in names if n.endswith("data.pkl") and n.count("/") == 1]
+    if not pkl:
+        raise CheckpointError(f"{path}: zip archive without <name>/data.pkl (entries: {names[:5]}...)")
+    root = pkl[0].split("/")[0]
+    byteorder = "little"
+    if f"{root}/byteorder" in names:
+        byteorder = zf.read(f"{root}/byteorder").decode().strip()
+    cache: dict[str, np.ndarray] = {}
+
+    def load_storage(dtype: np.dtype, key: str, numel: int) -> np.ndarray:
+        if key not in cache:
+            entry = f"{root}/data/{key}"
+            if entry not in names:
+                raise CheckpointError(f"{path}: storage {key} missing from archive")
+            raw = zf.read(entry)
+            if len(raw) < numel * dtype.itemsize:
+                raise CheckpointError(
+                    f"{path}: storage {key} has {len(raw)} bytes, {numel} x {dtype} needs {numel * dtype.itemsize}")
+            arr = np.frombuffer(raw, dtype=dtype.newbyteorder("<" if byteorder == "little" else ">"), count=numel)
+            cache[key] = arr.astype(dtype, copy=False)
+        return cache[key]
+
+    try:
+        return _RestrictedUnpickler(io.BytesIO(zf.read(pkl[0])), load_storage).load()
+    except CheckpointError:
+        raise
+    except Exception as e:  # malformed pickle stream
+        raise CheckpointError(f"{path}: cannot unpickle {pkl[0]} ({type(e).__name__}: {e})") from e
+
+
+def state_dict_from_checkpoint(obj: Any, prefix: str | Sequence[str] = "") -> dict[str, np.ndarray]:
+    """Picks the tensors of one sub-model out of a loaded checkpoint.
+
+    obj: a loaded checkpoint; `obj["state_dict"]` is used when present (Lightning),
+      else `obj` itself must be a mapping of names to arrays.
+    prefix: one prefix or several tried in order (e.g. ("model.matcher.", "matcher.", ""));
+      the first that matches any key is stripped, keys without it are dropped.
+    Returns {name: array}.
+    """
+    sd = obj.get("state_dict", obj) if isinstance(obj, Mapping) else obj
+    if not isinstance(sd, Mapping):
+        raise CheckpointError(f"checkpoint holds a {type(sd).__name__}, not a state_dict mapping")
+    arrays = {k: v for k, v in sd.items() if isinstance(k, str) and isinstance(v, np.ndarray)}
+    if not arrays:
+        raise CheckpointError("checkpoint has no tensors (keys: %s)" % list(sd)[:10])
+    prefixes = [prefix] if isinstance(prefix, str) else list(prefix)
+    for p in prefixes:
+        if not p or any(k.startswith(p) for k in arrays):
+            return {k[len(p):]: v for k, v in arrays.items() if k.startswith(p)}
+    raise CheckpointError(f"no key starts with any of {prefixes}; first keys: {sorted(arrays)[:8]}")
+
+
+# A key map says, for every torch key, where it goes in the Flax params and how
+# it is transformed: {torch_key: (("module", "sub", "kernel"), transform)}.
+KeyMap = Mapping[str, tuple[tuple[str, ...], Callable[[np.ndarray], np.ndarray]]]
+
+
+def identity(x: np.ndarray) -> np.ndarray:
+    return x
+
+
+def linear_kernel(w: np.ndarray) -> np.ndarray:
+    """torch Linear weight [out, in] -> flax Dense kernel [in, out]."""
+    return w.T
+
+
+def conv_kernel(w: np.ndarray) -> np.ndarray:
+    """torch Conv2d weight [out, in, kh, kw] -> flax Conv kernel [kh, kw, in, out]."""
+    return w.transpose(2, 3, 1, 0)
+
+
+def conv1d_kernel(w: np.ndarray) -> np.ndarray:
+    """torch Conv1d weight [out, in, k] -> flax Conv kernel [k, in, out]."""
+    return w.transpose(2, 1, 0)
+
+
+def _get_path(tree: Mapping, path: Sequence[str]):
+    node = tree
+    for p in path:
+        if not isinstance(node, Mapping) or p not in node:
+            return None
+        node = node[p]
+    return node
+
+
+def _flatten(tree: Mapping, prefix=()) -> dict[tuple[str, ...], Any]:
+    out = {}
+    for k, v in tree.items():
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, prefix + (k,)))
+        else:
+            out[prefix + (k,)] = v
+    return out
+
+
+def convert_state_dict(state_dict: Mapping[str, np.ndarray], key_map: KeyMap,
+                       template: Mapping | None = None, dtype=np.float32) -> dict:
+    """Strictly maps a torch state_dict onto a nested Flax params dict.
+
+    state_dict: {torch_key: array}; `*.num_batches_tracked` entries are ignored.
+    key_map: {torch_key: (flax_path, transform)} covering every expected key.
+    template: the params the model expects (e.g. from `model.init`), used for
+      shape checks and to find params no key fills; shapes or ShapeDtypeStructs work.
+    Raises CheckpointError listing all missing keys, unexpected keys and shape
+    mismatches by name. Returns the nested params dict of `dtype` arrays.
+    """
+    sd = {k: v for k, v in state_dict.items() if not k.endswith("num_batches_tracked")}
+    missing = sorted(k for k in key_map if k not in sd)
+    unexpected = sorted(k for k in sd if k not in key_map)
+    mismatched, params = [], {}
+    flat_template = _flatten(template) if template is not None else None
+    for key, (path, transform) in key_map.items():
+        if key not in sd:
+            continue
+        value = np.asarray(transform(np.asarray(sd[key])), dtype=dtype)
+        if flat_template is not None:
+            want = flat_template.get(tuple(path))
+            if want is None:
+                mismatched.append(f"{key}: maps to {'/'.join(path)}, which the model does not have")
+                continue
+            if tuple(want.shape) != value.shape:
+                mismatched.append(f"{key}: checkpoint {tuple(np.shape(sd[key]))} -> {value.shape}, "
+                                  f"model {'/'.join(path)} expects {tuple(want.shape)}")
+                continue
+        node = params
+        for p in path[:-1]:
+            node = node.setdefault(p, {})
+        node[path[-1]] = value
+    unfilled = []
+    if flat_template is not None:
+        filled = {tuple(p) for p, _ in key_map.values()}
+        unfilled = sorted("/".join(p) for p in flat_template if p not in filled)
+    if missing or unexpected or mismatched or unfilled:
+        lines = []
+        for title, items in (("missing keys", missing), ("unexpected keys", unexpected),
+                             ("shape mismatches", mismatched), ("model params no key fills", unfilled)):
+            if items:
+                lines.append(f"{title} ({len(items)}):\n  " + "\n  ".join(items))
+        raise CheckpointError("checkpoint does not fit the model:\n" + "\n".join(lines))
+    return params
+
+
+def save_params(directory: str | os.PathLike, params: Mapping, config: Mapping) -> None:
+    """Writes converted params (orbax, under `params/`) and the model config (`config.json`).
+
+    The write is atomic: everything goes to a temporary sibling that is renamed
+    into place, so an interrupted save never leaves a half-written directory.
+    """
+    import json
+    import shutil
+    import tempfile
+
+    import orbax.checkpoint as ocp
+
+    directory = os.path.abspath(os.fspath(directory))
+    parent = os.path.dirname(directory)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=".tmp-", dir=parent)
+    try:
+        with ocp.PyTreeCheckpointer() as ckptr:
+            ckptr.save(os.path.join(tmp, "params"), dict(params))
+        with open(os.path.join(tmp, "config.json"), "w") as f:
+            json.dump(dict(config), f, indent=1, sort_keys=True)
+        if os.path.exists(directory):
+            shutil.rmtree(directory)
+        os.replace(tmp, directory)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def load_params(directory: str | os.PathLike) -> tuple[dict, dict]:
+    """Reads what `save_params` wrote. Returns (params as numpy arrays, config dict)."""
+    import json
+
+    import orbax.checkpoint as ocp
+
+    directory = os.path.abspath(os.fspath(directory))
+    for need in ("params", "config.json"):
+        if not os.path.exists(os.path.join(directory, need)):
+            raise CheckpointError(f"{directory} is not a converted-params directory (no {need})")
+    with ocp.PyTreeCheckpointer() as ckptr:
+        params = ckptr.restore(os.path.join(directory, "params"))
+    with open(os.path.join(directory, "config.json")) as f:
+        config = json.load(f)
+    return _to_numpy(params), config
+
+
+def _to_numpy(tree):
+    if isinstance(tree, Mapping):
+        return {k: _to_numpy(v) for k, v in tree.items()}
+    return np.asarray(tree)

@@ -1,0 +1,127 @@
+"""`deviloc-jax crosscheck`: compare the port with golden outputs of the PyTorch original.
+
+Each fixture of the reference README has a checker `fn(reference_dir) -> list[Check]`
+in a module of this package; FIXTURES lists them. A fixture runs when its file
+exists in the folder, so any folder with the same layout (other seeds, other
+inputs) can be checked.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_REFERENCE = Path(__file__).resolve().parents[2].parent / "shared" / "reference"
+
+# fixture file -> "module:function" of its checker
+FIXTURES: dict[str, str] = {
+}
+
+
+@dataclass
+class Check:
+    """One compared quantity. Passes when |got - want| <= atol + rtol * |want| everywhere."""
+
+    fixture: str
+    quantity: str
+    max_abs_err: float
+    max_rel_err: float
+    atol: float
+    rtol: float
+    passed: bool
+    note: str = ""
+
+
+def compare(fixture: str, quantity: str, got, want, atol: float = 1e-5, rtol: float = 1e-4,
+            note: str = "") -> Check:
+    """Elementwise comparison in float64; a shape mismatch is a failure, not an exception."""
+    got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
+    if got.shape != want.shape:
+        return Check(fixture, quantity, float("inf"), float("inf"), atol, rtol, False,
+                     f"shape {got.shape} != reference {want.shape}")
+    if got.size == 0:
+        return Check(fixture, quantity, 0.0, 0.0, atol, rtol, True, note or "empty")
+    err = np.abs(got - want)
+    rel = err / np.maximum(np.abs(want), 1e-12)
+    ok = bool(np.all(err <= atol + rtol * np.abs(want)) and np.all(np.isfinite(got)))
+    return Check(fixture, quantity, float(err.max()), float(rel.max()), atol, rtol, ok, note)
+
+
+def compare_exact(fixture: str, quantity: str, got, want, note: str = "") -> Check:
+    """Index outputs (ids, match lists) must be identical."""
+    got, want = np.asarray(got), np.asarray(want)
+    if got.shape != want.shape:
+        return Check(fixture, quantity, float("inf"), float("inf"), 0.0, 0.0, False,
+                     f"shape {got.shape} != reference {want.shape}")
+    n_diff = int(np.sum(got != want))
+    err = float(np.abs(got.astype(np.float64) - want.astype(np.float64)).max()) if got.size else 0.0
+    return Check(fixture, quantity, err, err, 0.0, 0.0, n_diff == 0,
+                 note or (f"{n_diff} of {got.size} differ" if n_diff else "exact"))
+
+
+def reference_dir(path: str | os.PathLike | None = None) -> Path:
+    """The reference folder: `path`, else $DEVILOC_REFERENCE, else ../shared/reference."""
+    return Path(path or os.environ.get("DEVILOC_REFERENCE") or DEFAULT_REFERENCE)
+
+
+def run_fixture(name: str, ref: Path) -> list[Check]:
+    module, fn = FIXTURES[name].split(":")
+    return getattr(importlib.import_module(module), fn)(ref)
+
+
+def run_all(ref: Path, only: list[str] | None = None) -> dict[str, list[Check]]:
+    """Runs every registered fixture present in `ref`. Returns {fixture: checks}."""
+    results = {}
+    for name in FIXTURES:
+        if only and name not in only and name.removesuffix(".npz") not in only:
+            continue
+        if (ref / name).exists():
+            results[name] = run_fixture(name, ref)
+    return results
+
+
+def format_table(results: dict[str, list[Check]]) -> str:
+    rows = [("fixture", "quantity", "max abs err", "max rel err", "tolerance", "pass")]
+    for checks in results.values():
+        for c in checks:
+            tol = "exact" if c.atol == 0 and c.rtol == 0 else f"atol {c.atol:g} rtol {c.rtol:g}"
+            rows.append((c.fixture, c.quantity + (f" ({c.note})" if c.note and not c.passed else ""),
+                         f"{c.max_abs_err:.3g}", f"{c.max_rel_err:.3g}", tol, "ok" if c.passed else "FAIL"))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(v.ljust(w) for v, w in zip(r, widths)) for r in rows)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("crosscheck", help="compare against golden outputs of the PyTorch original",
+                       description="Run every fixture of the reference folder whose component is "
+                                   "implemented; print a table; exit 1 if any check fails.")
+    p.add_argument("--reference", default=None,
+                   help="reference folder (default: $DEVILOC_REFERENCE or ../shared/reference)")
+    p.add_argument("--only", default=None, help="comma-separated fixture names (e.g. pin_forward,loss)")
+    p.add_argument("--json", default=None, help="write results as JSON to this file")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    ref = reference_dir(args.reference)
+    if not ref.is_dir():
+        print(f"reference folder not found: {ref}", file=sys.stderr)
+        return 2
+    results = run_all(ref, args.only.split(",") if args.only else None)
+    if not results:
+        print(f"no known fixture in {ref} (known: {', '.join(FIXTURES)})", file=sys.stderr)
+        return 2
+    print(format_table(results))
+    passed = all(c.passed for checks in results.values() for c in checks)
+    if args.json:
+        doc = {"fixtures": {n: {"pass": all(c.passed for c in cs), "checks": [asdict(c) for c in cs]}
+                            for n, cs in results.items()}, "pass": passed}
+        Path(args.json).write_text(json.dumps(doc, indent=1))
+    print("all checks passed" if passed else "SOME CHECKS FAILED")
+    return 0 if passed else 1

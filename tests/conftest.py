@@ -1,0 +1,33 @@
+"""Strict JAX settings for every test, and the reference-fixture folder."""
+import os
+from pathlib import Path
+
+import jax
+import pytest
+
+jax.config.update("jax_numpy_rank_promotion", "raise")
+jax.config.update("jax_enable_x64", False)
+jax.config.update("jax_default_matmul_precision", "highest")
+
+from deviloc_jax.crosscheck import reference_dir  # noqa: E402
+
+DATASETS = Path(os.environ.get("DEVILOC_DATASETS", Path(__file__).resolve().parents[2] / "shared" / "datasets"))
+
+
+@pytest.fixture(scope="session")
+def reference() -> Path:
+    """The PyTorch golden outputs ($DEVILOC_REFERENCE or ../shared/reference). Missing = failure."""
+    ref = reference_dir()
+    if not (ref / "README.md").exists():
+        pytest.fail(f"reference folder not found at {ref}: set DEVILOC_REFERENCE=DIR to the folder "
+                    "with the PyTorch golden outputs (pin_forward.npz, ...). These tests never skip.",
+                    pytrace=False)
+    return ref
+
+
+@pytest.fixture(scope="session")
+def datasets() -> Path:
+    """The small real datasets ($DEVILOC_DATASETS or ../shared/datasets). Missing = failure."""
+    if not (DATASETS / "README.md").exists():
+        pytest.fail(f"datasets folder not found at {DATASETS}: set DEVILOC_DATASETS=DIR.", pytrace=False)
+    return DATASETS
