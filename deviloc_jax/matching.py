@@ -1,0 +1,57 @@
+"""The interface every matcher (TopicFM, XFeat*) presents to the rest of the pipeline.
+
+    feats_q = matcher.extract(query_rgb)        # once per image, reusable across pairs
+    feats_r = matcher.extract(ref_rgb)
+    m = matcher.match(feats_q, feats_r)         # MatchSet, static size n_matches
+    desc = matcher.sample(feats_r, xy)          # [M, dim_feat] visual features for PIN
+
+All keypoints are in ORIGINAL image pixels (x, y), in the convention of the
+matcher's reference implementation (integer = pixel centre for both TopicFM
+and XFeat); add 0.5 for COLMAP's convention (`to_colmap_pixels`).
+"""
+from __future__ import annotations
+
+from typing import Any, NamedTuple, Protocol
+
+import numpy as np
+
+
+class MatchSet(NamedTuple):
+    """Matches of one query-reference pair, padded to a static size N (a pytree).
+
+    kq: [N, 2] query keypoints, original query pixels.
+    kr: [N, 2] reference keypoints, original reference pixels.
+    conf: [N] match confidence (0 on padding).
+    valid: [N] bool, False on padding. Valid entries come first, sorted by conf.
+    """
+
+    kq: Any
+    kr: Any
+    conf: Any
+    valid: Any
+
+
+class Matcher(Protocol):
+    """What the localization and training code need from a matcher."""
+
+    name: str        # "topicfm" | "xfeat"
+    dim_feat: int    # width of `sample` features (PIN's dim_feat)
+    n_matches: int   # static size of every MatchSet
+
+    def extract(self, image: np.ndarray) -> Any:
+        """image: [H, W, 3] uint8 RGB at original size -> per-image features (a pytree)."""
+
+    def match(self, query: Any, ref: Any) -> MatchSet:
+        """Matches two images' features; jitted, one compile per image-size pair."""
+
+    def sample(self, ref: Any, xy: Any) -> Any:
+        """Visual features of the reference at xy [M, 2] (original pixels) -> [M, dim_feat]."""
+
+
+def to_colmap_pixels(xy):
+    """Pixel-centre-at-integer coordinates -> COLMAP's (pixel centre at +0.5)."""
+    return xy + 0.5
+
+
+class EmptyMatchesError(RuntimeError):
+    """A pair (or a query) produced no valid matches."""
