@@ -1,0 +1,124 @@
+"""DeViLoc's 2D-3D step after the matcher: observed-point assignment, PIN, CPA.
+
+For every reference view v, the matcher gives query/reference keypoints
+(kq, kr) with reference features; the view's observed (SfM) points come with
+their 2D positions, 3D positions and features. A reference keypoint within
+qt_size pixels of its nearest observed point takes that point's 3D position
+with confidence 1; every other keypoint gets its 3D point from PIN. The
+per-view 2D-3D matches (kq, pts3d, conf) of all views are then merged by CPA.
+
+    views = lift_views(pin_params, pin_cfg, kr, kr_feats, valid, obs_pts2d, obs_pts3d,
+                       obs_feats, obs_valid, K, T, qt_size=2.0)           # [V, N] per view
+    out = infer_2d3d(pin_params, pin_cfg, kq, kr, kr_feats, valid, obs_pts2d, obs_pts3d,
+                     obs_feats, obs_valid, K, T, qt_size=2.0, conf_thr=0.1, max_cells=8192)
+    out.merged  # CPAResult: what PnP-RANSAC consumes;  out.views: the un-aggregated ViewPoints
+
+Shapes: V views, N matches per view (matcher's n_matches), No observed points
+per view, C feature width (PIN's dim_feat). All padded, with validity masks.
+"""
+from __future__ import annotations
+
+from functools import partial
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from deviloc_jax.cpa import CPAResult, cpa
+from deviloc_jax.models.pin import PIN, PINConfig
+
+
+def assign_observed(kr, kr_valid, obs_pts2d, obs_pts3d, obs_valid, qt_size: float):
+    """Matches reference keypoints to observed points (upstream `get_obs_data`, static shapes).
+
+    A keypoint is observed when its nearest valid observed point is closer than
+    qt_size pixels (strictly); it then takes that point's 3D position. Ties in the
+    nearest distance go to the lowest observed index.
+    kr: [Nk, 2] reference keypoints; kr_valid: [Nk] bool.
+    obs_pts2d: [No, 2] observed keypoints (same pixels); obs_pts3d: [No, 3]; obs_valid: [No] bool.
+    Returns (pts3d [Nk, 3] (0 where not observed), is_observed [Nk] bool).
+    """
+    diff = kr[:, None, :] - obs_pts2d[None, :, :]
+    dist = jnp.sqrt(jnp.sum(diff * diff, axis=-1))          # [Nk, No]
+    dist = jnp.where(obs_valid[None, :].astype(bool), dist, jnp.inf)
+    nearest = jnp.argmin(dist, axis=1)
+    is_observed = kr_valid.astype(bool) & (jnp.min(dist, axis=1) < qt_size)
+    pts3d = jnp.where(is_observed[:, None], obs_pts3d[nearest], 0.0)
+    return pts3d, is_observed
+
+
+class ViewPoints(NamedTuple):
+    """Per-view 2D-3D matches before aggregation (a pytree; leading [V] when batched).
+
+    pts3d: [N, 3] world points of the reference keypoints; conf: [N] (1 for observed
+    points, PIN confidence otherwise, 0 on padding); is_observed: [N] bool; valid: [N] bool.
+    """
+
+    pts3d: Any
+    conf: Any
+    is_observed: Any
+    valid: Any
+
+
+def lift_view(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats,
+              obs_valid, K, T, *, qt_size: float, dist=None) -> ViewPoints:
+    """3D points for the reference keypoints of one view (observed assignment + PIN).
+
+    pin_params: PIN params; pin_cfg: its PINConfig.
+    kr: [N, 2] reference keypoints (pixels of K); kr_feats: [N, C]; valid: [N] bool.
+    obs_pts2d: [No, 2]; obs_pts3d: [No, 3] world; obs_feats: [No, C]; obs_valid: [No] bool.
+    K: [3, 3]; T: [4, 4] world-to-camera; qt_size: observed-assignment radius (pixels).
+    dist: optional [8] OpenCV distortion of the reference keypoints (PIN only).
+    Returns ViewPoints.
+    """
+    valid = valid.astype(bool)
+    obs_pts3d_kr, is_obs = assign_observed(kr, valid, obs_pts2d, obs_pts3d, obs_valid, qt_size)
+    pin_pts3d, pin_conf = PIN(pin_cfg).apply({"params": pin_params}, obs_pts3d, obs_feats, obs_valid, kr,
+                                             kr_feats, valid & ~is_obs, K, T, dist)
+    pts3d = jnp.where(is_obs[:, None], obs_pts3d_kr, pin_pts3d)
+    conf = jnp.where(is_obs, 1.0, pin_conf)
+    return ViewPoints(pts3d, conf, is_obs, valid)
+
+
+def lift_views(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats,
+               obs_valid, K, T, *, qt_size: float, dist=None) -> ViewPoints:
+    """`lift_view` over V views: every array argument gets a leading [V] axis (dist [V, 8])."""
+    fn = partial(lift_view, pin_params, pin_cfg, qt_size=qt_size)
+    if dist is None:
+        return jax.vmap(fn)(kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats, obs_valid, K, T)
+    return jax.vmap(lambda *a: fn(*a[:-1], dist=a[-1]))(kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats,
+                                                         obs_valid, K, T, dist)
+
+
+class Deviloc2D3D(NamedTuple):
+    """Output of `infer_2d3d`: merged matches and the per-view matches they came from.
+
+    merged: CPAResult over all V*N matches (query keypoints -> world points).
+    views: ViewPoints with leading [V] axis.
+    """
+
+    merged: CPAResult
+    views: ViewPoints
+
+
+@partial(jax.jit, static_argnames=("pin_cfg", "qt_size", "conf_thr", "max_cells"))
+def infer_2d3d(pin_params, pin_cfg: PINConfig, kq, kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats,
+               obs_valid, K, T, dist=None, *, qt_size: float, conf_thr: float | None,
+               max_cells: int) -> Deviloc2D3D:
+    """The whole DeViLoc 2D-3D step after matching, for one query and V reference views (jitted).
+
+    kq: [V, N, 2] query keypoints (query pixels); kr: [V, N, 2] reference keypoints;
+    kr_feats: [V, N, C] reference features at kr; valid: [V, N] bool (MatchSet.valid).
+    obs_pts2d: [V, No, 2]; obs_pts3d: [V, No, 3]; obs_feats: [V, No, C]; obs_valid: [V, No].
+    K: [V, 3, 3]; T: [V, 4, 4]; dist: optional [V, 8] distortion of the reference views.
+    qt_size: pixels, used for both the observed assignment and CPA (upstream config qt_size).
+    conf_thr: CPA threshold (inference, upstream 0.1); None = training (keep all).
+    max_cells: static size of the merged output (>= V * N is always enough).
+    Returns Deviloc2D3D. Check `merged.n_dropped == 0` (or call `cpa.aggregate` on the views).
+    """
+    views = lift_views(pin_params, pin_cfg, kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats, obs_valid,
+                       K, T, qt_size=qt_size, dist=dist)
+    n = kq.shape[0] * kq.shape[1]
+    merged = cpa(kq.reshape(n, 2), views.pts3d.reshape(n, 3), views.conf.reshape(n), views.valid.reshape(n),
+                 qt_size=qt_size, conf_thr=conf_thr, max_cells=max_cells)
+    return Deviloc2D3D(merged, views)

@@ -1,0 +1,373 @@
+"""PIN, DeViLoc's Point Inference Network, in Flax (single reference view; vmap over views).
+
+Given the observed 3D points of a reference view (with their visual features) and
+2D keypoints of that view (with features), PIN predicts a depth for every keypoint
+and a confidence. Layout, in the order it runs:
+
+    observed points -> camera frame; depth normalised by min/max of valid observed depths
+    obs:  pts2d_emb(xy / z * pts2d_scale), depth_emb(norm_depth * depth_scale)
+          -> depth_enc (self-attention over obs depths) -> pts3d_emb(concat)     [No, dim_point]
+    kpts: pts2d_emb(K^-1 [x, y, 1] [:2] * pts2d_scale) -> propa layers (cross to obs)  [Nk, dim_point]
+    merge2d / merge3d: MLP(concat(point embedding, visual feature))             [*, dim_model]
+    n_infer_layers x (obs self-attention, kpts cross-attention to obs)
+    depth head -> depth = out * (max - min) + min;  conf head(concat(feat, depth / (max - min)))
+    kpts3d = T^-1 (K^-1 [x, y, 1] * depth)
+
+Attention layers are pre-norm with ONE LayerNorm (norm1) applied to both queries and
+keys/values, layer-scales gamma1/gamma2, then a GELU MLP. Keypoints are never keys, so
+padded keypoints cannot influence valid ones; padded observed points are masked out of
+every attention and of the depth min/max.
+
+    cfg = PRESETS["topicfm"]
+    pin = PIN(cfg)
+    kpts3d, conf = pin.apply({"params": params}, obs_pts3d, obs_feats, obs_valid,
+                             kpts2d, kpts_feats, kpts_valid, K, T)
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from deviloc_jax.checkpoint import (CheckpointError, KeyMap, convert_state_dict, identity, linear_kernel,
+                                    state_dict_from_checkpoint)
+from deviloc_jax.geometry import cam_to_world, world_to_cam
+
+_LN_EPS = 1e-5  # torch.nn.LayerNorm default
+_NEG = -1e30    # attention logit of a masked key (finite: an all-masked row stays NaN-free)
+
+
+@dataclass(frozen=True)
+class PINConfig:
+    """Sizes of PIN (upstream `pts3d_infer` config plus the matcher's feature width).
+
+    dim_point: width of the point (2D / depth) embeddings.
+    dim_model: width after merging with visual features.
+    nhead: attention heads in every layer.
+    n_propa_layers: keypoint -> observed-point propagation layers.
+    n_infer_layers: pairs of (observed self-attention, keypoint cross-attention).
+    dim_feat: width of the matcher's visual features (TopicFM fine: 128, XFeat: 64).
+    """
+
+    dim_point: int = 128
+    dim_model: int = 256
+    nhead: int = 4
+    n_propa_layers: int = 1
+    n_infer_layers: int = 3
+    dim_feat: int = 128
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "PINConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown PINConfig fields {unknown}; known: {sorted(names)}")
+        return cls(**{k: int(v) for k, v in d.items()})
+
+
+PRESETS: dict[str, PINConfig] = {
+    "topicfm": PINConfig(dim_feat=128),   # released DeViLoc weights (TopicFM fine features)
+    "xfeat": PINConfig(dim_feat=64),      # XFeat* descriptors
+}
+
+
+class MLP(nn.Module):
+    """Linear -> GELU (exact erf) -> Linear. x [..., in] -> [..., out_dim]."""
+
+    hidden: int
+    out_dim: int
+
+    @nn.compact
+    def __call__(self, x):
+        x = nn.Dense(self.hidden, name="fc1")(x)
+        x = jax.nn.gelu(x, approximate=False)
+        return nn.Dense(self.out_dim, name="fc2")(x)
+
+
+class AttentionLayer(nn.Module):
+    """Pre-norm multi-head attention block of upstream PIN (shared norm1 for q and kv).
+
+    q: [Nq, dim] queries; kv: [Nkv, dim] keys/values; kv_valid: [Nkv] bool (False = ignored).
+    Returns [Nq, dim] = x + gamma2 * MLP(norm2(x)), x = q + gamma1 * proj(attention).
+    """
+
+    dim: int
+    nhead: int
+
+    @nn.compact
+    def __call__(self, q, kv, kv_valid):
+        norm1 = nn.LayerNorm(epsilon=_LN_EPS, name="norm1")
+        head = self.dim // self.nhead
+        qv = nn.Dense(self.dim, use_bias=False, name="q")(norm1(q))
+        kvv = nn.Dense(2 * self.dim, use_bias=False, name="kv")(norm1(kv))
+        qh = qv.reshape(q.shape[0], self.nhead, head) * (head ** -0.5)
+        kh = kvv[:, :self.dim].reshape(kv.shape[0], self.nhead, head)
+        vh = kvv[:, self.dim:].reshape(kv.shape[0], self.nhead, head)
+        logits = jnp.einsum("qhd,khd->hqk", qh, kh)
+        logits = jnp.where(kv_valid[None, None, :], logits, _NEG)
+        attn = jax.nn.softmax(logits, axis=-1)
+        x = jnp.einsum("hqk,khd->qhd", attn, vh).reshape(q.shape[0], self.dim)
+        x = nn.Dense(self.dim, name="proj")(x)
+        gamma1 = self.param("gamma1", nn.initializers.ones, (self.dim,))
+        gamma2 = self.param("gamma2", nn.initializers.ones, (self.dim,))
+        x = q + gamma1 * x
+        y = MLP(2 * self.dim, self.dim, name="mlp")(nn.LayerNorm(epsilon=_LN_EPS, name="norm2")(x))
+        return x + gamma2 * y
+
+
+class _Head(nn.Module):
+    """MLP(hidden) -> LayerNorm -> MLP(dim_model, 1). x [N, in] -> [N]."""
+
+    hidden: int
+    dim: int
+
+    @nn.compact
+    def __call__(self, x):
+        x = MLP(self.hidden, self.dim, name="mlp1")(x)
+        x = nn.LayerNorm(epsilon=_LN_EPS, name="norm")(x)
+        return MLP(self.dim, 1, name="mlp2")(x)[:, 0]
+
+
+def undistort_points(pts2d, K, dist, num_iters: int = 5):
+    """Removes OpenCV radial-tangential distortion from pixels (as kornia.undistort_points).
+
+    pts2d: [N, 2] distorted pixels; K: [3, 3]; dist: [8] OpenCV coefficients
+    (k1, k2, p1, p2, k3, k4, k5, k6; pad shorter vectors with zeros).
+    Fixed-point iteration (num_iters, kornia's default 5), like cv::undistortPoints.
+    Returns [N, 2] undistorted pixels (same K).
+    """
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    k1, k2, p1, p2, k3, k4, k5, k6 = (dist[i] for i in range(8))
+    x0 = (pts2d[:, 0] - cx) / fx
+    y0 = (pts2d[:, 1] - cy) / fy
+    x, y = x0, y0
+    for _ in range(num_iters):
+        r2 = x * x + y * y
+        inv_rad = (1 + k4 * r2 + k5 * r2 * r2 + k6 * r2 ** 3) / (1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 ** 3)
+        dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        x = (x0 - dx) * inv_rad
+        y = (y0 - dy) * inv_rad
+    return jnp.stack([fx * x + cx, fy * y + cy], axis=-1)
+
+
+# pycolmap camera model -> (fx, fy, cx, cy) param indices and (OpenCV dist index, param index) pairs
+_COLMAP_MODELS = {
+    "SIMPLE_PINHOLE": ((0, 0, 1, 2), ()),
+    "PINHOLE": ((0, 1, 2, 3), ()),
+    "SIMPLE_RADIAL": ((0, 0, 1, 2), ((0, 3),)),
+    "RADIAL": ((0, 0, 1, 2), ((0, 3), (1, 4))),
+    "OPENCV": ((0, 1, 2, 3), ((0, 4), (1, 5), (2, 6), (3, 7))),
+}
+
+
+def camera_from_colmap(model: str, params) -> tuple[np.ndarray, np.ndarray]:
+    """K and OpenCV distortion for a COLMAP camera (model name as pycolmap spells it).
+
+    model: one of SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV.
+    params: the camera's parameter list (COLMAP order).
+    Returns (K [3, 3] float32, dist [8] float32) for `undistort_points` / PIN's `dist`.
+    Note: COLMAP pixels have their centre at +0.5; convert keypoints first if needed.
+    """
+    if model not in _COLMAP_MODELS:
+        raise ValueError(f"camera model {model!r} not supported; supported: {sorted(_COLMAP_MODELS)}")
+    (ifx, ify, icx, icy), dmap = _COLMAP_MODELS[model]
+    params = np.asarray(params, np.float64)
+    need = max([icy] + [j for _, j in dmap]) + 1
+    if params.shape != (need,):
+        raise ValueError(f"{model} camera needs {need} params, got shape {params.shape}")
+    K = np.array([[params[ifx], 0, params[icx]], [0, params[ify], params[icy]], [0, 0, 1]], np.float32)
+    dist = np.zeros(8, np.float32)
+    for i, j in dmap:
+        dist[i] = params[j]
+    return K, dist
+
+
+class PIN(nn.Module):
+    """Point Inference Network of DeViLoc (upstream `Pts3DInfer`), one reference view.
+
+    Inputs (padded to static sizes):
+      obs_pts3d: [No, 3] observed 3D points, world frame.
+      obs_feats: [No, dim_feat] their visual features in the reference image.
+      obs_valid: [No] bool, False on padding.
+      kpts2d: [Nk, 2] reference keypoints, pixels of K.
+      kpts_feats: [Nk, dim_feat] their visual features.
+      kpts_valid: [Nk] bool, False on padding.
+      K: [3, 3] intrinsics; T: [4, 4] world-to-camera pose of the reference view.
+      dist: optional [8] OpenCV distortion of the keypoints (see `undistort_points`,
+        `camera_from_colmap`); None = undistorted pixels (upstream dist_coeffs=None).
+    Returns:
+      kpts3d: [Nk, 3] predicted 3D points, world frame (0 where invalid).
+      conf: [Nk] confidence in (0, 1) (0 where invalid or no valid observed point).
+    """
+
+    cfg: PINConfig
+
+    @nn.compact
+    def __call__(self, obs_pts3d, obs_feats, obs_valid, kpts2d, kpts_feats, kpts_valid, K, T, dist=None):
+        c = self.cfg
+        obs_valid = obs_valid.astype(bool)
+        kpts_valid = kpts_valid.astype(bool)
+        pts2d_scale = self.param("pts2d_scale", nn.initializers.constant(10.0), (2,))
+        depth_scale = self.param("depth_scale", nn.initializers.constant(10.0), (1,))
+        pts2d_emb = MLP(c.dim_point, c.dim_point, name="pts2d_emb")
+
+        obs_cam = world_to_cam(T, obs_pts3d)
+        z = obs_cam[:, 2]
+        any_obs = jnp.any(obs_valid)
+        min_z = jnp.where(any_obs, jnp.min(jnp.where(obs_valid, z, jnp.inf)), 0.0)
+        max_z = jnp.where(any_obs, jnp.max(jnp.where(obs_valid, z, -jnp.inf)), 1.0)
+        range_z = (max_z - min_z) + 1e-8
+
+        if dist is not None:
+            kpts2d = undistort_points(kpts2d, K, dist)
+        rays = jnp.concatenate([kpts2d, jnp.ones_like(kpts2d[:, :1])], axis=-1) @ jnp.linalg.inv(K).T
+        kpts = pts2d_emb(rays[:, :2] * pts2d_scale)
+
+        obs_xy = obs_cam[:, :2] / (z[:, None] + 1e-8) * pts2d_scale
+        obs_depth = ((z - min_z) / range_z)[:, None]
+        opts2d = pts2d_emb(obs_xy)
+        odepth = MLP(c.dim_point, c.dim_point, name="depth_emb")(obs_depth * depth_scale)
+        odepth = AttentionLayer(c.dim_point, c.nhead, name="depth_enc")(odepth, odepth, obs_valid)
+        opts3d = nn.Dense(c.dim_point, use_bias=False, name="pts3d_emb")(
+            jnp.concatenate([opts2d, odepth], axis=-1))
+
+        for i in range(c.n_propa_layers):
+            kpts = AttentionLayer(c.dim_point, c.nhead, name=f"propa_{i}")(kpts, opts3d, obs_valid)
+
+        kfeat = MLP(c.dim_model, c.dim_model, name="merge2d")(jnp.concatenate([kpts, kpts_feats], axis=-1))
+        ofeat = MLP(c.dim_model, c.dim_model, name="merge3d")(jnp.concatenate([opts3d, obs_feats], axis=-1))
+        for i in range(c.n_infer_layers):
+            ofeat = AttentionLayer(c.dim_model, c.nhead, name=f"infer_{2 * i}")(ofeat, ofeat, obs_valid)
+            kfeat = AttentionLayer(c.dim_model, c.nhead, name=f"infer_{2 * i + 1}")(kfeat, ofeat, obs_valid)
+
+        depth = _Head(c.dim_model, c.dim_model, name="out_coords")(kfeat) * range_z + min_z
+        kpts3d = cam_to_world(T, rays * depth[:, None])
+        conf_in = jnp.concatenate([kfeat, (jax.lax.stop_gradient(depth) / range_z)[:, None]], axis=-1)
+        conf = jax.nn.sigmoid(_Head(2 * c.dim_model, c.dim_model, name="out_conf")(conf_in))
+
+        kpts3d = jnp.where(kpts_valid[:, None], kpts3d, 0.0)
+        conf = jnp.where(kpts_valid & any_obs, conf, 0.0)
+        return kpts3d, conf
+
+
+def init_params(cfg: PINConfig, key=None) -> dict:
+    """Random PIN params (flax default init; upstream init for the scales and gammas)."""
+    key = jax.random.PRNGKey(0) if key is None else key
+    no, nk = 4, 4
+    args = _example_args(cfg, no, nk)
+    return PIN(cfg).init(key, *args)["params"]
+
+
+def _example_args(cfg: PINConfig, no: int, nk: int):
+    f32 = jnp.float32
+    return (jnp.zeros((no, 3), f32).at[:, 2].set(1.0), jnp.zeros((no, cfg.dim_feat), f32), jnp.ones((no,), bool),
+            jnp.zeros((nk, 2), f32), jnp.zeros((nk, cfg.dim_feat), f32), jnp.ones((nk,), bool),
+            jnp.eye(3, dtype=f32), jnp.eye(4, dtype=f32))
+
+
+def param_shapes(cfg: PINConfig) -> dict:
+    """The params tree PIN(cfg) expects, as ShapeDtypeStructs (no compute)."""
+    return jax.eval_shape(lambda: PIN(cfg).init(jax.random.PRNGKey(0), *_example_args(cfg, 4, 4)))["params"]
+
+
+def _flatten_vector(x: np.ndarray) -> np.ndarray:
+    return np.reshape(x, (-1,))
+
+
+def _attention_keys(torch_name: str, flax_name: str) -> dict:
+    m = {f"{torch_name}.q_layer.weight": ((flax_name, "q", "kernel"), linear_kernel),
+         f"{torch_name}.kv_layer.weight": ((flax_name, "kv", "kernel"), linear_kernel),
+         f"{torch_name}.gamma1": ((flax_name, "gamma1"), identity),
+         f"{torch_name}.gamma2": ((flax_name, "gamma2"), identity)}
+    m.update(_linear_keys(f"{torch_name}.proj", (flax_name, "proj")))
+    for n in ("norm1", "norm2"):
+        m.update(_norm_keys(f"{torch_name}.{n}", (flax_name, n)))
+    m.update(_mlp_keys(f"{torch_name}.mlp", (flax_name, "mlp")))
+    return m
+
+
+def _linear_keys(torch_name: str, path: tuple) -> dict:
+    return {f"{torch_name}.weight": (path + ("kernel",), linear_kernel),
+            f"{torch_name}.bias": (path + ("bias",), identity)}
+
+
+def _norm_keys(torch_name: str, path: tuple) -> dict:
+    return {f"{torch_name}.weight": (path + ("scale",), identity),
+            f"{torch_name}.bias": (path + ("bias",), identity)}
+
+
+def _mlp_keys(torch_name: str, path: tuple) -> dict:
+    return {**_linear_keys(f"{torch_name}.out.0", path + ("fc1",)),
+            **_linear_keys(f"{torch_name}.out.2", path + ("fc2",))}
+
+
+def pin_key_map(cfg: PINConfig) -> KeyMap:
+    """{upstream Pts3DInfer state_dict key: (flax param path, transform)} for PIN(cfg)."""
+    m = {"pts2d_scale": (("pts2d_scale",), _flatten_vector),
+         "depth_scale": (("depth_scale",), _flatten_vector),
+         "pts3d_emb.weight": (("pts3d_emb", "kernel"), linear_kernel)}
+    m.update(_mlp_keys("pts2d_emb", ("pts2d_emb",)))
+    m.update(_mlp_keys("depth_emb", ("depth_emb",)))
+    m.update(_attention_keys("depth_enc", "depth_enc"))
+    for i in range(cfg.n_propa_layers):
+        m.update(_attention_keys(f"propa_layers.{i}", f"propa_{i}"))
+    m.update(_mlp_keys("merge2d_layers", ("merge2d",)))
+    m.update(_mlp_keys("merge3d_layers", ("merge3d",)))
+    for i in range(2 * cfg.n_infer_layers):
+        m.update(_attention_keys(f"infer_layers.{i}", f"infer_{i}"))
+    for head in ("out_coords", "out_conf"):
+        m.update(_mlp_keys(f"{head}.0", (head, "mlp1")))
+        m.update(_norm_keys(f"{head}.1", (head, "norm")))
+        m.update(_mlp_keys(f"{head}.2", (head, "mlp2")))
+    return m
+
+
+_PREFIXES = ("model.pts3d_infer.", "pts3d_infer.", "")
+
+
+def config_from_state_dict(sd: Mapping[str, np.ndarray], nhead: int = 4) -> PINConfig:
+    """Infers PINConfig from tensor shapes (nhead is not visible in weights: upstream 4)."""
+    try:
+        dim_point = int(sd["pts3d_emb.weight"].shape[0])
+        dim_model, merge_in = (int(s) for s in sd["merge2d_layers.out.0.weight"].shape)
+    except KeyError as e:
+        raise CheckpointError(f"PIN state_dict lacks {e.args[0]!r}, needed to infer its sizes") from e
+    n_propa = len({k.split(".")[1] for k in sd if k.startswith("propa_layers.")})
+    n_infer = len({k.split(".")[1] for k in sd if k.startswith("infer_layers.")})
+    if n_infer % 2:
+        raise CheckpointError(f"PIN state_dict has {n_infer} infer_layers; expected pairs (self, cross)")
+    return PINConfig(dim_point=dim_point, dim_model=dim_model, nhead=nhead, n_propa_layers=n_propa,
+                     n_infer_layers=n_infer // 2, dim_feat=merge_in - dim_point)
+
+
+def params_from_checkpoint(obj: Any, cfg: PINConfig | None = None) -> tuple[dict, dict]:
+    """PIN params from a loaded checkpoint (see `deviloc_jax.checkpoint.load_torch_checkpoint`).
+
+    obj: a DeViLoc Lightning checkpoint (keys `model.pts3d_infer.*`), a state_dict with
+      `pts3d_infer.*` keys, or a bare Pts3DInfer state_dict.
+    cfg: expected config; None = inferred from the tensor shapes (nhead 4).
+    Returns (params nested dict of float32 arrays, config dict of PINConfig).
+    Raises CheckpointError ("no key starts with ...") when the file holds no PIN, or
+    listing every missing / unexpected / wrongly shaped key.
+    """
+    sd_all = obj.get("state_dict", obj) if isinstance(obj, Mapping) else obj
+    if not isinstance(sd_all, Mapping):
+        raise CheckpointError(f"checkpoint holds a {type(sd_all).__name__}, not a state_dict mapping")
+    prefix = next((p for p in _PREFIXES if f"{p}pts2d_scale" in sd_all or f"{p}merge2d_layers.out.0.weight"
+                   in sd_all), None)
+    if prefix is None:
+        raise CheckpointError(f"no key starts with any of {list(_PREFIXES[:2])} (and no bare PIN keys); "
+                              f"first keys: {sorted(map(str, sd_all))[:8]}")
+    sd = state_dict_from_checkpoint(obj, prefix)
+    cfg = cfg or config_from_state_dict(sd)
+    params = convert_state_dict(sd, pin_key_map(cfg), param_shapes(cfg))
+    return params, cfg.to_dict()
