@@ -21,6 +21,9 @@ DEFAULT_REFERENCE = Path(__file__).resolve().parents[2].parent / "shared" / "ref
 
 # fixture file -> "module:function" of its checker
 FIXTURES: dict[str, str] = {
+    "pin_forward.npz": "deviloc_jax.crosscheck.core:check_pin",
+    "cpa_merge.npz": "deviloc_jax.crosscheck.core:check_cpa",
+    "loss.npz": "deviloc_jax.crosscheck.core:check_loss",
 }
 
 
