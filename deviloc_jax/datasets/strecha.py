@@ -1,0 +1,96 @@
+"""Strecha multi-view benchmark in the openMVG SfM_quality_evaluation layout.
+
+    SCENE/images/NNNN.jpg, SCENE/images/K.txt
+    SCENE/gt_dense_cameras/NNNN.jpg.camera   K (3 rows), distortion (1 row), R (3 rows,
+                                            camera-to-world), C (camera centre), "W H"
+
+Evaluation protocol (`split_even_odd`): even-numbered images build the map, odd-numbered
+ones are the queries.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..maps import Camera, MapError
+
+
+@dataclass
+class PosedImages:
+    """Images with cameras and ground-truth world-to-camera poses.
+
+    image_dir: folder of the images; names: relative image names (sorted);
+    cameras: name -> Camera (COLMAP convention); poses: name -> [4,4] world-to-camera.
+    """
+
+    image_dir: Path
+    names: list[str]
+    cameras: dict[str, Camera]
+    poses: dict[str, np.ndarray]
+
+
+def read_camera_file(path: Path) -> tuple[Camera, np.ndarray]:
+    """One `.camera` file -> (PINHOLE Camera, [4,4] world-to-camera)."""
+    try:
+        vals = [list(map(float, line.split())) for line in Path(path).read_text().splitlines() if line.strip()]
+    except (OSError, ValueError) as e:
+        raise MapError(f"cannot read Strecha camera file {path}: {e}") from e
+    if len(vals) < 9 or any(len(v) != 3 for v in vals[:8]) or len(vals[8]) != 2:
+        raise MapError(f"{path}: expected 9 lines (K x3, distortion, R x3, C, 'W H')")
+    K, dist, R_c2w, C = np.array(vals[:3]), np.array(vals[3]), np.array(vals[4:7]), np.array(vals[7])
+    if np.any(dist != 0):
+        raise MapError(f"{path}: non-zero distortion {dist} is not supported")
+    T = np.eye(4)
+    T[:3, :3] = R_c2w.T
+    T[:3, 3] = -R_c2w.T @ C
+    return Camera.pinhole(K, int(vals[8][0]), int(vals[8][1])), T
+
+
+def load_scene(scene_dir: str | Path) -> PosedImages:
+    """All images of a Strecha scene with their ground-truth cameras."""
+    scene = Path(scene_dir)
+    cam_dir, img_dir = scene / "gt_dense_cameras", scene / "images"
+    if not cam_dir.is_dir() or not img_dir.is_dir():
+        raise MapError(f"{scene} is not a Strecha scene: expected images/ and gt_dense_cameras/")
+    names, cameras, poses = [], {}, {}
+    for f in sorted(cam_dir.glob("*.camera")):
+        name = f.name[: -len(".camera")]
+        if not (img_dir / name).is_file():
+            raise MapError(f"camera file {f} has no image {img_dir / name}")
+        cameras[name], poses[name] = read_camera_file(f)
+        names.append(name)
+    if not names:
+        raise MapError(f"no *.camera files in {cam_dir}")
+    return PosedImages(img_dir, names, cameras, poses)
+
+
+def split_even_odd(scene: PosedImages) -> tuple[list[str], list[str]]:
+    """(map names: even image numbers, query names: odd image numbers)."""
+    def number(n: str) -> int:
+        digits = "".join(ch for ch in Path(n).stem if ch.isdigit())
+        if not digits:
+            raise MapError(f"image name {n!r} has no number")
+        return int(digits)
+
+    return ([n for n in scene.names if number(n) % 2 == 0], [n for n in scene.names if number(n) % 2 == 1])
+
+
+def load_eval(scene_dir, topk: int = 5, cache_dir=None, sift_options=None) -> "EvalSet":
+    """The Strecha localization protocol: SIFT map triangulated with ground-truth poses from
+    the even-numbered images; odd-numbered images are queries, referenced to the `topk`
+    mapping cameras closest to their ground-truth centre (optical axes within 60 deg)."""
+    from ..maps import SiftMapOptions, build_sift_map
+    from ..retrieval import pairs_from_poses
+    from ..localize import Query
+    from .evalset import EvalSet
+
+    scene = load_scene(scene_dir)
+    map_names, query_names = split_even_odd(scene)
+    smap = build_sift_map(scene.image_dir, map_names, scene.cameras, scene.poses,
+                          sift_options or SiftMapOptions(), cache_dir=cache_dir)
+    gt = {n: scene.poses[n] for n in query_names}
+    pairs = pairs_from_poses(gt, smap.poses, topk)
+    queries = [Query(n, scene.image_dir / n, scene.cameras[n], pairs[n]) for n in query_names]
+    return EvalSet("strecha", Path(scene_dir).name, smap, queries, gt)

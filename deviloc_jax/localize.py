@@ -1,0 +1,409 @@
+"""Localization of query images against a SceneMap.
+
+Per query: top-k references -> matcher (query vs each reference) -> observed points of
+each reference -> 2D-3D matches by one of three methods -> pycolmap PnP-RANSAC.
+
+  "deviloc"   observed assignment + PIN for the rest (vmapped over references) + CPA;
+  "pin-only"  observed assignment + PIN, all views concatenated, no CPA (paper Model-B);
+  "baseline"  hloc-style lifting: a match becomes 2D-3D only if its reference keypoint lies
+              within qt_size px of an observed point; no PIN, no CPA (paper Model-A).
+
+Every image's features are extracted once per run (kept in a bounded in-memory cache),
+matches are cached on disk per pair (npz), and `run_queries` writes a per-query JSONL log
+that makes runs resumable and shardable (`--shard K/N`, then `merge_shards`).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+import time
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .io import read_rgb
+from .maps import Camera, MapError, SceneMap
+from .matching import MatchSet
+from .pnp import PnPError, PnPOptions, estimate_pose
+
+METHODS = ("deviloc", "baseline", "pin-only")
+
+
+@dataclass(frozen=True)
+class LocalizeConfig:
+    """Settings of the per-query pipeline.
+
+    method: one of METHODS. topk: references per query (views padded to topk: one compile).
+    qt_size: observed-assignment radius and CPA cell size, pixels (upstream qt_size).
+    conf_thr: drop PIN matches with confidence <= conf_thr (deviloc, pin-only).
+    max_obs: observed points per reference (subsampled above, padded below).
+    min_obs: references observing fewer points are skipped (upstream n_pts[0]).
+    covis_clustering: localize against each covisible cluster of references, keep the
+      pose with most inliers (upstream --covis_clustering).
+    pnp: PnP-RANSAC options (max_error per dataset).
+    """
+
+    method: str = "deviloc"
+    topk: int = 5
+    qt_size: float = 4.0
+    conf_thr: float = 0.1
+    max_obs: int = 8192
+    min_obs: int = 10
+    covis_clustering: bool = False
+    pnp: PnPOptions = field(default_factory=PnPOptions)
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.topk < 1:
+            raise ValueError(f"topk must be >= 1, got {self.topk}")
+
+
+@dataclass
+class Query:
+    """name: result-file name; image_path; camera (COLMAP params); refs: ranked map names."""
+
+    name: str
+    image_path: Path
+    camera: Camera
+    refs: list[str]
+
+
+@dataclass
+class QueryResult:
+    """Outcome of one query. T is None when localization failed (error says why).
+
+    pts2d/pts3d/conf/inliers: the final 2D-3D matches given to PnP (for pictures; not logged).
+    """
+
+    name: str
+    T: np.ndarray | None
+    refs: list[str]
+    n_matches: int
+    n_2d3d: int
+    n_inliers: int
+    timings: dict[str, float]
+    error: str = ""
+    pts2d: np.ndarray | None = None
+    pts3d: np.ndarray | None = None
+    conf: np.ndarray | None = None
+    inliers: np.ndarray | None = None
+
+    def log_record(self) -> dict:
+        return {"name": self.name, "T": None if self.T is None else np.asarray(self.T).tolist(),
+                "refs": self.refs, "n_matches": self.n_matches, "n_2d3d": self.n_2d3d,
+                "n_inliers": self.n_inliers, "timings": self.timings,
+                "seconds": float(sum(self.timings.values())), "error": self.error}
+
+
+# ----------------------------------------------------------------- 2D-3D steps
+def lift_observed(kq, kr, valid, o2d, o3d, ovalid, qt_size: float):
+    """hloc-style lifting (Model-A), on the host with a KD-tree: the rule of
+    `model.assign_observed` (nearest valid observed point strictly closer than qt_size).
+
+    kq, kr: [V, N, 2]; valid: [V, N]; o2d: [V, No, 2]; o3d: [V, No, 3]; ovalid: [V, No].
+    Returns (pts2d [M, 2] query keypoints, pts3d [M, 3], conf [M] ones), views concatenated.
+    """
+    from scipy.spatial import cKDTree
+
+    p2, p3 = [], []
+    for v in range(kq.shape[0]):
+        ov, kv = np.asarray(ovalid[v], bool), np.asarray(valid[v], bool)
+        if not ov.any() or not kv.any():
+            continue
+        dist, idx = cKDTree(o2d[v][ov]).query(kr[v][kv], k=1, distance_upper_bound=qt_size)
+        hit = dist < qt_size
+        p2.append(kq[v][kv][hit])
+        p3.append(o3d[v][ov][idx[hit]])
+    pts2d = np.concatenate(p2 + [np.zeros((0, 2), np.float32)]).astype(np.float32)
+    pts3d = np.concatenate(p3 + [np.zeros((0, 3), np.float32)]).astype(np.float32)
+    return pts2d, pts3d, np.ones(len(pts2d), np.float32)
+
+
+def _lift_fn(pin_cfg, qt_size: float):
+    import jax
+
+    from .model import lift_views
+
+    return jax.jit(lambda p, *a: lift_views(p, pin_cfg, *a, qt_size=qt_size))
+
+
+class _LRU(OrderedDict):
+    def __init__(self, size: int):
+        super().__init__()
+        self.size = size
+
+    def get_or(self, key, make: Callable[[], Any]):
+        if key in self:
+            self.move_to_end(key)
+            return self[key]
+        val = make()
+        self[key] = val
+        if len(self) > self.size:
+            self.popitem(last=False)
+        return val
+
+
+def _safe(name: str) -> str:
+    return hashlib.sha1(name.encode()).hexdigest()[:16]
+
+
+class Localizer:
+    """Localizes queries against `smap` with `matcher` (deviloc_jax.matching.Matcher).
+
+    pin_params/pin_cfg: PIN weights and PINConfig (needed for deviloc and pin-only).
+    cache_dir: folder for per-pair match caches (None: no disk cache).
+    feature_cache_size: images whose features stay in memory.
+    """
+
+    def __init__(self, smap: SceneMap, matcher, cfg: LocalizeConfig, pin_params=None, pin_cfg=None,
+                 cache_dir: str | os.PathLike | None = None, feature_cache_size: int = 32,
+                 read_image: Callable[[Path], np.ndarray] = read_rgb):
+        if cfg.method != "baseline" and (pin_params is None or pin_cfg is None):
+            raise ValueError(f"method {cfg.method!r} needs PIN weights (pin_params, pin_cfg)")
+        if pin_cfg is not None and cfg.method != "baseline" and pin_cfg.dim_feat != matcher.dim_feat:
+            raise ValueError(f"PIN expects {pin_cfg.dim_feat}-d features but matcher {matcher.name} gives "
+                             f"{matcher.dim_feat}-d: use PIN weights trained for this matcher")
+        self.smap, self.matcher, self.cfg = smap, matcher, cfg
+        self.pin_params, self.pin_cfg = pin_params, pin_cfg
+        self.read_image = read_image
+        tag = hashlib.sha1(repr(getattr(matcher, "config", "")).encode()).hexdigest()[:10]
+        self.cache_dir = None if cache_dir is None else \
+            Path(cache_dir) / "matches" / f"{matcher.name}-n{matcher.n_matches}-{tag}"
+        self._feats = _LRU(feature_cache_size)
+        self._obs = _LRU(256)
+        self._lift = _lift_fn(pin_cfg, cfg.qt_size) if cfg.method != "baseline" else None
+
+    # ------------------------------------------------------------ features, matches
+    def features(self, key: str, path: Path):
+        """Matcher features of one image, extracted once and kept (LRU)."""
+        return self._feats.get_or(key, lambda: self.matcher.extract(self.read_image(path)))
+
+    def _match_path(self, qname: str, rname: str) -> Path | None:
+        return None if self.cache_dir is None else self.cache_dir / f"{_safe(qname)}_{_safe(rname)}.npz"
+
+    def match(self, query: Query, rname: str, timings: dict) -> MatchSet:
+        """Matches query vs reference (numpy MatchSet), from the disk cache when there."""
+        path = self._match_path(query.name, rname)
+        if path is not None and path.exists():
+            with np.load(path) as f:
+                if str(f["pair"]) == f"{query.name}\n{rname}":
+                    return MatchSet(f["kq"], f["kr"], f["conf"], f["valid"])
+        t0 = time.perf_counter()
+        fq = self.features("query:" + query.name, query.image_path)
+        fr = self.features("ref:" + rname, self.smap.image_path(rname))
+        timings["extract"] = timings.get("extract", 0.0) + time.perf_counter() - t0
+        t0 = time.perf_counter()
+        m = self.matcher.match(fq, fr)
+        m = MatchSet(*(np.asarray(x) for x in m))
+        timings["match"] = timings.get("match", 0.0) + time.perf_counter() - t0
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
+            os.close(fd)
+            np.savez(tmp, kq=m.kq, kr=m.kr, conf=m.conf, valid=m.valid, pair=np.array(f"{query.name}\n{rname}"))
+            os.replace(tmp, path)
+        return m
+
+    def observed(self, rname: str):
+        return self._obs.get_or(rname, lambda: self.smap.observed(rname, self.cfg.max_obs))
+
+    # --------------------------------------------------------------- 2D-3D per method
+    def _views(self, query: Query, refs: list[str], timings: dict):
+        """Stacked, view-padded matcher outputs and observed points for `refs` (V = topk)."""
+        V, N = self.cfg.topk, self.matcher.n_matches
+        kq = np.zeros((V, N, 2), np.float32)
+        kr = np.zeros((V, N, 2), np.float32)
+        valid = np.zeros((V, N), bool)
+        conf = np.zeros((V, N), np.float32)
+        o2d = np.zeros((V, self.cfg.max_obs, 2), np.float32)
+        o3d = np.zeros((V, self.cfg.max_obs, 3), np.float32)
+        ovalid = np.zeros((V, self.cfg.max_obs), bool)
+        for v, r in enumerate(refs):
+            m = self.match(query, r, timings)
+            if m.kq.shape != (N, 2):
+                raise ValueError(f"matcher returned {m.kq.shape} keypoints, expected ({N}, 2)")
+            kq[v], kr[v], valid[v], conf[v] = m.kq, m.kr, m.valid, m.conf
+            obs = self.observed(r)
+            o2d[v], o3d[v], ovalid[v] = obs.xy, obs.xyz, obs.valid
+        return kq, kr, valid, conf, o2d, o3d, ovalid
+
+    def _pin_inputs(self, query: Query, refs: list[str], kr, o2d, timings: dict):
+        V = self.cfg.topk
+        C = self.matcher.dim_feat
+        kr_feats = np.zeros(kr.shape[:2] + (C,), np.float32)
+        o_feats = np.zeros(o2d.shape[:2] + (C,), np.float32)
+        K = np.tile(np.eye(3, dtype=np.float32), (V, 1, 1))
+        T = np.tile(np.eye(4, dtype=np.float32), (V, 1, 1))
+        dist = np.zeros((V, 8), np.float32)
+        from .models.pin import camera_from_colmap
+
+        t0 = time.perf_counter()
+        for v, r in enumerate(refs):
+            fr = self.features("ref:" + r, self.smap.image_path(r))
+            kr_feats[v] = np.asarray(self.matcher.sample(fr, kr[v]))
+            o_feats[v] = np.asarray(self.matcher.sample(fr, o2d[v]))
+            cam = self.smap.cameras[r]
+            _, dist[v] = camera_from_colmap(cam.model, cam.params)
+            K[v], T[v] = cam.K_center(), self.smap.poses[r]
+        timings["sample"] = timings.get("sample", 0.0) + time.perf_counter() - t0
+        return kr_feats, o_feats, K, T, (dist if np.any(dist) else None)
+
+    def matches_2d3d(self, query: Query, refs: list[str], timings: dict):
+        """2D-3D matches of a query from `refs` -> (pts2d [M,2], pts3d [M,3], conf [M], n_matches)."""
+        import jax
+
+        from .cpa import valid_cells
+        from .model import infer_2d3d
+
+        kq, kr, valid, _, o2d, o3d, ovalid = self._views(query, refs, timings)
+        n_matches = int(valid.sum())
+        t0 = time.perf_counter()
+        if self.cfg.method == "baseline":
+            out = lift_observed(kq, kr, valid, o2d, o3d, ovalid, self.cfg.qt_size)
+        else:
+            kr_feats, o_feats, K, T, dist = self._pin_inputs(query, refs, kr, o2d, timings)
+            t0 = time.perf_counter()
+            if self.cfg.method == "deviloc":
+                V, N = valid.shape
+                res = infer_2d3d(self.pin_params, self.pin_cfg, kq, kr, kr_feats, valid, o2d, o3d, o_feats,
+                                 ovalid, K, T, dist, qt_size=self.cfg.qt_size, conf_thr=self.cfg.conf_thr,
+                                 max_cells=V * N)
+                out = valid_cells(jax.block_until_ready(res.merged))
+            else:
+                views = jax.block_until_ready(self._lift(self.pin_params, kr, kr_feats, valid, o2d, o3d, o_feats,
+                                                         ovalid, K, T, dist))
+                c = np.asarray(views.conf)
+                keep = np.asarray(views.valid) & (c > self.cfg.conf_thr)
+                out = kq[keep], np.asarray(views.pts3d)[keep], c[keep]
+        timings["lift"] = timings.get("lift", 0.0) + time.perf_counter() - t0
+        return (*out, n_matches)
+
+    # ------------------------------------------------------------------- one query
+    def usable_refs(self, query: Query) -> list[str]:
+        unknown = [r for r in query.refs if r not in self.smap.obs_ids]
+        if unknown:
+            raise MapError(f"query {query.name}: references not in the map: {unknown[:3]}")
+        return [r for r in query.refs if len(self.smap.obs_ids[r]) >= self.cfg.min_obs][: self.cfg.topk]
+
+    def localize(self, query: Query) -> QueryResult:
+        """Pose of one query (never raises for a failed localization: see QueryResult.error)."""
+        timings: dict[str, float] = {}
+        refs = self.usable_refs(query)
+        groups = self.smap.covisibility_clusters(refs) if self.cfg.covis_clustering else [refs]
+        best: QueryResult | None = None
+        for group in groups:
+            if not group:
+                continue
+            pts2d, pts3d, conf, n_matches = self.matches_2d3d(query, group, timings)
+            t0 = time.perf_counter()
+            try:
+                pnp = estimate_pose(pts2d, pts3d, query.camera, self.cfg.pnp)
+                res = QueryResult(query.name, pnp.T, group, n_matches, len(pts2d), pnp.num_inliers, timings,
+                                  pts2d=pts2d, pts3d=pts3d, conf=conf, inliers=pnp.inliers)
+            except PnPError as e:
+                res = QueryResult(query.name, None, group, n_matches, len(pts2d), 0, timings, error=str(e),
+                                  pts2d=pts2d, pts3d=pts3d, conf=conf)
+            timings["pnp"] = timings.get("pnp", 0.0) + time.perf_counter() - t0
+            if best is None or res.n_inliers > best.n_inliers:
+                best = res
+        if best is None:
+            return QueryResult(query.name, None, [], 0, 0, 0, timings,
+                               error=f"no reference of {query.refs[:3]}... observes >= {self.cfg.min_obs} points")
+        best.timings = timings
+        return best
+
+
+# ------------------------------------------------------------------ batch runs
+def parse_shard(spec: str | None) -> tuple[int, int]:
+    """"K/N" (1-based K) -> (K, N); None -> (1, 1)."""
+    if spec is None:
+        return 1, 1
+    try:
+        k, n = map(int, spec.split("/"))
+    except ValueError:
+        raise ValueError(f"--shard must look like K/N (e.g. 2/4), got {spec!r}") from None
+    if not 1 <= k <= n:
+        raise ValueError(f"--shard {spec}: need 1 <= K <= N")
+    return k, n
+
+
+def shard_queries(queries: list[Query], k: int, n: int) -> list[Query]:
+    """Every n-th query starting at k-1 (round-robin, so shards get similar work)."""
+    return queries[k - 1::n]
+
+
+def _read_log(path: Path) -> dict[str, dict]:
+    done = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            if line.strip():
+                try:
+                    rec = json.loads(line)
+                except json.JSONDecodeError:
+                    continue  # a line cut by an interrupted run: redo that query
+                done[rec["name"]] = rec
+    return done
+
+
+def run_queries(localizer: Localizer, queries: list[Query], out_dir: str | os.PathLike,
+                shard: tuple[int, int] = (1, 1), progress: bool = True,
+                on_result: Callable[[QueryResult], None] | None = None) -> dict[str, dict]:
+    """Localizes this shard's queries, appending one JSON line per query to
+    out_dir/log_K-of-N.jsonl; queries already logged are skipped (resume).
+
+    on_result: called with each new QueryResult (e.g. to draw pictures).
+    Returns name -> log record for all of this shard's queries.
+    """
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    log_path = out / f"log_{shard[0]}-of-{shard[1]}.jsonl"
+    done = _read_log(log_path)
+    mine = shard_queries(queries, *shard)
+    todo = [q for q in mine if q.name not in done]
+    with open(log_path, "a") as log:
+        for q in tqdm(todo, desc=f"localize {shard[0]}/{shard[1]}", disable=not progress, unit="query"):
+            res = localizer.localize(q)
+            rec = res.log_record()
+            log.write(json.dumps(rec) + "\n")
+            log.flush()
+            done[q.name] = rec
+            if on_result is not None:
+                on_result(res)
+    return {q.name: done[q.name] for q in mine}
+
+
+def merge_shards(out_dir: str | os.PathLike, queries: list[Query] | None = None) -> dict[str, dict]:
+    """All shard logs in out_dir -> name -> record, in query order (queries given) or by name.
+
+    Raises if `queries` is given and some have no record (a shard not run or unfinished).
+    """
+    recs: dict[str, dict] = {}
+    logs = sorted(Path(out_dir).glob("log_*-of-*.jsonl"))
+    if not logs:
+        raise FileNotFoundError(f"no shard logs (log_K-of-N.jsonl) in {out_dir}")
+    for p in logs:
+        recs.update(_read_log(p))
+    if queries is None:
+        return dict(sorted(recs.items()))
+    missing = [q.name for q in queries if q.name not in recs]
+    if missing:
+        raise RuntimeError(f"{len(missing)} queries have no result in {out_dir} (unfinished shards?), "
+                           f"e.g. {missing[:3]}")
+    return {q.name: recs[q.name] for q in queries}
+
+
+def poses_of(records: dict[str, dict]) -> dict[str, np.ndarray]:
+    """Localized poses (failed queries left out) from log records."""
+    return {n: np.array(r["T"]) for n, r in records.items() if r["T"] is not None}
+
+
+def config_dict(cfg: LocalizeConfig) -> dict:
+    return asdict(cfg)

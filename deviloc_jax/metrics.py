@@ -1,0 +1,149 @@
+"""Pose results files and localization metrics.
+
+Results file: one line per query, `name qw qx qy qz tx ty tz`, world-to-camera (the
+format of visuallocalization.net and hloc). Failed queries are absent (or carry
+`failed`) and count as infinitely wrong.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .maps import qvec_to_rotmat, rotmat_to_qvec
+
+# (name, metres, degrees), in the order tables print them.
+THRESHOLDS = (("5cm_1deg", 0.05, 1.0), ("10cm_2deg", 0.10, 2.0), ("5cm_5deg", 0.05, 5.0),
+              ("0.25m_2deg", 0.25, 2.0), ("0.5m_5deg", 0.5, 5.0), ("5m_10deg", 5.0, 10.0))
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def write_results(path, poses: dict[str, np.ndarray]) -> None:
+    """poses: name -> [4,4] world-to-camera. Written atomically, in the given order."""
+    lines = []
+    for name, T in poses.items():
+        q, t = rotmat_to_qvec(np.asarray(T)[:3, :3]), np.asarray(T)[:3, 3]
+        lines.append(" ".join([name] + [f"{v:.10g}" for v in q] + [f"{v:.10g}" for v in t]))
+    _atomic_write(Path(path), "\n".join(lines) + ("\n" if lines else ""))
+
+
+def read_results(path) -> dict[str, np.ndarray]:
+    """Results file -> name -> [4,4] world-to-camera (lines that do not parse raise)."""
+    poses = {}
+    for k, line in enumerate(Path(path).read_text().splitlines(), 1):
+        elems = line.split()
+        if not elems or elems[0].startswith("#"):
+            continue
+        if len(elems) != 8:
+            raise ValueError(f"{path}:{k}: expected 'name qw qx qy qz tx ty tz', got {line!r}")
+        T = np.eye(4)
+        vals = np.array(elems[1:], np.float64)
+        T[:3, :3], T[:3, 3] = qvec_to_rotmat(vals[:4]), vals[4:]
+        poses[elems[0]] = T
+    return poses
+
+
+def pose_error(T_est, T_gt) -> tuple[float, float]:
+    """(camera-centre error in map units, rotation error in degrees) of world-to-camera poses."""
+    T_est, T_gt = np.asarray(T_est, np.float64), np.asarray(T_gt, np.float64)
+    c_est = -T_est[:3, :3].T @ T_est[:3, 3]
+    c_gt = -T_gt[:3, :3].T @ T_gt[:3, 3]
+    cos = np.clip((np.trace(T_gt[:3, :3].T @ T_est[:3, :3]) - 1) / 2, -1.0, 1.0)
+    return float(np.linalg.norm(c_est - c_gt)), float(np.degrees(np.arccos(cos)))
+
+
+def summarize(errors_t_m, errors_R_deg) -> dict:
+    """Median errors (cm, deg) and recalls at THRESHOLDS; failures are np.inf."""
+    t = np.asarray(errors_t_m, np.float64)
+    R = np.asarray(errors_R_deg, np.float64)
+    if len(t) == 0:
+        raise ValueError("no queries to summarize")
+    return {"median_t_cm": float(np.median(t) * 100), "median_R_deg": float(np.median(R)),
+            "recall": {k: float(np.mean((t < tm) & (R < rd))) for k, tm, rd in THRESHOLDS}}
+
+
+def evaluate(results: dict[str, np.ndarray], gt: dict[str, np.ndarray], queries: list[str] | None = None):
+    """Per-query errors against ground truth; queries without a result are failures (inf).
+
+    results, gt: name -> [4,4] world-to-camera. Returns (errors {name: (t_m, R_deg)}, summary).
+    """
+    names = list(gt) if queries is None else list(queries)
+    missing_gt = [n for n in names if n not in gt]
+    if missing_gt:
+        raise KeyError(f"{len(missing_gt)} queries have no ground truth, e.g. {missing_gt[:3]}")
+    errs = {n: pose_error(results[n], gt[n]) if n in results else (np.inf, np.inf) for n in names}
+    return errs, summarize([e[0] for e in errs.values()], [e[1] for e in errs.values()])
+
+
+def build_report(*, dataset: str, scene: str, method: str, matcher: str, topk: int,
+                 per_query: list[dict]) -> dict:
+    """The metrics JSON of a run (keys fixed by issue 5).
+
+    per_query: dicts with name, t_cm, R_deg (inf when failed), n_2d3d, n_inliers, seconds.
+    """
+    t = [q["t_cm"] / 100 for q in per_query]
+    R = [q["R_deg"] for q in per_query]
+    s = summarize(t, R)
+    failed = [q for q in per_query if not np.isfinite(q["t_cm"])]
+    return {"dataset": dataset, "scene": scene, "method": method, "matcher": matcher, "topk": int(topk),
+            "n_queries": len(per_query), "n_failed": len(failed),
+            "median_t_cm": s["median_t_cm"], "median_R_deg": s["median_R_deg"], "recall": s["recall"],
+            "mean_2d3d_matches": float(np.mean([q["n_2d3d"] for q in per_query])),
+            "mean_inliers": float(np.mean([q["n_inliers"] for q in per_query])),
+            "seconds_per_query": float(np.mean([q["seconds"] for q in per_query])),
+            "per_query": per_query}
+
+
+def _json_safe(x):
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else ("inf" if x > 0 else "-inf") if not np.isnan(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def write_report(path, report: dict) -> None:
+    """Writes the metrics JSON atomically (infinite errors are written as "inf")."""
+    _atomic_write(Path(path), json.dumps(_json_safe(report), indent=1) + "\n")
+
+
+def read_report(path) -> dict:
+    """Reads a metrics JSON; "inf" strings in per-query errors become float inf."""
+    rep = json.loads(Path(path).read_text())
+    for q in rep.get("per_query", []):
+        for k in ("t_cm", "R_deg"):
+            if isinstance(q.get(k), str):
+                q[k] = float(q[k])
+    for k in ("median_t_cm", "median_R_deg"):
+        if isinstance(rep.get(k), str):
+            rep[k] = float(rep[k])
+    return rep
+
+
+def format_table(reports: list[dict]) -> str:
+    """A markdown table of reports (one row each)."""
+    head = ("| dataset | scene | method | matcher | top-k | queries | failed | median t (cm) | median R (deg) | "
+            + " | ".join(k for k, _, _ in THRESHOLDS) + " | 2D-3D | inliers | s/query |")
+    sep = "|" + "---|" * (head.count("|") - 1)
+    rows = [head, sep]
+    for r in reports:
+        rec = " | ".join(f"{100 * r['recall'][k]:.1f}" for k, _, _ in THRESHOLDS)
+        rows.append(f"| {r['dataset']} | {r['scene']} | {r['method']} | {r['matcher']} | {r['topk']} | "
+                    f"{r['n_queries']} | {r['n_failed']} | {r['median_t_cm']:.2f} | {r['median_R_deg']:.3f} | "
+                    f"{rec} | {r['mean_2d3d_matches']:.0f} | {r['mean_inliers']:.0f} | {r['seconds_per_query']:.2f} |")
+    return "\n".join(rows)

@@ -1,0 +1,92 @@
+"""Pictures a person can check: a query's 2D-3D matches coloured by confidence, and
+camera positions (ground truth vs estimated) with their errors. matplotlib, Agg."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def _figure():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    fig.savefig(tmp, dpi=100, bbox_inches="tight")
+    tmp.replace(path)
+    return path
+
+
+def plot_query_matches(image: np.ndarray, pts2d, conf, inliers=None, path="matches.png", title: str = "") -> Path:
+    """The query image with its 2D-3D matches: colour = confidence (viridis, 0..1); PnP
+    inliers as filled dots, outliers as crosses.
+
+    image: [H, W, 3] uint8; pts2d: [M, 2] (integer = pixel centre); conf: [M];
+    inliers: [M] bool or None. Returns the written path.
+    """
+    plt = _figure()
+    pts2d, conf = np.asarray(pts2d).reshape(-1, 2), np.asarray(conf).reshape(-1)
+    inl = np.ones(len(pts2d), bool) if inliers is None else np.asarray(inliers, bool)
+    h, w = image.shape[:2]
+    fig, ax = plt.subplots(figsize=(10, 10 * h / w))
+    ax.imshow(image)
+    sc = ax.scatter(pts2d[inl, 0], pts2d[inl, 1], c=conf[inl], s=4, cmap="viridis", vmin=0, vmax=1)
+    if (~inl).any():
+        ax.scatter(pts2d[~inl, 0], pts2d[~inl, 1], c=conf[~inl], s=8, marker="x", cmap="viridis",
+                   vmin=0, vmax=1, linewidths=0.6)
+    fig.colorbar(sc, ax=ax, fraction=0.03, label="confidence")
+    ax.set_title(f"{title}  {len(pts2d)} 2D-3D matches, {int(inl.sum())} inliers")
+    ax.set_axis_off()
+    path = _save(fig, path)
+    plt.close(fig)
+    return path
+
+
+def plot_camera_positions(gt: dict[str, np.ndarray], est: dict[str, np.ndarray], path="cameras.png",
+                          title: str = "") -> Path:
+    """Top view (the two axes of largest spread) of ground-truth and estimated camera
+    centres, joined by a line and labelled with the centre error; failed queries in red.
+
+    gt, est: name -> [4,4] world-to-camera. Returns the written path.
+    """
+    from .metrics import pose_error
+
+    plt = _figure()
+
+    def centre(T):
+        return -T[:3, :3].T @ T[:3, 3]
+
+    names = list(gt)
+    C = np.stack([centre(gt[n]) for n in names])
+    axes = np.argsort(-C.std(0))[:2]
+    fig, ax = plt.subplots(figsize=(7, 7))
+    ax.scatter(C[:, axes[0]], C[:, axes[1]], c="k", marker="o", label="ground truth")
+    for n, c in zip(names, C):
+        if n in est:
+            e = centre(est[n])
+            t_err, r_err = pose_error(est[n], gt[n])
+            ax.plot([c[axes[0]], e[axes[0]]], [c[axes[1]], e[axes[1]]], "b-", lw=1)
+            ax.scatter([e[axes[0]]], [e[axes[1]]], c="b", marker="+")
+            ax.annotate(f"{Path(n).stem}: {100 * t_err:.1f} cm, {r_err:.2f} deg", (c[axes[0]], c[axes[1]]),
+                        fontsize=7, xytext=(4, 4), textcoords="offset points")
+        else:
+            ax.scatter([c[axes[0]]], [c[axes[1]]], c="r", marker="x", s=60)
+            ax.annotate(f"{Path(n).stem}: failed", (c[axes[0]], c[axes[1]]), fontsize=7, color="r",
+                        xytext=(4, 4), textcoords="offset points")
+    ax.scatter([], [], c="b", marker="+", label="estimated")
+    ax.set_xlabel("xyz"[axes[0]])
+    ax.set_ylabel("xyz"[axes[1]])
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title)
+    path = _save(fig, path)
+    plt.close(fig)
+    return path
