@@ -9,6 +9,7 @@ from deviloc_jax.checkpoint import load_torch_checkpoint, save_params
 # and returns (params, config dict). Each model file owns its converter.
 CONVERTERS = {
     "pin": "deviloc_jax.models.pin:params_from_checkpoint",
+    "xfeat": "deviloc_jax.models.xfeat:params_from_checkpoint",
 }
 
 

@@ -24,6 +24,7 @@ FIXTURES: dict[str, str] = {
     "pin_forward.npz": "deviloc_jax.crosscheck.core:check_pin",
     "cpa_merge.npz": "deviloc_jax.crosscheck.core:check_cpa",
     "loss.npz": "deviloc_jax.crosscheck.core:check_loss",
+    "xfeat_pair.npz": "deviloc_jax.crosscheck.xfeat:check_xfeat_pair",
 }
 
 

@@ -99,7 +99,8 @@ class FrozenBatchNorm(nn.Module):
         c = x.shape[-1]
         mean = self.param("mean", nn.initializers.zeros, (c,))
         var = self.param("var", nn.initializers.ones, (c,))
-        return (x - mean) / jnp.sqrt(var + BN_EPS)
+        shape = (1,) * (x.ndim - 1) + (c,)
+        return (x - mean.reshape(shape)) / jnp.sqrt(var.reshape(shape) + BN_EPS)
 
 
 class BasicLayer(nn.Module):
@@ -259,6 +260,8 @@ def key_map() -> dict:
 def params_from_checkpoint(obj: Any) -> tuple[dict, dict]:
     """Loaded xfeat.pt (a plain state_dict, optionally under `net.`) -> (params, config dict)."""
     sd = state_dict_from_checkpoint(obj, ("net.", ""))
+    if "block1.0.layer.0.weight" not in sd:  # wording lets `deviloc-jax convert` skip other models
+        raise CheckpointError(f"no key starts with XFeat's 'block1.' (first keys: {sorted(sd)[:5]})")
     params = convert_state_dict(sd, key_map(), param_template())
     return params, {"model": "xfeat", "source": WHEEL}
 
@@ -396,7 +399,7 @@ def bicubic_sample(fmap, xy, size_in_hw):
     x0, y0 = jnp.floor(ix), jnp.floor(iy)
     wx, wy = _cubic_weights(ix - x0), _cubic_weights(iy - y0)  # [N, 4]
     taps = jnp.arange(-1, 3, dtype=jnp.float32)
-    xs, ys = x0[:, None] + taps, y0[:, None] + taps  # [N, 4]
+    xs, ys = x0[:, None] + taps[None], y0[:, None] + taps[None]  # [N, 4]
     wx = jnp.where((xs >= 0) & (xs <= w - 1), wx, 0.0)
     wy = jnp.where((ys >= 0) & (ys <= h - 1), wy, 0.0)
     xi = jnp.clip(xs, 0, w - 1).astype(jnp.int32)
@@ -471,7 +474,7 @@ def detect_and_compute(params, image, top_k: int = 4096, detection_threshold: fl
     xy = jnp.stack([idx % W, idx // W], axis=-1).astype(jnp.float32)
     desc = _l2_normalize(bicubic_sample(feats, xy, (H, W)))
     valid = top > 0
-    kpts = xy * jnp.array([rw, rh], jnp.float32)
+    kpts = xy * jnp.array([[rw, rh]], jnp.float32)
     return SparseFeatures(jnp.where(valid[:, None], kpts, 0.0), top, jnp.where(valid[:, None], desc, 0.0), valid)
 
 
@@ -532,7 +535,7 @@ def dense_features(params, image, top_k: int = 4000, scales=(0.6, 1.3), split=(0
         k = min(int(top_k * share), h8 * w8)
         _, idx = jax.lax.top_k(rel[0, :, :, 0].reshape(-1), k)
         xy = jnp.stack([idx % w8, idx // w8], axis=-1).astype(jnp.float32) * 8
-        kpts.append(xy * jnp.array([rw, rh], jnp.float32) / s)
+        kpts.append(xy * jnp.array([[rw, rh]], jnp.float32) / s)
         descs.append(feats[0].reshape(-1, feats.shape[-1])[idx])
         scs.append(jnp.full((k, 2), 1.0 / s, jnp.float32))
     map_scale = jnp.array([8 * rw / s, 8 * rh / s], jnp.float32)  # of the last (finest) scale
@@ -643,7 +646,7 @@ class XFeatStarMatcher:
 @jax.jit
 def _to_original(d: DenseFeatures, ratio) -> DenseFeatures:
     """Network-input pixels -> original pixels (pixel centres: (x + 0.5) * ratio - 0.5)."""
-    return DenseFeatures((d.keypoints + 0.5) * ratio - 0.5, d.descriptors, d.scales * ratio,
+    return DenseFeatures((d.keypoints + 0.5) * ratio[None] - 0.5, d.descriptors, d.scales * ratio[None],
                          d.desc_map, d.map_scale * ratio)
 
 
@@ -666,4 +669,4 @@ def _match_pair(params, q: DenseFeatures, r: DenseFeatures, fine_conf: float, n_
 
 def _sample_map(d: DenseFeatures, xy):
     # map cell (i, j) sits at (j, i) x map_scale in original pixels, the convention of XFeat* keypoints
-    return bilinear_sample(d.desc_map, xy / d.map_scale)
+    return bilinear_sample(d.desc_map, xy / d.map_scale[None])
