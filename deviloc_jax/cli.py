@@ -11,6 +11,8 @@ COMMANDS = [
     ("convert", "deviloc_jax.convert"),
     ("crosscheck", "deviloc_jax.crosscheck"),
     ("bench", "deviloc_jax.bench"),
+    ("localize", "eval.cli_localize"),
+    ("evaluate", "eval.cli_evaluate"),
 ]
 
 

@@ -1,0 +1,89 @@
+"""Cambridge Landmarks: SCENE/dataset_train.txt, dataset_test.txt (3 header lines, then
+`seqN/frameXXXXX.png X Y Z W P Q R`: camera centre and world-to-camera quaternion, as
+VisualSFM writes them) and the scene's SfM model (hloc's
+CambridgeLandmarks_Colmap_Retriangulated_1024px/SCENE/model_train, at 1024 px: rescaled here
+to the images' resolution)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..maps import MapError, SceneMap, qvec_to_rotmat
+
+
+def read_dataset_file(path) -> dict[str, np.ndarray]:
+    """dataset_train.txt / dataset_test.txt -> name -> [4,4] world-to-camera."""
+    path = Path(path)
+    if not path.is_file():
+        raise MapError(f"Cambridge list not found: {path}")
+    poses = {}
+    for k, line in enumerate(path.read_text().splitlines()[3:], 4):
+        elems = line.split()
+        if not elems:
+            continue
+        if len(elems) != 8:
+            raise MapError(f"{path}:{k}: expected 'name X Y Z W P Q R', got {line!r}")
+        C, q = np.array(elems[1:4], float), np.array(elems[4:8], float)
+        R = qvec_to_rotmat(q)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, -R @ C
+        poses[elems[0]] = T
+    return poses
+
+
+def image_size(path) -> tuple[int, int]:
+    """(width, height) of an image file."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise MapError(f"cannot read image {path}")
+    return img.shape[1], img.shape[0]
+
+
+def rescale_to_images(smap: SceneMap) -> SceneMap:
+    """Cameras and observations rescaled so that they match each image's real resolution."""
+    for n in smap.names:
+        cam = smap.cameras[n]
+        w, h = image_size(smap.image_path(n))
+        if (w, h) == (cam.width, cam.height):
+            continue
+        sx, sy = w / cam.width, h / cam.height
+        if abs(sx - sy) > 1e-3:
+            raise MapError(f"{n}: image {w}x{h} is not a uniform rescale of the model's {cam.width}x{cam.height}")
+        smap.cameras[n] = cam.scaled(sx, sx)
+        smap.obs_xy[n] = (smap.obs_xy[n] + 0.5) * sx - 0.5
+    return smap
+
+
+def load_eval(scene_dir, sfm_dir, pairs=None, topk: int = 20, query_model_dir=None):
+    """EvalSet of one Cambridge scene.
+
+    sfm_dir: model of the training images (hloc model_train). query_model_dir: a model that
+      also holds the test images (hloc empty_all), for their intrinsics; default: the
+      intrinsics of the training camera (one camera per scene at 1024 px, rescaled).
+    pairs: hloc pairs file (NetVLAD top-20); None = pose-based from dataset_test.txt.
+    Ground truth: the poses of dataset_test.txt.
+    """
+    from ..localize import Query
+    from ..retrieval import pairs_from_poses, read_pairs
+    from .evalset import EvalSet
+
+    scene = Path(scene_dir)
+    train = read_dataset_file(scene / "dataset_train.txt")
+    test = read_dataset_file(scene / "dataset_test.txt")
+    smap = SceneMap.from_colmap(sfm_dir, scene)
+    smap = rescale_to_images(smap.subset([n for n in smap.names if n in train] or smap.names))
+    if query_model_dir is not None:
+        qfull = SceneMap.from_colmap(query_model_dir, scene)
+        cams = rescale_to_images(qfull.subset([n for n in test if n in qfull.cameras])).cameras
+    else:
+        cam0 = smap.cameras[smap.names[0]]
+        cams = {n: cam0 for n in test}
+    missing = [n for n in test if n not in cams]
+    if missing:
+        raise MapError(f"{len(missing)} test images have no camera in {query_model_dir}, e.g. {missing[:3]}")
+    ranked = read_pairs(pairs) if pairs is not None else pairs_from_poses(test, smap.poses, topk)
+    queries = [Query(n, scene / n, cams[n], ranked[n]) for n in test]
+    return EvalSet("cambridge", scene.name, smap, queries, test)

@@ -1,0 +1,38 @@
+"""Extended CMU-Seasons in the upstream / hloc layout, one slice at a time:
+
+    ROOT/intrinsics.txt                      `c0 OPENCV W H fx fy cx cy k1 k2 p1 p2` (c0, c1)
+    ROOT/sliceN/database/*.jpg, query/*.jpg
+    ROOT/sliceN/sparse/                      COLMAP model of the database images
+    ROOT/sliceN/test-images-sliceN.txt       query names (`img_XXXXX_cK_...jpg`)
+    ROOT/sliceN/pairs-query-<type>.txt       `query/<name> database/<name>`
+
+No ground truth; results are named by the query's base name.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..maps import MapError, SceneMap
+
+
+def load_eval(root, slice_id: int, pair_type: str = "cosplace10"):
+    from ..localize import Query
+    from ..retrieval import read_pairs
+    from .evalset import EvalSet, read_name_list, read_query_list
+
+    root = Path(root)
+    sdir = root / f"slice{slice_id}"
+    cams = read_query_list(root / "intrinsics.txt")
+    smap = SceneMap.from_colmap(sdir / "sparse", sdir / "database")
+    raw = read_pairs(sdir / f"pairs-query-{pair_type}.txt")
+    ranked = {q.replace("query/", "", 1): [r.replace("database/", "", 1) for r in rs] for q, rs in raw.items()}
+    queries = []
+    for name in read_name_list(sdir / f"test-images-slice{slice_id}.txt"):
+        parts = name.split("_")
+        if len(parts) < 3 or parts[2] not in cams:
+            raise MapError(f"query {name}: camera {parts[2] if len(parts) > 2 else '?'} not in intrinsics.txt "
+                           f"({sorted(cams)})")
+        if name not in ranked:
+            raise MapError(f"query {name} has no pairs in pairs-query-{pair_type}.txt")
+        queries.append(Query(name, sdir / "query" / name, cams[parts[2]], ranked[name]))
+    return EvalSet("cmu", sdir.name, smap, queries, {}, {q.name: Path(q.name).name for q in queries})

@@ -1,0 +1,81 @@
+"""`deviloc-jax evaluate DATASET --scene DIR`: localize a benchmark scene with a preset and
+report accuracy (results file, metrics JSON, table, pictures)."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .presets import PRESETS
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "evaluate", help="evaluate localization on a dataset scene with its preset",
+        description="Localize every query of a dataset scene and report median errors and recalls. "
+                    "Presets (image size, qt size, top-k, RANSAC px): "
+                    + "; ".join(f"{k}: {v.image_size}, s={v.qt_size:g}, top-{v.topk}, {v.ransac:g} px"
+                                for k, v in PRESETS.items())
+                    + ". strecha: SIFT map from even images (GT poses), odd images are queries, "
+                      "5 pose-closest references.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("dataset", choices=sorted(PRESETS))
+    p.add_argument("--scene", required=True, help="scene folder (dataset root for aachen/robotcar/cmu)")
+    p.add_argument("--method", default="deviloc", choices=["deviloc", "baseline", "pin-only"])
+    p.add_argument("--matcher", default="xfeat", choices=["xfeat", "topicfm"])
+    p.add_argument("--weights", help="PIN weights: converted-params folder or DeViLoc .ckpt "
+                                     "(default deviloc_jax/weights/pin_<matcher>)")
+    p.add_argument("--matcher-weights", help="TopicFM checkpoint (required for --matcher topicfm)")
+    p.add_argument("--topk", type=int, help="references per query (default: preset)")
+    p.add_argument("--image-size", type=int, help="matcher long side in px (default: preset)")
+    p.add_argument("--qt-size", type=float, help="observed snap / CPA cell in px (default: preset)")
+    p.add_argument("--ransac", type=float, help="PnP RANSAC max_error in px (default: preset)")
+    p.add_argument("--n-matches", type=int, help="matches kept per pair (default: preset)")
+    p.add_argument("--sfm", help="SfM model folder (7scenes: hloc triangulated; cambridge: model_train; "
+                                 "aachen: 3D model)")
+    p.add_argument("--pairs", help="hloc pairs file (default: dataset default or pose-based)")
+    p.add_argument("--query-model", help="cambridge: model holding the test images (empty_all) for intrinsics")
+    p.add_argument("--slice", type=int, help="cmu: slice number")
+    p.add_argument("--covis-clustering", action="store_true", help="localize per covisible reference cluster")
+    p.add_argument("--json", help="metrics JSON path (default OUT_DIR/metrics.json)")
+    p.add_argument("--out-dir", help="run folder (default deviloc_outputs/DATASET-SCENE-METHOD-MATCHER)")
+    p.add_argument("--cache-dir", help="maps/matches cache (default $DEVILOC_CACHE or ~/.cache/deviloc_jax)")
+    p.add_argument("--shard", help="K/N: run every N-th query from the K-th; merged when all are done")
+    p.add_argument("--pictures", type=int, default=2, help="queries to draw (2D-3D matches), plus camera plot")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from deviloc_jax.localize import parse_shard
+    from deviloc_jax.maps import default_cache_dir
+
+    from .presets import get_preset
+    from .runner import load_dataset, load_pin, make_matcher, run_evaluation
+
+    preset = get_preset(args.dataset, topk=args.topk, image_size=args.image_size, qt_size=args.qt_size,
+                        ransac=args.ransac, n_matches=args.n_matches)
+    cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
+    kw = {}
+    if args.dataset == "7scenes":
+        kw = {"sfm_dir": args.sfm, "pairs": args.pairs, "topk": preset.topk}
+    elif args.dataset == "cambridge":
+        if not args.sfm:
+            raise SystemExit("cambridge needs --sfm (the scene's model_train)")
+        kw = {"sfm_dir": args.sfm, "pairs": args.pairs, "topk": preset.topk, "query_model_dir": args.query_model}
+    elif args.dataset == "aachen":
+        kw = {"sfm_dir": args.sfm, "pairs": args.pairs}
+    elif args.dataset == "robotcar":
+        kw = {"pairs": args.pairs}
+    elif args.dataset == "cmu":
+        if args.slice is None:
+            raise SystemExit("cmu needs --slice N")
+        kw = {"slice_id": args.slice}
+    evset = load_dataset(args.dataset, args.scene, preset, cache_dir=cache, **kw)
+    matcher = make_matcher(args.matcher, preset, args.matcher_weights)
+    pin = load_pin(args.weights, args.matcher) if args.method != "baseline" else None
+    out = Path(args.out_dir or f"deviloc_outputs/{args.dataset}-{evset.scene}-{args.method}-{args.matcher}")
+    run_evaluation(evset, method=args.method, matcher=matcher, matcher_name=args.matcher, preset=preset,
+                   out_dir=out, pin=pin, shard=parse_shard(args.shard), cache_dir=cache,
+                   covis_clustering=args.covis_clustering, json_path=args.json, pictures=args.pictures,
+                   progress=not args.no_progress)
+    return 0

@@ -1,0 +1,73 @@
+"""`deviloc-jax localize`: poses of query images against a map, written as a results file."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "localize", help="localize query images against a COLMAP map -> results file",
+        description="For each query in an hloc query list (`name MODEL W H params`), match it to its "
+                    "references from --pairs, lift the matches to 2D-3D (deviloc / pin-only / baseline) "
+                    "and solve PnP. Writes `name qw qx qy qz tx ty tz` (world-to-camera) to --out.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--map", required=True, help="COLMAP model folder (bin or txt) or a SceneMap .npz")
+    p.add_argument("--images", required=True, help="folder of the map images")
+    p.add_argument("--queries", required=True, help="query list with intrinsics (hloc format)")
+    p.add_argument("--query-images", help="folder of the query images (default: --images)")
+    p.add_argument("--pairs", required=True, help="hloc pairs file: `query reference` per line, best first")
+    p.add_argument("--out", required=True, help="results file")
+    p.add_argument("--method", default="deviloc", choices=["deviloc", "baseline", "pin-only"])
+    p.add_argument("--matcher", default="xfeat", choices=["xfeat", "topicfm"])
+    p.add_argument("--weights", help="PIN weights (converted folder or .ckpt)")
+    p.add_argument("--matcher-weights", help="TopicFM checkpoint (for --matcher topicfm)")
+    p.add_argument("--topk", type=int, default=10)
+    p.add_argument("--image-size", type=int, default=1024, help="matcher long side (px)")
+    p.add_argument("--n-matches", type=int, default=2048)
+    p.add_argument("--qt-size", type=float, default=4.0)
+    p.add_argument("--ransac", type=float, default=12.0, help="PnP RANSAC max_error (px)")
+    p.add_argument("--conf-thr", type=float, default=0.1)
+    p.add_argument("--max-obs", type=int, default=8192)
+    p.add_argument("--covis-clustering", action="store_true")
+    p.add_argument("--cache-dir", help="matches cache (default $DEVILOC_CACHE or ~/.cache/deviloc_jax)")
+    p.add_argument("--shard", help="K/N; the results file is written when all shards are done")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from deviloc_jax.datasets.evalset import queries_from_pairs, read_query_list
+    from deviloc_jax.localize import Localizer, merge_shards, parse_shard, poses_of, run_queries
+    from deviloc_jax.maps import SceneMap, default_cache_dir
+    from deviloc_jax.metrics import write_results
+    from deviloc_jax.retrieval import read_pairs
+
+    from .presets import Preset
+    from .runner import load_pin, localize_config, make_matcher
+
+    m = Path(args.map)
+    smap = SceneMap.load(m) if m.suffix == ".npz" else SceneMap.from_colmap(m, args.images)
+    smap.image_dir = Path(args.images)
+    cams = read_query_list(args.queries)
+    queries = queries_from_pairs(cams, read_pairs(args.pairs), Path(args.query_images or args.images))
+    preset = Preset(image_size=args.image_size, qt_size=args.qt_size, topk=args.topk, ransac=args.ransac,
+                    conf_thr=args.conf_thr, max_obs=args.max_obs, min_obs=10, n_matches=args.n_matches)
+    matcher = make_matcher(args.matcher, preset, args.matcher_weights)
+    pin = load_pin(args.weights, args.matcher) if args.method != "baseline" else (None, None)
+    cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
+    loc = Localizer(smap, matcher, localize_config(args.method, preset, args.covis_clustering), *pin,
+                    cache_dir=cache)
+    out = Path(args.out)
+    log_dir = out.with_name(out.stem + "_logs")
+    shard = parse_shard(args.shard)
+    run_queries(loc, queries, log_dir, shard=shard, progress=not args.no_progress)
+    try:
+        recs = merge_shards(log_dir, queries)
+    except RuntimeError as e:
+        print(f"shard {shard[0]}/{shard[1]} done ({e}); run the other shards, then any shard again to merge")
+        return 0
+    poses = poses_of(recs)
+    write_results(out, poses)
+    print(f"{len(poses)}/{len(recs)} queries localized -> {out} (per-query log in {log_dir})")
+    return 0
