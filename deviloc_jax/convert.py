@@ -10,6 +10,7 @@ from deviloc_jax.checkpoint import load_torch_checkpoint, save_params
 CONVERTERS = {
     "pin": "deviloc_jax.models.pin:params_from_checkpoint",
     "xfeat": "deviloc_jax.models.xfeat:params_from_checkpoint",
+    "topicfm": "deviloc_jax.models.topicfm:params_from_checkpoint",
 }
 
 

@@ -25,6 +25,8 @@ FIXTURES: dict[str, str] = {
     "cpa_merge.npz": "deviloc_jax.crosscheck.core:check_cpa",
     "loss.npz": "deviloc_jax.crosscheck.core:check_loss",
     "xfeat_pair.npz": "deviloc_jax.crosscheck.xfeat:check_xfeat_pair",
+    "topicfm_pair.npz": "deviloc_jax.crosscheck.topicfm:check_pair",
+    "topicfm_matching.npz": "deviloc_jax.crosscheck.topicfm:check_matching",
 }
 
 

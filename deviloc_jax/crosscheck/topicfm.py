@@ -1,0 +1,174 @@
+"""Cross-checks of the TopicFM port against the PyTorch golden outputs.
+
+topicfm_pair.npz: whole forward on a real pair (backbone, TopicFormer, dual-softmax,
+coarse and fine matches, static top-k MatchSet, sampled fine features).
+topicfm_matching.npz: coarse + fine stages on given features.
+
+Tolerances beyond the default, and why:
+- coarse confidences: near-1 dual-softmax values carry ~1e-5 float32 summation error
+  in the original (a float64 evaluation differs from the reference by as much as this
+  port does), so they use atol 3e-5, and the order of matches is checked up to
+  confidence ties within that tolerance; the *set* of matches must be identical.
+- fine keypoints / mconf: the detector softmax at temperature 0.1 amplifies float32
+  rounding; a float64 run of the same fine stage deviates from the reference by the
+  same ~0.005-0.02 px, so fine keypoints use atol 0.05 px and mconf atol 2e-3.
+- row argmax: rows whose two best dual-softmax values are within 1e-4 (random weights
+  give near-uniform rows) are ties; the others must agree exactly.
+"""
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import numpy as np
+
+from deviloc_jax.crosscheck import Check, compare, compare_exact
+
+CONF_ATOL = 3e-5
+FINE_PX_ATOL = 5e-2
+MCONF_ATOL = 2e-3
+
+
+@functools.lru_cache(maxsize=4)
+def converted(ref_dir: str, thr: float, border_rm: int):
+    """(cfg, params, jitted extract, jitted match, jitted match_stages) for deviloc_random.ckpt."""
+    import jax
+
+    from deviloc_jax.checkpoint import load_torch_checkpoint
+    from deviloc_jax.models.topicfm import TopicFM, TopicFMConfig, params_from_checkpoint
+
+    cfg = TopicFMConfig.fast(match_thr=thr, border_rm=border_rm)
+    params, _ = params_from_checkpoint(load_torch_checkpoint(Path(ref_dir) / "deviloc_random.ckpt"), cfg)
+    params = jax.device_put(params)
+    model = TopicFM(cfg)
+    extract = jax.jit(lambda p, x: model.apply({"params": p}, x, method=TopicFM.extract))
+    match = jax.jit(lambda p, *a: model.apply({"params": p}, *a, method=TopicFM.match))
+    stages = jax.jit(lambda p, *a: model.apply({"params": p}, *a, method=TopicFM.match_stages),
+                     static_argnums=(3, 4))
+    return cfg, params, extract, match, stages
+
+
+def sorted_matches(out: dict, b: int = 0):
+    """Valid cells of pair b, ordered as the original lists them (coarse conf descending)."""
+    valid = np.asarray(out["valid"][b])
+    conf = np.asarray(out["conf_c"][b])
+    i = np.nonzero(valid)[0]
+    return i[np.argsort(-conf[i], kind="stable")]
+
+
+def _match_list_checks(fx: str, out: dict, d, i_ref, j_ref, conf_ref) -> list[Check]:
+    """The original's coarse match list: identical set, order up to confidence ties."""
+    checks = []
+    i = sorted_matches(out)
+    j = np.asarray(out["j_ids"][0])
+    conf = np.asarray(out["conf_c"][0])
+    checks.append(compare_exact(fx, "coarse match set (i_ids, j_ids)",
+                                np.sort(i * 10 ** 7 + j[i]), np.sort(i_ref * 10 ** 7 + j_ref)))
+    # order: where ours differs from the reference, the confidences must tie within tolerance
+    n = min(len(i), len(i_ref))
+    bad = [k for k in range(n) if i[k] != i_ref[k] and abs(conf[i[k]] - conf[i_ref[k]]) > 2 * CONF_ATOL]
+    checks.append(Check(fx, "coarse match order (b_ids, i_ids sorted by conf)", float(len(bad)),
+                        float(len(bad)), 0.0, 0.0, len(i) == len(i_ref) and not bad,
+                        f"{int(np.sum(i[:n] != i_ref[:n]))} of {n} swapped within conf ties; "
+                        f"{len(bad)} not ties"))
+    checks.append(compare(fx, "coarse mconf", conf[i_ref], conf_ref, atol=CONF_ATOL))
+    return checks
+
+
+def check_pair(ref: Path) -> list[Check]:
+    """topicfm_pair.npz: the whole TopicFM forward on a real ScanNet pair."""
+    import jax.numpy as jnp
+
+    from deviloc_jax.models.topicfm import sample_fine, select_matches
+
+    fx = "topicfm_pair.npz"
+    d = np.load(ref / fx)
+    # README: thr 1e-4, border_rm 0 (the file's border_rm field holds the config default)
+    cfg, params, extract, match, _ = converted(str(ref), float(d["match_thr"]), 0)
+    c0, f0 = extract(params, jnp.asarray(d["image0"])[..., None])
+    c1, f1 = extract(params, jnp.asarray(d["image1"])[..., None])
+    s0, s1 = jnp.asarray(d["scale0"])[None], jnp.asarray(d["scale1"])[None]
+    out = match(params, c0, c1, f0, f1, s0, s1)
+    checks = [
+        compare(fx, "backbone_coarse0", c0[0], d["backbone_coarse0"].transpose(1, 2, 0)),
+        compare(fx, "backbone_fine0_corner", f0[0, :16, :16], d["backbone_fine0_corner"].transpose(1, 2, 0)),
+        compare(fx, "backbone_fine1_corner", f1[0, -16:, -16:], d["backbone_fine1_corner"].transpose(1, 2, 0)),
+        compare(fx, "transformer_coarse0", out["feat_c0"][0], d["transformer_coarse0"], atol=1e-4),
+        compare(fx, "transformer_coarse1", out["feat_c1"][0], d["transformer_coarse1"], atol=1e-4),
+        compare(fx, "coarse_row_max", out["row_max"][0], d["coarse_row_max"], atol=1e-4),
+        compare(fx, "coarse_col_max", out["col_max"][0], d["coarse_col_max"], atol=1e-4),
+    ]
+    checks.append(_argmax_check(fx, out, d["coarse_row_argmax"]))
+    i_ref = d["i_ids"]
+    checks.append(compare_exact(fx, "b_ids", np.zeros_like(sorted_matches(out)), d["b_ids"]))
+    checks += _match_list_checks(fx, out, d, i_ref, d["j_ids"], np.asarray(out["conf_c"][0])[i_ref])[:2]
+    for k in ("mkpts0_c", "mkpts1_c"):
+        checks.append(compare(fx, k, np.asarray(out[k][0])[i_ref], d[k], atol=1e-4))
+    for k in ("mkpts0_f", "mkpts1_f"):
+        checks.append(compare(fx, k, np.asarray(out[k][0])[i_ref], d[k], atol=FINE_PX_ATOL, rtol=0))
+    checks.append(compare(fx, "mconf", np.asarray(out["mconf"][0])[i_ref], d["mconf"], atol=MCONF_ATOL))
+
+    # static-shape selection == the variable list re-sorted by mconf, cut to n_matches
+    ms = select_matches(out, cfg.n_matches)
+    order = np.argsort(-d["mconf"], kind="stable")[:cfg.n_matches]
+    n = len(order)
+    checks.append(compare_exact(fx, "MatchSet valid count", int(np.sum(ms.valid[0])), n))
+    checks.append(compare(fx, "MatchSet kq (top-n by mconf)", ms.kq[0, :n], d["mkpts0_f"][order],
+                          atol=FINE_PX_ATOL, rtol=0))
+    checks.append(compare(fx, "MatchSet kr (top-n by mconf)", ms.kr[0, :n], d["mkpts1_f"][order],
+                          atol=FINE_PX_ATOL, rtol=0))
+    checks.append(compare(fx, "MatchSet conf", ms.conf[0, :n], d["mconf"][order], atol=MCONF_ATOL))
+    # The reference sampled at sample_xy / (scale1 * 2), i.e. as DeViLoc's get_features_from_coords
+    # with rscale_f for sample_xy in original pixels (its README says "/ 2"; the numbers say this).
+    xy = jnp.asarray(d["sample_xy"])
+    checks.append(compare(fx, "sampled_feat_map1", sample_fine(f1[0], s1[0], xy), d["sampled_feat_map1"]))
+    return checks
+
+
+def dual_softmax64(feat0, feat1) -> np.ndarray:
+    """Float64 dual-softmax confidence matrix [L, S] of one pair's transformed features."""
+    f0, f1 = np.asarray(feat0, np.float64), np.asarray(feat1, np.float64)
+    sim = f0 @ f1.T / np.sqrt(f0.shape[-1])
+    e0 = np.exp(sim - sim.max(0, keepdims=True))
+    e1 = np.exp(sim - sim.max(1, keepdims=True))
+    return e0 / e0.sum(0, keepdims=True) * (e1 / e1.sum(1, keepdims=True))
+
+
+def _argmax_check(fx: str, out: dict, want: np.ndarray, tie_rtol: float = 2e-4) -> Check:
+    """Row argmax of the dual-softmax: exact, except rows where the two candidates' confidences
+    (float64, from our transformer outputs) tie within tie_rtol."""
+    ours = np.asarray(out["j_ids"][0])
+    diff = np.nonzero(ours != want)[0]
+    if len(diff) == 0:
+        return Check(fx, "coarse_row_argmax", 0.0, 0.0, 0.0, 0.0, True, "exact")
+    conf = dual_softmax64(out["feat_c0"][0], out["feat_c1"][0])
+    a, b = conf[diff, ours[diff]], conf[diff, want[diff]]
+    rel = np.abs(a - b) / np.maximum(a, b)
+    return Check(fx, "coarse_row_argmax", float(len(diff)), float(rel.max()), 0.0, tie_rtol,
+                 bool(np.all(rel <= tie_rtol)),
+                 f"{len(diff)} of {len(ours)} rows differ, all ties within rel {rel.max():.1g}")
+
+
+def check_matching(ref: Path) -> list[Check]:
+    """topicfm_matching.npz: coarse matching + fine stages on given features (thr 0.2, border 2)."""
+    import jax.numpy as jnp
+
+    fx = "topicfm_matching.npz"
+    d = np.load(ref / fx)
+    cfg, params, _, _, stages = converted(str(ref), float(d["thr"]), int(d["border_rm"]))
+    hw = tuple(int(v) for v in d["hw_c"])
+    if tuple(int(v) for v in d["hw_i"]) != (hw[0] * 8, hw[1] * 8):
+        raise ValueError(f"{fx}: image size {d['hw_i']} is not 8 x the coarse grid {hw}")
+    fine0 = jnp.asarray(d["feat_f0"]).transpose(0, 2, 3, 1)
+    fine1 = jnp.asarray(d["feat_f1"]).transpose(0, 2, 3, 1)
+    out = stages(params, jnp.asarray(d["feat_c0"]), jnp.asarray(d["feat_c1"]), hw, hw, fine0, fine1,
+                 jnp.asarray(d["scale0"]), jnp.asarray(d["scale1"]))
+    i_ref = d["i_ids"]
+    checks = [compare_exact(fx, "b_ids", np.zeros_like(sorted_matches(out)), d["b_ids"])]
+    checks += _match_list_checks(fx, out, d, i_ref, d["j_ids"], d["coarse_mconf"])
+    for k in ("mkpts0_c", "mkpts1_c"):
+        checks.append(compare(fx, k, np.asarray(out[k][0])[i_ref], d[k], atol=1e-4))
+    for k in ("mkpts0_f", "mkpts1_f"):
+        checks.append(compare(fx, k, np.asarray(out[k][0])[i_ref], d[k], atol=FINE_PX_ATOL, rtol=0))
+    checks.append(compare(fx, "mconf", np.asarray(out["mconf"][0])[i_ref], d["mconf"], atol=MCONF_ATOL))
+    return checks
