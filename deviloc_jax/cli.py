@@ -13,6 +13,7 @@ COMMANDS = [
     ("bench", "deviloc_jax.bench"),
     ("localize", "eval.cli_localize"),
     ("evaluate", "eval.cli_evaluate"),
+    ("train", "train.cli"),
 ]
 
 

@@ -1,0 +1,48 @@
+"""`deviloc-jax train`: train PIN on frozen-matcher features (see docs/training.md)."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    from .config import PRESETS
+
+    p = subparsers.add_parser(
+        "train", help="train PIN (matcher frozen) with checkpoints, validation and resume",
+        description="Train DeViLoc's PIN on cached frozen-matcher features: vmap(PIN) over reference "
+                    "views, CPA, DevilocLoss, AdamW with upstream step decay. Data parallel over all "
+                    "local devices. Presets: " + ", ".join(sorted(PRESETS)) + ".")
+    p.add_argument("--config", required=True,
+                   help="preset name or JSON file ({\"base\": preset, field: value, ...})")
+    p.add_argument("--data", default=None, help="dataset root for source 'megadepth' (upstream layout)")
+    p.add_argument("--datasets", default=None,
+                   help="the small shared real datasets (7-Scenes, MegaDepth pair) "
+                        "(default $DEVILOC_DATASETS or ../shared/datasets; 'none' to skip)")
+    p.add_argument("--workdir", default="runs/pin", help="run directory (checkpoints, metrics, cache)")
+    p.add_argument("--cache", default=None, help="feature cache directory (default WORKDIR/cache)")
+    p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --workdir")
+    p.add_argument("--max-steps", type=int, default=None, help="override the number of steps")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def _datasets_root(arg: str | None) -> Path | None:
+    import os
+
+    if arg == "none":
+        return None
+    root = Path(arg or os.environ.get("DEVILOC_DATASETS") or Path(__file__).resolve().parents[2] / "shared" / "datasets")
+    return root if root.is_dir() else None
+
+
+def run(args: argparse.Namespace) -> int:
+    from .config import load_config
+    from .loop import fit
+
+    cfg = load_config(args.config, data=args.data, max_steps=args.max_steps)
+    summary = fit(cfg, Path(args.workdir), _datasets_root(args.datasets), resume=args.resume,
+                  cache_root=Path(args.cache) if args.cache else None, progress=not args.no_progress)
+    print(json.dumps(summary, indent=1))
+    return 0

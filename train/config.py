@@ -1,0 +1,144 @@
+"""Training configurations: one dataclass, named presets, JSON files.
+
+    cfg = load_config("synthetic")            # a preset
+    cfg = load_config("my_run.json")          # a JSON file: {"base": "synthetic", ...overrides}
+
+Presets:
+  megadepth  the paper's setup: MegaDepth in the upstream preprocessed layout, TopicFM
+             features, 2 random top-k references, image size 864, 8000 observed points,
+             AdamW 1e-3 / wd 1e-3, x0.5 at epochs 5..30, clip 1.0, 50 epochs.
+  synthetic  what runs on a CPU here (~30 min on 2 cores): 16 generated scenes (+ the
+             7-Scenes frames; the MegaDepth pair and 3 more scenes validate), XFeat*
+             features, 2 of 4 co-visible references, 512 matches and 512 observed points
+             per view, 10 epochs with the decay at epochs 5 and 8 (upstream's rule, shorter).
+  tiny       a smoke run for tests: 2 small synthetic scenes, oracle matches, a few steps.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run depends on (saved next to its checkpoints).
+
+    Data
+      source: "synthetic" | "megadepth" (upstream preprocessed layout under `data`).
+      data: dataset root (megadepth) or None; train_scenes / val_scenes: its scene ids
+        (empty: the first 90 % of the index's scenes train, the rest validate).
+      matcher: "xfeat" | "topicfm" | "oracle" (ground-truth matches with patch features;
+        for tests and debugging only).
+      pin: PIN preset name (deviloc_jax.models.pin.PRESETS); pin_overrides: PINConfig fields
+        replaced on top of it (the tiny preset's small PIN).
+      n_scenes / n_val_scenes: synthetic training / held-out scenes; scene_views: (mapping,
+        queries) views per scene; image_hw: synthetic view size.
+      real_sources: extra real sources added to training ("7scenes") and validation
+        ("megadepth_pair") from the shared datasets folder.
+      n_refs: references per query (upstream topk_retrieval); random_topk: sample them at
+        random among the top 2*n_refs co-visible views in training.
+      n_matches: matches per query-reference pair; n_obs: observed points per view
+        (upstream n_pts[1]); min_obs: references with fewer points are skipped (n_pts[0]).
+      img_size: long side images are resized to before matching (megadepth; upstream 864).
+      depth_hw: the fixed (H, W) query depth maps are padded to (megadepth).
+    Optimisation (upstream values)
+      batch_size (global, split over devices), epochs, lr, weight_decay, lr_milestones
+      (epochs), lr_gamma, grad_clip, max_steps (stop early; None = all epochs), seed.
+      qt_size: observed assignment / CPA cell size (upstream 4 for megadepth, 2 default).
+      conf_thr: CPA threshold at validation.
+      matmul_precision: jax.default_matmul_precision of the step ("highest" = float32,
+        "bfloat16" = bf16 inputs with f32 accumulation: the mixed-precision option;
+        params, optimizer and geometry stay float32).
+      obs_dropout: augmentation, each observed point is dropped with this probability.
+    Bookkeeping
+      val_every / ckpt_every / log_every (steps), keep_checkpoints, pnp_max_error (px).
+    """
+
+    source: str = "synthetic"
+    data: str | None = None
+    matcher: str = "xfeat"
+    pin: str = "xfeat"
+    train_scenes: tuple[str, ...] = ()
+    val_scenes: tuple[str, ...] = ()
+    n_scenes: int = 24
+    n_val_scenes: int = 2
+    scene_views: tuple[int, int] = (10, 6)
+    image_hw: tuple[int, int] = (480, 640)
+    real_sources: tuple[str, ...] = ("7scenes", "megadepth_pair")
+    n_refs: int = 2
+    random_topk: bool = True
+    n_matches: int = 512
+    n_obs: int = 512
+    min_obs: int = 50
+    img_size: int = 864
+    depth_hw: tuple[int, int] = (480, 640)
+    batch_size: int = 2
+    epochs: int = 50
+    lr: float = 1e-3
+    weight_decay: float = 1e-3
+    lr_milestones: tuple[int, ...] = (5, 10, 15, 20, 25, 30)
+    lr_gamma: float = 0.5
+    grad_clip: float = 1.0
+    max_steps: int | None = None
+    seed: int = 1995
+    qt_size: float = 2.0
+    conf_thr: float = 0.1
+    matmul_precision: str = "highest"
+    obs_dropout: float = 0.1
+    val_every: int = 200
+    ckpt_every: int = 100
+    log_every: int = 10
+    keep_checkpoints: int = 3
+    pnp_max_error: float = 8.0
+    pin_overrides: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - set(names))
+        if unknown:
+            raise ValueError(f"unknown training config keys {unknown}; known: {sorted(names)}")
+        out = {}
+        for k, v in d.items():
+            default = names[k].default
+            out[k] = tuple(v) if isinstance(v, list) and isinstance(default, tuple) else v
+        return cls(**out)
+
+
+PRESETS: dict[str, TrainConfig] = {
+    "megadepth": TrainConfig(
+        source="megadepth", data="data/megadepth", matcher="topicfm", pin="topicfm", n_refs=2,
+        random_topk=True, n_matches=2048, n_obs=8000, min_obs=50, img_size=864, depth_hw=(1600, 1600),
+        batch_size=4, epochs=50, qt_size=4.0, real_sources=(), val_every=5000, ckpt_every=1000,
+        log_every=50, pnp_max_error=5.0, obs_dropout=0.0),
+    "synthetic": TrainConfig(n_scenes=16, n_val_scenes=3, scene_views=(7, 3), epochs=10, lr_milestones=(5, 8),
+                             val_every=100, ckpt_every=50, log_every=10),
+    "tiny": TrainConfig(
+        matcher="oracle", n_scenes=2, n_val_scenes=1, scene_views=(5, 3), image_hw=(96, 128),
+        depth_hw=(96, 128), real_sources=(), n_matches=96, n_obs=64, min_obs=8, batch_size=2, epochs=2,
+        max_steps=6, val_every=3, ckpt_every=2, log_every=1, keep_checkpoints=2, pnp_max_error=8.0,
+        pin_overrides={"dim_point": 32, "dim_model": 32, "nhead": 2, "n_infer_layers": 1}),
+}
+
+
+def load_config(name_or_path: str, **overrides) -> TrainConfig:
+    """A preset name or a JSON file ({"base": preset, ...fields}); keyword overrides win."""
+    if name_or_path in PRESETS:
+        cfg = PRESETS[name_or_path]
+    else:
+        path = Path(name_or_path)
+        if not path.is_file():
+            raise ValueError(f"--config {name_or_path!r} is neither a preset ({sorted(PRESETS)}) nor a file")
+        d = json.loads(path.read_text())
+        base = d.pop("base", "synthetic")
+        if base not in PRESETS:
+            raise ValueError(f"{path}: base {base!r} is not a preset ({sorted(PRESETS)})")
+        cfg = TrainConfig.from_dict(PRESETS[base].to_dict() | d)
+    if overrides:
+        cfg = TrainConfig.from_dict(cfg.to_dict() | {k: v for k, v in overrides.items() if v is not None})
+    return cfg

@@ -1,0 +1,99 @@
+"""Validation on held-out queries: loss, and pose AUC at 2/5/10 deg from PnP on CPA output.
+
+As upstream (deviloc/utils/metrics.py): the pose error of a query is max(rotation
+error, angle between estimated and true world-to-camera translation vectors), a failed
+PnP counts as an infinite error, and AUC@t is the area under the recall-vs-error curve
+up to t, divided by t. The camera-centre error (map units) is reported too.
+"""
+from __future__ import annotations
+
+from functools import partial
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from deviloc_jax.cpa import valid_cells
+from deviloc_jax.maps import Camera
+from deviloc_jax.metrics import pose_error
+from deviloc_jax.model import infer_2d3d
+from deviloc_jax.pnp import PnPError, PnPOptions, estimate_pose
+
+from .config import TrainConfig
+from .data import load_sample, select_refs
+from .step import batch_loss, pin_config
+
+AUC_THRESHOLDS = (2, 5, 10)
+
+
+def pose_auc(errors, thresholds=AUC_THRESHOLDS) -> dict:
+    """errors: [n] pose errors in degrees (inf = failure) -> {"auc@t": area / t}."""
+    e = np.sort(np.asarray(errors, np.float64))
+    if len(e) == 0:
+        raise ValueError("pose_auc of no errors")
+    e = np.concatenate([[0.0], e])
+    recall = np.linspace(0, 1, len(e))
+    out = {}
+    for t in thresholds:
+        last = int(np.searchsorted(e, t))
+        x = np.concatenate([e[:last], [t]])
+        y = np.concatenate([recall[:last], [recall[last - 1]]])
+        out[f"auc@{t}"] = float(np.trapezoid(y, x) / t)
+    return out
+
+
+def angular_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
+    """(translation-direction error, rotation error) in degrees, upstream `absolute_pose_error`."""
+    t, t_gt = T_est[:3, 3], T_gt[:3, 3]
+    n = np.linalg.norm(t) * np.linalg.norm(t_gt)
+    t_err = float(np.degrees(np.arccos(np.clip(t @ t_gt / max(n, 1e-12), -1, 1))))
+    t_err = min(t_err, 180 - t_err)
+    cos = np.clip((np.trace(T_est[:3, :3].T @ T_gt[:3, :3]) - 1) / 2, -1, 1)
+    return t_err, float(np.degrees(np.arccos(cos)))
+
+
+@partial(jax.jit, static_argnames=("pin_cfg", "qt_size", "conf_thr"))
+def _infer(params, b, *, pin_cfg, qt_size, conf_thr):
+    V, N = b["kq"].shape[:2]
+    return infer_2d3d(params, pin_cfg, b["kq"], b["kr"], b["kr_feats"].astype(jnp.float32), b["valid"],
+                      b["obs_pts2d"], b["obs_pts3d"], b["obs_feats"].astype(jnp.float32), b["obs_valid"], b["K"],
+                      b["T"], qt_size=qt_size, conf_thr=conf_thr, max_cells=V * N).merged
+
+
+@partial(jax.jit, static_argnames=("pin_cfg", "qt_size"))
+def _loss(params, batch, *, pin_cfg, qt_size):
+    return batch_loss(params, batch, pin_cfg, qt_size)[0]
+
+
+def validate(params, cfg: TrainConfig, files: list[Path]) -> dict:
+    """Loss and pose metrics over cached validation samples (first n_refs references each).
+
+    Returns {"loss", "auc@2", "auc@5", "auc@10", "median_R_deg", "median_t_deg",
+    "median_center_err", "pnp_failures", "n_queries", "n_matches"}.
+    """
+    pin_cfg = pin_config(cfg)
+    options = PnPOptions(max_error=cfg.pnp_max_error)
+    losses, errs, rot, trans, centre, n_matches, fails = [], [], [], [], [], [], 0
+    for f in files:
+        s = select_refs(load_sample(f), cfg.n_refs, None)
+        b = {k: jnp.asarray(v) for k, v in s.items()}
+        losses.append(float(_loss(params, {k: v[None] for k, v in b.items()}, pin_cfg=pin_cfg, qt_size=cfg.qt_size)))
+        p2, p3, _ = valid_cells(_infer(params, b, pin_cfg=pin_cfg, qt_size=cfg.qt_size, conf_thr=cfg.conf_thr))
+        n_matches.append(len(p2))
+        K = s["q_K"].astype(np.float64).copy()
+        K[:2, 2] += 0.5                                   # matcher pixels -> COLMAP convention
+        H, W = s["q_depth"].shape
+        T_gt = s["q_T"].astype(np.float64)
+        try:
+            T = estimate_pose(p2, p3, Camera.pinhole(K, W, H), options).T
+        except PnPError:
+            fails += 1
+            errs.append(np.inf), rot.append(np.inf), trans.append(np.inf), centre.append(np.inf)
+            continue
+        t_err, R_err = angular_errors(T, T_gt)
+        errs.append(max(t_err, R_err)), rot.append(R_err), trans.append(t_err)
+        centre.append(pose_error(T, T_gt)[0])
+    return {"loss": float(np.mean(losses)), **pose_auc(errs), "median_R_deg": float(np.median(rot)),
+            "median_t_deg": float(np.median(trans)), "median_center_err": float(np.median(centre)),
+            "pnp_failures": fails, "n_queries": len(files), "n_matches": float(np.mean(n_matches))}
