@@ -118,9 +118,9 @@ class AttentionLayer(nn.Module):
         x = nn.Dense(self.dim, name="proj")(x)
         gamma1 = self.param("gamma1", nn.initializers.ones, (self.dim,))
         gamma2 = self.param("gamma2", nn.initializers.ones, (self.dim,))
-        x = q + gamma1 * x
+        x = q + gamma1[None, :] * x
         y = MLP(2 * self.dim, self.dim, name="mlp")(nn.LayerNorm(epsilon=_LN_EPS, name="norm2")(x))
-        return x + gamma2 * y
+        return x + gamma2[None, :] * y
 
 
 class _Head(nn.Module):
@@ -230,12 +230,12 @@ class PIN(nn.Module):
         if dist is not None:
             kpts2d = undistort_points(kpts2d, K, dist)
         rays = jnp.concatenate([kpts2d, jnp.ones_like(kpts2d[:, :1])], axis=-1) @ jnp.linalg.inv(K).T
-        kpts = pts2d_emb(rays[:, :2] * pts2d_scale)
+        kpts = pts2d_emb(rays[:, :2] * pts2d_scale[None, :])
 
-        obs_xy = obs_cam[:, :2] / (z[:, None] + 1e-8) * pts2d_scale
+        obs_xy = obs_cam[:, :2] / (z[:, None] + 1e-8) * pts2d_scale[None, :]
         obs_depth = ((z - min_z) / range_z)[:, None]
         opts2d = pts2d_emb(obs_xy)
-        odepth = MLP(c.dim_point, c.dim_point, name="depth_emb")(obs_depth * depth_scale)
+        odepth = MLP(c.dim_point, c.dim_point, name="depth_emb")(obs_depth * depth_scale[None, :])
         odepth = AttentionLayer(c.dim_point, c.nhead, name="depth_enc")(odepth, odepth, obs_valid)
         opts3d = nn.Dense(c.dim_point, use_bias=False, name="pts3d_emb")(
             jnp.concatenate([opts2d, odepth], axis=-1))
@@ -264,7 +264,7 @@ def init_params(cfg: PINConfig, key=None) -> dict:
     key = jax.random.PRNGKey(0) if key is None else key
     no, nk = 4, 4
     args = _example_args(cfg, no, nk)
-    return PIN(cfg).init(key, *args)["params"]
+    return jax.jit(PIN(cfg).init)(key, *args)["params"]
 
 
 def _example_args(cfg: PINConfig, no: int, nk: int):

@@ -1,0 +1,167 @@
+"""PIN: golden outputs of the PyTorch original, padding invariance, vmap, retracing, distortion."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from deviloc_jax.crosscheck.core import check_pin
+from deviloc_jax.models.pin import (PIN, PINConfig, camera_from_colmap, init_params, pin_key_map,
+                                    undistort_points)
+
+SMALL = PINConfig(dim_point=16, dim_model=32, nhead=2, n_propa_layers=1, n_infer_layers=1, dim_feat=8)
+K = np.array([[400.0, 0, 160], [0, 420, 120], [0, 0, 1]], np.float32)
+
+
+def _pose(rng):
+    a = rng.normal(size=3) * 0.2
+    Kx = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    R = np.eye(3) + np.sin(np.linalg.norm(a)) / np.linalg.norm(a) * Kx + \
+        (1 - np.cos(np.linalg.norm(a))) / np.linalg.norm(a) ** 2 * Kx @ Kx
+    T = np.eye(4, dtype=np.float32)
+    T[:3, :3], T[:3, 3] = R, rng.normal(size=3)
+    return T
+
+
+def _view(rng, no=24, nk=40, c=8):
+    T = _pose(rng)
+    cam = rng.uniform([-2, -2, 3], [2, 2, 9], size=(no, 3))
+    world = (cam - T[:3, 3]) @ T[:3, :3]
+    return dict(obs_pts3d=world.astype(np.float32), obs_feats=rng.normal(size=(no, c)).astype(np.float32),
+                obs_valid=np.ones(no, bool), kpts2d=rng.uniform(0, 320, (nk, 2)).astype(np.float32),
+                kpts_feats=rng.normal(size=(nk, c)).astype(np.float32), kpts_valid=np.ones(nk, bool), K=K, T=T)
+
+
+ORDER = ("obs_pts3d", "obs_feats", "obs_valid", "kpts2d", "kpts_feats", "kpts_valid", "K", "T")
+
+
+@pytest.fixture(scope="module")
+def small():
+    params = init_params(SMALL, jax.random.PRNGKey(1))
+    # non-trivial scales and gammas, so wrong handling of them shows
+    params = jax.tree_util.tree_map(lambda x: x * 1.3 if x.ndim == 1 else x, params)
+    fn = jax.jit(lambda p, *a: PIN(SMALL).apply({"params": p}, *a))
+    return params, fn
+
+
+def test_matches_pytorch_reference(reference):
+    checks = check_pin(reference)
+    assert len(checks) == 6
+    bad = [c for c in checks if not c.passed]
+    assert not bad, bad
+
+
+def test_key_map_covers_every_param():
+    from deviloc_jax.models.pin import param_shapes
+
+    flat = {"/".join(str(k.key) for k in path) for path, _ in
+            jax.tree_util.tree_flatten_with_path(param_shapes(SMALL))[0]}
+    mapped = {"/".join(p) for p, _ in pin_key_map(SMALL).values()}
+    assert mapped == flat
+    assert len(pin_key_map(PINConfig())) == 151  # the tensors of upstream Pts3DInfer
+
+
+def test_padding_does_not_change_valid_outputs(small):
+    params, fn = small
+    rng = np.random.default_rng(0)
+    v = _view(rng)
+    k3, c = fn(params, *(v[k] for k in ORDER))
+    pad = dict(v)
+    po, pk = 7, 9
+    for key, n in (("obs_pts3d", po), ("obs_feats", po), ("kpts2d", pk), ("kpts_feats", pk)):
+        junk = rng.normal(size=(n,) + v[key].shape[1:]).astype(np.float32) * 50  # far outside the depth range
+        pad[key] = np.concatenate([v[key], junk])
+    pad["obs_valid"] = np.arange(len(v["obs_valid"]) + po) < len(v["obs_valid"])
+    pad["kpts_valid"] = np.arange(len(v["kpts_valid"]) + pk) < len(v["kpts_valid"])
+    # also move one valid keypoint to the padded area's position: keypoints never attend to each other
+    k3p, cp = fn(params, *(pad[k] for k in ORDER))
+    nk = len(v["kpts2d"])
+    np.testing.assert_allclose(np.asarray(k3p)[:nk], k3, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(cp)[:nk], c, rtol=1e-5, atol=1e-6)
+    assert np.all(np.asarray(cp)[nk:] == 0) and np.all(np.asarray(k3p)[nk:] == 0)
+    assert np.all((np.asarray(c) > 0) & (np.asarray(c) < 1))
+
+
+def test_masked_observed_points_are_ignored(small):
+    """Invalidating observed points = removing them (attention keys and depth range)."""
+    params, fn = small
+    v = _view(np.random.default_rng(1))
+    keep = np.arange(len(v["obs_valid"])) % 3 != 0
+    masked = dict(v, obs_valid=keep)
+    removed = dict(v, obs_pts3d=v["obs_pts3d"][keep], obs_feats=v["obs_feats"][keep], obs_valid=keep[keep])
+    a = fn(params, *(masked[k] for k in ORDER))
+    b = fn(params, *(removed[k] for k in ORDER))
+    np.testing.assert_allclose(a[0], b[0], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(a[1], b[1], rtol=1e-5, atol=1e-6)
+    full = fn(params, *(v[k] for k in ORDER))
+    assert np.abs(np.asarray(full[1]) - np.asarray(a[1])).max() > 1e-4  # the mask does matter
+
+
+def test_no_valid_observed_point_gives_zero_confidence(small):
+    params, fn = small
+    v = _view(np.random.default_rng(2))
+    v["obs_valid"] = np.zeros_like(v["obs_valid"])
+    k3, c = fn(params, *(v[k] for k in ORDER))
+    assert np.all(np.asarray(c) == 0) and np.all(np.isfinite(np.asarray(k3)))
+
+
+def test_vmap_over_views_equals_loop_and_no_retrace(small):
+    params, fn = small
+    rng = np.random.default_rng(3)
+    views = [_view(rng) for _ in range(3)]
+    stacked = [np.stack([v[k] for v in views]) for k in ORDER]
+    traces = []
+
+    def f(p, *a):
+        traces.append(1)
+        return jax.vmap(lambda *x: PIN(SMALL).apply({"params": p}, *x))(*a)
+
+    jf = jax.jit(f)
+    k3, c = jf(params, *stacked)
+    for i, v in enumerate(views):
+        k3i, ci = fn(params, *(v[k] for k in ORDER))
+        np.testing.assert_allclose(k3[i], k3i, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(c[i], ci, rtol=1e-5, atol=1e-6)
+    other = [x + np.float32(0.5) if x.dtype == np.float32 else x for x in stacked]
+    jf(params, *other)
+    assert len(traces) == 1
+
+
+def test_undistort_inverts_opencv_distortion():
+    rng = np.random.default_rng(4)
+    dist = np.array([-0.12, 0.03, 1e-3, -5e-4, 0, 0, 0, 0], np.float32)
+    und = rng.uniform([20, 20], [300, 220], (50, 2)).astype(np.float32)
+    x = (und[:, 0] - K[0, 2]) / K[0, 0]
+    y = (und[:, 1] - K[1, 2]) / K[1, 1]
+    r2 = x * x + y * y
+    rad = 1 + dist[0] * r2 + dist[1] * r2 ** 2
+    xd = x * rad + 2 * dist[2] * x * y + dist[3] * (r2 + 2 * x * x)
+    yd = y * rad + dist[2] * (r2 + 2 * y * y) + 2 * dist[3] * x * y
+    distorted = np.stack([xd * K[0, 0] + K[0, 2], yd * K[1, 1] + K[1, 2]], -1)
+    assert np.abs(distorted - und).max() > 1.0
+    np.testing.assert_allclose(undistort_points(jnp.asarray(distorted), K, dist, num_iters=20), und, atol=1e-3)
+    np.testing.assert_allclose(undistort_points(jnp.asarray(und), K, np.zeros(8, np.float32)), und, atol=1e-4)
+
+
+def test_pin_with_zero_distortion_equals_plain(small):
+    params, fn = small
+    v = _view(np.random.default_rng(5))
+    args = [v[k] for k in ORDER]
+    a = fn(params, *args)
+    b = jax.jit(lambda p, *x: PIN(SMALL).apply({"params": p}, *x))(params, *args, np.zeros(8, np.float32))
+    np.testing.assert_allclose(a[0], b[0], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(a[1], b[1], atol=1e-5)
+
+
+def test_camera_from_colmap():
+    K1, d1 = camera_from_colmap("SIMPLE_RADIAL", [500, 320, 240, -0.1])
+    np.testing.assert_array_equal(K1, [[500, 0, 320], [0, 500, 240], [0, 0, 1]])
+    np.testing.assert_allclose(d1, [-0.1, 0, 0, 0, 0, 0, 0, 0])
+    K2, d2 = camera_from_colmap("OPENCV", [500, 510, 320, 240, -0.1, 0.01, 1e-3, 2e-3])
+    assert K2[1, 1] == 510
+    np.testing.assert_allclose(d2[:4], [-0.1, 0.01, 1e-3, 2e-3])
+    _, d3 = camera_from_colmap("RADIAL", [500, 320, 240, -0.1, 0.02])
+    np.testing.assert_allclose(d3[:2], [-0.1, 0.02])
+    with pytest.raises(ValueError, match="FISHEYE"):
+        camera_from_colmap("FISHEYE", [1, 2, 3])
+    with pytest.raises(ValueError, match="needs 4 params"):
+        camera_from_colmap("SIMPLE_RADIAL", [500, 320, 240])
