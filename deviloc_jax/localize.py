@@ -181,22 +181,27 @@ class Localizer:
 
     # ------------------------------------------------------------ features, matches
     def features(self, key: str, path: Path):
-        """Matcher features of one image, extracted once and kept (LRU)."""
+        """Matcher features of one image (key: its resolved path), extracted once and kept (LRU)."""
         return self._feats.get_or(key, lambda: self.matcher.extract(self.read_image(path)))
 
-    def _match_path(self, qname: str, rname: str) -> Path | None:
-        return None if self.cache_dir is None else self.cache_dir / f"{_safe(qname)}_{_safe(rname)}.npz"
+    def _pair_key(self, query: Query, rname: str) -> str:
+        """Identifies a pair by both images' resolved paths (names repeat across scenes)."""
+        return f"{Path(query.image_path).resolve()}\n{self.smap.image_path(rname).resolve()}"
+
+    def _match_path(self, key: str) -> Path | None:
+        return None if self.cache_dir is None else self.cache_dir / f"{_safe(key)}.npz"
 
     def match(self, query: Query, rname: str, timings: dict) -> MatchSet:
         """Matches query vs reference (numpy MatchSet), from the disk cache when there."""
-        path = self._match_path(query.name, rname)
+        key = self._pair_key(query, rname)
+        path = self._match_path(key)
         if path is not None and path.exists():
             with np.load(path) as f:
-                if str(f["pair"]) == f"{query.name}\n{rname}":
+                if str(f["pair"]) == key:
                     return MatchSet(f["kq"], f["kr"], f["conf"], f["valid"])
         t0 = time.perf_counter()
-        fq = self.features("query:" + query.name, query.image_path)
-        fr = self.features("ref:" + rname, self.smap.image_path(rname))
+        fq = self.features(str(Path(query.image_path).resolve()), query.image_path)
+        fr = self.features(str(self.smap.image_path(rname).resolve()), self.smap.image_path(rname))
         timings["extract"] = timings.get("extract", 0.0) + time.perf_counter() - t0
         t0 = time.perf_counter()
         m = self.matcher.match(fq, fr)
@@ -206,7 +211,7 @@ class Localizer:
             path.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
             os.close(fd)
-            np.savez(tmp, kq=m.kq, kr=m.kr, conf=m.conf, valid=m.valid, pair=np.array(f"{query.name}\n{rname}"))
+            np.savez(tmp, kq=m.kq, kr=m.kr, conf=m.conf, valid=m.valid, pair=np.array(key))
             os.replace(tmp, path)
         return m
 
@@ -245,7 +250,7 @@ class Localizer:
 
         t0 = time.perf_counter()
         for v, r in enumerate(refs):
-            fr = self.features("ref:" + r, self.smap.image_path(r))
+            fr = self.features(str(self.smap.image_path(r).resolve()), self.smap.image_path(r))
             kr_feats[v] = np.asarray(self.matcher.sample(fr, kr[v]))
             o_feats[v] = np.asarray(self.matcher.sample(fr, o2d[v]))
             cam = self.smap.cameras[r]

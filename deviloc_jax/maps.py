@@ -314,16 +314,17 @@ class SceneMap:
         with open(out / "cameras.txt", "w") as fc, open(out / "images.txt", "w") as fi:
             for i, n in enumerate(self.names, start=1):
                 c = self.cameras[n]
-                fc.write(" ".join([str(i), c.model, str(c.width), str(c.height)] + [repr(p) for p in c.params]) + "\n")
+                fc.write(c.to_line(str(i)) + "\n")
                 q, t = rotmat_to_qvec(self.poses[n][:3, :3]), self.poses[n][:3, 3]
-                fi.write(" ".join([str(i)] + [repr(v) for v in q] + [repr(v) for v in t] + [str(i), n]) + "\n")
+                fi.write(" ".join([str(i)] + [repr(float(v)) for v in (*q, *t)] + [str(i), n]) + "\n")
                 xy = self.obs_xy[n] + 0.5
-                fi.write(" ".join(f"{x!r} {y!r} {p + 1}" for (x, y), p in zip(xy, self.obs_ids[n])) + "\n")
+                fi.write(" ".join(f"{float(x)!r} {float(y)!r} {int(p) + 1}"
+                                  for (x, y), p in zip(xy, self.obs_ids[n])) + "\n")
                 for k, p in enumerate(self.obs_ids[n]):
                     tracks[p].append((i, k))
         with open(out / "points3D.txt", "w") as fp:
             for p, (xyz, tr) in enumerate(zip(self.points3d, tracks)):
-                fp.write(" ".join([str(p + 1)] + [repr(v) for v in xyz] + ["128", "128", "128", "0"]
+                fp.write(" ".join([str(p + 1)] + [repr(float(v)) for v in xyz] + ["128", "128", "128", "0"]
                                   + [f"{i} {k}" for i, k in tr]) + "\n")
 
 

@@ -1,0 +1,115 @@
+"""Scene maps: COLMAP reading, observed-point padding, covisibility, persistence, SIFT builder."""
+import time
+
+import numpy as np
+import pycolmap
+import pytest
+
+from deviloc_jax.maps import Camera, MapError, SceneMap, SiftMapOptions, build_sift_map, qvec_to_rotmat, rotmat_to_qvec
+
+
+@pytest.fixture(scope="module")
+def maupertuis(datasets):
+    d = datasets / "maupertuis_colmap"
+    return SceneMap.from_colmap(d / "reconstruction", d / "images")
+
+
+def test_from_colmap_counts_and_conventions(maupertuis, datasets):
+    rec = pycolmap.Reconstruction(str(datasets / "maupertuis_colmap" / "reconstruction"))
+    assert maupertuis.names == ["00.jpg", "01.jpg", "02.jpg", "03.jpg"]
+    assert maupertuis.points3d.shape == (1039, 3)
+    assert sum(len(v) for v in maupertuis.obs_ids.values()) == 3355
+    img = next(i for i in rec.images.values() if i.name == "01.jpg")
+    first = next(p for p in img.points2D if p.has_point3D())
+    # observations are stored in the matcher convention: COLMAP xy - 0.5
+    np.testing.assert_allclose(maupertuis.obs_xy["01.jpg"][0], np.asarray(first.xy) - 0.5)
+    np.testing.assert_allclose(maupertuis.points3d[maupertuis.obs_ids["01.jpg"][0]], rec.points3D[first.point3D_id].xyz)
+    # reprojection with K_center lands on the observations (SfM model: sub-pixel)
+    for n in maupertuis.names:
+        K, T = maupertuis.cameras[n].K_center(), maupertuis.poses[n]
+        X = maupertuis.points3d[maupertuis.obs_ids[n]]
+        c = X @ T[:3, :3].T + T[:3, 3]
+        uv = c[:, :2] / c[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+        assert np.median(np.linalg.norm(uv - maupertuis.obs_xy[n], axis=1)) < 1.0
+
+
+def test_observed_padding_and_subsampling(maupertuis):
+    n = len(maupertuis.obs_ids["00.jpg"])
+    obs = maupertuis.observed("00.jpg", n + 50)
+    assert obs.valid.sum() == n and not obs.valid[n:].any()
+    assert np.all(obs.xyz[n:] == 0) and np.all(obs.point_id[n:] == -1)
+    np.testing.assert_allclose(obs.xyz[:n], maupertuis.points3d[maupertuis.obs_ids["00.jpg"]], rtol=1e-6)
+    small = maupertuis.observed("00.jpg", 100)
+    assert small.valid.all() and len(set(small.point_id.tolist())) == 100
+    again = maupertuis.observed("00.jpg", 100)
+    np.testing.assert_array_equal(small.point_id, again.point_id)  # reproducible
+    with pytest.raises(MapError, match="fewer than"):
+        maupertuis.observed("00.jpg", 10, min_points=n + 1)
+    with pytest.raises(MapError, match="not a map image"):
+        maupertuis.observed("nope.jpg", 10)
+
+
+def test_subset_covisibility_and_roundtrips(maupertuis, tmp_path):
+    sub = maupertuis.subset(["00.jpg", "02.jpg"])
+    assert sub.names == ["00.jpg", "02.jpg"]
+    seen = set(maupertuis.obs_ids["00.jpg"].tolist()) | set(maupertuis.obs_ids["02.jpg"].tolist())
+    assert len(sub.points3d) == len(seen)
+    np.testing.assert_allclose(sub.points3d[sub.obs_ids["02.jpg"]],
+                               maupertuis.points3d[maupertuis.obs_ids["02.jpg"]])
+    assert maupertuis.covisibility_clusters(["03.jpg", "00.jpg"]) == [["03.jpg", "00.jpg"]]
+    # two images sharing no point form two clusters
+    lonely = SceneMap(["a", "b"], {k: maupertuis.cameras["00.jpg"] for k in "ab"},
+                      {k: np.eye(4) for k in "ab"}, np.zeros((2, 3)), {k: np.zeros((1, 2)) for k in "ab"},
+                      {"a": np.array([0]), "b": np.array([1])}, tmp_path)
+    assert lonely.covisibility_clusters(["a", "b"]) == [["a"], ["b"]]
+    maupertuis.save(tmp_path / "m.npz")
+    back = SceneMap.load(tmp_path / "m.npz")
+    assert back.names == maupertuis.names and back.cameras == maupertuis.cameras
+    np.testing.assert_array_equal(back.obs_ids["01.jpg"], maupertuis.obs_ids["01.jpg"])
+    maupertuis.to_colmap(tmp_path / "txt")
+    again = SceneMap.from_colmap(tmp_path / "txt", maupertuis.image_dir)
+    np.testing.assert_allclose(again.points3d, maupertuis.points3d, atol=1e-9)
+    for n in maupertuis.names:
+        np.testing.assert_allclose(again.poses[n], maupertuis.poses[n], atol=1e-6)
+        np.testing.assert_allclose(again.obs_xy[n], maupertuis.obs_xy[n], atol=1e-9)
+    with pytest.raises(MapError, match="no COLMAP model"):
+        SceneMap.from_colmap(tmp_path, tmp_path)
+
+
+def test_camera_helpers():
+    name, cam = Camera.from_line("q.jpg SIMPLE_RADIAL 1024 768 800 512 384 0.01")
+    assert name == "q.jpg" and cam.model == "SIMPLE_RADIAL" and cam.params[3] == 0.01
+    np.testing.assert_allclose(cam.K(), [[800, 0, 512], [0, 800, 384], [0, 0, 1]])
+    np.testing.assert_allclose(cam.K_center()[:2, 2], [511.5, 383.5])
+    half = cam.scaled(0.5)
+    assert (half.width, half.height) == (512, 384) and half.params == (400, 256, 192, 0.01)
+    with pytest.raises(MapError, match="takes 4 parameters"):
+        Camera("PINHOLE", 10, 10, (1, 2, 3))
+    with pytest.raises(MapError, match="unsupported camera model"):
+        Camera("FOO", 10, 10, (1,))
+    R = qvec_to_rotmat([0.9, 0.1, -0.3, 0.2])
+    np.testing.assert_allclose(qvec_to_rotmat(rotmat_to_qvec(R)), R, atol=1e-12)
+
+
+def test_sift_map_from_known_poses_is_cached(datasets, tmp_path):
+    from deviloc_jax.datasets.strecha import load_scene
+
+    scene = load_scene(datasets / "strecha" / "fountain-P11")
+    names = scene.names[4:7]
+    opts = SiftMapOptions(max_image_size=400, max_num_features=600)
+    smap = build_sift_map(scene.image_dir, names, scene.cameras, scene.poses, opts, cache_dir=tmp_path)
+    assert smap.names == names and len(smap.points3d) > 100
+    for n in names:  # triangulated with the GT poses: they reproject onto their observations
+        np.testing.assert_allclose(smap.poses[n], scene.poses[n], atol=1e-6)
+        K, T = smap.cameras[n].K_center(), smap.poses[n]
+        c = smap.points3d[smap.obs_ids[n]] @ T[:3, :3].T + T[:3, 3]
+        uv = c[:, :2] / c[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+        assert np.median(np.linalg.norm(uv - smap.obs_xy[n], axis=1)) < 1.5
+    cached = list((tmp_path / "sift_maps").glob("*.npz"))
+    assert len(cached) == 1
+    t0 = time.perf_counter()
+    again = build_sift_map(scene.image_dir, names, scene.cameras, scene.poses, opts, cache_dir=tmp_path)
+    assert time.perf_counter() - t0 < 0.5
+    np.testing.assert_array_equal(again.points3d, smap.points3d)
+    with pytest.raises(MapError, match="not found"):
+        build_sift_map(scene.image_dir, ["missing.jpg", names[0]], scene.cameras, scene.poses, opts, tmp_path)

@@ -1,0 +1,64 @@
+"""Results files, pose errors, recalls, the metrics JSON."""
+import json
+
+import numpy as np
+import pytest
+
+from deviloc_jax.maps import qvec_to_rotmat
+from deviloc_jax.metrics import (THRESHOLDS, build_report, evaluate, format_table, pose_error, read_report,
+                                 read_results, summarize, write_report, write_results)
+
+
+def _pose(q, c):
+    T = np.eye(4)
+    T[:3, :3] = qvec_to_rotmat(q)
+    T[:3, 3] = -T[:3, :3] @ np.asarray(c, float)
+    return T
+
+
+def test_results_roundtrip(tmp_path):
+    poses = {"db/a.jpg": _pose([0.9, 0.1, 0.2, -0.3], [1, 2, 3]), "b.png": np.eye(4)}
+    write_results(tmp_path / "r.txt", poses)
+    lines = (tmp_path / "r.txt").read_text().splitlines()
+    assert lines[1] == "b.png 1 0 0 0 0 0 0"
+    back = read_results(tmp_path / "r.txt")
+    assert list(back) == list(poses)
+    for n in poses:
+        np.testing.assert_allclose(back[n], poses[n], atol=1e-8)
+    (tmp_path / "bad.txt").write_text("x 1 0 0\n")
+    with pytest.raises(ValueError, match="expected 'name qw"):
+        read_results(tmp_path / "bad.txt")
+
+
+def test_pose_error_values():
+    gt = _pose([1, 0, 0, 0], [0, 0, 0])
+    est = _pose([np.cos(np.radians(5)), 0, np.sin(np.radians(5)), 0], [0.03, 0.04, 0])  # 10 deg about y
+    t, r = pose_error(est, gt)
+    assert t == pytest.approx(0.05) and r == pytest.approx(10.0)
+
+
+def test_summary_with_failures_and_report_keys(tmp_path):
+    t = [0.01, 0.07, 0.3, np.inf]
+    R = [0.5, 1.5, 4.0, np.inf]
+    s = summarize(t, R)
+    assert s["median_t_cm"] == pytest.approx(18.5)
+    assert s["recall"] == {"5cm_1deg": 0.25, "10cm_2deg": 0.5, "5cm_5deg": 0.25, "0.25m_2deg": 0.5,
+                           "0.5m_5deg": 0.75, "5m_10deg": 0.75}
+    gt = {"a": np.eye(4), "b": np.eye(4)}
+    errs, summ = evaluate({"a": np.eye(4)}, gt)
+    assert errs["b"] == (np.inf, np.inf) and summ["recall"]["5m_10deg"] == 0.5
+    per_query = [{"name": n, "t_cm": 100 * a, "R_deg": b, "n_2d3d": 10 * i, "n_inliers": i, "seconds": 1.0}
+                 for i, (n, a, b) in enumerate(zip("wxyz", t, R))]
+    rep = build_report(dataset="strecha", scene="s", method="baseline", matcher="xfeat", topk=5, per_query=per_query)
+    assert set(rep) == {"dataset", "scene", "method", "matcher", "topk", "n_queries", "n_failed", "median_t_cm",
+                        "median_R_deg", "recall", "mean_2d3d_matches", "mean_inliers", "seconds_per_query",
+                        "per_query"}
+    assert set(rep["recall"]) == {k for k, _, _ in THRESHOLDS}
+    assert rep["n_failed"] == 1 and rep["mean_2d3d_matches"] == 15.0
+    write_report(tmp_path / "m.json", rep)
+    raw = json.loads((tmp_path / "m.json").read_text())  # strict JSON (no Infinity tokens)
+    assert raw["per_query"][3]["t_cm"] == "inf"
+    back = read_report(tmp_path / "m.json")
+    assert back["per_query"][3]["t_cm"] == np.inf and back["median_t_cm"] == pytest.approx(18.5)
+    table = format_table([rep])
+    assert "| strecha | s | baseline | xfeat | 5 | 4 | 1 | 18.50 |" in table
