@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 
@@ -31,8 +31,9 @@ class TrainConfig:
         (empty: the first 90 % of the index's scenes train, the rest validate).
       matcher: "xfeat" | "topicfm" | "oracle" (ground-truth matches with patch features;
         for tests and debugging only).
-      pin: PIN preset name (deviloc_jax.models.pin.PRESETS); pin_overrides: PINConfig fields
-        replaced on top of it (the tiny preset's small PIN).
+      pin: PIN preset name (deviloc_jax.models.pin.PRESETS); pin_overrides: (field, value)
+        pairs of PINConfig replaced on top of it (the tiny preset's small PIN); a JSON
+        file may give them as an object.
       n_scenes / n_val_scenes: synthetic training / held-out scenes; scene_views: (mapping,
         queries) views per scene; image_hw: synthetic view size.
       real_sources: extra real sources added to training ("7scenes") and validation
@@ -92,7 +93,7 @@ class TrainConfig:
     log_every: int = 10
     keep_checkpoints: int = 3
     pnp_max_error: float = 8.0
-    pin_overrides: dict = field(default_factory=dict)
+    pin_overrides: tuple[tuple[str, int], ...] = ()
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -105,9 +106,16 @@ class TrainConfig:
             raise ValueError(f"unknown training config keys {unknown}; known: {sorted(names)}")
         out = {}
         for k, v in d.items():
-            default = names[k].default
-            out[k] = tuple(v) if isinstance(v, list) and isinstance(default, tuple) else v
+            if k == "pin_overrides":
+                v = tuple(sorted(v.items())) if isinstance(v, dict) else tuple(tuple(kv) for kv in v)
+            elif isinstance(v, list) and isinstance(names[k].default, tuple):
+                v = tuple(v)
+            out[k] = v
         return cls(**out)
+
+    def same_run(self, other: "TrainConfig") -> bool:
+        """Whether two configs describe the same run (max_steps, the run length, may differ)."""
+        return dataclasses.replace(self, max_steps=None) == dataclasses.replace(other, max_steps=None)
 
 
 PRESETS: dict[str, TrainConfig] = {
@@ -122,7 +130,7 @@ PRESETS: dict[str, TrainConfig] = {
         matcher="oracle", n_scenes=2, n_val_scenes=1, scene_views=(5, 3), image_hw=(96, 128),
         depth_hw=(96, 128), real_sources=(), n_matches=96, n_obs=64, min_obs=8, batch_size=2, epochs=2,
         max_steps=6, val_every=3, ckpt_every=2, log_every=1, keep_checkpoints=2, pnp_max_error=8.0,
-        pin_overrides={"dim_point": 32, "dim_model": 32, "nhead": 2, "n_infer_layers": 1}),
+        pin_overrides=(("dim_point", 32), ("dim_model", 32), ("nhead", 2), ("n_infer_layers", 1))),
 }
 
 

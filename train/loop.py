@@ -73,9 +73,9 @@ def fit(cfg: TrainConfig, workdir: str | Path, datasets_root: Path | None, resum
     ckpt = Checkpoints(workdir / "checkpoints", cfg.keep_checkpoints)
     if resume:
         if cfg_path.exists():
-            saved, current = json.loads(cfg_path.read_text()), json.loads(json.dumps(cfg.to_dict()))
-            diff = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
-            if diff:
+            saved = TrainConfig.from_dict(json.loads(cfg_path.read_text()))
+            if not saved.same_run(cfg):
+                diff = sorted(k for k, v in saved.to_dict().items() if k != "max_steps" and cfg.to_dict()[k] != v)
                 raise ValueError(f"--resume: the config differs from {cfg_path} in {diff}")
     elif ckpt.latest_step() is not None:
         raise ValueError(f"{workdir} already has checkpoints (step {ckpt.latest_step()}): pass --resume "

@@ -15,6 +15,7 @@ lr x lr_gamma at each epoch milestone, gradients clipped to global norm grad_cli
 from __future__ import annotations
 
 import dataclasses
+import functools
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -47,7 +48,7 @@ def pin_config(cfg: TrainConfig) -> PINConfig:
     """The PINConfig of a run: the named preset with cfg.pin_overrides applied."""
     if cfg.pin not in PIN_PRESETS:
         raise ValueError(f"unknown PIN preset {cfg.pin!r}; known: {sorted(PIN_PRESETS)}")
-    return dataclasses.replace(PIN_PRESETS[cfg.pin], **cfg.pin_overrides)
+    return dataclasses.replace(PIN_PRESETS[cfg.pin], **dict(cfg.pin_overrides))
 
 
 def make_optimizer(cfg: TrainConfig, steps_per_epoch: int) -> optax.GradientTransformation:
@@ -118,10 +119,12 @@ def data_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(devices), ("data",))
 
 
+@functools.lru_cache(maxsize=16)
 def make_train_step(cfg: TrainConfig, steps_per_epoch: int, mesh: Mesh | None = None):
     """The jitted step (state donated). With a mesh: batch sharded on "data", state replicated.
 
-    The global batch size must be a multiple of the mesh size.
+    The global batch size must be a multiple of the mesh size. Cached: the same arguments
+    give the same jitted function (compiled once per process).
     """
     fn = partial(_step, cfg=cfg, pin_cfg=pin_config(cfg), steps_per_epoch=steps_per_epoch)
     if mesh is None:

@@ -75,7 +75,7 @@ def procedural_texture(rng: np.random.Generator, size: int = 512, density: float
     for _ in range(n):
         kind = rng.integers(0, 4)
         p = rng.integers(0, size, 2)
-        s = int(rng.integers(size // 40, size // 6))
+        s = int(rng.integers(max(4, size // 40), max(5, size // 6)))
         col = _color(rng)
         if kind == 0:
             q = p + rng.integers(-s, s + 1, 2)
