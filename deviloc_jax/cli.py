@@ -13,6 +13,7 @@ COMMANDS = [
     ("bench", "deviloc_jax.bench"),
     ("localize", "eval.cli_localize"),
     ("evaluate", "eval.cli_evaluate"),
+    ("relpose", "eval.relpose"),
     ("train", "train.cli"),
 ]
 

@@ -134,23 +134,34 @@ def test_matcher_padding_does_not_change_valid_matches(matcher, xfeat_params, pa
     assert not big.kq[n:].any() and not big.kr[n:].any() and not big.conf[n:].any()
 
 
-def test_self_match_reveals_refinement_offset(matcher, pair):
-    """XFeat* refines the query by about -1 network pixel per axis relative to the coarse
-    reference position: matching an image with itself gives kq - kr = -1 x scale."""
+def test_self_match_offset_and_geometric_shift(matcher, xfeat_params, pair):
+    """Matched with itself, XFeat* puts the refined query keypoint -1 network pixel per axis
+    off the coarse reference keypoint; GEOMETRIC_SHIFT (+4.5 query, +3.5 reference) undoes it."""
+    assert matcher.config.keypoint_shift == X.GEOMETRIC_SHIFT == (4.5, 3.5)
     f = matcher.extract(pair[0])
+    raw = jax.device_get(jax.jit(X.star_match)(xfeat_params, f, f))
+    v = raw.valid
+    assert v.sum() > 2000
+    sc = np.asarray(f.scales)[raw.idx1[v]]  # original pixels per network pixel of each match
+    d = (raw.kpts0 - raw.kpts1)[v] / sc
+    for s in np.unique(sc[:, 0]):
+        np.testing.assert_allclose(np.median(d[sc[:, 0] == s], axis=0), [-1.0, -1.0], atol=0.4)
     m = jax.device_get(matcher.match(f, f))
-    sc = np.asarray(f.scales)  # [K, 2] original pixels per network pixel, two XFeat* scales
-    n = int(m.valid.sum())
-    assert n == 1024
-    d = (m.kq - m.kr)[:n]
-    from scipy.spatial import cKDTree
+    dm = (m.kq - m.kr)[m.valid]
+    assert m.valid.all()
+    np.testing.assert_allclose(np.median(dm, axis=0), [0.0, 0.0], atol=0.3)
 
-    # kr is a coarse keypoint of f itself: its scale is that of the nearest (identical) keypoint
-    scale_of_match = sc[cKDTree(np.asarray(f.keypoints)).query(m.kr[:n])[1], 0]
-    assert len(np.unique(scale_of_match.round(4))) == 2
-    for s in np.unique(scale_of_match):
-        med = np.median(d[scale_of_match == s], axis=0) / s
-        np.testing.assert_allclose(med, [-1.0, -1.0], atol=0.3)
+
+def test_original_preset_reproduces_fixture_matches(xfeat_params, reference, pair):
+    from deviloc_jax.crosscheck.xfeat import compare_sets
+
+    cfg = dataclasses.replace(X.PRESETS["xfeat_star_original"], max_side=768)  # no resize
+    mt = X.XFeatStarMatcher(xfeat_params, config=cfg, n_matches=4000)
+    m = jax.device_get(mt.match(mt.extract(pair[0]), mt.extract(pair[1])))
+    d = np.load(reference / "xfeat_pair.npz")
+    want = np.concatenate([d["match_xfeat_star_mkpts0"], d["match_xfeat_star_mkpts1"]], axis=1)
+    check, _, _ = compare_sets("matcher", np.concatenate([m.kq, m.kr], axis=1)[m.valid], want)
+    assert check.passed, check
 
 
 def test_sample_reads_the_dense_map(matcher, pair):

@@ -11,12 +11,18 @@ a strided CNN gives 64-d features at 1/8 resolution (`feats`), a reliability map
 (`heatmap`, sigmoid) and 65 keypoint logits per 8x8 cell (64 in-cell positions +
 "no keypoint"), computed from the normalised image's 8x8 patches.
 
-Coordinates: (x, y), integer = pixel centre of the array the network sees, as in the
-reference implementation (its heatmap pixel (x, y) is image pixel (x, y)). XFeat maps
-network pixels back to the input by a plain ratio (x * W / W'), as the original does;
-`XFeatStarMatcher` resizes large images itself and maps its output back with the exact
-pixel-centre rule (x + 0.5) * r - 0.5. Add 0.5 for COLMAP (`matching.to_colmap_pixels`).
-See docs/results.md ("XFeat keypoint convention") for what was measured.
+Coordinates: (x, y), integer = pixel centre. Sparse keypoints are heatmap pixels, i.e.
+pixels of the network input. XFeat* keypoints of the original are NOT at their true
+positions: a coarse keypoint is the top-left pixel 8j of its 8x8 cell, and the refined
+one adds an offset read on a -4..3 grid. Measured against Strecha's ground-truth
+epipolar geometry (eval/relpose.py, docs/results.md "XFeat keypoint convention"), the
+true positions are about +3.5 (coarse: the cell centre) and +4.5 (refined) network
+pixels further, per axis. `dense_features`/`star_match` keep the original's numbers
+(the cross-check needs them); `XFeatStarMatcher` adds GEOMETRIC_SHIFT by default
+(config "xfeat_star"; "xfeat_star_original" keeps the original's coordinates).
+Network pixels go back to the input by a plain ratio (x * W / W') as in the original;
+`XFeatStarMatcher` resizes large images itself and maps back with the pixel-centre rule
+(x + 0.5) * r - 0.5. Add 0.5 for COLMAP (`matching.to_colmap_pixels`).
 
 Resampling follows torch exactly where the result depends on it: `F.interpolate`
 bilinear without antialiasing (source index (dst + 0.5) * scale - 0.5 with the scale
@@ -67,6 +73,9 @@ class XFeatConfig:
     fine_conf: XFeat* refinement confidence a match must exceed.
     max_side: XFeatStarMatcher resizes images whose longer side exceeds this (INTER_AREA).
     n_matches: static size of XFeatStarMatcher's MatchSet.
+    keypoint_shift: (query, reference) shift XFeatStarMatcher adds to its XFeat* keypoints,
+      in network pixels of each keypoint's scale, both axes: (0, 0) reproduces the
+      original's coordinates, GEOMETRIC_SHIFT gives true positions.
     """
 
     top_k: int = 4000
@@ -78,11 +87,19 @@ class XFeatConfig:
     fine_conf: float = 0.25
     max_side: int = 1024
     n_matches: int = 2048
+    keypoint_shift: tuple[float, float] = (0.0, 0.0)
 
+
+# (query = refined, reference = coarse) keypoint shift, network pixels, that puts XFeat*
+# matches at their true positions (fit to Strecha ground truth: see the module docstring)
+GEOMETRIC_SHIFT = (4.5, 3.5)
 
 PRESETS = {
-    # the original's match_xfeat_star defaults (top_k 4000), images up to 1024 px
-    "xfeat_star": XFeatConfig(),
+    # the original's match_xfeat_star settings (top_k 4000), images up to 1024 px,
+    # keypoints moved to their true positions
+    "xfeat_star": XFeatConfig(keypoint_shift=GEOMETRIC_SHIFT),
+    # the same with the original's keypoint coordinates
+    "xfeat_star_original": XFeatConfig(),
     # the original's match_xfeat / detectAndCompute (sparse, 4096 keypoints, MNN without threshold)
     "xfeat_sparse": XFeatConfig(top_k=4096),
 }
@@ -556,13 +573,15 @@ def _subpixel_offsets(logits, temp: float = 3.0):
 class StarMatches(NamedTuple):
     """XFeat* matches in one-to-one correspondence with image 0's dense features.
 
-    kpts0 [K, 2] refined keypoints of image 0; kpts1 [K, 2] coarse keypoints of image 1;
+    kpts0 [K, 2] refined keypoints of image 0; kpts1 [K, 2] coarse keypoints of image 1
+    (its entry idx1 [K]);
     cossim [K] cosine similarity of the pair; fine_conf [K] refinement confidence;
     valid [K] mutual nearest neighbour with fine_conf > threshold.
     """
 
     kpts0: Any
     kpts1: Any
+    idx1: Any
     cossim: Any
     fine_conf: Any
     valid: Any
@@ -578,7 +597,7 @@ def star_match(params, d0: DenseFeatures, d1: DenseFeatures, fine_conf: float = 
     off, conf = _subpixel_offsets(logits)
     kpts0 = d0.keypoints + off * d0.scales
     cossim = jnp.sum(_l2_normalize(f0) * _l2_normalize(f1), axis=-1)
-    return StarMatches(kpts0, d1.keypoints[m01], cossim, conf, mutual & (conf > fine_conf))
+    return StarMatches(kpts0, d1.keypoints[m01], m01, cossim, conf, mutual & (conf > fine_conf))
 
 
 # ----------------------------------------------------------------------------- matcher
@@ -599,7 +618,8 @@ class XFeatStarMatcher:
       fine confidence > config.fine_conf) sorted by conf, padding after them (zeros).
       conf = max(cosine similarity, 0) x fine confidence, in [0, 1]: the descriptor
       agreement of the pair times the refinement's certainty. The query keypoint is the
-      refined one, the reference keypoint the cell position of XFeat* (as the original).
+      refined one, the reference keypoint XFeat*'s cell position; both moved by
+      config.keypoint_shift (true positions with the default preset).
     sample(fr, xy [M, 2] original pixels) -> [M, 64]: the L2-normalised dense descriptor
       map of the finer XFeat* scale, bilinearly sampled at xy (zero outside the map).
     One compile per image size (extract) and per pair of feature counts (match).
@@ -619,7 +639,8 @@ class XFeatStarMatcher:
         c = self.config
         self._extract = jax.jit(functools.partial(dense_features, top_k=c.top_k, scales=c.star_scales,
                                                   split=c.star_split))
-        self._match = jax.jit(functools.partial(_match_pair, fine_conf=c.fine_conf, n_matches=c.n_matches))
+        self._match = jax.jit(functools.partial(_match_pair, fine_conf=c.fine_conf, n_matches=c.n_matches,
+                                                keypoint_shift=c.keypoint_shift))
         self._sample = jax.jit(_sample_map)
 
     def extract(self, image: np.ndarray) -> DenseFeatures:
@@ -650,19 +671,22 @@ def _to_original(d: DenseFeatures, ratio) -> DenseFeatures:
                          d.desc_map, d.map_scale * ratio)
 
 
-def _match_pair(params, q: DenseFeatures, r: DenseFeatures, fine_conf: float, n_matches: int) -> MatchSet:
+def _match_pair(params, q: DenseFeatures, r: DenseFeatures, fine_conf: float, n_matches: int,
+                keypoint_shift: tuple[float, float] = (0.0, 0.0)) -> MatchSet:
     m = star_match(params, q, r, fine_conf)
+    kpts0 = m.kpts0 + keypoint_shift[0] * q.scales
+    kpts1 = m.kpts1 + keypoint_shift[1] * r.scales[m.idx1]
     conf = jnp.where(m.valid, jnp.maximum(m.cossim, 0.0) * m.fine_conf, 0.0)
     n = m.valid.shape[0]
     key = jnp.where(m.valid, conf, -1.0)
     if n >= n_matches:
         _, idx = jax.lax.top_k(key, n_matches)
-        kq, kr, c, v = m.kpts0[idx], m.kpts1[idx], conf[idx], m.valid[idx]
+        kq, kr, c, v = kpts0[idx], kpts1[idx], conf[idx], m.valid[idx]
     else:  # fewer candidates than slots: sort, then pad
         idx = jnp.argsort(-key)
         pad = n_matches - n
-        kq = jnp.pad(m.kpts0[idx], ((0, pad), (0, 0)))
-        kr = jnp.pad(m.kpts1[idx], ((0, pad), (0, 0)))
+        kq = jnp.pad(kpts0[idx], ((0, pad), (0, 0)))
+        kr = jnp.pad(kpts1[idx], ((0, pad), (0, 0)))
         c, v = jnp.pad(conf[idx], (0, pad)), jnp.pad(m.valid[idx], (0, pad))
     return MatchSet(jnp.where(v[:, None], kq, 0.0), jnp.where(v[:, None], kr, 0.0), c, v)
 

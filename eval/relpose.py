@@ -1,0 +1,247 @@
+"""Relative-pose accuracy of XFeat* matches on Strecha consecutive pairs, and XFeat's
+keypoint-coordinate convention measured against the ground-truth cameras.
+
+    deviloc-jax relpose                       # fountain-P11 + Herz-Jesus-P8, 17 pairs
+    python -m eval.relpose --out relpose.json
+
+For each consecutive pair (i, i+1) of a scene, image i is the query (refined side of
+XFeat*) and i+1 the reference. The essential matrix is estimated with cv2 RANSAC on
+K-normalised keypoints (threshold 0.5 px / mean focal, confidence 0.99999, seeded), the
+pose recovered with cv2.recoverPose and compared with the ground truth: rotation error
+and angle between translation directions; the pose error is their maximum;
+AUC@5/10/20 deg of the pose-error curve as in LoFTR / XFeat.
+
+Keypoint conventions compared (`VARIANTS`): XFeat* output as is ("as_is"); the refined
+query keypoint moved by +1 network pixel per axis ("query+1", the offset an image
+matched with itself shows); and "cell_centre": the reference (coarse) keypoint at the
+centre of its 8x8 cell (+3.5) and the refined query keypoint +4 (refinement offsets
+read as 0..7 inside the cell instead of -4..3), which is what the fit below finds. Keypoints go to the cameras' COLMAP convention by +0.5.
+`fit_offsets` fits, by robust least squares on the Sampson distance to the
+ground-truth epipolar geometry, a constant shift (in network pixels of each match's
+scale) of the query keypoints (a) and of the reference keypoints (b).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+SCENES = ("fountain-P11", "Herz-Jesus-P8")
+THRESHOLDS = (5.0, 10.0, 20.0)
+# name -> (query, reference) shift in network pixels of each keypoint's XFeat* scale
+VARIANTS = {"as_is": (0.0, 0.0), "query+1": (1.0, 0.0), "cell_centre": (4.0, 3.5), "centre+1": (4.5, 3.5)}
+
+
+def pose_auc(errors, thresholds=THRESHOLDS) -> list[float]:
+    """Area under the recall curve of pose errors (deg) up to each threshold, normalised to [0, 1]."""
+    errors = np.sort(np.asarray(errors, np.float64))
+    recall = (np.arange(len(errors)) + 1) / len(errors)
+    errors, recall = np.r_[0.0, errors], np.r_[0.0, recall]
+    aucs = []
+    for t in thresholds:
+        i = np.searchsorted(errors, t)
+        e, r = np.r_[errors[:i], t], np.r_[recall[:i], recall[i - 1]]
+        aucs.append(float(np.trapezoid(r, x=e) / t))
+    return aucs
+
+
+def relative_pose(T_q: np.ndarray, T_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World-to-camera poses [4,4] of query and reference -> (R, t) mapping query to reference camera."""
+    T = T_r @ np.linalg.inv(T_q)
+    return T[:3, :3], T[:3, 3]
+
+
+def angle_errors(R_gt, t_gt, R, t) -> tuple[float, float]:
+    """(rotation error, translation-direction error) in degrees."""
+    cos_r = np.clip((np.trace(R_gt.T @ R) - 1) / 2, -1.0, 1.0)
+    cos_t = np.clip(t @ t_gt / (np.linalg.norm(t) * np.linalg.norm(t_gt) + 1e-12), -1.0, 1.0)
+    return float(np.degrees(np.arccos(cos_r))), float(np.degrees(np.arccos(cos_t)))
+
+
+def estimate_pose(kq, kr, Kq, Kr, thr_px: float = 0.5):
+    """Essential-matrix RANSAC. kq, kr [N, 2] in the K's pixel convention.
+
+    Returns (R [3,3], t [3], n_inliers) or None when fewer than 5 matches or no solution.
+    """
+    import cv2
+
+    if len(kq) < 5:
+        return None
+    to_norm = lambda k, K: (k - K[[0, 1], [2, 2]][None]) / K[[0, 1], [0, 1]][None]
+    nq, nr = to_norm(kq, Kq), to_norm(kr, Kr)
+    thr = thr_px / np.mean([Kq[0, 0], Kq[1, 1], Kr[0, 0], Kr[1, 1]])
+    cv2.setRNGSeed(0)
+    E, mask = cv2.findEssentialMat(nq, nr, np.eye(3), threshold=thr, prob=0.99999, method=cv2.RANSAC)
+    if E is None:
+        return None
+    best = None
+    for Ei in np.split(E, len(E) // 3):
+        n, R, t, _ = cv2.recoverPose(Ei, nq, nr, np.eye(3), 1e9, mask=mask.copy())
+        if best is None or n > best[2]:
+            best = (R, t[:, 0], int(n))
+    return best
+
+
+def fundamental(Kq, Kr, R, t) -> np.ndarray:
+    """F with x_r^T F x_q = 0 for pixels of the K's convention."""
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    return np.linalg.inv(Kr).T @ tx @ R @ np.linalg.inv(Kq)
+
+
+def sampson(F, kq, kr) -> np.ndarray:
+    """Signed Sampson distance (pixels) of matches kq, kr [N, 2] to F."""
+    xq = np.c_[kq, np.ones(len(kq))]
+    xr = np.c_[kr, np.ones(len(kr))]
+    Fx, Ftx = xq @ F.T, xr @ F
+    num = np.sum(xr * Fx, axis=1)
+    return num / np.sqrt(Fx[:, 0] ** 2 + Fx[:, 1] ** 2 + Ftx[:, 0] ** 2 + Ftx[:, 1] ** 2)
+
+
+def fit_offsets(pairs: list[dict], gate_px: float = 4.0) -> dict:
+    """Constant keypoint shifts that best explain the ground-truth epipolar geometry.
+
+    pairs: dicts with F, kq, kr (COLMAP convention), sq, sr ([N, 2] original pixels per
+    network pixel of each keypoint's XFeat* scale). Model: kq + a * sq, kr + b * sr.
+    Matches within gate_px of their epipolar line (as is) are used; soft-L1 loss (1 px).
+    Returns a, b, a - b (network px, x then y), their standard errors, and the RMS
+    Sampson distance before and after.
+    """
+    from scipy.optimize import least_squares
+
+    use = []
+    for p in pairs:
+        keep = np.abs(sampson(p["F"], p["kq"], p["kr"])) < gate_px
+        use.append({k: (v[keep] if k != "F" else v) for k, v in p.items()})
+
+    def residuals(x):
+        a, b = x[:2], x[2:]
+        return np.concatenate([sampson(p["F"], p["kq"] + a * p["sq"], p["kr"] + b * p["sr"]) for p in use])
+
+    r0 = residuals(np.zeros(4))
+    sol = least_squares(residuals, np.zeros(4), loss="soft_l1", f_scale=1.0)
+    J, r = sol.jac, sol.fun
+    sigma2 = np.sum(r ** 2) / max(len(r) - 4, 1)
+    cov = np.linalg.pinv(J.T @ J) * sigma2
+    a, b = sol.x[:2], sol.x[2:]
+    d = np.array([[1, 0, -1, 0], [0, 1, 0, -1]], np.float64)
+    return {"a": a.tolist(), "b": b.tolist(), "a_minus_b": (a - b).tolist(),
+            "a_se": np.sqrt(np.diag(cov)[:2]).tolist(), "b_se": np.sqrt(np.diag(cov)[2:]).tolist(),
+            "a_minus_b_se": np.sqrt(np.diag(d @ cov @ d.T)).tolist(), "n": int(len(r)),
+            "rms_before_px": float(np.sqrt(np.mean(r0 ** 2))),
+            "rms_after_px": float(np.sqrt(np.mean(residuals(sol.x) ** 2)))}
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise FileNotFoundError(f"cannot read image {path}")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def evaluate(strecha_dir: Path, matcher, scenes=SCENES) -> dict:
+    """Runs every consecutive pair of `scenes`. Returns per-pair records, AUCs per variant, offset fit."""
+    import jax
+
+    from deviloc_jax.datasets.strecha import load_scene
+    from deviloc_jax.models import xfeat as X
+
+    star = jax.jit(lambda p, q, r: X.star_match(p, q, r, matcher.config.fine_conf))
+    records, fit_pairs = [], []
+    for scene_name in scenes:
+        scene = load_scene(Path(strecha_dir) / scene_name)
+        feats = {n: matcher.extract(_read_rgb(scene.image_dir / n)) for n in scene.names}
+        for q, r in zip(scene.names[:-1], scene.names[1:]):
+            fq, fr = feats[q], feats[r]
+            m = jax.device_get(star(matcher.params, fq, fr))
+            v = m.valid
+            kq, kr = m.kpts0[v] + 0.5, m.kpts1[v] + 0.5  # pixel centre at integer -> COLMAP
+            sq, sr = np.asarray(fq.scales)[v], np.asarray(fr.scales)[m.idx1[v]]
+            Kq, Kr = scene.cameras[q].K(), scene.cameras[r].K()
+            R_gt, t_gt = relative_pose(scene.poses[q], scene.poses[r])
+            F = fundamental(Kq, Kr, R_gt, t_gt)
+            rec = {"scene": scene_name, "query": q, "ref": r, "n_matches": int(v.sum())}
+            for name, (a, b) in VARIANTS.items():
+                est = estimate_pose(kq + a * sq, kr + b * sr, Kq, Kr)
+                err_r, err_t = (180.0, 180.0) if est is None else angle_errors(R_gt, t_gt, est[0], est[1])
+                d = np.abs(sampson(F, kq + a * sq, kr + b * sr))
+                rec[name] = {"err_R": err_r, "err_t": err_t, "err": max(err_r, err_t),
+                             "inliers": 0 if est is None else est[2],
+                             "median_sampson_px": float(np.median(d)), "within_1px": float(np.mean(d < 1.0))}
+            records.append(rec)
+            fit_pairs.append({"F": F, "kq": kq, "kr": kr, "sq": sq, "sr": sr})
+            print(f"{scene_name} {q}->{r}: {rec['n_matches']} matches, "
+                  + ", ".join(f"{k} {rec[k]['err']:.2f} deg" for k in VARIANTS), flush=True)
+    auc = {name: dict(zip([f"auc@{int(t)}" for t in THRESHOLDS], pose_auc([r[name]["err"] for r in records])))
+           for name in VARIANTS}
+    return {"pairs": records, "auc": auc, "offset_fit": fit_offsets(fit_pairs),
+            "matcher": {"max_side": matcher.config.max_side, "top_k": matcher.config.top_k,
+                        "fine_conf": matcher.config.fine_conf}}
+
+
+def format_summary(res: dict) -> str:
+    n = np.array([r["n_matches"] for r in res["pairs"]])
+    lines = [f"{len(n)} pairs, matches per pair: median {int(np.median(n))}, min {n.min()}, max {n.max()}",
+             f"{'variant':12s} {'AUC@5':>7s} {'AUC@10':>7s} {'AUC@20':>7s} {'med err':>8s} {'inliers':>8s} "
+             f"{'Sampson':>8s} {'<1px':>6s}"]
+    for name in VARIANTS:
+        a = res["auc"][name]
+        err = np.median([r[name]["err"] for r in res["pairs"]])
+        inl = np.median([r[name]["inliers"] for r in res["pairs"]])
+        samp = np.median([r[name]["median_sampson_px"] for r in res["pairs"]])
+        w1 = np.mean([r[name]["within_1px"] for r in res["pairs"]])
+        lines.append(f"{name:12s} {100 * a['auc@5']:7.1f} {100 * a['auc@10']:7.1f} {100 * a['auc@20']:7.1f} "
+                     f"{err:8.3f} {inl:8.0f} {samp:8.3f} {100 * w1:5.1f}%")
+    f = res["offset_fit"]
+    lines.append("offset fit (network px, x y): query a = {:+.3f} {:+.3f} (se {:.3f}), reference b = "
+                 "{:+.3f} {:+.3f} (se {:.3f}), a-b = {:+.3f} {:+.3f} (se {:.3f}); RMS Sampson {:.3f} -> {:.3f} px "
+                 "on {} matches".format(*f["a"], max(f["a_se"]), *f["b"], max(f["b_se"]), *f["a_minus_b"],
+                                        max(f["a_minus_b_se"]), f["rms_before_px"], f["rms_after_px"], f["n"]))
+    return "\n".join(lines)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("relpose", help="XFeat* relative-pose AUC on Strecha consecutive pairs",
+                       description="Match consecutive Strecha pairs with XFeat*, estimate the essential "
+                                   "matrix (cv2 RANSAC), report AUC@5/10/20 deg against the ground-truth "
+                                   "cameras and fit XFeat's keypoint offsets to the true epipolar geometry.")
+    p.add_argument("--strecha", default=None,
+                   help="Strecha folder (default: $DEVILOC_DATASETS/strecha or ../shared/datasets/strecha)")
+    p.add_argument("--scenes", default=",".join(SCENES), help="comma-separated scene names")
+    p.add_argument("--max-side", type=int, default=1024, help="XFeat* image size (longer side, default 1024)")
+    p.add_argument("--out", default=None, help="write the full results as JSON here")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from deviloc_jax.models.xfeat import PRESETS, XFeatStarMatcher
+    import dataclasses
+
+    root = Path(args.strecha or Path(os.environ.get("DEVILOC_DATASETS", Path(__file__).resolve().parents[2]
+                                                    / "shared" / "datasets")) / "strecha")
+    if not root.is_dir():
+        print(f"Strecha folder not found: {root}", file=sys.stderr)
+        return 2
+    matcher = XFeatStarMatcher(config=dataclasses.replace(PRESETS["xfeat_star"], max_side=args.max_side))
+    res = evaluate(root, matcher, args.scenes.split(","))
+    print(format_summary(res))
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=".tmp-")
+        with os.fdopen(fd, "w") as f:
+            json.dump(res, f, indent=1)
+        os.replace(tmp, out)
+    return 0
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(prog="python -m eval.relpose")
+    register(p.add_subparsers(dest="command"))
+    sys.exit(run(p.parse_args(["relpose"] + sys.argv[1:])))
