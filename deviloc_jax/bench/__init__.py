@@ -16,6 +16,8 @@ import numpy as np
 
 # record name -> "module:function"
 BENCHES: dict[str, str] = {
+    "xfeat_star_768x512": "deviloc_jax.bench.xfeat:xfeat_star_768x512",
+    "xfeat_star_1024x683": "deviloc_jax.bench.xfeat:xfeat_star_1024x683",
 }
 
 
