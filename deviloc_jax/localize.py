@@ -130,7 +130,7 @@ def _lift_fn(pin_cfg, qt_size: float):
 
     from .model import lift_views
 
-    return jax.jit(lambda p, *a: lift_views(p, pin_cfg, *a, qt_size=qt_size))
+    return jax.jit(lambda p, *a, dist=None: lift_views(p, pin_cfg, *a, qt_size=qt_size, dist=dist))
 
 
 class _LRU(OrderedDict):
@@ -282,7 +282,7 @@ class Localizer:
                 out = valid_cells(jax.block_until_ready(res.merged))
             else:
                 views = jax.block_until_ready(self._lift(self.pin_params, kr, kr_feats, valid, o2d, o3d, o_feats,
-                                                         ovalid, K, T, dist))
+                                                         ovalid, K, T, dist=dist))
                 c = np.asarray(views.conf)
                 keep = np.asarray(views.valid) & (c > self.cfg.conf_thr)
                 out = kq[keep], np.asarray(views.pts3d)[keep], c[keep]

@@ -1,0 +1,237 @@
+"""The localization pipeline on a synthetic scene with an exact stand-in matcher:
+methods, view padding, match cache, feature reuse, resume, shards, evaluation outputs."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deviloc_jax.localize import (LocalizeConfig, Localizer, Query, lift_observed, merge_shards, parse_shard,
+                                  poses_of, run_queries)
+from deviloc_jax.maps import Camera, SceneMap, qvec_to_rotmat
+from deviloc_jax.matching import MatchSet
+from deviloc_jax.metrics import pose_error
+from deviloc_jax.pnp import PnPOptions
+
+CAM = Camera("PINHOLE", 320, 240, (260.0, 260.0, 160.0, 120.0))
+N_MATCHES = 512
+
+
+def _pose(yaw, centre):
+    a = np.radians(yaw) / 2
+    T = np.eye(4)
+    T[:3, :3] = qvec_to_rotmat([np.cos(a), 0.05, np.sin(a), 0.02])
+    T[:3, 3] = -T[:3, :3] @ np.asarray(centre, float)
+    return T
+
+
+def _project(T, X):
+    c = X @ T[:3, :3].T + T[:3, 3]
+    K = CAM.K_center()
+    uv = c[:, :2] / c[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+    ok = (c[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= 319) & (uv[:, 1] >= 0) & (uv[:, 1] <= 239)
+    return uv, ok
+
+
+class World:
+    def __init__(self, tmp: Path):
+        rng = np.random.default_rng(0)
+        self.sfm = np.c_[rng.uniform(-3, 3, (250, 2)), rng.uniform(6, 9, 250)]    # map points
+        self.extra = np.c_[rng.uniform(-3, 3, (150, 2)), rng.uniform(6, 9, 150)]  # matchable, not in the map
+        self.poses = {"r0.png": _pose(0, [0, 0, 0]), "r1.png": _pose(5, [0.6, 0, 0]), "r2.png": _pose(-5, [-0.6, 0.1, 0]),
+                      "q0.png": _pose(2, [0.3, 0.05, 0.2]), "q1.png": _pose(-3, [-0.3, 0, -0.2])}
+        from scipy.spatial import cKDTree
+
+        keep = np.ones(len(self.extra), bool)  # no extra point may project near a map point: exact lifting
+        for T in self.poses.values():
+            d, _ = cKDTree(_project(T, self.sfm)[0]).query(_project(T, self.extra)[0])
+            keep &= d > 1.5
+        self.extra = self.extra[keep]
+        self.ids = {n: i for i, n in enumerate(self.poses)}
+        self.dir = tmp
+        obs_xy, obs_ids = {}, {}
+        for n in ("r0.png", "r1.png", "r2.png"):
+            uv, ok = _project(self.poses[n], self.sfm)
+            obs_xy[n], obs_ids[n] = uv[ok], np.flatnonzero(ok)
+        self.smap = SceneMap(["r0.png", "r1.png", "r2.png"], {n: CAM for n in obs_xy},
+                             {n: self.poses[n] for n in obs_xy}, self.sfm, obs_xy, obs_ids, tmp)
+
+    def read_image(self, path):
+        return np.full((4, 4, 3), self.ids[Path(path).name], np.uint8)
+
+    def queries(self, refs=("r0.png", "r1.png", "r2.png")):
+        return [Query(n, self.dir / n, CAM, list(refs)) for n in ("q0.png", "q1.png")]
+
+
+class ExactMatcher:
+    """Matches = projections of every scene point visible in both images (padded)."""
+
+    name, dim_feat, n_matches = "exact", 8, N_MATCHES
+
+    def __init__(self, world):
+        self.world, self.calls = world, {"extract": 0, "match": 0}
+        self.names = {i: n for n, i in world.ids.items()}
+
+    def extract(self, image):
+        self.calls["extract"] += 1
+        return self.names[int(image[0, 0, 0])]
+
+    def match(self, fq, fr):
+        self.calls["match"] += 1
+        X = np.concatenate([self.world.sfm, self.world.extra])
+        uq, okq = _project(self.world.poses[fq], X)
+        ur, okr = _project(self.world.poses[fr], X)
+        ok = np.flatnonzero(okq & okr)[:N_MATCHES]
+        kq, kr = np.zeros((N_MATCHES, 2), np.float32), np.zeros((N_MATCHES, 2), np.float32)
+        kq[:len(ok)], kr[:len(ok)] = uq[ok], ur[ok]
+        valid = np.arange(N_MATCHES) < len(ok)
+        return MatchSet(kq, kr, valid.astype(np.float32), valid)
+
+    def sample(self, fr, xy):
+        xy = np.asarray(xy, np.float32)
+        return np.concatenate([np.sin(xy / 17.0 * k) for k in (1, 2, 3, 4)], axis=1)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    return World(tmp_path_factory.mktemp("world"))
+
+
+@pytest.fixture(scope="module")
+def pin():
+    from deviloc_jax.models.pin import PINConfig, init_params
+
+    cfg = PINConfig(dim_point=16, dim_model=32, nhead=2, n_propa_layers=1, n_infer_layers=1, dim_feat=8)
+    return init_params(cfg), cfg
+
+
+def _cfg(method, **kw):
+    return LocalizeConfig(method=method, topk=4, qt_size=0.5, max_obs=300, min_obs=10,
+                          pnp=PnPOptions(max_error=2.0), **kw)
+
+
+def test_baseline_exact_pose_and_view_padding(world):
+    loc = Localizer(world.smap, ExactMatcher(world), _cfg("baseline"), read_image=world.read_image)
+    for q in world.queries():
+        res = loc.localize(q)
+        t, r = pose_error(res.T, world.poses[q.name])
+        assert t < 1e-3 and r < 1e-2, (t, r)  # float32 keypoints, pycolmap refinement tolerance
+        assert res.refs == ["r0.png", "r1.png", "r2.png"]  # topk 4: the 4th view is padding
+        assert res.n_2d3d == res.n_inliers > 100
+        assert res.n_matches > res.n_2d3d
+        assert set(res.timings) >= {"extract", "match", "lift", "pnp"}
+
+
+def test_lift_observed_rule():
+    kr = np.array([[[10.0, 10.0], [20.0, 20.0], [30.0, 30.0]]])
+    kq = kr + 100
+    o2d = np.array([[[11.0, 10.0], [20.0, 22.5], [0.0, 0.0]]])
+    o3d = np.array([[[1.0, 1, 1], [2, 2, 2], [9, 9, 9]]])
+    p2, p3, c = lift_observed(kq, kr, np.array([[True, True, True]]), o2d, o3d, np.array([[True, True, False]]), 2.0)
+    np.testing.assert_array_equal(p2, [[110, 110]])      # 1 px away: lifted; 2.5 px: not; padding never
+    np.testing.assert_array_equal(p3, [[1, 1, 1]])
+    assert c.tolist() == [1.0]
+
+
+@pytest.mark.parametrize("method", ["deviloc", "pin-only"])
+def test_pin_methods_localize(world, pin, method):
+    q = world.queries()[0]
+    uv, ok = _project(world.poses[q.name], world.sfm)
+    seen = ok & np.any([_project(world.poses[r], world.sfm)[1] for r in world.smap.names], axis=0)
+
+    def exact(res):  # 2D-3D matches that are exactly right (the observed points)
+        uv3, _ = _project(world.poses[q.name], res.pts3d.astype(np.float64))
+        return int(np.sum(np.linalg.norm(uv3 - res.pts2d, axis=1) < 1e-2))
+
+    # conf_thr 0.9 keeps only observed points (conf 1): random-weight PIN points (conf < 0.9) drop out
+    strict = Localizer(world.smap, ExactMatcher(world), _cfg(method, conf_thr=0.9), *pin,
+                       read_image=world.read_image).localize(q)
+    t, r = pose_error(strict.T, world.poses[q.name])
+    assert t < 1e-3 and r < 1e-2, (t, r)
+    n_views = 3 if method == "pin-only" else 1  # CPA merges a point's copies from the 3 references
+    assert exact(strict) == strict.n_2d3d
+    assert (n_views == 1 and strict.n_2d3d == seen.sum()) or strict.n_2d3d > seen.sum()
+    loose = Localizer(world.smap, ExactMatcher(world), _cfg(method), *pin, read_image=world.read_image).localize(q)
+    assert loose.n_2d3d > strict.n_2d3d and exact(loose) == strict.n_2d3d and "sample" in loose.timings
+    assert loose.conf.min() > 0.1 and np.sum(loose.conf == 1.0) == strict.n_2d3d
+
+
+def test_pin_dim_mismatch_is_an_error(world, pin):
+    m = ExactMatcher(world)
+    m.dim_feat = 64
+    with pytest.raises(ValueError, match="8-d features but matcher exact gives 64-d"):
+        Localizer(world.smap, m, _cfg("deviloc"), *pin)
+    with pytest.raises(ValueError, match="needs PIN weights"):
+        Localizer(world.smap, m, _cfg("deviloc"))
+
+
+def test_cache_features_once_resume_and_shards(world, tmp_path):
+    m = ExactMatcher(world)
+    loc = Localizer(world.smap, m, _cfg("baseline"), cache_dir=tmp_path / "cache", read_image=world.read_image)
+    queries = world.queries()
+    recs = run_queries(loc, queries, tmp_path / "run", progress=False)
+    assert m.calls == {"extract": 5, "match": 6}     # 2 queries + 3 refs, each extracted once
+    again = run_queries(loc, queries, tmp_path / "run", progress=False)
+    assert again == recs and m.calls["match"] == 6    # resumed: nothing recomputed
+    m2 = ExactMatcher(world)
+    loc2 = Localizer(world.smap, m2, _cfg("baseline"), cache_dir=tmp_path / "cache", read_image=world.read_image)
+    for k in (1, 2):
+        run_queries(loc2, queries, tmp_path / "sharded", shard=(k, 2), progress=False)
+    assert m2.calls["match"] == 0                      # all pairs came from the disk cache
+    merged = merge_shards(tmp_path / "sharded", queries)
+    assert list(merged) == ["q0.png", "q1.png"]
+    for n in merged:
+        np.testing.assert_allclose(merged[n]["T"], recs[n]["T"], atol=1e-9)
+        assert merged[n]["n_inliers"] == recs[n]["n_inliers"]
+    log = [json.loads(x) for x in (tmp_path / "run" / "log_1-of-1.jsonl").read_text().splitlines()]
+    assert set(log[0]) == {"name", "T", "refs", "n_matches", "n_2d3d", "n_inliers", "timings", "seconds", "error"}
+    assert parse_shard("2/3") == (2, 3)
+    with pytest.raises(ValueError, match="K/N"):
+        parse_shard("2")
+    run_queries(loc, queries[:1], tmp_path / "partial", shard=(1, 2), progress=False)
+    with pytest.raises(RuntimeError, match="unfinished shards"):
+        merge_shards(tmp_path / "partial", queries)
+
+
+def test_covisibility_clustering_keeps_best_cluster(world):
+    lonely = SceneMap(world.smap.names + ["r3.png"], {**world.smap.cameras, "r3.png": CAM},
+                      {**world.smap.poses, "r3.png": world.poses["q1.png"]},
+                      np.concatenate([world.sfm, world.extra[:20]]),
+                      {**world.smap.obs_xy, "r3.png": _project(world.poses["q1.png"], world.extra[:20])[0]},
+                      {**world.smap.obs_ids, "r3.png": np.arange(250, 270)}, world.dir)
+    world.poses["r3.png"] = world.poses["q1.png"]
+    world.ids["r3.png"] = len(world.ids)
+    loc = Localizer(lonely, ExactMatcher(world), _cfg("baseline", covis_clustering=True), read_image=world.read_image)
+    q = world.queries(refs=("r3.png", "r0.png", "r1.png"))[0]
+    assert lonely.covisibility_clusters(q.refs) == [["r0.png", "r1.png"], ["r3.png"]]
+    res = loc.localize(q)
+    assert res.refs == ["r0.png", "r1.png"] and pose_error(res.T, world.poses[q.name])[0] < 1e-3
+
+
+def test_run_evaluation_writes_results_metrics_pictures(world, tmp_path):
+    from deviloc_jax.datasets.evalset import EvalSet
+    from deviloc_jax.metrics import read_report, read_results
+    from eval.presets import Preset
+    from eval.runner import run_evaluation
+
+    ev = EvalSet("synthetic", "toy", world.smap, world.queries(), {n: world.poses[n] for n in ("q0.png", "q1.png")})
+    preset = Preset(image_size=None, qt_size=0.5, topk=3, ransac=2.0, min_obs=10, max_obs=300, n_matches=N_MATCHES)
+    m = ExactMatcher(world)
+    import eval.runner as runner
+
+    orig = runner.Localizer
+    runner.Localizer = lambda *a, **k: orig(*a, **k, read_image=world.read_image)
+    try:
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr("deviloc_jax.io.read_rgb", lambda p: np.zeros((240, 320, 3), np.uint8))
+            rep = run_evaluation(ev, method="baseline", matcher=m, matcher_name="exact", preset=preset,
+                                 out_dir=tmp_path, pictures=1, progress=False)
+    finally:
+        runner.Localizer = orig
+    assert rep["n_queries"] == 2 and rep["n_failed"] == 0 and rep["recall"]["5cm_1deg"] == 1.0
+    assert read_report(tmp_path / "metrics.json")["median_t_cm"] < 0.1
+    res = read_results(tmp_path / "results.txt")
+    np.testing.assert_allclose(res["q1.png"], world.poses["q1.png"], atol=1e-3)
+    assert (tmp_path / "pictures" / "camera_positions.png").stat().st_size > 1000
+    assert (tmp_path / "pictures" / "q0_2d3d.png").stat().st_size > 1000
+    assert poses_of(merge_shards(tmp_path)).keys() == {"q0.png", "q1.png"}
