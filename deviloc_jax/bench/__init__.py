@@ -16,6 +16,10 @@ import numpy as np
 
 # record name -> "module:function"
 BENCHES: dict[str, str] = {
+    "pin_2048x1000": "deviloc_jax.bench.core:pin_2048x1000",
+    "pin_4096x2000": "deviloc_jax.bench.core:pin_4096x2000",
+    "cpa_3x2048": "deviloc_jax.bench.core:cpa_3x2048",
+    "cpa_10x2048": "deviloc_jax.bench.core:cpa_10x2048",
     "xfeat_star_768x512": "deviloc_jax.bench.xfeat:xfeat_star_768x512",
     "xfeat_star_1024x683": "deviloc_jax.bench.xfeat:xfeat_star_1024x683",
 }

@@ -92,6 +92,32 @@ class MLP(nn.Module):
         return nn.Dense(self.out_dim, name="fc2")(x)
 
 
+def _attention_block(qh, kh, vh, bias):
+    logits = jnp.einsum("hqd,hkd->hqk", qh, kh) + bias[None, None, :]
+    e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
+    return jnp.einsum("hqk,hkd->hqd", e, vh) / jnp.sum(e, axis=-1, keepdims=True)
+
+
+def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 21):
+    """Softmax attention, processed in blocks of queries so the logits stay in cache.
+
+    qh: [H, Nq, D] scaled queries; kh, vh: [H, Nk, D]; kv_valid: [Nk] bool (False = masked key).
+    block_bytes: target size of one block of logits (the block has >= 16 queries);
+      None = one block (XLA's cost analysis then counts every FLOP, see bench/core.py).
+    Returns [H, Nq, D]. Normalisation is applied after the value product (one pass fewer).
+    """
+    h, nq, d = qh.shape
+    bias = jnp.where(kv_valid.astype(bool), 0.0, _NEG).astype(qh.dtype)
+    rows = nq if block_bytes is None else max(16, 1 << int(np.log2(max(1, block_bytes // (4 * h * kh.shape[1])))))
+    if block_bytes is None or nq <= rows:
+        return _attention_block(qh, kh, vh, bias)
+    n_blocks = -(-nq // rows)
+    qp = jnp.pad(qh, ((0, 0), (0, n_blocks * rows - nq), (0, 0)))
+    blocks = qp.reshape(h, n_blocks, rows, d).transpose(1, 0, 2, 3)
+    out = jax.lax.map(lambda qb: _attention_block(qb, kh, vh, bias), blocks)   # [n_blocks, H, rows, D]
+    return out.transpose(1, 0, 2, 3).reshape(h, n_blocks * rows, d)[:, :nq]
+
+
 class AttentionLayer(nn.Module):
     """Pre-norm multi-head attention block of upstream PIN (shared norm1 for q and kv).
 
@@ -101,6 +127,7 @@ class AttentionLayer(nn.Module):
 
     dim: int
     nhead: int
+    block_bytes: int | None = 1 << 21
 
     @nn.compact
     def __call__(self, q, kv, kv_valid):
@@ -108,13 +135,10 @@ class AttentionLayer(nn.Module):
         head = self.dim // self.nhead
         qv = nn.Dense(self.dim, use_bias=False, name="q")(norm1(q))
         kvv = nn.Dense(2 * self.dim, use_bias=False, name="kv")(norm1(kv))
-        qh = qv.reshape(q.shape[0], self.nhead, head) * (head ** -0.5)
-        kh = kvv[:, :self.dim].reshape(kv.shape[0], self.nhead, head)
-        vh = kvv[:, self.dim:].reshape(kv.shape[0], self.nhead, head)
-        logits = jnp.einsum("qhd,khd->hqk", qh, kh)
-        logits = jnp.where(kv_valid[None, None, :], logits, _NEG)
-        attn = jax.nn.softmax(logits, axis=-1)
-        x = jnp.einsum("hqk,khd->qhd", attn, vh).reshape(q.shape[0], self.dim)
+        qh = (qv.reshape(q.shape[0], self.nhead, head) * (head ** -0.5)).transpose(1, 0, 2)
+        kh = kvv[:, :self.dim].reshape(kv.shape[0], self.nhead, head).transpose(1, 0, 2)
+        vh = kvv[:, self.dim:].reshape(kv.shape[0], self.nhead, head).transpose(1, 0, 2)
+        x = attention(qh, kh, vh, kv_valid, self.block_bytes).transpose(1, 0, 2).reshape(q.shape[0], self.dim)
         x = nn.Dense(self.dim, name="proj")(x)
         gamma1 = self.param("gamma1", nn.initializers.ones, (self.dim,))
         gamma2 = self.param("gamma2", nn.initializers.ones, (self.dim,))
@@ -210,6 +234,7 @@ class PIN(nn.Module):
     """
 
     cfg: PINConfig
+    attn_block_bytes: int | None = 1 << 21   # implementation only: see `attention`
 
     @nn.compact
     def __call__(self, obs_pts3d, obs_feats, obs_valid, kpts2d, kpts_feats, kpts_valid, K, T, dist=None):
@@ -236,18 +261,18 @@ class PIN(nn.Module):
         obs_depth = ((z - min_z) / range_z)[:, None]
         opts2d = pts2d_emb(obs_xy)
         odepth = MLP(c.dim_point, c.dim_point, name="depth_emb")(obs_depth * depth_scale[None, :])
-        odepth = AttentionLayer(c.dim_point, c.nhead, name="depth_enc")(odepth, odepth, obs_valid)
+        odepth = AttentionLayer(c.dim_point, c.nhead, self.attn_block_bytes, name="depth_enc")(odepth, odepth, obs_valid)
         opts3d = nn.Dense(c.dim_point, use_bias=False, name="pts3d_emb")(
             jnp.concatenate([opts2d, odepth], axis=-1))
 
         for i in range(c.n_propa_layers):
-            kpts = AttentionLayer(c.dim_point, c.nhead, name=f"propa_{i}")(kpts, opts3d, obs_valid)
+            kpts = AttentionLayer(c.dim_point, c.nhead, self.attn_block_bytes, name=f"propa_{i}")(kpts, opts3d, obs_valid)
 
         kfeat = MLP(c.dim_model, c.dim_model, name="merge2d")(jnp.concatenate([kpts, kpts_feats], axis=-1))
         ofeat = MLP(c.dim_model, c.dim_model, name="merge3d")(jnp.concatenate([opts3d, obs_feats], axis=-1))
         for i in range(c.n_infer_layers):
-            ofeat = AttentionLayer(c.dim_model, c.nhead, name=f"infer_{2 * i}")(ofeat, ofeat, obs_valid)
-            kfeat = AttentionLayer(c.dim_model, c.nhead, name=f"infer_{2 * i + 1}")(kfeat, ofeat, obs_valid)
+            ofeat = AttentionLayer(c.dim_model, c.nhead, self.attn_block_bytes, name=f"infer_{2 * i}")(ofeat, ofeat, obs_valid)
+            kfeat = AttentionLayer(c.dim_model, c.nhead, self.attn_block_bytes, name=f"infer_{2 * i + 1}")(kfeat, ofeat, obs_valid)
 
         depth = _Head(c.dim_model, c.dim_model, name="out_coords")(kfeat) * range_z + min_z
         kpts3d = cam_to_world(T, rays * depth[:, None])

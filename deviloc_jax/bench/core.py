@@ -1,0 +1,64 @@
+"""Benchmarks of the DeViLoc core: jitted PIN forward and CPA (random inputs, upstream sizes)."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from deviloc_jax.bench import Record, flops_of, time_call
+
+
+def _pin_inputs(nk: int, no: int, dim_feat: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    K = np.array([[520.0, 0, 320], [0, 520, 240], [0, 0, 1]], np.float32)
+    T = np.eye(4, dtype=np.float32)
+    T[:3, 3] = (0.1, -0.2, 0.3)
+    cam = rng.uniform([-2, -2, 2], [2, 2, 8], (no, 3))
+    return (jnp.asarray((cam - T[:3, 3]).astype(np.float32)),
+            jnp.asarray(rng.normal(size=(no, dim_feat)).astype(np.float32)), jnp.ones(no, bool),
+            jnp.asarray(rng.uniform(0, 640, (nk, 2)).astype(np.float32)),
+            jnp.asarray(rng.normal(size=(nk, dim_feat)).astype(np.float32)), jnp.ones(nk, bool),
+            jnp.asarray(K), jnp.asarray(T))
+
+
+def _pin(nk: int, no: int, runs: int) -> Record:
+    from deviloc_jax.models.pin import PIN, PRESETS, init_params
+
+    cfg = PRESETS["topicfm"]
+    params = init_params(cfg)
+    args = _pin_inputs(nk, no, cfg.dim_feat)
+    fn = jax.jit(lambda p, *a: PIN(cfg).apply({"params": p}, *a))
+    return time_call(f"pin_{nk}x{no}", lambda: fn(params, *args), runs=runs, flops=flops_of(fn, params, *args),
+                     note=f"PIN forward, {nk} keypoints, {no} observed points, dim_feat {cfg.dim_feat}")
+
+
+def pin_2048x1000(runs: int = 10) -> Record:
+    return _pin(2048, 1000, runs)
+
+
+def pin_4096x2000(runs: int = 10) -> Record:
+    return _pin(4096, 2000, runs)
+
+
+def _cpa(views: int, n: int, runs: int) -> Record:
+    from deviloc_jax.cpa import cpa
+
+    rng = np.random.default_rng(0)
+    m = views * n
+    base = rng.uniform(0, 640, (n, 2))
+    pts2d = jnp.asarray((np.tile(base, (views, 1)) + rng.normal(size=(m, 2))).astype(np.float32))
+    pts3d = jnp.asarray(rng.normal(size=(m, 3)).astype(np.float32))
+    conf = jnp.asarray(rng.uniform(0, 1, m).astype(np.float32))
+    valid = jnp.ones(m, bool)
+    fn = jax.jit(lambda *a: cpa(*a, qt_size=2.0, conf_thr=0.1, max_cells=m))
+    return time_call(f"cpa_{views}x{n}", lambda: fn(pts2d, pts3d, conf, valid), runs=runs,
+                     flops=flops_of(fn, pts2d, pts3d, conf, valid),
+                     note=f"CPA eval mode, {views} views x {n} matches, qt 2")
+
+
+def cpa_3x2048(runs: int = 10) -> Record:
+    return _cpa(3, 2048, runs)
+
+
+def cpa_10x2048(runs: int = 10) -> Record:
+    return _cpa(10, 2048, runs)
