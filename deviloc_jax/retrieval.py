@@ -98,3 +98,27 @@ def retrieval_recall(pairs: dict[str, list[str]], truth: dict[str, list[str]]) -
     if not vals:
         raise ValueError("retrieval_recall: empty ground-truth pairs")
     return float(np.mean(vals))
+
+
+def dense_map(feats) -> np.ndarray:
+    """The dense descriptor map inside a matcher's features: XFeat* `desc_map` [h, w, 64] or
+    TopicFM `fine` [h, w, 128]."""
+    if hasattr(feats, "desc_map"):
+        return np.asarray(feats.desc_map)
+    if isinstance(feats, dict) and "fine" in feats:
+        return np.asarray(feats["fine"])
+    raise TypeError(f"no dense descriptor map in features of type {type(feats).__name__}")
+
+
+def pairs_from_matcher(matcher, query_images: dict, ref_images: dict, k: int, read_image=None) -> dict[str, list[str]]:
+    """Global-descriptor retrieval from the matcher's own dense features (GeM-pooled).
+
+    query_images, ref_images: name -> image path. On the shared Strecha scenes (odd images vs
+    even ones, XFeat* at 768 px) the top-1 retrieved reference is a pose neighbour of the
+    query for every query; see docs/results.md for recalls.
+    """
+    from .io import read_rgb
+
+    read_image = read_image or read_rgb
+    desc = lambda imgs: {n: global_descriptor(dense_map(matcher.extract(read_image(p)))) for n, p in imgs.items()}
+    return pairs_from_descriptors(desc(query_images), desc(ref_images), k)

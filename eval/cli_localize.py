@@ -16,7 +16,8 @@ def register(sub) -> None:
     p.add_argument("--images", required=True, help="folder of the map images")
     p.add_argument("--queries", required=True, help="query list with intrinsics (hloc format)")
     p.add_argument("--query-images", help="folder of the query images (default: --images)")
-    p.add_argument("--pairs", required=True, help="hloc pairs file: `query reference` per line, best first")
+    p.add_argument("--pairs", help="hloc pairs file: `query reference` per line, best first (default: "
+                                   "global-descriptor retrieval from the matcher's dense features)")
     p.add_argument("--out", required=True, help="results file")
     p.add_argument("--method", default="deviloc", choices=["deviloc", "baseline", "pin-only"])
     p.add_argument("--matcher", default="xfeat", choices=["xfeat", "topicfm"])
@@ -50,10 +51,18 @@ def run(args) -> int:
     smap = SceneMap.load(m) if m.suffix == ".npz" else SceneMap.from_colmap(m, args.images)
     smap.image_dir = Path(args.images)
     cams = read_query_list(args.queries)
-    queries = queries_from_pairs(cams, read_pairs(args.pairs), Path(args.query_images or args.images))
+    qdir = Path(args.query_images or args.images)
     preset = Preset(image_size=args.image_size, qt_size=args.qt_size, topk=args.topk, ransac=args.ransac,
                     conf_thr=args.conf_thr, max_obs=args.max_obs, min_obs=10, n_matches=args.n_matches)
     matcher = make_matcher(args.matcher, preset, args.matcher_weights)
+    if args.pairs:
+        pairs = read_pairs(args.pairs)
+    else:
+        from deviloc_jax.retrieval import pairs_from_matcher
+
+        pairs = pairs_from_matcher(matcher, {n: qdir / n for n in cams}, {n: smap.image_path(n) for n in smap.names},
+                                   args.topk)
+    queries = queries_from_pairs(cams, pairs, qdir)
     pin = load_pin(args.weights, args.matcher) if args.method != "baseline" else (None, None)
     cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
     loc = Localizer(smap, matcher, localize_config(args.method, preset, args.covis_clustering), *pin,

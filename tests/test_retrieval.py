@@ -45,3 +45,22 @@ def test_global_descriptor_retrieval():
     pairs = pairs_from_descriptors(qry, ref, k=1)
     assert pairs == {"qa": ["a"], "qb": ["b"], "qc": ["c"]}
     assert retrieval_recall(pairs, {"qa": ["a"], "qb": ["b", "c"]}) == 0.75
+
+
+def test_pairs_from_matcher_pools_dense_maps(tmp_path):
+    from types import SimpleNamespace
+
+    from deviloc_jax.retrieval import dense_map, pairs_from_matcher
+
+    rng = np.random.default_rng(1)
+    maps = {k: rng.normal(size=(6, 8, 16)) for k in ("a", "b")}
+
+    class M:
+        def extract(self, image):
+            return SimpleNamespace(desc_map=maps[image])
+
+    pairs = pairs_from_matcher(M(), {"q": "a"}, {"ra": "a", "rb": "b"}, 1, read_image=lambda p: p)
+    assert pairs == {"q": ["ra"]}
+    assert dense_map({"fine": maps["a"]}).shape == (6, 8, 16)
+    with pytest.raises(TypeError, match="no dense descriptor map"):
+        dense_map(np.zeros(3))
