@@ -8,6 +8,7 @@ import sys
 
 # (command, module defining `register(subparsers)`), in the order `--help` lists them.
 COMMANDS = [
+    ("demo", "deviloc_jax.demo"),
     ("convert", "deviloc_jax.convert"),
     ("crosscheck", "deviloc_jax.crosscheck"),
     ("bench", "deviloc_jax.bench"),

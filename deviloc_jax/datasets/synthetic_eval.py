@@ -1,0 +1,41 @@
+"""Localization benchmark on a scene written by `SyntheticScene.write`.
+
+    SCENE/images/<name>.png        mapping and query views
+    SCENE/sfm/{cameras,images,points3D}.txt   COLMAP text model of the mapping views
+    SCENE/queries.json             per query: name, K (pixel centre at integer), T, width, height
+
+References per query: the `topk` mapping cameras closest to its ground-truth centre
+(retrieval is not under test here).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..maps import Camera, MapError, SceneMap
+
+
+def load_eval(scene_dir, topk: int = 3) -> "EvalSet":
+    """EvalSet of a written synthetic scene (ground truth for every query)."""
+    from ..localize import Query
+    from ..retrieval import pairs_from_poses
+    from .evalset import EvalSet
+
+    scene = Path(scene_dir)
+    qfile = scene / "queries.json"
+    if not qfile.is_file() or not (scene / "sfm").is_dir():
+        raise MapError(f"{scene} is not a synthetic scene (expected queries.json and sfm/; "
+                       "write one with SyntheticScene.write)")
+    smap = SceneMap.from_colmap(scene / "sfm", scene / "images")
+    doc = json.loads(qfile.read_text())
+    gt, cams = {}, {}
+    for q in doc["queries"]:
+        K = np.asarray(q["K"], np.float64).copy()
+        K[:2, 2] += 0.5  # COLMAP: pixel centre at +0.5
+        cams[q["name"]] = Camera.pinhole(K, q["width"], q["height"])
+        gt[q["name"]] = np.asarray(q["T"], np.float64)
+    pairs = pairs_from_poses(gt, smap.poses, topk)
+    queries = [Query(n, scene / "images" / n, cams[n], pairs[n]) for n in gt]
+    return EvalSet("synthetic", f"seed{doc.get('seed', 0)}", smap, queries, gt)
