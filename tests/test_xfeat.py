@@ -183,3 +183,18 @@ def test_extract_rejects_bad_images(matcher):
         matcher.extract(np.zeros((64, 64), np.uint8))
     with pytest.raises(ValueError, match="too small"):
         matcher.extract(np.zeros((20, 64, 3), np.uint8))
+
+
+def test_max_refine_is_exact_while_mutual_matches_fit(matcher, xfeat_params, pair):
+    fq, fr = matcher.extract(pair[0]), matcher.extract(pair[1])
+    full = jax.device_get(jax.jit(X.star_match)(xfeat_params, fq, fr))
+    k = fq.descriptors.shape[0]
+    n_mutual = int(np.sum(np.asarray(X.mutual_nn(fq.descriptors, fr.descriptors, np.ones(k, bool),
+                                                 np.ones(k, bool))[2])))
+    assert 1000 < n_mutual < 3000
+    capped = jax.device_get(jax.jit(X.star_match, static_argnums=(3, 4))(xfeat_params, fq, fr, 0.25, n_mutual))
+    assert capped.kpts0.shape == (n_mutual, 2) and int(capped.valid.sum()) == int(full.valid.sum())
+    order = np.argsort(capped.idx0)
+    keep = capped.valid[order]
+    np.testing.assert_array_equal(capped.idx0[order][keep], np.flatnonzero(full.valid))
+    np.testing.assert_allclose(capped.kpts0[order][keep], full.kpts0[full.valid], atol=1e-4)

@@ -76,6 +76,8 @@ class XFeatConfig:
     keypoint_shift: (query, reference) shift XFeatStarMatcher adds to its XFeat* keypoints,
       in network pixels of each keypoint's scale, both axes: (0, 0) reproduces the
       original's coordinates, GEOMETRIC_SHIFT gives true positions.
+    max_refine: XFeat* refines at most this many mutual matches (those of highest cosine
+      similarity; None: all, as the original). Exact while a pair has no more mutual matches.
     """
 
     top_k: int = 4000
@@ -88,6 +90,7 @@ class XFeatConfig:
     max_side: int = 1024
     n_matches: int = 2048
     keypoint_shift: tuple[float, float] = (0.0, 0.0)
+    max_refine: int | None = 3000
 
 
 # (query = refined, reference = coarse) keypoint shift, network pixels, that puts XFeat*
@@ -151,21 +154,19 @@ _BLOCK_OUT = {"block_fusion": 64, "heatmap_head": 1, "keypoint_head": 65}
 _FINE_WIDTHS = (512, 512, 512, 512)
 
 
-def _resize_matrix(n_in: int, n_out: int, scale: float) -> np.ndarray:
-    """[n_out, n_in] weights of torch bilinear resizing (align_corners=False, no antialias).
+def _resize_taps(n_in: int, n_out: int, scale: float):
+    """Taps of torch bilinear resizing along one axis (align_corners=False, no antialias).
 
     scale: source pixels per output pixel as torch uses it (n_in / n_out for a given size,
     1 / scale_factor for a given factor); computed in float32 as torch does.
+    Returns (i0, i1 [n_out] int32, l0, l1 [n_out] float32): out = l0 * x[i0] + l1 * x[i1].
     """
     dst = np.arange(n_out, dtype=np.float32)
     src = np.maximum(np.float32(scale) * (dst + np.float32(0.5)) - np.float32(0.5), np.float32(0))
     i0 = np.minimum(src.astype(np.int64), n_in - 1)
     i1 = np.where(i0 < n_in - 1, i0 + 1, i0)
     l1 = (src - i0.astype(np.float32)).astype(np.float32)
-    m = np.zeros((n_out, n_in), np.float32)
-    np.add.at(m, (np.arange(n_out), i0), np.float32(1) - l1)
-    np.add.at(m, (np.arange(n_out), i1), l1)
-    return m
+    return i0.astype(np.int32), i1.astype(np.int32), np.float32(1) - l1, l1
 
 
 def resize_bilinear(x, out_hw: tuple[int, int], scale_hw: tuple[float, float] | None = None):
@@ -177,11 +178,10 @@ def resize_bilinear(x, out_hw: tuple[int, int], scale_hw: tuple[float, float] | 
     """
     h, w = x.shape[1], x.shape[2]
     sh, sw = scale_hw if scale_hw is not None else (h / out_hw[0], w / out_hw[1])
-    my = jnp.asarray(_resize_matrix(h, out_hw[0], sh))
-    mx = jnp.asarray(_resize_matrix(w, out_hw[1], sw))
-    hp = jax.lax.Precision.HIGHEST
-    x = jnp.einsum("oh,bhwc->bowc", my, x, precision=hp)
-    return jnp.einsum("pw,bowc->bopc", mx, x, precision=hp)
+    x0, x1, wx0, wx1 = _resize_taps(w, out_hw[1], sw)
+    x = x[:, :, x0] * wx0[None, None, :, None] + x[:, :, x1] * wx1[None, None, :, None]
+    y0, y1, wy0, wy1 = _resize_taps(h, out_hw[0], sh)
+    return x[:, y0] * wy0[None, :, None, None] + x[:, y1] * wy1[None, :, None, None]
 
 
 class XFeatModel(nn.Module):
@@ -503,11 +503,15 @@ def mutual_nn(desc0, desc1, valid0, valid1, min_cossim: float = -1.0):
     mutual [N] bool: a valid mutual match (and sim > min_cossim when min_cossim > 0)).
     """
     sim = jnp.einsum("nd,md->nm", desc0, desc1, precision=jax.lax.Precision.HIGHEST)
+    n0, n1 = sim.shape
     sim = jnp.where(valid0[:, None] & valid1[None, :], sim, -jnp.inf)
-    m01 = jnp.argmax(sim, axis=1)
-    m10 = jnp.argmax(sim, axis=0)
-    best = jnp.take_along_axis(sim, m01[:, None], axis=1)[:, 0]
-    ok = (m10[m01] == jnp.arange(desc0.shape[0])) & valid0 & valid1[m01]
+    # argmax (first index of the maximum) as max + min-index reductions: much faster on CPU
+    best = jnp.max(sim, axis=1)
+    m01 = jnp.min(jnp.where(sim == best[:, None], jnp.arange(n1)[None, :], n1), axis=1)
+    col_best = jnp.max(sim, axis=0)
+    m10 = jnp.min(jnp.where(sim == col_best[None, :], jnp.arange(n0)[:, None], n0), axis=0)
+    m01, m10 = jnp.minimum(m01, n1 - 1), jnp.minimum(m10, n0 - 1)  # NaN rows: no index, stay in range
+    ok = (m10[m01] == jnp.arange(n0)) & valid0 & valid1[m01]
     if min_cossim > 0:
         ok = ok & (best > min_cossim)
     return m01, best, ok
@@ -571,33 +575,46 @@ def _subpixel_offsets(logits, temp: float = 3.0):
 
 
 class StarMatches(NamedTuple):
-    """XFeat* matches in one-to-one correspondence with image 0's dense features.
+    """XFeat* match candidates: one per image-0 feature (or per refined slot with max_refine).
 
-    kpts0 [K, 2] refined keypoints of image 0; kpts1 [K, 2] coarse keypoints of image 1
-    (its entry idx1 [K]);
-    cossim [K] cosine similarity of the pair; fine_conf [K] refinement confidence;
-    valid [K] mutual nearest neighbour with fine_conf > threshold.
+    kpts0 [R, 2] refined keypoints of image 0 (its entries idx0 [R]); kpts1 [R, 2] coarse
+    keypoints of image 1 (its entries idx1 [R]); cossim [R] cosine similarity of the pair;
+    fine_conf [R] refinement confidence; valid [R] mutual nearest neighbour with
+    fine_conf > threshold.
     """
 
     kpts0: Any
     kpts1: Any
+    idx0: Any
     idx1: Any
     cossim: Any
     fine_conf: Any
     valid: Any
 
 
-def star_match(params, d0: DenseFeatures, d1: DenseFeatures, fine_conf: float = 0.25) -> StarMatches:
-    """XFeat* matching: MNN of raw dense descriptors, then sub-pixel refinement of image 0."""
+def star_match(params, d0: DenseFeatures, d1: DenseFeatures, fine_conf: float = 0.25,
+               max_refine: int | None = None) -> StarMatches:
+    """XFeat* matching: MNN of raw dense descriptors, then sub-pixel refinement of image 0.
+
+    max_refine: None refines every image-0 feature (R = K, idx0 = arange, as the original
+      refines every mutual match). An int R < K refines only the R mutual matches of
+      highest cosine similarity: identical results while there are <= R mutual matches
+      (typically 40-65% of K), the least similar dropped beyond; saves refinement FLOPs.
+    """
     n0, n1 = d0.descriptors.shape[0], d1.descriptors.shape[0]
     m01, _, mutual = mutual_nn(d0.descriptors, d1.descriptors, jnp.ones(n0, bool), jnp.ones(n1, bool))
-    f0, f1 = d0.descriptors, d1.descriptors[m01]
-    logits = XFeatModel().apply({"params": params}, jnp.concatenate([f0, f1], axis=-1),
-                                method=XFeatModel.fine_matcher)
+    cossim = jnp.sum(_l2_normalize(d0.descriptors) * _l2_normalize(d1.descriptors[m01]), axis=-1)
+    if max_refine is None or max_refine >= n0:
+        idx0 = jnp.arange(n0)
+    else:
+        _, idx0 = jax.lax.top_k(jnp.where(mutual, cossim, -2.0), max_refine)
+    idx1 = m01[idx0]
+    pair = jnp.concatenate([d0.descriptors[idx0], d1.descriptors[idx1]], axis=-1)
+    logits = XFeatModel().apply({"params": params}, pair, method=XFeatModel.fine_matcher)
     off, conf = _subpixel_offsets(logits)
-    kpts0 = d0.keypoints + off * d0.scales
-    cossim = jnp.sum(_l2_normalize(f0) * _l2_normalize(f1), axis=-1)
-    return StarMatches(kpts0, d1.keypoints[m01], m01, cossim, conf, mutual & (conf > fine_conf))
+    kpts0 = d0.keypoints[idx0] + off * d0.scales[idx0]
+    return StarMatches(kpts0, d1.keypoints[idx1], idx0, idx1, cossim[idx0], conf,
+                       mutual[idx0] & (conf > fine_conf))
 
 
 # ----------------------------------------------------------------------------- matcher
@@ -640,7 +657,7 @@ class XFeatStarMatcher:
         self._extract = jax.jit(functools.partial(dense_features, top_k=c.top_k, scales=c.star_scales,
                                                   split=c.star_split))
         self._match = jax.jit(functools.partial(_match_pair, fine_conf=c.fine_conf, n_matches=c.n_matches,
-                                                keypoint_shift=c.keypoint_shift))
+                                                keypoint_shift=c.keypoint_shift, max_refine=c.max_refine))
         self._sample = jax.jit(_sample_map)
 
     def extract(self, image: np.ndarray) -> DenseFeatures:
@@ -672,9 +689,9 @@ def _to_original(d: DenseFeatures, ratio) -> DenseFeatures:
 
 
 def _match_pair(params, q: DenseFeatures, r: DenseFeatures, fine_conf: float, n_matches: int,
-                keypoint_shift: tuple[float, float] = (0.0, 0.0)) -> MatchSet:
-    m = star_match(params, q, r, fine_conf)
-    kpts0 = m.kpts0 + keypoint_shift[0] * q.scales
+                keypoint_shift: tuple[float, float] = (0.0, 0.0), max_refine: int | None = None) -> MatchSet:
+    m = star_match(params, q, r, fine_conf, max_refine)
+    kpts0 = m.kpts0 + keypoint_shift[0] * q.scales[m.idx0]
     kpts1 = m.kpts1 + keypoint_shift[1] * r.scales[m.idx1]
     conf = jnp.where(m.valid, jnp.maximum(m.cossim, 0.0) * m.fine_conf, 0.0)
     n = m.valid.shape[0]
