@@ -134,7 +134,8 @@ class FrozenBatchNorm(nn.Module):
         mean = self.param("mean", nn.initializers.zeros, (c,))
         var = self.param("var", nn.initializers.ones, (c,))
         mul = scale * jax.lax.rsqrt(var + self.eps)
-        return x * mul.astype(x.dtype) + (bias - mean * mul).astype(x.dtype)
+        shape = (1,) * (x.ndim - 1) + (c,)
+        return x * mul.astype(x.dtype).reshape(shape) + (bias - mean * mul).astype(x.dtype).reshape(shape)
 
 
 def _conv(features, kernel, stride=1, name=None, dtype=None):
@@ -442,20 +443,36 @@ def coarse_matching(feat0, feat1, hw0, hw1, thr, border_rm, mask0=None, mask1=No
                 col_max=col_max)
 
 
-def unfold_windows(fmap, n_cells_hw, window):
-    """All fine windows centred on the coarse cells (torch F.unfold, zero padding).
+MIN_FINE_BUCKET = 512
 
-    fmap [B, Hf, Wf, C]; n_cells_hw = (Hc, Wc) -> [B, Hc*Wc, window**2, C], window pixels row-major.
+
+def fine_buckets(n_cells: int) -> list[int]:
+    """Static sizes the fine stage may run at on a grid of n_cells: 512, 2048, ... (x4, each at
+    most half the grid), then n_cells. Few sizes keep the compile time small."""
+    sizes, k = [], MIN_FINE_BUCKET
+    while 2 * k <= n_cells:
+        sizes.append(k)
+        k *= 4
+    return sizes + [n_cells]
+
+
+def gather_windows(fmap, cells, n_cells_hw, window):
+    """Fine windows centred on given coarse cells (torch F.unfold with zero padding, then indexing).
+
+    fmap [B, Hf, Wf, C]; cells [B, K] int cell ids of the (Hc, Wc) = n_cells_hw grid ->
+    [B, K, window**2, C], window pixels row-major.
     """
     b, hf, wf, c = fmap.shape
     hc, wc = n_cells_hw
     stride, p = hf // hc, window // 2
     if (hf + 2 * p - window) // stride + 1 != hc or (wf + 2 * p - window) // stride + 1 != wc:
         raise ValueError(f"fine map {hf}x{wf} does not fit the coarse grid {hc}x{wc}")
-    x = jnp.pad(fmap, ((0, 0), (p, p), (p, p), (0, 0)))
-    wins = [x[:, ky:ky + stride * (hc - 1) + 1:stride, kx:kx + stride * (wc - 1) + 1:stride]
-            for ky in range(window) for kx in range(window)]
-    return jnp.stack(wins, axis=3).reshape(b, hc * wc, window * window, c)
+    x = jnp.pad(fmap, ((0, 0), (p, p), (p, p), (0, 0))).reshape(b, -1, c)
+    k = jnp.arange(window)
+    rows = (cells // wc * stride)[..., None, None] + k[None, None, :, None]   # [B, K, W, 1]
+    cols = (cells % wc * stride)[..., None, None] + k[None, None, None, :]    # [B, K, 1, W]
+    flat = (rows * (wf + 2 * p) + cols).reshape(b, -1)
+    return jnp.take_along_axis(x, flat[..., None], axis=1).reshape(b, cells.shape[1], window * window, c)
 
 
 def spatial_expectation(heatmap, window):
@@ -529,7 +546,8 @@ class TopicFM(nn.Module):
           row_max [B, L], col_max [B, S]: max of the dual-softmax matrix per row / column;
           j_ids [B, L] (row argmax), conf_c [B, L] (= row_max), valid [B, L]: coarse matches;
           mkpts0_c, mkpts1_c [B, L, 2]: coarse keypoints (original pixels);
-          mkpts0_f, mkpts1_f [B, L, 2], conf_f [B, L], mconf [B, L] = conf_c * conf_f: fine stage.
+          mkpts0_f, mkpts1_f [B, L, 2], conf_f [B, L], mconf [B, L] = conf_c * conf_f: fine stage,
+            computed for every valid cell (entries of invalid cells are unspecified).
         """
         cfg = self.cfg
         (h0, w0), (h1, w1) = hw0, hw1
@@ -537,25 +555,57 @@ class TopicFM(nn.Module):
         out = coarse_matching(feat_c0, feat_c1, hw0, hw1, cfg.match_thr, cfg.border_rm, m0, m1)
         j = out["j_ids"]
 
-        res_c, res_f = cfg.resolution
+        res_c = cfg.resolution[0]
         xy0 = cell_xy(h0 * w0, w0)[None]
         xy1 = jnp.take_along_axis(cell_xy(h1 * w1, w1)[None], j[..., None], axis=1)
         mk0_c = xy0 * (res_c * scale0)[:, None, :]
         mk1_c = xy1 * (res_c * scale1)[:, None, :]
 
-        w = cfg.fine_window_size
-        win0 = unfold_windows(fine0, hw0, w)                                   # [B, L, WW, Cf]
-        win1 = jnp.take_along_axis(unfold_windows(fine1, hw1, w), j[..., None, None], axis=1)
+        n_cells = h0 * w0
+        cells_all = jnp.broadcast_to(jnp.arange(n_cells)[None], (b, n_cells))
+
+        def fine(cells):  # [B, K] image0 cells -> fine outputs [B, K, ...]
+            return self._fine_stage(cells, jnp.take_along_axis(j, cells, axis=1), fine0, fine1, hw0, hw1,
+                                    jnp.take_along_axis(mk0_c, cells[..., None], axis=1),
+                                    jnp.take_along_axis(mk1_c, cells[..., None], axis=1), scale0, scale1)
+
+        def scatter(cells, vals):  # [B, K, ...] -> [B, L, ...], zeros elsewhere
+            put = lambda c, v: jnp.zeros((n_cells,) + v.shape[1:], v.dtype).at[c].set(v)  # noqa: E731
+            return jax.vmap(put)(cells, vals)
+
+        # The fine stage runs on the smallest bucket of cells (`fine_buckets`) that holds every
+        # valid match of every pair: the best coarse matches come first.
+        buckets = fine_buckets(n_cells)
+        if len(buckets) == 1:
+            fine_out = fine(cells_all)
+        else:
+            order = jnp.argsort(-jnp.where(out["valid"], out["conf"], -1.0), axis=1, stable=True)
+            n_valid = out["valid"].sum(axis=1).max()
+            branch = jnp.searchsorted(jnp.asarray(buckets), n_valid)
+            fine_out = jax.lax.switch(branch, [
+                (lambda k=k: tuple(scatter(order[:, :k], v) for v in fine(order[:, :k])))
+                for k in buckets])
+        mk0_f, mk1_f, conf_f = fine_out
+        out.update(conf_c=out.pop("conf"), mkpts0_c=mk0_c, mkpts1_c=mk1_c, mkpts0_f=mk0_f,
+                   mkpts1_f=mk1_f, conf_f=conf_f, mconf=out["row_max"] * conf_f)
+        return out
+
+    def _fine_stage(self, cells0, cells1, fine0, fine1, hw0, hw1, mk0_c, mk1_c, scale0, scale1):
+        """Fine refinement of K coarse matches per pair: cells0/cells1 [B, K] cell ids in image0 /
+        image1, mk0_c/mk1_c [B, K, 2] their coarse keypoints -> (mkpts0_f, mkpts1_f [B, K, 2],
+        conf_f [B, K])."""
+        cfg = self.cfg
+        w, res_f = cfg.fine_window_size, cfg.resolution[1]
+        b, k = cells0.shape
+        win0 = gather_windows(fine0, cells0, hw0, w)
+        win1 = gather_windows(fine1, cells1, hw1, w)
         ww, cf = w * w, win0.shape[-1]
         g0, g1, score = self.fine_net(win0.reshape(-1, ww, cf), win1.reshape(-1, ww, cf))
         off0, off1, conf_f = dynamic_fine_matching(g0, g1, score, w, cfg.fine_temperature)
         half = w // 2
-        mk0_f = mk0_c + off0.reshape(b, -1, 2) * half * (res_f * scale0)[:, None, :]
-        mk1_f = mk1_c + off1.reshape(b, -1, 2) * half * (res_f * scale1)[:, None, :]
-        conf_f = conf_f.reshape(b, -1)
-        out.update(conf_c=out.pop("conf"), mkpts0_c=mk0_c, mkpts1_c=mk1_c, mkpts0_f=mk0_f,
-                   mkpts1_f=mk1_f, conf_f=conf_f, mconf=out["row_max"] * conf_f)
-        return out
+        mk0_f = mk0_c + off0.reshape(b, k, 2) * half * (res_f * scale0)[:, None, :]
+        mk1_f = mk1_c + off1.reshape(b, k, 2) * half * (res_f * scale1)[:, None, :]
+        return mk0_f, mk1_f, conf_f.reshape(b, k)
 
     def __call__(self, image0, image1, scale0, scale1, mask0=None, mask1=None):
         c0, f0 = self.extract(image0)

@@ -1,0 +1,258 @@
+"""TopicFM port: weights, golden fixtures, static-shape selection, padding masks, no retracing."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from deviloc_jax.checkpoint import CheckpointError, load_torch_checkpoint
+from deviloc_jax.models import topicfm as tf
+from deviloc_jax.models.topicfm import TopicFM, TopicFMConfig
+
+GRID = (32, 32)  # coarse grid of the synthetic tests: 1024 cells -> fine buckets 512, 1024
+
+
+@pytest.fixture(scope="module")
+def ckpt(reference):
+    return load_torch_checkpoint(reference / "deviloc_random.ckpt")
+
+
+@pytest.fixture(scope="module")
+def params(ckpt):
+    return tf.params_from_checkpoint(ckpt)[0]
+
+
+@pytest.fixture(scope="module")
+def stages():
+    """Jitted `match_stages` per config (shared compiled functions)."""
+    cache = {}
+
+    def get(cfg):
+        if cfg not in cache:
+            model = TopicFM(cfg)
+            cache[cfg] = jax.jit(lambda p, *a: model.apply({"params": p}, *a, method=TopicFM.match_stages),
+                                 static_argnums=(3, 4))
+        return cache[cfg]
+    return get
+
+
+# --------------------------------------------------------------------------- weights
+
+def test_conversion_layouts_and_transposes(ckpt, params):
+    sd = ckpt["state_dict"]
+    w = sd["model.matcher.backbone.layer0.conv.weight"]                    # [128, 1, 7, 7]
+    np.testing.assert_array_equal(params["backbone"]["layer0"]["conv"]["kernel"][2, 5, 0, 7], w[7, 0, 2, 5])
+    q = sd["model.matcher.coarse_net.layers.3.q_proj.weight"]              # [out, in]
+    np.testing.assert_array_equal(params["coarse_net"]["layers_3"]["q_proj"]["kernel"], q.T)
+    np.testing.assert_array_equal(params["backbone"]["layer2_1"]["norm"]["var"],
+                                  sd["model.matcher.backbone.layer2.1.norm.running_var"])
+    matcher = {k[len("model."):]: v for k, v in sd.items() if k.startswith("model.matcher.")}
+    bare = {k[len("matcher."):]: v for k, v in matcher.items()}
+    for obj in ({"state_dict": matcher}, {"state_dict": bare}, bare):
+        other = tf.params_from_checkpoint(obj)[0]
+        jax.tree_util.tree_map(np.testing.assert_array_equal, other, params)
+
+
+def test_conversion_is_strict(ckpt):
+    sd = dict(ckpt["state_dict"])
+    del sd["model.matcher.fine_net.detector.1.bias"]
+    sd["model.matcher.extra.weight"] = np.zeros(3, np.float32)
+    sd["model.matcher.coarse_net.seed_tokens"] = np.zeros((99, 256), np.float32)
+    with pytest.raises(CheckpointError) as e:
+        tf.params_from_checkpoint({"state_dict": sd})
+    msg = str(e.value)
+    assert "fine_net.detector.1.bias" in msg and "extra.weight" in msg and "seed_tokens" in msg
+    with pytest.raises(CheckpointError, match="no key starts with"):
+        tf.params_from_checkpoint({"state_dict": {"pts3d_infer.x": np.zeros(2, np.float32)}})
+
+
+def test_config_from_reference_json(reference):
+    import json
+
+    cfg = TopicFMConfig.from_dict(json.loads((reference / "configs.json").read_text())["topicfm_config"])
+    assert (cfg.match_thr, cfg.border_rm, cfg.n_topics, cfg.attention) == (1e-4, 0, 100, "full")
+    assert TopicFMConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="attention"):
+        TopicFMConfig.fast(attention="sparse")
+
+
+# --------------------------------------------------------------------------- golden fixtures
+
+@pytest.mark.parametrize("checker", ["check_pair", "check_matching"])
+def test_crosscheck_fixture(reference, checker):
+    from deviloc_jax.crosscheck import topicfm as cc
+
+    checks = getattr(cc, checker)(reference)
+    failed = [c for c in checks if not c.passed]
+    assert not failed, failed
+    assert len(checks) >= 9
+
+
+# --------------------------------------------------------------------------- static shapes
+
+def synthetic(seed, n_matching, shift=(2, 3)):
+    """Coarse features on GRID where n_matching cells of image0 have a shifted twin in image1,
+    plus random fine maps. Returns (feat_c0, feat_c1 [1, L, 256], fine0, fine1 [1, 128, 128, 128])."""
+    rng = np.random.default_rng(seed)
+    h, w = GRID
+    f0 = rng.standard_normal((h, w, 256)).astype(np.float32)
+    f1 = rng.standard_normal((h, w, 256)).astype(np.float32)
+    twin = np.roll(f0, shift, axis=(0, 1)) + 0.3 * rng.standard_normal((h, w, 256)).astype(np.float32)
+    keep = np.zeros(h * w, bool)
+    keep[rng.choice(h * w, n_matching, replace=False)] = True
+    f1 = np.where(np.roll(keep.reshape(h, w), shift, axis=(0, 1))[..., None], twin, f1)
+    fine = rng.standard_normal((2, 1, 4 * h, 4 * w, 128)).astype(np.float32)
+    return f0.reshape(1, -1, 256), f1.reshape(1, -1, 256), fine[0], fine[1]
+
+
+def original_list(feat0, feat1, hw0, hw1, thr, border, mask0=None, mask1=None):
+    """The original's coarse match list, computed the original's way (full mask matrix, nonzero,
+    sort): (i_ids, j_ids, conf) of batch 0, conf descending."""
+    f0, f1 = np.asarray(feat0[0], np.float64), np.asarray(feat1[0], np.float64)
+    sim = f0 @ f1.T / 16.0
+    if mask0 is not None:
+        sim = np.where(mask0.reshape(-1)[:, None] & mask1.reshape(-1)[None, :], sim, -1e9)
+    e0, e1 = np.exp(sim - sim.max(0)), np.exp(sim - sim.max(1, keepdims=True))
+    conf = e0 / e0.sum(0) * (e1 / e1.sum(1, keepdims=True))
+    m = (conf > thr).reshape(*hw0, *hw1)
+    if border > 0:
+        m[:border], m[:, :border], m[:, :, :border], m[:, :, :, :border] = False, False, False, False
+        if mask0 is None:
+            m[-border:], m[:, -border:], m[:, :, -border:], m[:, :, :, -border:] = False, False, False, False
+        else:
+            h0, w0 = mask0.sum(0).max(), mask0.sum(1).max()
+            h1, w1 = mask1.sum(0).max(), mask1.sum(1).max()
+            m[h0 - border:], m[:, w0 - border:] = False, False
+            m[:, :, h1 - border:], m[:, :, :, w1 - border:] = False, False
+    m = m.reshape(conf.shape) & (conf == conf.max(1, keepdims=True)) & (conf == conf.max(0, keepdims=True))
+    i, j = np.nonzero(m)
+    order = np.argsort(-conf[i, j], kind="stable")
+    return i[order], j[order], conf[i, j][order]
+
+
+def original_topk(params, cfg, feat0, feat1, fine0, fine1, scale, n):
+    """Variable-length list through the fine stage, then top-n by mconf (DeViLoc's argsort)."""
+    i, j, conf = original_list(feat0, feat1, GRID, GRID, cfg.match_thr, cfg.border_rm)
+    xy = lambda c: np.stack([c % GRID[1], c // GRID[1]], -1).astype(np.float32) * 8 * scale  # noqa: E731
+    mk0, mk1, conf_f = TopicFM(cfg).apply(
+        {"params": params}, jnp.asarray(i)[None], jnp.asarray(j)[None], fine0, fine1, GRID, GRID,
+        jnp.asarray(xy(i))[None], jnp.asarray(xy(j))[None], jnp.asarray(scale)[None], jnp.asarray(scale)[None],
+        method=TopicFM._fine_stage)
+    mconf = conf * np.asarray(conf_f[0])
+    top = np.argsort(-mconf, kind="stable")[:n]
+    return np.asarray(mk0[0])[top], np.asarray(mk1[0])[top], mconf[top]
+
+
+@pytest.mark.parametrize("n_matching,n_matches", [(900, 2048), (300, 2048), (900, 100)])
+def test_static_topk_equals_variable_list(params, stages, n_matching, n_matches):
+    cfg = TopicFMConfig.fast()  # the stages do not depend on n_matches: one compile for all cases
+    f0, f1, g0, g1 = synthetic(0, n_matching)
+    scale = np.array([1.5, 1.25], np.float32)
+    s = jnp.asarray(scale)[None]
+    out = stages(cfg)(params, f0, f1, GRID, GRID, g0, g1, s, s)
+    n_valid = int(out["valid"].sum())
+    assert (n_valid > 512) == (n_matching == 900) and n_valid > 100  # both fine buckets are used
+    ms = tf.select_matches(out, n_matches)
+    kq, kr, conf = original_topk(params, cfg, f0, f1, g0, g1, scale, n_matches)
+    n = len(conf)
+    assert n == min(n_valid, n_matches) and int(ms.valid[0].sum()) == n
+    np.testing.assert_allclose(ms.conf[0, :n], conf, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(ms.kq[0, :n], kq, atol=1e-3)
+    np.testing.assert_allclose(ms.kr[0, :n], kr, atol=1e-3)
+    assert ms.kq.shape == (1, n_matches, 2)
+    assert not np.any(ms.valid[0, n:]) and np.all(ms.conf[0, n:] == 0) and np.all(ms.kq[0, n:] == 0)
+
+
+# --------------------------------------------------------------------------- padding masks
+
+def test_coarse_masks_follow_original_and_ignore_padding():
+    """Border removal with padding masks as the original; padded cells' features never matter."""
+    f0, f1, _, _ = synthetic(1, 900, shift=(1, 1))
+    h, w = GRID
+    mask0 = np.zeros(GRID, bool)
+    mask0[:24, :28] = True
+    mask1 = np.zeros(GRID, bool)
+    mask1[:30, :20] = True
+    m0, m1 = jnp.asarray(mask0.reshape(1, -1)), jnp.asarray(mask1.reshape(1, -1))
+    out = tf.coarse_matching(jnp.asarray(f0), jnp.asarray(f1), GRID, GRID, 0.2, 2, m0, m1)
+    i, j, conf = original_list(f0, f1, GRID, GRID, 0.2, 2, mask0, mask1)
+    assert len(i) > 50
+    ours = np.nonzero(np.asarray(out["valid"][0]))[0]
+    np.testing.assert_array_equal(np.sort(ours), np.sort(i))
+    np.testing.assert_array_equal(np.asarray(out["j_ids"][0])[i], j)
+    # garbage in padded cells changes nothing
+    rng = np.random.default_rng(5)
+    g0 = np.where(mask0.reshape(1, -1, 1), f0, 100 * rng.standard_normal(f0.shape).astype(np.float32))
+    g1 = np.where(mask1.reshape(1, -1, 1), f1, 100 * rng.standard_normal(f1.shape).astype(np.float32))
+    out2 = tf.coarse_matching(jnp.asarray(g0), jnp.asarray(g1), GRID, GRID, 0.2, 2, m0, m1)
+    np.testing.assert_array_equal(out2["valid"], out["valid"])
+    np.testing.assert_allclose(np.asarray(out2["conf"])[out["valid"]], np.asarray(out["conf"])[out["valid"]],
+                               rtol=1e-5)
+
+
+def test_batched_pairs_with_masks_equal_single_pairs(params):
+    """A batch of 2 pairs of 128x128 images, one padded: each pair as if matched alone, and the
+    padded region's content (features and TopicFormer input) does not change valid matches."""
+    cfg = TopicFMConfig.fast(match_thr=1e-3, border_rm=1)
+    model = TopicFM(cfg)
+    run = jax.jit(lambda p, *a: model.apply({"params": p}, *a))
+    rng = np.random.default_rng(2)
+    imgs = rng.uniform(size=(2, 2, 128, 128, 1)).astype(np.float32)
+    imgs[1, 1] = np.roll(imgs[1, 0], (8, 8), axis=(0, 1))
+    mask = np.ones((2, 16, 16), bool)
+    mask[1, :, 12:] = False
+    imgs[1, :, :, 96:] = 0.0
+    s = jnp.ones((2, 2))
+    both = run(params, imgs[:, 0], imgs[:, 1], s, s, mask, mask)
+    for b in range(2):
+        one = run(params, imgs[b:b + 1, 0], imgs[b:b + 1, 1], s[:1], s[:1], mask[b:b + 1], mask[b:b + 1])
+        np.testing.assert_array_equal(one["valid"][0], both["valid"][b])
+        np.testing.assert_allclose(one["mconf"][0][one["valid"][0]], both["mconf"][b][both["valid"][b]],
+                                   rtol=1e-4, atol=1e-6)
+    v = np.asarray(both["valid"][1]).reshape(16, 16)
+    assert v.any() and not v[:, 11:].any()  # no match in the padding nor its 1-cell border
+    # content of the padded coarse cells is irrelevant to the valid matches
+    extract = jax.jit(lambda p, x: model.apply({"params": p}, x, method=TopicFM.extract))
+    match = jax.jit(lambda p, *a: model.apply({"params": p}, *a, method=TopicFM.match))
+    (c0, f0), (c1, f1) = extract(params, imgs[1:, 0]), extract(params, imgs[1:, 1])
+    noise = jnp.asarray(rng.standard_normal(c0.shape).astype(np.float32))
+    m = jnp.asarray(mask[1:, ..., None])
+    a = match(params, c0, c1, f0, f1, s[:1], s[:1], mask[1:], mask[1:])
+    b = match(params, jnp.where(m, c0, noise), jnp.where(m, c1, -noise), f0, f1, s[:1], s[:1], mask[1:], mask[1:])
+    np.testing.assert_array_equal(a["valid"], b["valid"])
+    np.testing.assert_allclose(a["mkpts1_f"][a["valid"]], b["mkpts1_f"][b["valid"]], atol=1e-3)
+
+
+# --------------------------------------------------------------------------- the Matcher
+
+def test_resize_rule():
+    assert tf.resized_size(1296, 968, 640) == (640, 464)   # round(968 * 640/1296) = 478 -> 464
+    assert tf.resized_size(640, 480, 640) == (640, 480)
+    assert tf.resized_size(500, 300, 640) == (496, 288)    # never enlarged, floored to 16
+    with pytest.raises(ValueError, match="RGB uint8"):
+        tf.preprocess(np.zeros((20, 20, 3), np.float32), 640)
+
+
+def test_matcher_interface_and_no_retrace(params):
+    m = tf.TopicFMMatcher(params, TopicFMConfig.fast(n_matches=64, match_thr=1e-3, border_rm=0, image_size=160))
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 255, (200, 300, 3), np.uint8)
+    fq, fr = m.extract(img), m.extract(img[::-1].copy())
+    assert fq["coarse"].shape == (12, 20, 256) and fq["fine"].shape == (48, 80, 128)
+    np.testing.assert_allclose(fq["scale"], [300 / 160, 200 / 96])
+    ms = m.match(fq, fr)
+    assert ms.kq.shape == (64, 2) and ms.conf.shape == (64,) and ms.valid.dtype == bool
+    assert np.all(np.diff(np.asarray(ms.conf)[np.asarray(ms.valid)]) <= 0)
+    xy = jnp.asarray([[0.0, 0.0], [299.0, 199.0], [37.5, 81.2]])
+    got = m.sample(fr, xy)
+    want = tf.sample_fine(fr["fine"], fr["scale"], xy)
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    np.testing.assert_allclose(got[0], fr["fine"][0, 0], rtol=1e-6)
+    assert got.shape == (3, m.dim_feat)
+    for _ in range(2):
+        m.match(m.extract(img), fr)
+        m.sample(fr, xy + 1.0)
+    assert m.trace_counts == {"extract": 1, "match": 1, "sample": 1}
+    m.extract(rng.integers(0, 255, (120, 300, 3), np.uint8))   # another size: one more trace
+    assert m.trace_counts["extract"] == 2
