@@ -200,5 +200,5 @@ def build_samples(cfg: TrainConfig, split: str, datasets_root: Path | None) -> l
         if split == "train" and "7scenes" in cfg.real_sources:
             samples += sevenscenes_samples(datasets_root / "7scenes_stairs_sample", cfg.n_refs)
         if split == "val" and "megadepth_pair" in cfg.real_sources:
-            samples += megadepth_pair_samples(datasets_root / "megadepth_sample")
+            samples += megadepth_pair_samples(datasets_root / "megadepth_sample", long_side=min(cfg.depth_hw))
     return samples

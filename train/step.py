@@ -51,12 +51,17 @@ def pin_config(cfg: TrainConfig) -> PINConfig:
     return dataclasses.replace(PIN_PRESETS[cfg.pin], **dict(cfg.pin_overrides))
 
 
+def lr_schedule(cfg: TrainConfig, steps_per_epoch: int) -> optax.Schedule:
+    """lr x lr_gamma from the first step of each milestone epoch (torch MultiStepLR per epoch)."""
+    return optax.piecewise_constant_schedule(
+        cfg.lr, {int(m) * steps_per_epoch: cfg.lr_gamma for m in cfg.lr_milestones})
+
+
 def make_optimizer(cfg: TrainConfig, steps_per_epoch: int) -> optax.GradientTransformation:
     """Clip to global norm, then AdamW with the epoch-milestone step decay."""
-    schedule = optax.piecewise_constant_schedule(
-        cfg.lr, {int(m) * steps_per_epoch: cfg.lr_gamma for m in cfg.lr_milestones})
     return optax.chain(optax.clip_by_global_norm(cfg.grad_clip),
-                       optax.adamw(schedule, b1=0.9, b2=0.999, eps=1e-8, weight_decay=cfg.weight_decay))
+                       optax.adamw(lr_schedule(cfg, steps_per_epoch), b1=0.9, b2=0.999, eps=1e-8,
+                                   weight_decay=cfg.weight_decay))
 
 
 def init_state(cfg: TrainConfig, steps_per_epoch: int, key=None) -> TrainState:
@@ -107,9 +112,8 @@ def _step(state: TrainState, batch: dict, *, cfg: TrainConfig, pin_cfg: PINConfi
     tx = make_optimizer(cfg, steps_per_epoch)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    lr = optax.piecewise_constant_schedule(
-        cfg.lr, {int(m) * steps_per_epoch: cfg.lr_gamma for m in cfg.lr_milestones})(state.step)
-    metrics = aux | {"loss": loss, "grad_norm": optax.global_norm(grads), "lr": lr}
+    lr = lr_schedule(cfg, steps_per_epoch)(state.step)
+    metrics = aux | {"loss": loss, "grad_norm": optax.tree.norm(grads), "lr": lr}
     return TrainState(params, opt_state, state.step + 1, jax.random.key_data(key)), metrics
 
 
@@ -119,18 +123,28 @@ def data_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(devices), ("data",))
 
 
-@functools.lru_cache(maxsize=16)
+_STEP_FIELDS = ("pin", "pin_overrides", "lr", "weight_decay", "lr_milestones", "lr_gamma", "grad_clip", "qt_size",
+                "matmul_precision", "obs_dropout")
+
+
 def make_train_step(cfg: TrainConfig, steps_per_epoch: int, mesh: Mesh | None = None):
     """The jitted step (state donated). With a mesh: batch sharded on "data", state replicated.
 
-    The global batch size must be a multiple of the mesh size. Cached: the same arguments
-    give the same jitted function (compiled once per process).
+    The global batch size must be a multiple of the mesh size. Cached on the fields the
+    step depends on, so runs differing only in bookkeeping (max_steps, logging, ...) share
+    one compiled step per process.
     """
+    if mesh is not None and cfg.batch_size % mesh.size:
+        raise ValueError(f"batch_size {cfg.batch_size} is not a multiple of the {mesh.size} devices")
+    key = TrainConfig.from_dict({k: getattr(cfg, k) for k in _STEP_FIELDS})
+    return _jitted_step(key, steps_per_epoch, mesh)
+
+
+@functools.lru_cache(maxsize=16)
+def _jitted_step(cfg: TrainConfig, steps_per_epoch: int, mesh: Mesh | None):
     fn = partial(_step, cfg=cfg, pin_cfg=pin_config(cfg), steps_per_epoch=steps_per_epoch)
     if mesh is None:
         return jax.jit(fn, donate_argnums=0)
-    if cfg.batch_size % mesh.size:
-        raise ValueError(f"batch_size {cfg.batch_size} is not a multiple of the {mesh.size} devices")
     rep, shard = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
     return jax.jit(fn, donate_argnums=0, in_shardings=(rep, shard), out_shardings=(rep, rep))
 

@@ -99,7 +99,9 @@ def load_pickled_npy(path: str | os.PathLike) -> Any:
     with open(path, "rb") as f:
         try:
             version = np.lib.format.read_magic(f)
-            shape, _, dtype = np.lib.format._read_array_header(f, version)
+            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0)
+            shape, _, dtype = read_header(f)
         except ValueError as e:
             raise MegaDepthError(f"{path} is not a .npy file: {e}") from e
         if not dtype.hasobject:
