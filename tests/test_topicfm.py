@@ -79,14 +79,14 @@ def test_config_from_reference_json(reference):
 
 # --------------------------------------------------------------------------- golden fixtures
 
-@pytest.mark.parametrize("checker", ["check_pair", "check_matching"])
+@pytest.mark.parametrize("checker", ["check_pair", "check_matching", "check_deviloc_forward"])
 def test_crosscheck_fixture(reference, checker):
     from deviloc_jax.crosscheck import topicfm as cc
 
     checks = getattr(cc, checker)(reference)
     failed = [c for c in checks if not c.passed]
     assert not failed, failed
-    assert len(checks) >= 9
+    assert len(checks) >= 7
 
 
 # --------------------------------------------------------------------------- static shapes

@@ -27,6 +27,7 @@ FIXTURES: dict[str, str] = {
     "xfeat_pair.npz": "deviloc_jax.crosscheck.xfeat:check_xfeat_pair",
     "topicfm_pair.npz": "deviloc_jax.crosscheck.topicfm:check_pair",
     "topicfm_matching.npz": "deviloc_jax.crosscheck.topicfm:check_matching",
+    "deviloc_forward.npz": "deviloc_jax.crosscheck.topicfm:check_deviloc_forward",
 }
 
 

@@ -3,6 +3,7 @@
 topicfm_pair.npz: whole forward on a real pair (backbone, TopicFormer, dual-softmax,
 coarse and fine matches, static top-k MatchSet, sampled fine features).
 topicfm_matching.npz: coarse + fine stages on given features.
+deviloc_forward.npz: the whole DeViLoc forward (TopicFM + observed assignment + PIN + CPA).
 
 Tolerances beyond the default, and why:
 - coarse confidences: near-1 dual-softmax values carry ~1e-5 float32 summation error
@@ -11,7 +12,8 @@ Tolerances beyond the default, and why:
   confidence ties within that tolerance; the *set* of matches must be identical.
 - fine keypoints / mconf: the detector softmax at temperature 0.1 amplifies float32
   rounding; a float64 run of the same fine stage deviates from the reference by the
-  same ~0.005-0.02 px, so fine keypoints use atol 0.05 px and mconf atol 2e-3.
+  same ~0.005-0.02 px, so fine keypoints use atol 0.05 px and mconf atol 2e-3; the 3D
+  points PIN infers at those keypoints use atol 1e-3.
 - row argmax: rows whose two best dual-softmax values are within 1e-4 (random weights
   give near-uniform rows) are ties; the others must agree exactly.
 """
@@ -31,21 +33,21 @@ MCONF_ATOL = 2e-3
 
 @functools.lru_cache(maxsize=4)
 def converted(ref_dir: str, thr: float, border_rm: int):
-    """(cfg, params, jitted extract, jitted match, jitted match_stages) for deviloc_random.ckpt."""
+    """(cfg, params, TopicFMMatcher, jitted dense match, jitted match_stages) for deviloc_random.ckpt,
+    shared by the checkers (and the tests) so that each function compiles once."""
     import jax
 
     from deviloc_jax.checkpoint import load_torch_checkpoint
-    from deviloc_jax.models.topicfm import TopicFM, TopicFMConfig, params_from_checkpoint
+    from deviloc_jax.models.topicfm import TopicFM, TopicFMConfig, TopicFMMatcher, params_from_checkpoint
 
     cfg = TopicFMConfig.fast(match_thr=thr, border_rm=border_rm)
     params, _ = params_from_checkpoint(load_torch_checkpoint(Path(ref_dir) / "deviloc_random.ckpt"), cfg)
-    params = jax.device_put(params)
+    matcher = TopicFMMatcher(params, cfg)
     model = TopicFM(cfg)
-    extract = jax.jit(lambda p, x: model.apply({"params": p}, x, method=TopicFM.extract))
     match = jax.jit(lambda p, *a: model.apply({"params": p}, *a, method=TopicFM.match))
     stages = jax.jit(lambda p, *a: model.apply({"params": p}, *a, method=TopicFM.match_stages),
                      static_argnums=(3, 4))
-    return cfg, params, extract, match, stages
+    return cfg, matcher.params, matcher, match, stages
 
 
 def sorted_matches(out: dict, b: int = 0):
@@ -84,10 +86,9 @@ def check_pair(ref: Path) -> list[Check]:
     fx = "topicfm_pair.npz"
     d = np.load(ref / fx)
     # README: thr 1e-4, border_rm 0 (the file's border_rm field holds the config default)
-    cfg, params, extract, match, _ = converted(str(ref), float(d["match_thr"]), 0)
-    c0, f0 = extract(params, jnp.asarray(d["image0"])[..., None])
-    c1, f1 = extract(params, jnp.asarray(d["image1"])[..., None])
-    s0, s1 = jnp.asarray(d["scale0"])[None], jnp.asarray(d["scale1"])[None]
+    cfg, params, matcher, match, _ = converted(str(ref), float(d["match_thr"]), 0)
+    feats = [matcher.extract_grey(d[k][0][..., None], d[s]) for k, s in (("image0", "scale0"), ("image1", "scale1"))]
+    (c0, f0, s0), (c1, f1, s1) = ((x["coarse"][None], x["fine"][None], x["scale"][None]) for x in feats)
     out = match(params, c0, c1, f0, f1, s0, s1)
     checks = [
         compare(fx, "backbone_coarse0", c0[0], d["backbone_coarse0"].transpose(1, 2, 0)),
@@ -171,4 +172,69 @@ def check_matching(ref: Path) -> list[Check]:
     for k in ("mkpts0_f", "mkpts1_f"):
         checks.append(compare(fx, k, np.asarray(out[k][0])[i_ref], d[k], atol=FINE_PX_ATOL, rtol=0))
     checks.append(compare(fx, "mconf", np.asarray(out["mconf"][0])[i_ref], d["mconf"], atol=MCONF_ATOL))
+    return checks
+
+
+def check_deviloc_forward(ref: Path) -> list[Check]:
+    """deviloc_forward.npz: TopicFM (query vs 2 reference views) -> top-n_matches -> fine features
+    of the references -> observed assignment + PIN per view -> CPA, against the original forward.
+
+    Also checks the intermediate view-0 matches against topicfm_pair.npz (same query and view-0
+    image): they must be that fixture's matches re-sorted by mconf.
+    """
+    import json
+
+    import jax.numpy as jnp
+
+    from deviloc_jax.checkpoint import load_torch_checkpoint
+    from deviloc_jax.model import infer_2d3d
+    from deviloc_jax.models import pin as pin_model
+
+    fx = "deviloc_forward.npz"
+    d = np.load(ref / fx)
+    top = json.loads((ref / "configs.json").read_text())
+    cfg, params, matcher, *_ = converted(str(ref), 1e-4, 0)
+    if matcher.n_matches != top["n_matches"]:
+        raise ValueError(f"configs.json n_matches {top['n_matches']} != TopicFMConfig's {matcher.n_matches}")
+    pin_params, pin_cfg = pin_model.params_from_checkpoint(load_torch_checkpoint(ref / "deviloc_random.ckpt"))
+    pin_cfg = pin_model.PINConfig(**pin_cfg)
+
+    fq = matcher.extract_grey(d["query_img"][0][..., None], d["query_scale"])
+    views = {k: [] for k in ("kq", "kr", "feats", "valid", "obs2d", "obs3d", "obs_feats", "K", "T")}
+    for r in range(2):
+        fr = matcher.extract_grey(d[f"db{r}_img"][0][..., None], d[f"db{r}_scale"])
+        ms = matcher.match(fq, fr)
+        views["kq"].append(ms.kq)
+        views["kr"].append(ms.kr)
+        views["valid"].append(ms.valid)
+        views["feats"].append(matcher.sample(fr, ms.kr))
+        views["obs2d"].append(jnp.asarray(d[f"db{r}_pts2d"]))
+        views["obs3d"].append(jnp.asarray(d[f"db{r}_pts3d"]))
+        views["obs_feats"].append(matcher.sample(fr, d[f"db{r}_pts2d"]))
+        views["K"].append(jnp.asarray(d[f"db{r}_K"]))
+        views["T"].append(jnp.asarray(d[f"db{r}_T"]))
+    v = {k: jnp.stack(a) for k, a in views.items()}
+
+    checks = []
+    pair = np.load(ref / "topicfm_pair.npz")
+    if np.array_equal(pair["image0"], d["query_img"]) and np.array_equal(pair["image1"], d["db0_img"]):
+        order = np.argsort(-pair["mconf"], kind="stable")
+        n = len(order)
+        checks.append(compare_exact(fx, "view 0 match count (= topicfm_pair's)", int(v["valid"][0].sum()), n))
+        checks.append(compare(fx, "view 0 kq (= topicfm_pair mkpts0_f by mconf)", v["kq"][0, :n],
+                              pair["mkpts0_f"][order], atol=FINE_PX_ATOL, rtol=0))
+        checks.append(compare(fx, "view 0 kr (= topicfm_pair mkpts1_f by mconf)", v["kr"][0, :n],
+                              pair["mkpts1_f"][order], atol=FINE_PX_ATOL, rtol=0))
+
+    n_obs = v["obs2d"].shape[1]
+    out = infer_2d3d(pin_params, pin_cfg, v["kq"], v["kr"], v["feats"], v["valid"], v["obs2d"], v["obs3d"],
+                     v["obs_feats"], jnp.ones((2, n_obs), bool), v["K"], v["T"], qt_size=float(2),
+                     conf_thr=float(top["conf_thr"]), max_cells=2 * matcher.n_matches)
+    m = out.merged
+    n_cells = int(m.n_cells)
+    checks.append(compare_exact(fx, "merged match count", n_cells, len(d["mpts2d"])))
+    n = min(n_cells, len(d["mpts2d"]))
+    checks.append(compare(fx, "mpts2d", np.asarray(m.pts2d)[:n], d["mpts2d"][:n], atol=FINE_PX_ATOL, rtol=0))
+    checks.append(compare(fx, "mpts3d", np.asarray(m.pts3d)[:n], d["mpts3d"][:n], atol=1e-3))
+    checks.append(compare(fx, "mconf", np.asarray(m.conf)[:n], d["mconf"][:n, 0]))
     return checks
