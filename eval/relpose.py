@@ -13,12 +13,17 @@ AUC@5/10/20 deg of the pose-error curve as in LoFTR / XFeat.
 
 Keypoint conventions compared (`VARIANTS`): XFeat* output as is ("as_is"); the refined
 query keypoint moved by +1 network pixel per axis ("query+1", the offset an image
-matched with itself shows); and "cell_centre": the reference (coarse) keypoint at the
-centre of its 8x8 cell (+3.5) and the refined query keypoint +4 (refinement offsets
-read as 0..7 inside the cell instead of -4..3), which is what the fit below finds. Keypoints go to the cameras' COLMAP convention by +0.5.
+matched with itself shows); and "geometric" = models.xfeat.GEOMETRIC_SHIFT: the
+reference (coarse) keypoint +3 (near the centre of its 8x8 cell) and the refined query
+keypoint +4 (refinement offsets read as 0..7 inside the cell instead of -4..3), which is
+what both measurements below find. Keypoints go to the cameras' COLMAP convention by +0.5.
 `fit_offsets` fits, by robust least squares on the Sampson distance to the
 ground-truth epipolar geometry, a constant shift (in network pixels of each match's
-scale) of the query keypoints (a) and of the reference keypoints (b).
+scale) of the query keypoints (a) and of the reference keypoints (b). `warp_offsets`
+measures the same a, b without any calibration: an image is matched with similarity-warped
+copies of itself (known geometry, cv2.warpAffine, pixel centre at integer) and
+kq + a * sq = A (kr + b * sr) + t is solved by least squares (a zoom or rotation makes a
+and b separately observable; pure translation would give only a - b).
 """
 from __future__ import annotations
 
@@ -34,7 +39,9 @@ import numpy as np
 SCENES = ("fountain-P11", "Herz-Jesus-P8")
 THRESHOLDS = (5.0, 10.0, 20.0)
 # name -> (query, reference) shift in network pixels of each keypoint's XFeat* scale
-VARIANTS = {"as_is": (0.0, 0.0), "query+1": (1.0, 0.0), "cell_centre": (4.0, 3.5), "centre+1": (4.5, 3.5)}
+VARIANTS = {"as_is": (0.0, 0.0), "query+1": (1.0, 0.0), "geometric": (4.0, 3.0)}
+# similarity warps (zoom, rotation deg) of `warp_offsets`
+WARPS = ((1.2, 0.0), (0.85, 0.0), (1.15, -10.0), (0.9, 8.0))
 
 
 def pose_auc(errors, thresholds=THRESHOLDS) -> list[float]:
@@ -136,6 +143,49 @@ def fit_offsets(pairs: list[dict], gate_px: float = 4.0) -> dict:
             "rms_after_px": float(np.sqrt(np.mean(residuals(sol.x) ** 2)))}
 
 
+def warp_offsets(matcher, image: np.ndarray, warps=WARPS, gate_px: float = 12.0) -> list[dict]:
+    """a, b (network px, x y) of XFeat* matches between similarity-warped copies of `image`.
+
+    image [H, W, 3] uint8 at the matcher's size. For each (zoom, rotation deg) the warped
+    copy is the query: x_q = A x_r + (o - A o) about the image centre o. Matches within
+    gate_px of the true position are used. Returns one dict per warp.
+    """
+    import cv2
+    import jax
+
+    from deviloc_jax.models import xfeat as X
+
+    h, w = image.shape[:2]
+    o = np.array([w / 2, h / 2])
+    star = jax.jit(lambda p, q, r: X.star_match(p, q, r, matcher.config.fine_conf))
+    fr = matcher.extract(image)
+    out = []
+    for zoom, deg in warps:
+        th = np.radians(deg)
+        A = zoom * np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+        t = o - A @ o
+        warped = cv2.warpAffine(image, np.c_[A, t], (w, h), flags=cv2.INTER_LINEAR,
+                                borderMode=cv2.BORDER_REFLECT)
+        fq = matcher.extract(warped)
+        m = jax.device_get(star(matcher.params, fq, fr))
+        v = m.valid
+        kq, kr = m.kpts0[v], m.kpts1[v]
+        sq, sr = np.asarray(fq.scales)[m.idx0[v]], np.asarray(fr.scales)[m.idx1[v]]
+        r = kr @ A.T + t[None] - kq  # true minus measured query position
+        good = np.linalg.norm(r, axis=1) < gate_px
+        # unknowns (a_x, a_y, b_x, b_y): a * sq - A (b * sr) = r
+        J = np.zeros((good.sum(), 2, 4))
+        J[:, 0, 0], J[:, 1, 1] = sq[good, 0], sq[good, 1]
+        J[:, :, 2] = -A[None, :, 0] * sr[good, 0:1]
+        J[:, :, 3] = -A[None, :, 1] * sr[good, 1:2]
+        sol, *_ = np.linalg.lstsq(J.reshape(-1, 4), r[good].reshape(-1), rcond=None)
+        res = (r[good].reshape(-1) - J.reshape(-1, 4) @ sol).reshape(-1, 2)
+        out.append({"zoom": zoom, "rotation_deg": deg, "n": int(good.sum()), "a": sol[:2].tolist(),
+                    "b": sol[2:].tolist(), "median_err_before_px": float(np.median(np.linalg.norm(r[good], axis=1))),
+                    "median_err_after_px": float(np.median(np.linalg.norm(res, axis=1)))})
+    return out
+
+
 def _read_rgb(path: Path) -> np.ndarray:
     import cv2
 
@@ -180,7 +230,13 @@ def evaluate(strecha_dir: Path, matcher, scenes=SCENES) -> dict:
                   + ", ".join(f"{k} {rec[k]['err']:.2f} deg" for k in VARIANTS), flush=True)
     auc = {name: dict(zip([f"auc@{int(t)}" for t in THRESHOLDS], pose_auc([r[name]["err"] for r in records])))
            for name in VARIANTS}
-    return {"pairs": records, "auc": auc, "offset_fit": fit_offsets(fit_pairs),
+    import cv2
+
+    scene = load_scene(Path(strecha_dir) / scenes[0])
+    img = _read_rgb(scene.image_dir / scene.names[len(scene.names) // 2])
+    h, w = X._fit_size(img.shape[0], img.shape[1], matcher.config.max_side)
+    warps = warp_offsets(matcher, cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA))
+    return {"pairs": records, "auc": auc, "offset_fit": fit_offsets(fit_pairs), "warp_offsets": warps,
             "matcher": {"max_side": matcher.config.max_side, "top_k": matcher.config.top_k,
                         "fine_conf": matcher.config.fine_conf}}
 
@@ -203,6 +259,11 @@ def format_summary(res: dict) -> str:
                  "{:+.3f} {:+.3f} (se {:.3f}), a-b = {:+.3f} {:+.3f} (se {:.3f}); RMS Sampson {:.3f} -> {:.3f} px "
                  "on {} matches".format(*f["a"], max(f["a_se"]), *f["b"], max(f["b_se"]), *f["a_minus_b"],
                                         max(f["a_minus_b_se"]), f["rms_before_px"], f["rms_after_px"], f["n"]))
+    for wo in res["warp_offsets"]:
+        lines.append("warp zoom {:.2f} rot {:+.0f} deg: a = {:+.2f} {:+.2f}, b = {:+.2f} {:+.2f} (network px), "
+                     "median error {:.2f} -> {:.2f} px on {} matches".format(
+                         wo["zoom"], wo["rotation_deg"], *wo["a"], *wo["b"], wo["median_err_before_px"],
+                         wo["median_err_after_px"], wo["n"]))
     return "\n".join(lines)
 
 
@@ -228,7 +289,7 @@ def run(args) -> int:
     if not root.is_dir():
         print(f"Strecha folder not found: {root}", file=sys.stderr)
         return 2
-    matcher = XFeatStarMatcher(config=dataclasses.replace(PRESETS["xfeat_star"], max_side=args.max_side))
+    matcher = XFeatStarMatcher(config=dataclasses.replace(PRESETS["xfeat_star_original"], max_side=args.max_side))
     res = evaluate(root, matcher, args.scenes.split(","))
     print(format_summary(res))
     if args.out:

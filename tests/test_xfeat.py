@@ -136,8 +136,8 @@ def test_matcher_padding_does_not_change_valid_matches(matcher, xfeat_params, pa
 
 def test_self_match_offset_and_geometric_shift(matcher, xfeat_params, pair):
     """Matched with itself, XFeat* puts the refined query keypoint -1 network pixel per axis
-    off the coarse reference keypoint; GEOMETRIC_SHIFT (+4.5 query, +3.5 reference) undoes it."""
-    assert matcher.config.keypoint_shift == X.GEOMETRIC_SHIFT == (4.5, 3.5)
+    off the coarse reference keypoint; GEOMETRIC_SHIFT (+4 query, +3 reference) undoes it."""
+    assert matcher.config.keypoint_shift == X.GEOMETRIC_SHIFT == (4.0, 3.0)
     f = matcher.extract(pair[0])
     raw = jax.device_get(jax.jit(X.star_match)(xfeat_params, f, f))
     v = raw.valid

@@ -15,9 +15,10 @@ Coordinates: (x, y), integer = pixel centre. Sparse keypoints are heatmap pixels
 pixels of the network input. XFeat* keypoints of the original are NOT at their true
 positions: a coarse keypoint is the top-left pixel 8j of its 8x8 cell, and the refined
 one adds an offset read on a -4..3 grid. Measured against Strecha's ground-truth
-epipolar geometry (eval/relpose.py, docs/results.md "XFeat keypoint convention"), the
-true positions are about +3.5 (coarse: the cell centre) and +4.5 (refined) network
-pixels further, per axis. `dense_features`/`star_match` keep the original's numbers
+epipolar geometry and with similarity-warped image copies (eval/relpose.py, docs/results.md
+"XFeat keypoint convention"), the true positions are about +3 (coarse: near the cell
+centre) and +4 (refined: offsets on 0..7 from the cell's top-left pixel, as the training
+labels define them) network pixels further, per axis. `dense_features`/`star_match` keep the original's numbers
 (the cross-check needs them); `XFeatStarMatcher` adds GEOMETRIC_SHIFT by default
 (config "xfeat_star"; "xfeat_star_original" keeps the original's coordinates).
 Network pixels go back to the input by a plain ratio (x * W / W') as in the original;
@@ -94,8 +95,8 @@ class XFeatConfig:
 
 
 # (query = refined, reference = coarse) keypoint shift, network pixels, that puts XFeat*
-# matches at their true positions (fit to Strecha ground truth: see the module docstring)
-GEOMETRIC_SHIFT = (4.5, 3.5)
+# matches at their true positions (measured: see the module docstring)
+GEOMETRIC_SHIFT = (4.0, 3.0)
 
 PRESETS = {
     # the original's match_xfeat_star settings (top_k 4000), images up to 1024 px,
@@ -123,6 +124,32 @@ class FrozenBatchNorm(nn.Module):
         return (x - mean.reshape(shape)) / jnp.sqrt(var.reshape(shape) + BN_EPS)
 
 
+class ShiftAddConv(nn.Module):
+    """3x3 convolution, padding 1, no bias, as 9 x C_in shifted multiply-adds (NHWC).
+
+    Same parameter ("kernel" [3, 3, C_in, C_out]) and result as nn.Conv; for 1-4 input
+    channels at full resolution it is ~2-15x faster than XLA's CPU convolution.
+    """
+
+    features: int
+    stride: int = 1
+
+    @nn.compact
+    def __call__(self, x):
+        cin = x.shape[-1]
+        k = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, cin, self.features))
+        s, (h, w) = self.stride, x.shape[1:3]
+        ho, wo = (h - 1) // s + 1, (w - 1) // s + 1
+        xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+        out = jnp.zeros(x.shape[:1] + (ho, wo, self.features), x.dtype)
+        for dy in range(3):
+            for dx in range(3):
+                tap = xp[:, dy:dy + s * (ho - 1) + 1:s, dx:dx + s * (wo - 1) + 1:s, :]
+                for c in range(cin):
+                    out = out + tap[..., c:c + 1] * k[dy, dx, c][None, None, None, :]
+        return out
+
+
 class BasicLayer(nn.Module):
     """Conv (no bias) -> BatchNorm (no affine, running stats) -> ReLU. NHWC."""
 
@@ -132,9 +159,12 @@ class BasicLayer(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        p = self.kernel // 2
-        x = nn.Conv(self.features, (self.kernel, self.kernel), strides=(self.stride, self.stride),
-                    padding=((p, p), (p, p)), use_bias=False, name="conv")(x)
+        if self.kernel == 3 and x.shape[-1] <= 4:
+            x = ShiftAddConv(self.features, self.stride, name="conv")(x)
+        else:
+            p = self.kernel // 2
+            x = nn.Conv(self.features, (self.kernel, self.kernel), strides=(self.stride, self.stride),
+                        padding=((p, p), (p, p)), use_bias=False, name="conv")(x)
         return nn.relu(FrozenBatchNorm(name="bn")(x))
 
 
