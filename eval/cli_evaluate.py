@@ -30,6 +30,7 @@ def register(sub) -> None:
     p.add_argument("--qt-size", type=float, help="observed snap / CPA cell in px (default: preset)")
     p.add_argument("--ransac", type=float, help="PnP RANSAC max_error in px (default: preset)")
     p.add_argument("--n-matches", type=int, help="matches kept per pair (default: preset)")
+    p.add_argument("--n-features", type=int, help="XFeat* features per image (default: preset)")
     p.add_argument("--sfm", help="SfM model folder (7scenes: hloc triangulated; cambridge: model_train; "
                                  "aachen: 3D model)")
     p.add_argument("--pairs", help="hloc pairs file (default: dataset default or pose-based)")
@@ -53,7 +54,8 @@ def run(args) -> int:
     from .runner import load_dataset, load_pin, make_matcher, run_evaluation
 
     preset = get_preset(args.dataset, topk=args.topk, image_size=args.image_size, qt_size=args.qt_size,
-                        ransac=args.ransac, n_matches=args.n_matches)
+                        ransac=args.ransac, n_matches=args.n_matches,
+                        n_features=args.n_features)
     cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
     kw = {}
     if args.dataset == "7scenes":

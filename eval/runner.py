@@ -60,8 +60,8 @@ def make_matcher(name: str, preset: Preset, weights: str | None = None):
         from deviloc_jax.models.xfeat import PRESETS, XFeatStarMatcher
 
         cfg = PRESETS["xfeat_star"]
-        cfg = dataclasses.replace(cfg, n_matches=preset.n_matches,
-                                  max_side=preset.image_size or cfg.max_side)
+        cfg = dataclasses.replace(cfg, n_matches=preset.n_matches, max_side=preset.image_size or cfg.max_side,
+                                  top_k=preset.n_features or cfg.top_k)
         return XFeatStarMatcher(config=cfg)
     if name == "topicfm":
         from deviloc_jax.checkpoint import load_torch_checkpoint
