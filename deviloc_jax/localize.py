@@ -41,7 +41,9 @@ class LocalizeConfig:
     method: one of METHODS. topk: references per query (views padded to topk: one compile).
     qt_size: observed-assignment radius and CPA cell size, pixels (upstream qt_size).
     conf_thr: drop PIN matches with confidence <= conf_thr (deviloc, pin-only).
-    max_obs: observed points per reference (subsampled above, padded below).
+    max_obs: observed points per reference (subsampled above). Views are padded to the
+      smallest power of two (>= 256) holding the largest reference of the query, capped at
+      max_obs: few distinct shapes (compiles), little padding for PIN's attention.
     min_obs: references observing fewer points are skipped (upstream n_pts[0]).
     covis_clustering: localize against each covisible cluster of references, keep the
       pose with most inliers (upstream --covis_clustering).
@@ -215,8 +217,13 @@ class Localizer:
             os.replace(tmp, path)
         return m
 
-    def observed(self, rname: str):
-        return self._obs.get_or(rname, lambda: self.smap.observed(rname, self.cfg.max_obs))
+    def observed(self, rname: str, size: int):
+        return self._obs.get_or((rname, size), lambda: self.smap.observed(rname, size))
+
+    def obs_size(self, refs: list[str]) -> int:
+        """Padded observed-point count for these references (power-of-two bucket)."""
+        n = max(len(self.smap.obs_ids[r]) for r in refs)
+        return min(self.cfg.max_obs, max(256, 1 << (n - 1).bit_length()))
 
     # --------------------------------------------------------------- 2D-3D per method
     def _views(self, query: Query, refs: list[str], timings: dict):
@@ -226,15 +233,16 @@ class Localizer:
         kr = np.zeros((V, N, 2), np.float32)
         valid = np.zeros((V, N), bool)
         conf = np.zeros((V, N), np.float32)
-        o2d = np.zeros((V, self.cfg.max_obs, 2), np.float32)
-        o3d = np.zeros((V, self.cfg.max_obs, 3), np.float32)
-        ovalid = np.zeros((V, self.cfg.max_obs), bool)
+        P = self.obs_size(refs)
+        o2d = np.zeros((V, P, 2), np.float32)
+        o3d = np.zeros((V, P, 3), np.float32)
+        ovalid = np.zeros((V, P), bool)
         for v, r in enumerate(refs):
             m = self.match(query, r, timings)
             if m.kq.shape != (N, 2):
                 raise ValueError(f"matcher returned {m.kq.shape} keypoints, expected ({N}, 2)")
             kq[v], kr[v], valid[v], conf[v] = m.kq, m.kr, m.valid, m.conf
-            obs = self.observed(r)
+            obs = self.observed(r, P)
             o2d[v], o3d[v], ovalid[v] = obs.xy, obs.xyz, obs.valid
         return kq, kr, valid, conf, o2d, o3d, ovalid
 

@@ -235,3 +235,12 @@ def test_run_evaluation_writes_results_metrics_pictures(world, tmp_path):
     assert (tmp_path / "pictures" / "camera_positions.png").stat().st_size > 1000
     assert (tmp_path / "pictures" / "q0_2d3d.png").stat().st_size > 1000
     assert poses_of(merge_shards(tmp_path)).keys() == {"q0.png", "q1.png"}
+
+
+def test_observed_padding_bucket(world):
+    loc = Localizer(world.smap, ExactMatcher(world), _cfg("baseline"), read_image=world.read_image)
+    n = max(len(world.smap.obs_ids[r]) for r in world.smap.names)
+    assert 128 < n <= 256 and loc.obs_size(world.smap.names) == 256
+    capped = Localizer(world.smap, ExactMatcher(world), LocalizeConfig(method="baseline", max_obs=200),
+                       read_image=world.read_image)
+    assert capped.obs_size(world.smap.names) == 200
