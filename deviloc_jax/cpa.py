@@ -63,10 +63,10 @@ def cpa(pts2d, pts3d, conf, valid, *, qt_size: float, conf_thr: float | None, ma
     if conf_thr is not None:
         keep = keep & (jax.lax.stop_gradient(conf) > conf_thr)
     q = jnp.round(pts2d / qt_size).astype(jnp.int32)   # cell index; same order as round(k/s)*s
-    qx = jnp.where(keep, q[:, 0], 0)
+    qx = jnp.where(keep, q[:, 0], jnp.iinfo(jnp.int32).max)   # dropped rows sort last
     qy = jnp.where(keep, q[:, 1], 0)
-    order = jnp.lexsort((qy, qx, ~keep))        # kept first, then x, then y; stable
-    sx, sy, skeep = qx[order], qy[order], keep[order]
+    sx, sy, order = jax.lax.sort((qx, qy, jnp.arange(qx.shape[0])), num_keys=2, is_stable=True)  # x, then y
+    skeep = keep[order]
     new_cell = jnp.concatenate([jnp.ones((1,), bool), (sx[1:] != sx[:-1]) | (sy[1:] != sy[:-1])]) & skeep
     cell = jnp.cumsum(new_cell.astype(jnp.int32)) - 1
     n_cells = jnp.sum(new_cell.astype(jnp.int32))

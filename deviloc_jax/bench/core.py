@@ -28,7 +28,10 @@ def _pin(nk: int, no: int, runs: int) -> Record:
     params = init_params(cfg)
     args = _pin_inputs(nk, no, cfg.dim_feat)
     fn = jax.jit(lambda p, *a: PIN(cfg).apply({"params": p}, *a))
-    return time_call(f"pin_{nk}x{no}", lambda: fn(params, *args), runs=runs, flops=flops_of(fn, params, *args),
+    # XLA counts a while loop's body once: take the FLOPs of the same graph without query blocks
+    unblocked = jax.jit(lambda p, *a: PIN(cfg, attn_block_bytes=None).apply({"params": p}, *a))
+    return time_call(f"pin_{nk}x{no}", lambda: fn(params, *args), runs=runs,
+                     flops=flops_of(unblocked, params, *args),
                      note=f"PIN forward, {nk} keypoints, {no} observed points, dim_feat {cfg.dim_feat}")
 
 

@@ -98,7 +98,7 @@ def _attention_block(qh, kh, vh, bias):
     return jnp.einsum("hqk,hkd->hqd", e, vh) / jnp.sum(e, axis=-1, keepdims=True)
 
 
-def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 21):
+def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 22):
     """Softmax attention, processed in blocks of queries so the logits stay in cache.
 
     qh: [H, Nq, D] scaled queries; kh, vh: [H, Nk, D]; kv_valid: [Nk] bool (False = masked key).
@@ -127,7 +127,7 @@ class AttentionLayer(nn.Module):
 
     dim: int
     nhead: int
-    block_bytes: int | None = 1 << 21
+    block_bytes: int | None = 1 << 22
 
     @nn.compact
     def __call__(self, q, kv, kv_valid):
@@ -234,7 +234,7 @@ class PIN(nn.Module):
     """
 
     cfg: PINConfig
-    attn_block_bytes: int | None = 1 << 21   # implementation only: see `attention`
+    attn_block_bytes: int | None = 1 << 22   # implementation only: see `attention`
 
     @nn.compact
     def __call__(self, obs_pts3d, obs_feats, obs_valid, kpts2d, kpts_feats, kpts_valid, K, T, dist=None):
