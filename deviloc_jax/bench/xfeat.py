@@ -1,6 +1,7 @@
 """XFeat* benchmarks: the full semi-dense matching of one image pair, as the original's
 `match_xfeat_star` does it (both images extracted at scales 0.6 and 1.3, top-k 4000,
-mutual NN, refinement MLP on up to config.max_refine = 3000 mutual matches), plus padding to a 4000-entry MatchSet, in one jitted call.
+mutual NN, refinement MLP on up to 75% of the features = 3000 mutual matches), plus
+padding to the matcher's default 2048-entry MatchSet, in one jitted call.
 
 Inputs are deterministic synthetic textures: with static shapes the run time does not
 depend on the content. Reference on the same machine kind (brief): PyTorch XFeat*
@@ -40,8 +41,8 @@ def _star_pair(h: int, w: int, runs: int) -> Record:
 
     @jax.jit
     def match_pair(p, a, b):
-        return X._match_pair(p, dense(p, a), dense(p, b), fine_conf=cfg.fine_conf, n_matches=cfg.top_k,
-                             keypoint_shift=cfg.keypoint_shift, max_refine=cfg.max_refine)
+        return X._match_pair(p, dense(p, a), dense(p, b), fine_conf=cfg.fine_conf, n_matches=cfg.n_matches,
+                             keypoint_shift=cfg.keypoint_shift, refine_fraction=cfg.refine_fraction)
 
     a, b = jnp.asarray(_texture(h, w, 0)), jnp.asarray(_texture(h, w, 1))
     rec = time_call(f"xfeat_star_{w}x{h}", lambda: match_pair(params, a, b), runs=runs,

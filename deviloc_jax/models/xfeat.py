@@ -77,8 +77,9 @@ class XFeatConfig:
     keypoint_shift: (query, reference) shift XFeatStarMatcher adds to its XFeat* keypoints,
       in network pixels of each keypoint's scale, both axes: (0, 0) reproduces the
       original's coordinates, GEOMETRIC_SHIFT gives true positions.
-    max_refine: XFeat* refines at most this many mutual matches (those of highest cosine
-      similarity; None: all, as the original). Exact while a pair has no more mutual matches.
+    refine_fraction: XFeat* refines at most this share of the K dense features (at least
+      n_matches), taking the mutual matches of highest cosine similarity; None: all, as the
+      original. Exact while a pair has no more mutual matches (typically 40-65% of K).
     """
 
     top_k: int = 4000
@@ -91,7 +92,7 @@ class XFeatConfig:
     max_side: int = 1024
     n_matches: int = 2048
     keypoint_shift: tuple[float, float] = (0.0, 0.0)
-    max_refine: int | None = 3000
+    refine_fraction: float | None = 0.75
 
 
 # (query = refined, reference = coarse) keypoint shift, network pixels, that puts XFeat*
@@ -687,7 +688,8 @@ class XFeatStarMatcher:
         self._extract = jax.jit(functools.partial(dense_features, top_k=c.top_k, scales=c.star_scales,
                                                   split=c.star_split))
         self._match = jax.jit(functools.partial(_match_pair, fine_conf=c.fine_conf, n_matches=c.n_matches,
-                                                keypoint_shift=c.keypoint_shift, max_refine=c.max_refine))
+                                                keypoint_shift=c.keypoint_shift,
+                                                refine_fraction=c.refine_fraction))
         self._sample = jax.jit(_sample_map)
 
     def extract(self, image: np.ndarray) -> DenseFeatures:
@@ -719,7 +721,10 @@ def _to_original(d: DenseFeatures, ratio) -> DenseFeatures:
 
 
 def _match_pair(params, q: DenseFeatures, r: DenseFeatures, fine_conf: float, n_matches: int,
-                keypoint_shift: tuple[float, float] = (0.0, 0.0), max_refine: int | None = None) -> MatchSet:
+                keypoint_shift: tuple[float, float] = (0.0, 0.0),
+                refine_fraction: float | None = None) -> MatchSet:
+    k = q.descriptors.shape[0]
+    max_refine = None if refine_fraction is None else max(n_matches, int(np.ceil(refine_fraction * k)))
     m = star_match(params, q, r, fine_conf, max_refine)
     kpts0 = m.kpts0 + keypoint_shift[0] * q.scales[m.idx0]
     kpts1 = m.kpts1 + keypoint_shift[1] * r.scales[m.idx1]
