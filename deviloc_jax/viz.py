@@ -54,6 +54,7 @@ def plot_camera_positions(gt: dict[str, np.ndarray], est: dict[str, np.ndarray],
                           title: str = "") -> Path:
     """Top view (the two axes of largest spread) of ground-truth and estimated camera
     centres, joined by a line and labelled with the centre error; failed queries in red.
+    Errors much smaller than the scene are drawn magnified by a power of ten (in the legend).
 
     gt, est: name -> [4,4] world-to-camera. Returns the written path.
     """
@@ -67,11 +68,16 @@ def plot_camera_positions(gt: dict[str, np.ndarray], est: dict[str, np.ndarray],
     names = list(gt)
     C = np.stack([centre(gt[n]) for n in names])
     axes = np.argsort(-C.std(0))[:2]
+    # errors are often tiny next to the scene: draw them magnified so they can be seen
+    extent = float(np.ptp(C[:, axes], axis=0).max()) or 1.0
+    errs = [np.linalg.norm(centre(est[n]) - centre(gt[n])) for n in names if n in est]
+    mag = 1.0 if not errs or np.median(errs) == 0 else max(1.0, 0.1 * extent / float(np.median(errs)))
+    mag = float(10 ** np.round(np.log10(mag)))
     fig, ax = plt.subplots(figsize=(7, 7))
     ax.scatter(C[:, axes[0]], C[:, axes[1]], c="k", marker="o", label="ground truth")
     for n, c in zip(names, C):
         if n in est:
-            e = centre(est[n])
+            e = c + mag * (centre(est[n]) - c)
             t_err, r_err = pose_error(est[n], gt[n])
             ax.plot([c[axes[0]], e[axes[0]]], [c[axes[1]], e[axes[1]]], "b-", lw=1)
             ax.scatter([e[axes[0]]], [e[axes[1]]], c="b", marker="+")
@@ -81,7 +87,7 @@ def plot_camera_positions(gt: dict[str, np.ndarray], est: dict[str, np.ndarray],
             ax.scatter([c[axes[0]]], [c[axes[1]]], c="r", marker="x", s=60)
             ax.annotate(f"{Path(n).stem}: failed", (c[axes[0]], c[axes[1]]), fontsize=7, color="r",
                         xytext=(4, 4), textcoords="offset points")
-    ax.scatter([], [], c="b", marker="+", label="estimated")
+    ax.scatter([], [], c="b", marker="+", label="estimated" + (f" (error x{mag:g})" if mag > 1 else ""))
     ax.set_xlabel("xyz"[axes[0]])
     ax.set_ylabel("xyz"[axes[1]])
     ax.set_aspect("equal", adjustable="datalim")
