@@ -198,3 +198,19 @@ def test_max_refine_is_exact_while_mutual_matches_fit(matcher, xfeat_params, pai
     keep = capped.valid[order]
     np.testing.assert_array_equal(capped.idx0[order][keep], np.flatnonzero(full.valid))
     np.testing.assert_allclose(capped.kpts0[order][keep], full.kpts0[full.valid], atol=1e-4)
+
+
+def test_blocked_mutual_nn_equals_full_argmax():
+    rng = np.random.default_rng(1)
+    d0 = rng.integers(-2, 3, size=(600, 8)).astype(np.float32)  # small integers: many exact ties
+    d1 = rng.integers(-2, 3, size=(300, 8)).astype(np.float32)
+    d1[7] = d1[3]  # identical columns
+    v0, v1 = rng.random(600) > 0.1, rng.random(300) > 0.1
+    sim = np.where(v0[:, None] & v1[None, :], d0 @ d1.T, -np.inf)
+    m01, m10 = sim.argmax(1), sim.argmax(0)
+    want = (m10[m01] == np.arange(600)) & v0 & v1[m01]
+    got01, best, ok = X.mutual_nn(d0, d1, v0, v1, block=256)
+    np.testing.assert_array_equal(np.asarray(got01)[v0], m01[v0])
+    np.testing.assert_array_equal(np.asarray(ok), want)
+    np.testing.assert_array_equal(np.asarray(best)[v0], sim.max(1)[v0])
+    assert 20 < want.sum() < 300
