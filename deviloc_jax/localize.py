@@ -184,7 +184,9 @@ class Localizer:
     # ------------------------------------------------------------ features, matches
     def features(self, key: str, path: Path):
         """Matcher features of one image (key: its resolved path), extracted once and kept (LRU)."""
-        return self._feats.get_or(key, lambda: self.matcher.extract(self.read_image(path)))
+        import jax
+
+        return self._feats.get_or(key, lambda: jax.block_until_ready(self.matcher.extract(self.read_image(path))))
 
     def _pair_key(self, query: Query, rname: str) -> str:
         """Identifies a pair by both images' resolved paths (names repeat across scenes)."""
