@@ -16,6 +16,10 @@ import numpy as np
 
 # record name -> "module:function"
 BENCHES: dict[str, str] = {
+    "train_step_f32": "deviloc_jax.bench.train:train_step_f32",
+    "train_step_bf16": "deviloc_jax.bench.train:train_step_bf16",
+    "topicfm_640x480": "deviloc_jax.bench.topicfm:topicfm_640x480",
+    "topicfm_864x640": "deviloc_jax.bench.topicfm:topicfm_864x640",
     "pin_2048x1000": "deviloc_jax.bench.core:pin_2048x1000",
     "pin_4096x2000": "deviloc_jax.bench.core:pin_4096x2000",
     "cpa_3x2048": "deviloc_jax.bench.core:cpa_3x2048",

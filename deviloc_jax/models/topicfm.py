@@ -315,10 +315,11 @@ class TopicFormer(nn.Module):
                 feat1 = lay(feat1, seeds, mask1, None)
 
         if self.n_samples == 0:
+            # both images attend to the same seeds: one call on the concatenated tokens
+            both = jnp.concatenate([feat0, feat1], axis=1)
             for aug in feat_aug:
-                feat0 = aug(feat0, seeds, mask0, None)
-                feat1 = aug(feat1, seeds, mask1, None)
-            return feat0, feat1
+                both = aug(both, seeds, mask, None)
+            return both[:, :l], both[:, l:]
         return self._topic_sampling(feat, seeds, feat0, feat1, mask, feat_aug)
 
     def _topic_sampling(self, feat, seeds, feat0, feat1, mask, feat_aug):

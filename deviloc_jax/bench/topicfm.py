@@ -1,0 +1,103 @@
+"""TopicFM benchmarks: one whole pair match (both backbones + TopicFormer + coarse + fine + top-k).
+
+Weights and images: the converted reference checkpoint and the topicfm_pair.npz ScanNet
+frames (resized) when the reference folder is present, else random weights and a
+synthetic textured pair. Speed depends on the weights only through the number of valid
+coarse matches (the fine stage runs on the smallest bucket holding them); the record's
+note says which bucket ran.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from deviloc_jax.bench import Record, flops_of, time_call
+
+
+def bench_pair(h: int, w: int, dtype=None):
+    """(matcher, grey0, grey1, scale, source) for an h x w pair."""
+    import cv2
+
+    from deviloc_jax.crosscheck import reference_dir
+    from deviloc_jax.models.topicfm import TopicFMConfig, TopicFMMatcher, init_params, params_from_checkpoint
+
+    ref = reference_dir()
+    cfg = TopicFMConfig.fast(match_thr=1e-4, border_rm=0)  # the reference fixtures' thresholds
+    if (ref / "deviloc_random.ckpt").exists() and (ref / "topicfm_pair.npz").exists():
+        from deviloc_jax.checkpoint import load_torch_checkpoint
+
+        params, _ = params_from_checkpoint(load_torch_checkpoint(ref / "deviloc_random.ckpt"), cfg)
+        d = np.load(ref / "topicfm_pair.npz")
+        imgs = [cv2.resize(d[k][0], (w, h)) for k in ("image0", "image1")]
+        source = "reference weights, ScanNet pair"
+    else:
+        params = init_params(cfg)
+        rng = np.random.default_rng(0)
+        base = cv2.GaussianBlur(rng.uniform(size=(h + 16, w + 16)).astype(np.float32), (0, 0), 3)
+        imgs = [base[:h, :w], base[16:, 16:]]
+        source = "random weights, synthetic pair"
+    grey = [np.ascontiguousarray(i, np.float32)[..., None] for i in imgs]
+    return TopicFMMatcher(params, cfg, dtype=dtype), grey[0], grey[1], np.array([2.0, 2.0], np.float32), source
+
+
+def _record(name: str, h: int, w: int, runs: int, dtype=None) -> Record:
+    import jax.numpy as jnp
+
+    from deviloc_jax.models.topicfm import fine_buckets
+
+    m, g0, g1, scale, source = bench_pair(h, w, dtype)
+
+    def pair():
+        return m.match(m.extract_grey(g0, scale), m.extract_grey(g1, scale))
+
+    fq, fr = m.extract_grey(g0, scale), m.extract_grey(g1, scale)
+    flops_e = flops_of(m._extract, m.params, jnp.asarray(g0))
+    flops_m = flops_of(m._match, m.params, fq, fr)
+    flops = None if flops_e is None or flops_m is None else 2 * flops_e + flops_m
+    n_valid = int(np.sum(pair().valid))
+    bucket = next(k for k in fine_buckets((h // 8) * (w // 8)) if k >= n_valid)
+    return time_call(name, pair, runs=runs, warmup=1, flops=flops,
+                     note=f"{source}; {n_valid} matches, fine stage on {bucket} cells"
+                          f"{'; ' + str(jnp.dtype(dtype)) + ' backbone' if dtype is not None else ''}")
+
+
+def topicfm_640x480(runs: int = 10) -> Record:
+    return _record("topicfm_640x480", 480, 640, runs)
+
+
+def topicfm_864x640(runs: int = 10) -> Record:
+    return _record("topicfm_864x640", 640, 864, runs)
+
+
+def bf16_drift(h: int = 480, w: int = 640, runs: int = 3) -> dict:
+    """Speed and match drift of a bfloat16 backbone against float32 on the same pair.
+
+    Returns dict(fp32_ms, bf16_ms, n_fp32, n_bf16, identical_coarse (fraction of fp32 coarse
+    matches present in bf16), px_p99 (99th percentile of the fine keypoint error, pixels, over
+    the shared coarse matches), px_max).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from deviloc_jax.models.topicfm import TopicFM
+
+    out, times = {}, {}
+    for tag, dtype in (("fp32", None), ("bf16", jnp.bfloat16)):
+        m, g0, g1, scale, _ = bench_pair(h, w, dtype)
+        model = TopicFM(m.cfg, dtype=dtype)
+        dense = jax.jit(lambda p, *a: model.apply({"params": p}, *a, method=TopicFM.match))
+
+        def pair():
+            a, b = m.extract_grey(g0, scale), m.extract_grey(g1, scale)
+            s = a["scale"][None]
+            return dense(m.params, a["coarse"][None], b["coarse"][None], a["fine"][None], b["fine"][None], s, s)
+
+        out[tag] = jax.tree_util.tree_map(np.asarray, pair())
+        times[tag] = time_call(tag, pair, runs=runs, warmup=0).median_ms
+    a, b = out["fp32"], out["bf16"]
+    va, vb = a["valid"][0], b["valid"][0]
+    same = va & vb & (a["j_ids"][0] == b["j_ids"][0])
+    err = np.concatenate([np.linalg.norm(a[k][0][same] - b[k][0][same], axis=-1) for k in ("mkpts0_f", "mkpts1_f")])
+    return dict(fp32_ms=times["fp32"], bf16_ms=times["bf16"], n_fp32=int(va.sum()), n_bf16=int(vb.sum()),
+                identical_coarse=float(same.sum() / max(va.sum(), 1)),
+                px_p99=float(np.percentile(err, 99)) if err.size else float("nan"),
+                px_max=float(err.max()) if err.size else float("nan"))
