@@ -118,7 +118,7 @@ def test_matcher_matchset(matcher, pair):
     # one compile per image size / per pair
     matcher.extract(pair[0])
     matcher.match(fr, fq)
-    assert matcher._extract._cache_size() == 1 and matcher._match._cache_size() == 1
+    assert matcher._inputs._cache_size() == matcher._extract._cache_size() == matcher._match._cache_size() == 1
 
 
 def test_matcher_padding_does_not_change_valid_matches(matcher, xfeat_params, pair):

@@ -1,15 +1,14 @@
 """XFeat* benchmarks: the full semi-dense matching of one image pair, as the original's
 `match_xfeat_star` does it (both images extracted at scales 0.6 and 1.3, top-k 4000,
 mutual NN, refinement MLP on up to 75% of the features = 3000 mutual matches), plus
-padding to the matcher's default 2048-entry MatchSet, in one jitted call.
+padding to the matcher's default 2048-entry MatchSet: XFeatStarMatcher.extract twice and
+match once, as the pipeline runs it.
 
 Inputs are deterministic synthetic textures: with static shapes the run time does not
 depend on the content. Reference on the same machine kind (brief): PyTorch XFeat*
 ~0.8-1.0 s at 768x512 and ~0.9-1.3 s at 1024x683.
 """
 from __future__ import annotations
-
-import functools
 
 import numpy as np
 
@@ -30,25 +29,27 @@ def _texture(h: int, w: int, seed: int) -> np.ndarray:
 
 
 def _star_pair(h: int, w: int, runs: int) -> Record:
+    import dataclasses
+
     import jax
     import jax.numpy as jnp
 
     from deviloc_jax.models import xfeat as X
 
-    cfg = X.PRESETS["xfeat_star"]
-    params = jax.tree_util.tree_map(jnp.asarray, X.load_xfeat_params())
-    dense = functools.partial(X.dense_features, top_k=cfg.top_k, scales=cfg.star_scales, split=cfg.star_split)
+    matcher = X.XFeatStarMatcher(config=dataclasses.replace(X.PRESETS["xfeat_star"], max_side=max(h, w)))
+    a, b = ((_texture(h, w, seed) * 255).astype(np.uint8) for seed in (0, 1))
 
-    @jax.jit
-    def match_pair(p, a, b):
-        return X._match_pair(p, dense(p, a), dense(p, b), fine_conf=cfg.fine_conf, n_matches=cfg.n_matches,
-                             keypoint_shift=cfg.keypoint_shift, refine_fraction=cfg.refine_fraction)
+    def pair():
+        return matcher.match(matcher.extract(a), matcher.extract(b))
 
-    a, b = jnp.asarray(_texture(h, w, 0)), jnp.asarray(_texture(h, w, 1))
-    rec = time_call(f"xfeat_star_{w}x{h}", lambda: match_pair(params, a, b), runs=runs,
-                    flops=flops_of(match_pair, params, a, b),
-                    note=f"XFeat* pair {w}x{h}, top-k {cfg.top_k}, incl. refinement; torch ~0.8-1.3 s")
-    return rec
+    fa, fb = matcher.extract(a), matcher.extract(b)
+    inputs = matcher._inputs(jnp.asarray(a, jnp.float32) / 255.0)
+    parts = [flops_of(matcher._inputs, jnp.asarray(a, jnp.float32)),
+             flops_of(matcher._extract, matcher.params, inputs, (h, w)), flops_of(matcher._match, matcher.params, fa, fb)]
+    flops = None if None in parts else 2 * parts[0] + 2 * parts[1] + parts[2]
+    cfg = matcher.config
+    return time_call(f"xfeat_star_{w}x{h}", pair, runs=runs, flops=flops,
+                     note=f"XFeat* pair {w}x{h}, top-k {cfg.top_k}, incl. refinement; torch ~0.8-1.3 s")
 
 
 def xfeat_star_768x512(runs: int = 10) -> Record:

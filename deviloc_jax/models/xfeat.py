@@ -593,14 +593,25 @@ def _scaled_size(n: int, s: float) -> int:
     return int(np.floor(n * s))  # torch: floor(input_size * scale_factor) in double
 
 
-def dense_features(params, image, top_k: int = 4000, scales=(0.6, 1.3), split=(0.2, 0.8)) -> DenseFeatures:
-    """XFeat* multi-scale dense extraction of one image [H, W, C] float (jit with static args)."""
+def scale_inputs(image, scales=(0.6, 1.3)) -> tuple:
+    """XFeat* network inputs of one image [H, W, C] float: per scale s, the image resized by
+    factor s (torch scale_factor semantics) and then to multiples of 32. Returns a tuple of
+    [1, h_s, w_s, C] arrays."""
     H, W = image.shape[0], image.shape[1]
+    out = []
+    for s in scales:
+        xs = resize_bilinear(image[None], (_scaled_size(H, s), _scaled_size(W, s)), (1.0 / s, 1.0 / s))
+        out.append(preprocess(xs)[0])
+    return tuple(out)
+
+
+def dense_from_inputs(params, inputs: tuple, image_hw: tuple[int, int], top_k: int = 4000,
+                      scales=(0.6, 1.3), split=(0.2, 0.8)) -> DenseFeatures:
+    """XFeat* dense features from `scale_inputs(image)`; image_hw: (H, W) of that image."""
+    H, W = image_hw
     kpts, descs, scs = [], [], []
-    for s, share in zip(scales, split):
-        hs, ws = _scaled_size(H, s), _scaled_size(W, s)
-        xs = resize_bilinear(image[None], (hs, ws), (1.0 / s, 1.0 / s))
-        x, (rw, rh) = preprocess(xs)
+    for x, s, share in zip(inputs, scales, split):
+        rw, rh = _scaled_size(W, s) / x.shape[2], _scaled_size(H, s) / x.shape[1]
         feats, _, rel = _model_apply(params, x, with_keypoints=False)
         h8, w8 = feats.shape[1], feats.shape[2]
         k = min(int(top_k * share), h8 * w8)
@@ -612,6 +623,14 @@ def dense_features(params, image, top_k: int = 4000, scales=(0.6, 1.3), split=(0
     map_scale = jnp.array([8 * rw / s, 8 * rh / s], jnp.float32)  # of the last (finest) scale
     return DenseFeatures(jnp.concatenate(kpts), jnp.concatenate(descs), jnp.concatenate(scs),
                          _l2_normalize(feats[0]), map_scale)
+
+
+def dense_features(params, image, top_k: int = 4000, scales=(0.6, 1.3), split=(0.2, 0.8)) -> DenseFeatures:
+    """XFeat* multi-scale dense extraction of one image [H, W, C] float (the original's
+    detectAndComputeDense; jit with static args). Jitting `scale_inputs` and
+    `dense_from_inputs` separately is ~1.5x faster on CPU (XLA compiles the resize
+    chain and the network together badly); XFeatStarMatcher does that."""
+    return dense_from_inputs(params, scale_inputs(image, scales), image.shape[:2], top_k, scales, split)
 
 
 def _subpixel_offsets(logits, temp: float = 3.0):
@@ -704,8 +723,9 @@ class XFeatStarMatcher:
         self.params = jax.tree_util.tree_map(jnp.asarray, params if params is not None
                                              else load_xfeat_params(weights))
         c = self.config
-        self._extract = jax.jit(functools.partial(dense_features, top_k=c.top_k, scales=c.star_scales,
-                                                  split=c.star_split))
+        self._inputs = jax.jit(functools.partial(scale_inputs, scales=c.star_scales))
+        self._extract = jax.jit(functools.partial(dense_from_inputs, top_k=c.top_k, scales=c.star_scales,
+                                                  split=c.star_split), static_argnums=2)
         self._match = jax.jit(functools.partial(_match_pair, fine_conf=c.fine_conf, n_matches=c.n_matches,
                                                 keypoint_shift=c.keypoint_shift,
                                                 refine_fraction=c.refine_fraction))
@@ -722,7 +742,8 @@ class XFeatStarMatcher:
             import cv2
 
             image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
-        d = self._extract(self.params, jnp.asarray(image, jnp.float32) / 255.0)
+        inputs = self._inputs(jnp.asarray(image, jnp.float32) / 255.0)
+        d = self._extract(self.params, inputs, (h, w))
         return _to_original(d, jnp.array([W / w, H / h], jnp.float32))
 
     def match(self, query: DenseFeatures, ref: DenseFeatures) -> MatchSet:
