@@ -65,6 +65,8 @@ def _views(rng, n_obs_hits=6):
 
 ORDER = ("kq", "kr", "kr_feats", "valid", "obs_pts2d", "obs_pts3d", "obs_feats", "obs_valid", "K", "T")
 KW = dict(qt_size=2.0, conf_thr=0.1, max_cells=V * N)
+_lift1 = jax.jit(lift_view, static_argnums=1, static_argnames="qt_size")
+_pin = jax.jit(lambda p, *a: PIN(CFG).apply({"params": p}, *a))
 
 
 @pytest.fixture(scope="module")
@@ -75,11 +77,11 @@ def params():
 def test_lift_view_substitutes_observed_points(params):
     x = _views(np.random.default_rng(1))
     v = {k: x[k][0] for k in ORDER}
-    out = jax.jit(lambda p, *a: lift_view(p, CFG, *a, qt_size=2.0))(params, *(v[k] for k in ORDER[1:]))
+    out = _lift1(params, CFG, *(v[k] for k in ORDER[1:]), qt_size=2.0)
     assert np.asarray(out.is_observed)[:6].all() and not np.asarray(out.is_observed)[6:].any()
     np.testing.assert_array_equal(np.asarray(out.pts3d)[:6], v["obs_pts3d"][:6])
     np.testing.assert_array_equal(np.asarray(out.conf)[:6], 1.0)
-    k3, c = jax.jit(lambda p, *a: PIN(CFG).apply({"params": p}, *a))(
+    k3, c = _pin(
         params, v["obs_pts3d"], v["obs_feats"], v["obs_valid"], v["kr"], v["kr_feats"], v["valid"], v["K"], v["T"])
     np.testing.assert_allclose(np.asarray(out.pts3d)[6:], np.asarray(k3)[6:], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(out.conf)[6:], np.asarray(c)[6:], rtol=1e-5, atol=1e-6)
@@ -88,9 +90,8 @@ def test_lift_view_substitutes_observed_points(params):
 def test_infer_2d3d_is_views_then_cpa_and_vmap_equals_loop(params):
     x = _views(np.random.default_rng(2))
     out = infer_2d3d(params, CFG, *(x[k] for k in ORDER), **KW)
-    one = jax.jit(lambda p, *a: lift_view(p, CFG, *a, qt_size=2.0))
     for i in range(V):
-        vi = one(params, *(x[k][i] for k in ORDER[1:]))
+        vi = _lift1(params, CFG, *(x[k][i] for k in ORDER[1:]), qt_size=2.0)
         for a, b in zip(jax.tree_util.tree_map(lambda t: t[i], out.views), vi):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
     m = cpa(x["kq"].reshape(-1, 2), out.views.pts3d.reshape(-1, 3), out.views.conf.reshape(-1),
@@ -121,11 +122,10 @@ def test_infer_2d3d_padding_and_no_retrace(params):
     assert infer_2d3d._cache_size() == size + 1   # only the padded shape was new
 
 
-def test_lift_views_with_distortion_runs(params):
-    x = _views(np.random.default_rng(5))
-    dist = np.zeros((V, 8), np.float32)
+def test_lift_views_with_zero_distortion_equals_plain(params):
+    x = _views(np.random.default_rng(2))
+    plain = infer_2d3d(params, CFG, *(x[k] for k in ORDER), **KW).views
     f = jax.jit(lambda p, *a: lift_views(p, CFG, *a[:-1], qt_size=2.0, dist=a[-1]))
-    g = jax.jit(lambda p, *a: lift_views(p, CFG, *a, qt_size=2.0))
-    a = f(params, *(x[k] for k in ORDER[1:]), dist)
-    b = g(params, *(x[k] for k in ORDER[1:]))
-    np.testing.assert_allclose(a.pts3d, b.pts3d, rtol=1e-4, atol=1e-4)
+    a = f(params, *(x[k] for k in ORDER[1:]), np.zeros((V, 8), np.float32))
+    np.testing.assert_allclose(a.pts3d, plain.pts3d, rtol=1e-4, atol=1e-4)
+    np.testing.assert_array_equal(a.is_observed, plain.is_observed)

@@ -285,11 +285,43 @@ class PIN(nn.Module):
 
 
 def init_params(cfg: PINConfig, key=None) -> dict:
-    """Random PIN params (flax default init; upstream init for the scales and gammas)."""
+    """Random PIN params with PyTorch's default init, as upstream trains from (no compilation).
+
+    Linear weights and biases ~ U(-1/sqrt(fan_in), 1/sqrt(fan_in)); LayerNorm scale 1, bias 0;
+    gamma1/gamma2 1; pts2d_scale and depth_scale 10. key: a jax PRNG key (default PRNGKey(0)).
+    Returns the nested params dict (float32 numpy arrays).
+    """
     key = jax.random.PRNGKey(0) if key is None else key
-    no, nk = 4, 4
-    args = _example_args(cfg, no, nk)
-    return jax.jit(PIN(cfg).init)(key, *args)["params"]
+    data = np.asarray(jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key)
+    rng = np.random.default_rng(data.astype(np.uint32).ravel().tolist())
+    fan_in: dict[tuple, int] = {}
+
+    def leaf(path, x):
+        names = tuple(getattr(k, "key", str(k)) for k in path)
+        if names[-1] == "kernel":
+            fan_in[names[:-1]] = x.shape[0]
+        return names
+
+    shapes = param_shapes(cfg)
+    flat = jax.tree_util.tree_flatten_with_path(shapes)[0]
+    paths = [leaf(p, x) for p, x in flat]
+    out: dict = {}
+    for names, (_, x) in zip(paths, flat):
+        last, parent = names[-1], names[:-1]
+        if last in ("pts2d_scale", "depth_scale"):
+            v = np.full(x.shape, 10.0)
+        elif last in ("gamma1", "gamma2") or (last == "scale"):
+            v = np.ones(x.shape)
+        elif last == "bias" and parent not in fan_in:      # LayerNorm bias
+            v = np.zeros(x.shape)
+        else:                                              # Dense kernel or bias
+            bound = 1.0 / np.sqrt(fan_in[parent])
+            v = rng.uniform(-bound, bound, x.shape)
+        node = out
+        for n in names[:-1]:
+            node = node.setdefault(n, {})
+        node[last] = v.astype(np.float32)
+    return out
 
 
 def _example_args(cfg: PINConfig, no: int, nk: int):
