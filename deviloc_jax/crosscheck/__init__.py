@@ -112,15 +112,30 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="reference folder (default: $DEVILOC_REFERENCE or ../shared/reference)")
     p.add_argument("--only", default=None, help="comma-separated fixture names (e.g. pin_forward,loss)")
     p.add_argument("--json", default=None, help="write results as JSON to this file")
+    p.add_argument("--live", default=None, metavar="UPSTREAM_DIR",
+                   help="also run the original code (a TruongKhang/DeViLoc checkout; needs torch) side by "
+                        "side with the port on seeded random inputs, with the weights of --ckpt")
+    p.add_argument("--ckpt", default=None, help="checkpoint for --live (e.g. deviloc_weights.ckpt)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     ref = reference_dir(args.reference)
-    if not ref.is_dir():
+    if args.live and not args.ckpt:
+        print("--live needs --ckpt FILE (the weights to run both implementations with)", file=sys.stderr)
+        return 2
+    if not ref.is_dir() and not args.live:
         print(f"reference folder not found: {ref}", file=sys.stderr)
         return 2
-    results = run_all(ref, args.only.split(",") if args.only else None)
+    results = run_all(ref, args.only.split(",") if args.only else None) if ref.is_dir() else {}
+    if args.live:
+        from .live import LiveUnavailable, run_live
+
+        try:
+            results["live"] = run_live(args.live, args.ckpt)
+        except LiveUnavailable as e:
+            print(f"--live: {e}", file=sys.stderr)
+            return 2
     if not results:
         print(f"no known fixture in {ref} (known: {', '.join(FIXTURES)})", file=sys.stderr)
         return 2
