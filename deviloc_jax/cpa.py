@@ -14,6 +14,7 @@ Cells beyond `max_cells` are counted in `n_dropped`, never silently lost:
 
     res = cpa(pts2d, pts3d, conf, valid, qt_size=2.0, conf_thr=0.1, max_cells=4096)  # jitted
     res = aggregate(..., on_overflow="raise")                                        # checked
+    pts2d, pts3d, conf = valid_cells(res)        # numpy rows; raises if cells were dropped
 """
 from __future__ import annotations
 
@@ -87,27 +88,32 @@ def cpa(pts2d, pts3d, conf, valid, *, qt_size: float, conf_thr: float | None, ma
     return CPAResult(m2d, m3d, mconf, cell_valid, n_cells, jnp.maximum(n_cells - max_cells, 0))
 
 
-def aggregate(pts2d, pts3d, conf, valid, *, qt_size: float, conf_thr: float | None, max_cells: int,
-              on_overflow: str = "raise") -> CPAResult:
-    """`cpa` plus a check that no cell was dropped.
-
-    on_overflow: "raise" (CPAOverflowError) or "warn" (RuntimeWarning) when
-      n_dropped > 0; the message names the counts and the bound to raise.
-    """
+def check_dropped(res: CPAResult, on_overflow: str = "raise") -> CPAResult:
+    """Raises CPAOverflowError (on_overflow="raise") or warns ("warn") when res dropped cells."""
     if on_overflow not in ("raise", "warn"):
         raise ValueError(f"on_overflow must be 'raise' or 'warn', got {on_overflow!r}")
-    res = cpa(pts2d, pts3d, conf, valid, qt_size=qt_size, conf_thr=conf_thr, max_cells=max_cells)
     n_dropped = int(res.n_dropped)
     if n_dropped:
-        msg = (f"CPA found {int(res.n_cells)} cells but max_cells={max_cells}: {n_dropped} cells "
+        msg = (f"CPA found {int(res.n_cells)} cells but max_cells={res.valid.shape[-1]}: {n_dropped} cells "
                f"dropped; raise max_cells (it must be >= the number of distinct quantized keypoints)")
         if on_overflow == "raise":
             raise CPAOverflowError(msg)
-        warnings.warn(msg, RuntimeWarning, stacklevel=2)
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)
     return res
 
 
-def valid_cells(res: CPAResult) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The valid rows of a CPAResult as numpy: (pts2d [n,2], pts3d [n,3], conf [n])."""
+def aggregate(pts2d, pts3d, conf, valid, *, qt_size: float, conf_thr: float | None, max_cells: int,
+              on_overflow: str = "raise") -> CPAResult:
+    """`cpa` plus `check_dropped`: never returns a result with silently dropped cells."""
+    res = cpa(pts2d, pts3d, conf, valid, qt_size=qt_size, conf_thr=conf_thr, max_cells=max_cells)
+    return check_dropped(res, on_overflow)
+
+
+def valid_cells(res: CPAResult, on_overflow: str = "raise") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The valid rows of a CPAResult as numpy: (pts2d [n,2], pts3d [n,3], conf [n]).
+
+    Checks `n_dropped` first (see `check_dropped`).
+    """
+    check_dropped(res, on_overflow)
     v = np.asarray(res.valid)
     return np.asarray(res.pts2d)[v], np.asarray(res.pts3d)[v], np.asarray(res.conf)[v]

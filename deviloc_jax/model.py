@@ -114,7 +114,8 @@ def infer_2d3d(pin_params, pin_cfg: PINConfig, kq, kr, kr_feats, valid, obs_pts2
     qt_size: pixels, used for both the observed assignment and CPA (upstream config qt_size).
     conf_thr: CPA threshold (inference, upstream 0.1); None = training (keep all).
     max_cells: static size of the merged output (>= V * N is always enough).
-    Returns Deviloc2D3D. Check `merged.n_dropped == 0` (or call `cpa.aggregate` on the views).
+    Returns Deviloc2D3D. `cpa.valid_cells(out.merged)` raises if cells were dropped (never with
+    max_cells >= V * N).
     """
     views = lift_views(pin_params, pin_cfg, kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats, obs_valid,
                        K, T, qt_size=qt_size, dist=dist)

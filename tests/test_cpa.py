@@ -57,6 +57,8 @@ def test_overflow_is_reported_never_silent():
         aggregate(pts2d, pts3d, conf, np.ones(5, bool), qt_size=2.0, conf_thr=None, max_cells=2)
     with pytest.warns(RuntimeWarning, match="2 cells dropped"):
         aggregate(pts2d, pts3d, conf, np.ones(5, bool), qt_size=2.0, conf_thr=None, max_cells=2, on_overflow="warn")
+    with pytest.raises(CPAOverflowError, match="4 cells but max_cells=2"):
+        valid_cells(res)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         aggregate(pts2d, pts3d, conf, np.ones(5, bool), qt_size=2.0, conf_thr=None, max_cells=4)
