@@ -256,3 +256,44 @@ def test_matcher_interface_and_no_retrace(params):
     assert m.trace_counts == {"extract": 1, "match": 1, "sample": 1}
     m.extract(rng.integers(0, 255, (120, 300, 3), np.uint8))   # another size: one more trace
     assert m.trace_counts["extract"] == 2
+
+
+def test_topic_sampling_equals_per_topic_gathering(params):
+    """n_samples > 0 (static shapes, masked) equals the original's gather-run-scatter per topic."""
+    cn = params["coarse_net"]
+    n_samples, c = 3, 256
+    former = tf.TopicFormer(c, 2, ("seed",) * 5, "full", 100, n_samples, 1)
+    rng = np.random.default_rng(4)
+    feat0 = rng.standard_normal((1, 64, c)).astype(np.float32)
+    feat1 = (feat0[:, ::-1] + 0.5 * rng.standard_normal((1, 64, c))).astype(np.float32)
+    got0, got1 = jax.jit(lambda p, a, b: former.apply({"params": p}, a, b))(cn, feat0, feat1)
+
+    layer = lambda name, *a: tf.EncoderLayer(c, 2, "full").apply({"params": cn[name]}, *a)  # noqa: E731
+    feat = np.concatenate([feat0, feat1], axis=1)
+    seeds = cn["seed_tokens"][None]
+    for i in range(5):
+        seeds = layer(f"layers_{i}", seeds, feat)
+    dm = np.einsum("nmd,nkd->nmk", feat, np.asarray(seeds) / c ** 0.5)[0]
+    prob = np.exp(dm - dm.max(1, keepdims=True))
+    prob /= prob.sum(1, keepdims=True)
+    topic = dm.argmax(1)
+    l1 = lambda x: x / np.abs(x).sum()  # noqa: E731
+    theta = l1(l1(prob[:64].sum(0)) * l1(prob[64:].sum(0)))
+    sampled = np.argsort(-theta, kind="stable")[:n_samples]
+    t0, t1 = topic[:64], topic[64:]
+    want0, want1 = feat0[0] * ~np.isin(t0, sampled)[:, None], feat1[0] * ~np.isin(t1, sampled)[:, None]
+    ran = 0
+    for k in sampled:
+        s0, s1 = np.nonzero(t0 == k)[0], np.nonzero(t1 == k)[0]
+        if len(s0) == 0 or len(s1) == 0:
+            continue
+        ran += 1
+        a, b = feat0[:, s0], feat1[:, s1]
+        a, b = layer("feat_aug_0", a, a), layer("feat_aug_0", b, b)
+        a = layer("feat_aug_1", a, b)
+        b = layer("feat_aug_1", b, a)
+        want0[s0], want1[s1] = a[0], b[0]
+    assert ran >= 1
+    np.testing.assert_allclose(got0[0], want0, atol=1e-4, rtol=1e-4)
+    np.testing.assert_allclose(got1[0], want1, atol=1e-4, rtol=1e-4)
+    assert not np.allclose(got0[0], feat0[0], atol=1e-2)  # the sampled topics' tokens did change
