@@ -139,9 +139,12 @@ def test_pin_methods_localize(world, pin, method):
     uv, ok = _project(world.poses[q.name], world.sfm)
     seen = ok & np.any([_project(world.poses[r], world.sfm)[1] for r in world.smap.names], axis=0)
 
-    def exact(res):  # 2D-3D matches that are exactly right (the observed points)
+    def exact(res):  # 2D-3D matches that are exactly right: a map point at its true query pixel
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(world.sfm).query(res.pts3d.astype(np.float64))
         uv3, _ = _project(world.poses[q.name], res.pts3d.astype(np.float64))
-        return int(np.sum(np.linalg.norm(uv3 - res.pts2d, axis=1) < 1e-2))
+        return int(np.sum((d < 1e-4) & (np.linalg.norm(uv3 - res.pts2d, axis=1) < 1e-2)))
 
     # conf_thr 0.9 keeps only observed points (conf 1): random-weight PIN points (conf < 0.9) drop out
     strict = Localizer(world.smap, ExactMatcher(world), _cfg(method, conf_thr=0.9), *pin,
