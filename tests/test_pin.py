@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from deviloc_jax.crosscheck.core import check_pin
-from deviloc_jax.models.pin import (PIN, PINConfig, camera_from_colmap, init_params, pin_key_map,
+from deviloc_jax.models.pin import (PIN, PINConfig, attention, camera_from_colmap, init_params, pin_key_map,
                                     undistort_points)
 
 SMALL = PINConfig(dim_point=16, dim_model=32, nhead=2, n_propa_layers=1, n_infer_layers=1, dim_feat=8)
@@ -165,3 +165,24 @@ def test_camera_from_colmap():
         camera_from_colmap("FISHEYE", [1, 2, 3])
     with pytest.raises(ValueError, match="needs 4 params"):
         camera_from_colmap("SIMPLE_RADIAL", [500, 320, 240])
+
+
+def test_query_blocks_equal_one_block_with_gradients():
+    """The cache-blocked attention (padded last block) gives the values and gradients of one block."""
+    rng = np.random.default_rng(6)
+    qh, kh, vh = (jnp.asarray(rng.normal(size=(2, n, 8)).astype(np.float32)) for n in (40, 24, 24))
+    kv_valid = np.arange(24) < 17
+
+    def f(q, k, v, block_bytes):
+        out = attention(q, k, v, kv_valid, block_bytes)
+        return jnp.sum(out * jnp.cos(jnp.arange(8.0))[None, None, :]), out
+
+    grads = jax.jit(jax.value_and_grad(f, argnums=(0, 1, 2), has_aux=True), static_argnums=3)
+    (_, o1), g1 = grads(qh, kh, vh, None)
+    (_, o2), g2 = grads(qh, kh, vh, 4 * 2 * 24 * 4)   # 16-query blocks: 3 blocks, the last one padded
+    np.testing.assert_allclose(o2, o1, rtol=1e-5, atol=1e-6)
+    for a, b in zip(g1, g2):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
+    assert np.all(np.asarray(g1[1])[:, 17:] == 0)                # masked keys get no gradient
+    w = jax.nn.softmax(jnp.einsum("hqd,hkd->hqk", qh, kh) + jnp.where(kv_valid, 0, -jnp.inf)[None, None, :], axis=-1)
+    np.testing.assert_allclose(o1, jnp.einsum("hqk,hkd->hqd", w, vh), rtol=1e-5, atol=1e-6)
