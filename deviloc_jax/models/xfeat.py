@@ -18,9 +18,10 @@ one adds an offset read on a -4..3 grid. Measured against Strecha's ground-truth
 epipolar geometry and with similarity-warped image copies (eval/relpose.py, docs/results.md
 "XFeat keypoint convention"), the true positions are about +3 (coarse: near the cell
 centre) and +4 (refined: offsets on 0..7 from the cell's top-left pixel, as the training
-labels define them) network pixels further, per axis. `dense_features`/`star_match` keep the original's numbers
-(the cross-check needs them); `XFeatStarMatcher` adds GEOMETRIC_SHIFT by default
-(config "xfeat_star"; "xfeat_star_original" keeps the original's coordinates).
+labels define them) network pixels further, per axis. `dense_features` / `star_match`
+keep the original's numbers (the cross-check needs them); `XFeatStarMatcher` adds
+GEOMETRIC_SHIFT by default (preset "xfeat_star"; "xfeat_star_original" keeps the
+original's coordinates).
 Network pixels go back to the input by a plain ratio (x * W / W') as in the original;
 `XFeatStarMatcher` resizes large images itself and maps back with the pixel-centre rule
 (x + 0.5) * r - 0.5. Add 0.5 for COLMAP (`matching.to_colmap_pixels`).
@@ -64,12 +65,10 @@ BN_EPS = 1e-5
 
 @dataclasses.dataclass(frozen=True)
 class XFeatConfig:
-    """Inference settings of XFeat (sparse) and XFeat* (semi-dense).
+    """Settings of XFeatStarMatcher (XFeat*, semi-dense). Sparse XFeat (`detect_and_compute`,
+    `mutual_nn`) takes its settings as arguments.
 
-    top_k: sparse keypoints per image (detectAndCompute) or dense features per image (XFeat*).
-    detection_threshold: minimum keypoint-heatmap value of a sparse keypoint.
-    nms_size: window of the sparse non-maximum suppression.
-    min_cossim: sparse MNN matches need cosine similarity above this (<= 0: no threshold).
+    top_k: dense features per image.
     star_scales: the two image scales of XFeat*; star_split: share of top_k taken at each.
     fine_conf: XFeat* refinement confidence a match must exceed.
     max_side: XFeatStarMatcher resizes images whose longer side exceeds this (INTER_AREA).
@@ -83,9 +82,6 @@ class XFeatConfig:
     """
 
     top_k: int = 4000
-    detection_threshold: float = 0.05
-    nms_size: int = 5
-    min_cossim: float = -1.0
     star_scales: tuple[float, float] = (0.6, 1.3)
     star_split: tuple[float, float] = (0.2, 0.8)
     fine_conf: float = 0.25
@@ -105,8 +101,6 @@ PRESETS = {
     "xfeat_star": XFeatConfig(keypoint_shift=GEOMETRIC_SHIFT),
     # the same with the original's keypoint coordinates
     "xfeat_star_original": XFeatConfig(),
-    # the original's match_xfeat / detectAndCompute (sparse, 4096 keypoints, MNN without threshold)
-    "xfeat_sparse": XFeatConfig(top_k=4096),
 }
 
 
