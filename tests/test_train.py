@@ -183,13 +183,14 @@ def fixed_batch_run(cache):
     fn = step.make_train_step(TINY, b.steps_per_epoch)
     state = step.init_state(TINY, b.steps_per_epoch)
     batch = step.put_batch(b.batch(0, 0), None)
-    losses, after2 = [], None
+    losses, norms, after2 = [], [], None
     for i in range(6):
         state, m = fn(state, batch)
         losses.append(float(m["loss"]))
+        norms.append(float(m["grad_norm"]))
         if i == 1:
             after2 = jax.tree_util.tree_map(lambda x: np.array(x, copy=True), state.params)
-    return losses, after2, fn, state, m
+    return losses, (norms, after2), fn, state, m
 
 
 def test_tiny_training_lowers_loss_on_fixed_batch(fixed_batch_run):
@@ -259,30 +260,36 @@ _SHARDED = textwrap.dedent("""
     fn = step.make_train_step(cfg, b.steps_per_epoch, mesh)
     batch = step.put_batch(b.batch(0, 0), mesh)
     assert batch["kq"].sharding.spec[0] == "data" and len(batch["kq"].addressable_shards) == 2
+    losses, norms = [], []
     for _ in range(2):
         state, m = fn(state, batch)
+        losses.append(float(m["loss"]))
+        norms.append(float(m["grad_norm"]))
     leaves = jax.tree_util.tree_leaves(state.params)
     assert leaves[0].sharding.is_fully_replicated
-    np.savez(out, loss=float(m["loss"]), *[np.asarray(x) for x in leaves])
+    np.savez(out, losses=losses, norms=norms, *[np.asarray(x) for x in leaves])
 """)
 
 
 def test_sharded_step_equals_single_device(cache, fixed_batch_run, tmp_path):
     """Two steps with the batch sharded over 2 CPU devices == two single-device steps."""
     _, files = cache
-    losses, after2, *_ = fixed_batch_run
+    losses, (norms, after2), *_ = fixed_batch_run
     env = os.environ | {"XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
     out = tmp_path / "sharded.npz"
     proc = subprocess.run([sys.executable, "-c", _SHARDED, str(out), *map(str, files)], capture_output=True,
                           text=True, env=env, cwd=ROOT, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     with np.load(out) as z:
-        assert float(z["loss"]) == pytest.approx(losses[1], rel=1e-5)
-        sharded = [z[f"arr_{i}"] for i in range(len(z.files) - 1)]
+        np.testing.assert_allclose(z["losses"], losses[:2], rtol=1e-5)
+        np.testing.assert_allclose(z["norms"], norms[:2], rtol=1e-5)      # the gradients agree
+        sharded = [z[f"arr_{i}"] for i in range(len(z.files) - 2)]
     single = jax.tree_util.tree_leaves(after2)
     assert len(sharded) == len(single)
-    for a, b in zip(single, sharded):
-        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
+    diff = np.concatenate([np.abs(b - a).ravel() for a, b in zip(single, sharded)])
+    # Adam's first steps are ~ lr * sign(g): entries whose gradient is ~eps may flip on
+    # float-rounding noise, so allow a few of them, bounded by the step size
+    assert np.mean(diff <= 1e-6) > 0.999 and diff.max() <= 2 * 2 * TINY.lr
 
 
 def test_config_files_and_presets(tmp_path):

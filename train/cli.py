@@ -24,6 +24,9 @@ def register(subparsers) -> None:
     p.add_argument("--cache", default=None, help="feature cache directory (default WORKDIR/cache)")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --workdir")
     p.add_argument("--max-steps", type=int, default=None, help="override the number of steps")
+    p.add_argument("--export", default=None, metavar="DIR",
+                   help="after training, write the final PIN as float16 shipping weights to DIR "
+                        "(deviloc_jax.weights format, e.g. deviloc_jax/weights/pin_xfeat)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -44,5 +47,14 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, data=args.data, max_steps=args.max_steps)
     summary = fit(cfg, Path(args.workdir), _datasets_root(args.datasets), resume=args.resume,
                   cache_root=Path(args.cache) if args.cache else None, progress=not args.no_progress)
+    if args.export:
+        from deviloc_jax.checkpoint import load_params
+        from deviloc_jax.weights import export_pin
+
+        from .step import pin_config
+
+        params, _ = load_params(Path(args.workdir) / "pin_final")
+        export_pin(params, pin_config(cfg), args.export, {"train": cfg.to_dict(), "summary": summary})
+        summary["exported"] = str(args.export)
     print(json.dumps(summary, indent=1))
     return 0

@@ -7,10 +7,11 @@ Presets:
   megadepth  the paper's setup: MegaDepth in the upstream preprocessed layout, TopicFM
              features, 2 random top-k references, image size 864, 8000 observed points,
              AdamW 1e-3 / wd 1e-3, x0.5 at epochs 5..30, clip 1.0, 50 epochs.
-  synthetic  what runs on a CPU here (~30 min on 2 cores): 16 generated scenes (+ the
+  synthetic  what runs on a CPU here (~35 min on 2 busy cores): 16 generated scenes (+ the
              7-Scenes frames; the MegaDepth pair and 3 more scenes validate), XFeat*
              features, 2 of 4 co-visible references, 512 matches and 512 observed points
-             per view, 10 epochs with the decay at epochs 5 and 8 (upstream's rule, shorter).
+             per view, 5 epochs (430 steps of 2 queries) with the decay at epochs 3 and 4
+             (upstream's rule, shortened).
   tiny       a smoke run for tests: 2 small synthetic scenes, oracle matches, a few steps.
 """
 from __future__ import annotations
@@ -124,7 +125,7 @@ PRESETS: dict[str, TrainConfig] = {
         random_topk=True, n_matches=2048, n_obs=8000, min_obs=50, img_size=864, depth_hw=(1600, 1600),
         batch_size=4, epochs=50, qt_size=4.0, real_sources=(), val_every=5000, ckpt_every=1000,
         log_every=50, pnp_max_error=5.0, obs_dropout=0.0),
-    "synthetic": TrainConfig(n_scenes=16, n_val_scenes=3, scene_views=(7, 3), epochs=10, lr_milestones=(5, 8),
+    "synthetic": TrainConfig(n_scenes=16, n_val_scenes=3, scene_views=(7, 3), epochs=5, lr_milestones=(3, 4),
                              val_every=100, ckpt_every=50, log_every=10),
     "tiny": TrainConfig(
         matcher="oracle", n_scenes=2, n_val_scenes=1, scene_views=(5, 3), image_hw=(96, 128),

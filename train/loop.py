@@ -120,5 +120,7 @@ def fit(cfg: TrainConfig, workdir: str | Path, datasets_root: Path | None, resum
     bar.close()
     ckpt.close()
     params = _host(state.params)
+    if not val:                                   # nothing left to train (a finished run resumed)
+        val = validate(params, cfg, val_files)
     save_params(workdir / "pin_final", params, {"pin": pin_config(cfg).__dict__, "train": cfg.to_dict()})
     return {"step": step, "wall_s": time.time() - t0, **val}

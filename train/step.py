@@ -154,7 +154,9 @@ def put_batch(batch: dict, mesh: Mesh | None) -> dict:
     if mesh is None:
         return {k: jnp.asarray(v) for k, v in batch.items()}
     shard = NamedSharding(mesh, P("data"))
-    return {k: jax.device_put(v, shard) for k, v in batch.items()}
+    # every process holds the whole global batch: each device takes its slice (multi-host safe)
+    return {k: jax.make_array_from_callback(np.shape(v), shard, lambda idx, v=v: np.asarray(v)[idx])
+            for k, v in batch.items()}
 
 
 def replicate(tree, mesh: Mesh | None):

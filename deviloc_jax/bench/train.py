@@ -1,0 +1,56 @@
+"""Benchmarks of the PIN training step (synthetic-preset sizes, random inputs).
+
+train_step_f32:  B=2 queries x V=2 views, 512 matches, 512 observed points, PIN "xfeat",
+                 float32 matmuls (the default).
+train_step_bf16: the same step with jax.default_matmul_precision("bfloat16") (the
+                 mixed-precision option: bf16 matmul inputs, f32 accumulation and params).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from deviloc_jax.bench import Record, flops_of, time_call
+
+
+def _batch(B: int, V: int, N: int, No: int, C: int, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    K = np.array([[520.0, 0, 319.5], [0, 520, 239.5], [0, 0, 1]], np.float32)
+    T = np.eye(4, dtype=np.float32)
+    f = np.float32
+    return {"kq": rng.uniform(0, 479, (B, V, N, 2)).astype(f), "kr": rng.uniform(0, 479, (B, V, N, 2)).astype(f),
+            "kr_feats": rng.normal(size=(B, V, N, C)).astype(np.float16), "valid": np.ones((B, V, N), bool),
+            "obs_pts2d": rng.uniform(0, 479, (B, V, No, 2)).astype(f),
+            "obs_pts3d": rng.uniform([-3, -3, 4], [3, 3, 12], (B, V, No, 3)).astype(f),
+            "obs_feats": rng.normal(size=(B, V, No, C)).astype(np.float16), "obs_valid": np.ones((B, V, No), bool),
+            "K": np.broadcast_to(K, (B, V, 3, 3)).copy(), "T": np.broadcast_to(T, (B, V, 4, 4)).copy(),
+            "q_K": np.broadcast_to(K, (B, 3, 3)).copy(), "q_T": np.broadcast_to(T, (B, 4, 4)).copy(),
+            "q_depth": np.full((B, 480, 640), 8.0, np.float16)}
+
+
+def _train_step(precision: str, runs: int) -> Record:
+    from train.config import load_config
+    from train.step import init_state, make_train_step, pin_config, put_batch
+
+    cfg = dataclasses.replace(load_config("synthetic"), matmul_precision=precision)
+    batch = put_batch(_batch(cfg.batch_size, cfg.n_refs, cfg.n_matches, cfg.n_obs, pin_config(cfg).dim_feat), None)
+    fn = make_train_step(cfg, 86)
+    state = [init_state(cfg, 86)]
+    flops = flops_of(fn, state[0], batch)
+
+    def call():
+        state[0], m = fn(state[0], batch)
+        return m["loss"]
+
+    return time_call(f"train_step_{'bf16' if precision == 'bfloat16' else 'f32'}", call, runs=runs, flops=flops,
+                     note=f"PIN train step B={cfg.batch_size} V={cfg.n_refs} N={cfg.n_matches} No={cfg.n_obs}, "
+                          f"matmul precision {precision}")
+
+
+def train_step_f32(runs: int = 10) -> Record:
+    return _train_step("highest", runs)
+
+
+def train_step_bf16(runs: int = 10) -> Record:
+    return _train_step("bfloat16", runs)

@@ -1,0 +1,56 @@
+"""PIN weights trained for this project and shipped with the package.
+
+    params, cfg = load_pin("xfeat")       # float32 params + PINConfig, for XFeatStarMatcher features
+
+`pin_xfeat/` (see its MODEL_CARD.md) is PIN (PINConfig preset "xfeat", dim_feat 64)
+trained with `deviloc-jax train --config synthetic` on XFeat* features. It is stored in
+the `save_params` format with float16 arrays (small); `load_pin` returns float32.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from deviloc_jax.checkpoint import CheckpointError, load_params, save_params
+
+WEIGHTS_DIR = Path(__file__).resolve().parent
+
+# matcher name -> shipped PIN directory
+DEFAULT_PIN = {"xfeat": "pin_xfeat"}
+
+
+def load_pin(matcher: str = "xfeat", directory: str | os.PathLike | None = None):
+    """The shipped PIN for a matcher (or the PIN saved in `directory`).
+
+    Returns (params: nested dict of float32 np.ndarray, PINConfig).
+    Raises CheckpointError when no weights exist for the matcher or the files are unreadable.
+    """
+    from deviloc_jax.models.pin import PINConfig
+
+    if directory is None:
+        if matcher not in DEFAULT_PIN:
+            raise CheckpointError(f"no shipped PIN for matcher {matcher!r}; shipped: {sorted(DEFAULT_PIN)}")
+        directory = WEIGHTS_DIR / DEFAULT_PIN[matcher]
+    params, config = load_params(directory)
+    if "pin" not in config:
+        raise CheckpointError(f"{directory}/config.json has no 'pin' entry (PINConfig fields)")
+    params = _tree_map(lambda x: np.asarray(x, np.float32), params)
+    return params, PINConfig.from_dict(config["pin"])
+
+
+def export_pin(params, pin_config, directory: str | os.PathLike, meta: dict | None = None,
+               dtype=np.float16) -> None:
+    """Writes PIN params for shipping: `save_params` format, arrays cast to `dtype`.
+
+    params: nested dict of arrays; pin_config: PINConfig; meta: extra JSON (training summary).
+    """
+    cast = _tree_map(lambda x: np.asarray(x, dtype), params)
+    save_params(directory, cast, {"pin": pin_config.to_dict(), "dtype": np.dtype(dtype).name, **(meta or {})})
+
+
+def _tree_map(fn, tree):
+    if isinstance(tree, dict):
+        return {k: _tree_map(fn, v) for k, v in tree.items()}
+    return fn(tree)
