@@ -81,7 +81,8 @@ def default_pin_weights(matcher: str) -> Path | None:
 
 
 def load_pin(weights: str | os.PathLike | None, matcher: str):
-    """(params, PINConfig) from a converted-params folder or a torch checkpoint (.ckpt)."""
+    """(params, PINConfig) from a converted-params folder (save_params / weights.export_pin format;
+    default: the shipped deviloc_jax/weights/pin_<matcher>) or a torch checkpoint (.ckpt)."""
     from deviloc_jax.models.pin import PINConfig, params_from_checkpoint
 
     path = Path(weights) if weights is not None else default_pin_weights(matcher)
@@ -91,7 +92,10 @@ def load_pin(weights: str | os.PathLike | None, matcher: str):
     if path.is_dir():
         from deviloc_jax.checkpoint import load_params
 
-        params, config = load_params(path)
+        import jax
+
+        params, config = load_params(path)  # shipped weights may be float16: compute in float32
+        params = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), params)
         config = config.get("pin", config)
     else:
         from deviloc_jax.checkpoint import load_torch_checkpoint
