@@ -33,16 +33,17 @@ def assign_observed(kr, kr_valid, obs_pts2d, obs_pts3d, obs_valid, qt_size: floa
 
     A keypoint is observed when its nearest valid observed point is closer than
     qt_size pixels (strictly); it then takes that point's 3D position. Ties in the
-    nearest distance go to the lowest observed index.
+    nearest distance go to the lowest observed index. Distances are exact; upstream's torch.cdist
+    uses its matmul form for > 25 points, which can differ by ~1e-4 px right at the threshold.
     kr: [Nk, 2] reference keypoints; kr_valid: [Nk] bool.
     obs_pts2d: [No, 2] observed keypoints (same pixels); obs_pts3d: [No, 3]; obs_valid: [No] bool.
     Returns (pts3d [Nk, 3] (0 where not observed), is_observed [Nk] bool).
     """
     diff = kr[:, None, :] - obs_pts2d[None, :, :]
-    dist = jnp.sqrt(jnp.sum(diff * diff, axis=-1))          # [Nk, No]
-    dist = jnp.where(obs_valid[None, :].astype(bool), dist, jnp.inf)
-    nearest = jnp.argmin(dist, axis=1)
-    is_observed = kr_valid.astype(bool) & (jnp.min(dist, axis=1) < qt_size)
+    sq = jnp.where(obs_valid[None, :].astype(bool), jnp.sum(diff * diff, axis=-1), jnp.inf)   # [Nk, No]
+    nearest = jnp.argmin(sq, axis=1)                          # one fused pass, [Nk, No] never stored
+    d = kr - obs_pts2d[nearest]
+    is_observed = kr_valid.astype(bool) & jnp.any(obs_valid) & (jnp.sqrt(jnp.sum(d * d, axis=-1)) < qt_size)
     pts3d = jnp.where(is_observed[:, None], obs_pts3d[nearest], 0.0)
     return pts3d, is_observed
 
