@@ -195,18 +195,44 @@ def _read_rgb(path: Path) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
+def _resized(img: np.ndarray, max_side: int) -> tuple[np.ndarray, np.ndarray]:
+    """(image resized like XFeatStarMatcher does (INTER_AREA), [2] original / resized ratio)."""
+    import cv2
+
+    from deviloc_jax.models.xfeat import _fit_size
+
+    h, w = _fit_size(img.shape[0], img.shape[1], max_side)
+    small = img if (h, w) == img.shape[:2] else cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+    return small, np.array([img.shape[1] / w, img.shape[0] / h])
+
+
 def evaluate(strecha_dir: Path, matcher, scenes=SCENES) -> dict:
-    """Runs every consecutive pair of `scenes`. Returns per-pair records, AUCs per variant, offset fit."""
+    """Runs every consecutive pair of `scenes`.
+
+    Returns per-pair records, AUCs per variant, the XFeat* offset fit, the same fit for sparse
+    XFeat matches (control: shifts in original pixels, expected ~0) and `warp_offsets` on the
+    middle image of the first scene.
+    """
+    import functools
+
     import jax
+    import jax.numpy as jnp
 
     from deviloc_jax.datasets.strecha import load_scene
     from deviloc_jax.models import xfeat as X
 
     star = jax.jit(lambda p, q, r: X.star_match(p, q, r, matcher.config.fine_conf))
-    records, fit_pairs = [], []
+    detect = jax.jit(functools.partial(X.detect_and_compute, top_k=4096))
+    sparse_mnn = jax.jit(functools.partial(X.mutual_nn, min_cossim=0.82))  # the original's match() default
+    records, fit_pairs, sparse_pairs = [], [], []
     for scene_name in scenes:
         scene = load_scene(Path(strecha_dir) / scene_name)
-        feats = {n: matcher.extract(_read_rgb(scene.image_dir / n)) for n in scene.names}
+        images = {n: _read_rgb(scene.image_dir / n) for n in scene.names}
+        feats = {n: matcher.extract(img) for n, img in images.items()}
+        sparse = {}
+        for n, img in images.items():
+            small, ratio = _resized(img, matcher.config.max_side)
+            sparse[n] = (jax.device_get(detect(matcher.params, jnp.asarray(small, jnp.float32))), ratio)
         for q, r in zip(scene.names[:-1], scene.names[1:]):
             fq, fr = feats[q], feats[r]
             m = jax.device_get(star(matcher.params, fq, fr))
@@ -226,17 +252,20 @@ def evaluate(strecha_dir: Path, matcher, scenes=SCENES) -> dict:
                              "median_sampson_px": float(np.median(d)), "within_1px": float(np.mean(d < 1.0))}
             records.append(rec)
             fit_pairs.append({"F": F, "kq": kq, "kr": kr, "sq": sq, "sr": sr})
+            (sp_q, rat_q), (sp_r, rat_r) = sparse[q], sparse[r]
+            m01, _, ok = jax.device_get(sparse_mnn(sp_q.descriptors, sp_r.descriptors, sp_q.valid, sp_r.valid))
+            # network pixels -> original pixels (pixel centres) -> COLMAP
+            skq = (sp_q.keypoints[ok] + 0.5) * rat_q[None] - 0.5 + 0.5
+            skr = (sp_r.keypoints[m01[ok]] + 0.5) * rat_r[None] - 0.5 + 0.5
+            sparse_pairs.append({"F": F, "kq": skq, "kr": skr, "sq": np.ones_like(skq), "sr": np.ones_like(skr)})
             print(f"{scene_name} {q}->{r}: {rec['n_matches']} matches, "
                   + ", ".join(f"{k} {rec[k]['err']:.2f} deg" for k in VARIANTS), flush=True)
     auc = {name: dict(zip([f"auc@{int(t)}" for t in THRESHOLDS], pose_auc([r[name]["err"] for r in records])))
            for name in VARIANTS}
-    import cv2
-
     scene = load_scene(Path(strecha_dir) / scenes[0])
-    img = _read_rgb(scene.image_dir / scene.names[len(scene.names) // 2])
-    h, w = X._fit_size(img.shape[0], img.shape[1], matcher.config.max_side)
-    warps = warp_offsets(matcher, cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA))
-    return {"pairs": records, "auc": auc, "offset_fit": fit_offsets(fit_pairs), "warp_offsets": warps,
+    middle, _ = _resized(_read_rgb(scene.image_dir / scene.names[len(scene.names) // 2]), matcher.config.max_side)
+    return {"pairs": records, "auc": auc, "offset_fit": fit_offsets(fit_pairs),
+            "sparse_offset_fit": fit_offsets(sparse_pairs), "warp_offsets": warp_offsets(matcher, middle),
             "matcher": {"max_side": matcher.config.max_side, "top_k": matcher.config.top_k,
                         "fine_conf": matcher.config.fine_conf}}
 
@@ -259,6 +288,10 @@ def format_summary(res: dict) -> str:
                  "{:+.3f} {:+.3f} (se {:.3f}), a-b = {:+.3f} {:+.3f} (se {:.3f}); RMS Sampson {:.3f} -> {:.3f} px "
                  "on {} matches".format(*f["a"], max(f["a_se"]), *f["b"], max(f["b_se"]), *f["a_minus_b"],
                                         max(f["a_minus_b_se"]), f["rms_before_px"], f["rms_after_px"], f["n"]))
+    f = res["sparse_offset_fit"]
+    lines.append("sparse XFeat control (original px): a = {:+.2f} {:+.2f} (se {:.2f}), b = {:+.2f} {:+.2f} "
+                 "(se {:.2f}); RMS Sampson {:.3f} -> {:.3f} px on {} matches".format(
+                     *f["a"], max(f["a_se"]), *f["b"], max(f["b_se"]), f["rms_before_px"], f["rms_after_px"], f["n"]))
     for wo in res["warp_offsets"]:
         lines.append("warp zoom {:.2f} rot {:+.0f} deg: a = {:+.2f} {:+.2f}, b = {:+.2f} {:+.2f} (network px), "
                      "median error {:.2f} -> {:.2f} px on {} matches".format(

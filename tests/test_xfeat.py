@@ -214,3 +214,37 @@ def test_blocked_mutual_nn_equals_full_argmax():
     np.testing.assert_array_equal(np.asarray(ok), want)
     np.testing.assert_array_equal(np.asarray(best)[v0], sim.max(1)[v0])
     assert 20 < want.sum() < 300
+
+
+def test_relpose_auc_and_offset_fit_recover_known_values():
+    from eval.relpose import angle_errors, fit_offsets, fundamental, pose_auc, relative_pose, sampson
+
+    np.testing.assert_allclose(pose_auc([0.0, 0.0]), [1.0, 1.0, 1.0])
+    # errors 0, 10, 30 deg; recall curve (0, 1/3), (10, 2/3) integrated by trapezoids as in LoFTR:
+    # AUC@20 = (10 * (1/3 + 2/3) / 2 + 10 * 2/3) / 20 = 7/12
+    np.testing.assert_allclose(pose_auc([0.0, 10.0, 30.0]), [1 / 3, 1 / 3, 7 / 12], atol=1e-9)
+    rng = np.random.default_rng(0)
+    K = np.array([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])
+    th = np.radians(5)
+    T_q, T_r = np.eye(4), np.eye(4)
+    T_r[:3, :3] = [[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]]
+    T_r[:3, 3] = [-1.0, 0.2, 0.1]
+    R, t = relative_pose(T_q, T_r)
+    assert angle_errors(R, t, R, 2 * t) == pytest.approx((0.0, 0.0), abs=1e-3)
+    assert angle_errors(R, t, np.eye(3), t)[0] == pytest.approx(5.0, abs=1e-6)
+    pairs = []
+    for _ in range(3):
+        X3 = np.c_[rng.uniform(-3, 3, (400, 2)), rng.uniform(6, 12, 400)]
+        proj = lambda T: (X3 @ T[:3, :3].T + T[:3, 3]) @ K.T
+        pq, pr = proj(T_q), proj(T_r)
+        kq, kr = pq[:, :2] / pq[:, 2:], pr[:, :2] / pr[:, 2:]
+        sq = np.where(rng.random((400, 1)) < 0.5, 1.0, 2.5) * np.ones((1, 2))
+        sr = np.where(rng.random((400, 1)) < 0.5, 1.0, 2.5) * np.ones((1, 2))
+        # measured keypoints are true ones minus a (query) and b (reference) network px
+        pairs.append({"F": fundamental(K, K, R, t), "kq": kq - np.array([1.5, -0.5]) * sq,
+                      "kr": kr - np.array([0.5, 2.0]) * sr, "sq": sq, "sr": sr})
+    assert np.abs(sampson(pairs[0]["F"], kq, kr)).max() < 1e-6
+    fit = fit_offsets(pairs)
+    np.testing.assert_allclose(fit["a"], [1.5, -0.5], atol=0.05)
+    np.testing.assert_allclose(fit["b"], [0.5, 2.0], atol=0.05)
+    assert fit["rms_after_px"] < 1e-3 < fit["rms_before_px"]
