@@ -229,7 +229,12 @@ class Localizer:
 
     # --------------------------------------------------------------- 2D-3D per method
     def _views(self, query: Query, refs: list[str], timings: dict):
-        """Stacked, view-padded matcher outputs and observed points for `refs` (V = topk)."""
+        """Stacked, view-padded matcher outputs and observed points for `refs` (V = topk).
+
+        Returns kq, kr [V, n, 2], valid, conf [V, n], o2d [V, P, 2], o3d [V, P, 3], ovalid [V, P]
+        with n <= matcher.n_matches the power-of-two bucket of the largest valid count (the
+        padding PIN would otherwise process) and P from `obs_size`.
+        """
         V, N = self.cfg.topk, self.matcher.n_matches
         kq = np.zeros((V, N, 2), np.float32)
         kr = np.zeros((V, N, 2), np.float32)
@@ -246,6 +251,11 @@ class Localizer:
             kq[v], kr[v], valid[v], conf[v] = m.kq, m.kr, m.valid, m.conf
             obs = self.observed(r, P)
             o2d[v], o3d[v], ovalid[v] = obs.xy, obs.xyz, obs.valid
+        # MatchSets put valid entries first: cut the common padding to a power-of-two bucket
+        counts = valid.sum(1)
+        if all(valid[v, :c].all() for v, c in enumerate(counts)):
+            n = min(N, max(256, 1 << (max(int(counts.max()), 1) - 1).bit_length()))
+            kq, kr, valid, conf = kq[:, :n], kr[:, :n], valid[:, :n], conf[:, :n]
         return kq, kr, valid, conf, o2d, o3d, ovalid
 
     def _pin_inputs(self, query: Query, refs: list[str], kr, o2d, timings: dict):

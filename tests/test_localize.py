@@ -247,3 +247,21 @@ def test_observed_padding_bucket(world):
     capped = Localizer(world.smap, ExactMatcher(world), LocalizeConfig(method="baseline", max_obs=200),
                        read_image=world.read_image)
     assert capped.obs_size(world.smap.names) == 200
+
+
+def test_match_padding_is_trimmed_losslessly(world):
+    class Wide(ExactMatcher):  # the same matches padded to 2048
+        n_matches = 2048
+
+        def match(self, fq, fr):
+            m = super().match(fq, fr)
+            return MatchSet(*(np.concatenate([a, np.zeros((2048 - N_MATCHES,) + a.shape[1:], a.dtype)]) for a in m))
+
+    loc = Localizer(world.smap, Wide(world), _cfg("baseline"), read_image=world.read_image)
+    q = world.queries()[0]
+    kq, kr, valid, conf, *_ = loc._views(q, world.smap.names, {})
+    full = [ExactMatcher(world).match(q.name, r) for r in world.smap.names]
+    n = max(int(m.valid.sum()) for m in full)
+    assert kq.shape == (4, 1 << (n - 1).bit_length(), 2) and kq.shape[1] <= 512
+    assert valid.sum() == sum(int(m.valid.sum()) for m in full)
+    np.testing.assert_array_equal(kr[1][valid[1]], full[1].kr[full[1].valid])
