@@ -200,8 +200,10 @@ def test_batched_pairs_with_masks_equal_single_pairs(params):
     rng = np.random.default_rng(2)
     imgs = rng.uniform(size=(2, 2, 128, 128, 1)).astype(np.float32)
     imgs[1, 1] = np.roll(imgs[1, 0], (8, 8), axis=(0, 1))
-    mask = np.ones((2, 16, 16), bool)
-    mask[1, :, 12:] = False
+    pixel_mask = np.ones((2, 128, 128), bool)
+    pixel_mask[1, :, 96:] = False
+    mask = np.asarray(tf.coarse_mask(pixel_mask))
+    assert mask.shape == (2, 16, 16) and mask[1, :, :12].all() and not mask[1, :, 12:].any()
     imgs[1, :, :, 96:] = 0.0
     s = jnp.ones((2, 2))
     both = run(params, imgs[:, 0], imgs[:, 1], s, s, mask, mask)
@@ -254,8 +256,12 @@ def test_matcher_interface_and_no_retrace(params):
         m.match(m.extract(img), fr)
         m.sample(fr, xy + 1.0)
     assert m.trace_counts == {"extract": 1, "match": 1, "sample": 1}
-    m.extract(rng.integers(0, 255, (120, 300, 3), np.uint8))   # another size: one more trace
-    assert m.trace_counts["extract"] == 2
+    other = m.extract(rng.integers(0, 255, (120, 300, 3), np.uint8))   # another size: one more trace
+    assert m.trace_counts["extract"] == 2 and other["coarse"].shape == (8, 20, 256)
+    ms2 = m.match(fq, other)                                              # pair of different sizes
+    assert m.trace_counts["match"] == 2 and ms2.kq.shape == (64, 2)
+    kr = np.asarray(ms2.kr)[np.asarray(ms2.valid)]
+    assert len(kr) and np.all(kr >= -8) and np.all(kr <= np.array([300, 120]) + 8)
 
 
 def test_topic_sampling_equals_per_topic_gathering(params):

@@ -9,14 +9,13 @@ re-sorted by confidence and cut to `n_matches`.
 
 Layout: images NHWC ([B, H, W, 1], grey in [0, 1]); coarse grid at 1/8 and fine
 maps at 1/2 of the image; cell index i = y * Wc + x (row-major, as the original).
-Keypoints are in original-image pixels, integer = pixel centre of the cell's
-top-left pixel position times the stride, as in the original.
+Keypoints are in original-image pixels as the original gives them: a coarse cell
+(x, y) is at (x, y) * 8 * scale, fine offsets are added in units of 2 * scale.
 """
 from __future__ import annotations
 
 import dataclasses
-import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Mapping
 
 import jax
