@@ -166,14 +166,25 @@ def test_original_preset_reproduces_fixture_matches(xfeat_params, reference, pai
 
 def test_sample_reads_the_dense_map(matcher, pair):
     f = matcher.extract(pair[1])
-    ms = np.asarray(f.map_scale)
+    ms, mo = np.asarray(f.map_scale), np.asarray(f.map_origin)
+    np.testing.assert_allclose(mo, [0.5, 0.5])  # 768x512 -> 384x256: network pixel 0 is original 0.5
     cells = np.array([[0, 0], [5, 3], [40, 20]], np.float32)  # (column, row) of the map
-    got = np.asarray(matcher.sample(f, cells * ms))
+    # cells sit where reference keypoints are put: + 3 network px (GEOMETRIC_SHIFT) of the finer scale
+    mo = mo + 3 * np.asarray(f.scales)[-1]
+    got = np.asarray(matcher.sample(f, mo + cells * ms))
     want = np.asarray(f.desc_map)[cells[:, 1].astype(int), cells[:, 0].astype(int)]
+    # a reference keypoint of the finer scale samples its own cell's descriptor
+    m = jax.device_get(matcher.match(matcher.extract(pair[0]), f))
+    on_grid = [i for i in range(int(m.valid.sum()))
+               if np.abs((m.kr[i] - mo) / ms - np.round((m.kr[i] - mo) / ms)).max() < 1e-3][:20]
+    assert len(on_grid) == 20
+    ij = np.round((m.kr[on_grid] - mo) / ms).astype(int)
+    np.testing.assert_allclose(np.asarray(matcher.sample(f, m.kr[on_grid])),
+                               np.asarray(f.desc_map)[ij[:, 1], ij[:, 0]], atol=1e-5)
     np.testing.assert_allclose(got, want, atol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(got, axis=-1), 1.0, atol=1e-5)
     assert got.shape == (3, matcher.dim_feat) and matcher.dim_feat == 64 and matcher.name == "xfeat"
-    mid = np.asarray(matcher.sample(f, (cells[1:2] + 0.5) * ms))  # halfway to the next cell diagonally
+    mid = np.asarray(matcher.sample(f, mo + (cells[1:2] + 0.5) * ms))  # halfway to the next cell diagonally
     dm = np.asarray(f.desc_map)
     np.testing.assert_allclose(mid[0], dm[3:5, 5:7].mean(axis=(0, 1)), atol=1e-5)
 

@@ -571,8 +571,9 @@ class DenseFeatures(NamedTuple):
     mapped back by the plain ratio as the original does); descriptors [K, 64] raw (not
     normalised, as the original matches them); scales [K, 2] (x, y) input pixels per
     network pixel (the refinement's unit);
-    desc_map [h, w, 64] L2-normalised descriptor map of the finer scale and map_scale [2]
-    (x, y) input pixels per map cell (position = cell index x map_scale), for `sample`.
+    desc_map [h, w, 64] L2-normalised descriptor map of the finer scale, map_scale [2] (x, y)
+    input pixels per map cell and map_origin [2] the input position of cell (0, 0):
+    cell (i, j) sits at map_origin + (j, i) x map_scale, like the keypoints. For `sample`.
     Entries are sorted by reliability within each scale (coarse scale first).
     """
 
@@ -581,6 +582,7 @@ class DenseFeatures(NamedTuple):
     scales: Any
     desc_map: Any
     map_scale: Any
+    map_origin: Any
 
 
 def _scaled_size(n: int, s: float) -> int:
@@ -616,7 +618,7 @@ def dense_from_inputs(params, inputs: tuple, image_hw: tuple[int, int], top_k: i
         scs.append(jnp.full((k, 2), 1.0 / s, jnp.float32))
     map_scale = jnp.array([8 * rw / s, 8 * rh / s], jnp.float32)  # of the last (finest) scale
     return DenseFeatures(jnp.concatenate(kpts), jnp.concatenate(descs), jnp.concatenate(scs),
-                         _l2_normalize(feats[0]), map_scale)
+                         _l2_normalize(feats[0]), map_scale, jnp.zeros(2, jnp.float32))
 
 
 def dense_features(params, image, top_k: int = 4000, scales=(0.6, 1.3), split=(0.2, 0.8)) -> DenseFeatures:
@@ -701,7 +703,10 @@ class XFeatStarMatcher:
       refined one, the reference keypoint XFeat*'s cell position; both moved by
       config.keypoint_shift (true positions with the default preset).
     sample(fr, xy [M, 2] original pixels) -> [M, 64]: the L2-normalised dense descriptor
-      map of the finer XFeat* scale, bilinearly sampled at xy (zero outside the map).
+      map of the finer XFeat* scale, bilinearly sampled at xy (zero outside the map); a
+      map cell sits where the matcher puts a reference keypoint of that cell (its
+      keypoint_shift applies), so sampling at a reference keypoint of that scale returns
+      its cell's descriptor exactly.
     One compile per image size (extract) and per pair of feature counts (match).
     """
 
@@ -723,7 +728,7 @@ class XFeatStarMatcher:
         self._match = jax.jit(functools.partial(_match_pair, fine_conf=c.fine_conf, n_matches=c.n_matches,
                                                 keypoint_shift=c.keypoint_shift,
                                                 refine_fraction=c.refine_fraction))
-        self._sample = jax.jit(_sample_map)
+        self._sample = jax.jit(functools.partial(_sample_map, ref_shift=c.keypoint_shift[1]))
 
     def extract(self, image: np.ndarray) -> DenseFeatures:
         image = np.asarray(image)
@@ -751,7 +756,7 @@ class XFeatStarMatcher:
 def _to_original(d: DenseFeatures, ratio) -> DenseFeatures:
     """Network-input pixels -> original pixels (pixel centres: (x + 0.5) * ratio - 0.5)."""
     return DenseFeatures((d.keypoints + 0.5) * ratio[None] - 0.5, d.descriptors, d.scales * ratio[None],
-                         d.desc_map, d.map_scale * ratio)
+                         d.desc_map, d.map_scale * ratio, (d.map_origin + 0.5) * ratio - 0.5)
 
 
 def _match_pair(params, q: DenseFeatures, r: DenseFeatures, fine_conf: float, n_matches: int,
@@ -777,6 +782,9 @@ def _match_pair(params, q: DenseFeatures, r: DenseFeatures, fine_conf: float, n_
     return MatchSet(jnp.where(v[:, None], kq, 0.0), jnp.where(v[:, None], kr, 0.0), c, v)
 
 
-def _sample_map(d: DenseFeatures, xy):
-    # map cell (i, j) sits at (j, i) x map_scale in original pixels, the convention of XFeat* keypoints
-    return bilinear_sample(d.desc_map, xy / d.map_scale[None])
+def _sample_map(d: DenseFeatures, xy, ref_shift: float):
+    # map cell (i, j) sits at map_origin + (j, i) x map_scale + ref_shift x scale in original
+    # pixels: where the matcher puts a reference keypoint of that cell (the finer scale's
+    # features come last in `scales`)
+    origin = d.map_origin + ref_shift * d.scales[-1]
+    return bilinear_sample(d.desc_map, (xy - origin[None]) / d.map_scale[None])
