@@ -108,8 +108,10 @@ def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 22):
     """
     h, nq, d = qh.shape
     bias = jnp.where(kv_valid.astype(bool), 0.0, _NEG).astype(qh.dtype)
-    rows = nq if block_bytes is None else max(16, 1 << int(np.log2(max(1, block_bytes // (4 * h * kh.shape[1])))))
-    if block_bytes is None or nq <= rows:
+    if block_bytes is None:
+        return _attention_block(qh, kh, vh, bias)
+    rows = max(16, 1 << int(np.log2(max(1, block_bytes // (4 * h * kh.shape[1])))))
+    if nq <= rows:
         return _attention_block(qh, kh, vh, bias)
     n_blocks = -(-nq // rows)
     qp = jnp.pad(qh, ((0, 0), (0, n_blocks * rows - nq), (0, 0)))
@@ -245,6 +247,9 @@ class PIN(nn.Module):
         depth_scale = self.param("depth_scale", nn.initializers.constant(10.0), (1,))
         pts2d_emb = MLP(c.dim_point, c.dim_point, name="pts2d_emb")
 
+        def layer(dim, name):
+            return AttentionLayer(dim, c.nhead, self.attn_block_bytes, name=name)
+
         obs_cam = world_to_cam(T, obs_pts3d)
         z = obs_cam[:, 2]
         any_obs = jnp.any(obs_valid)
@@ -261,18 +266,18 @@ class PIN(nn.Module):
         obs_depth = ((z - min_z) / range_z)[:, None]
         opts2d = pts2d_emb(obs_xy)
         odepth = MLP(c.dim_point, c.dim_point, name="depth_emb")(obs_depth * depth_scale[None, :])
-        odepth = AttentionLayer(c.dim_point, c.nhead, self.attn_block_bytes, name="depth_enc")(odepth, odepth, obs_valid)
+        odepth = layer(c.dim_point, "depth_enc")(odepth, odepth, obs_valid)
         opts3d = nn.Dense(c.dim_point, use_bias=False, name="pts3d_emb")(
             jnp.concatenate([opts2d, odepth], axis=-1))
 
         for i in range(c.n_propa_layers):
-            kpts = AttentionLayer(c.dim_point, c.nhead, self.attn_block_bytes, name=f"propa_{i}")(kpts, opts3d, obs_valid)
+            kpts = layer(c.dim_point, f"propa_{i}")(kpts, opts3d, obs_valid)
 
         kfeat = MLP(c.dim_model, c.dim_model, name="merge2d")(jnp.concatenate([kpts, kpts_feats], axis=-1))
         ofeat = MLP(c.dim_model, c.dim_model, name="merge3d")(jnp.concatenate([opts3d, obs_feats], axis=-1))
         for i in range(c.n_infer_layers):
-            ofeat = AttentionLayer(c.dim_model, c.nhead, self.attn_block_bytes, name=f"infer_{2 * i}")(ofeat, ofeat, obs_valid)
-            kfeat = AttentionLayer(c.dim_model, c.nhead, self.attn_block_bytes, name=f"infer_{2 * i + 1}")(kfeat, ofeat, obs_valid)
+            ofeat = layer(c.dim_model, f"infer_{2 * i}")(ofeat, ofeat, obs_valid)        # observed self
+            kfeat = layer(c.dim_model, f"infer_{2 * i + 1}")(kfeat, ofeat, obs_valid)    # keypoints cross
 
         depth = _Head(c.dim_model, c.dim_model, name="out_coords")(kfeat) * range_z + min_z
         kpts3d = cam_to_world(T, rays * depth[:, None])
