@@ -20,7 +20,7 @@ import os
 import tempfile
 import time
 from collections import OrderedDict
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -428,7 +428,3 @@ def merge_shards(out_dir: str | os.PathLike, queries: list[Query] | None = None)
 def poses_of(records: dict[str, dict]) -> dict[str, np.ndarray]:
     """Localized poses (failed queries left out) from log records."""
     return {n: np.array(r["T"]) for n, r in records.items() if r["T"] is not None}
-
-
-def config_dict(cfg: LocalizeConfig) -> dict:
-    return asdict(cfg)

@@ -16,7 +16,7 @@ from deviloc_jax.localize import LocalizeConfig, Localizer, merge_shards, poses_
 from deviloc_jax.metrics import build_report, evaluate, format_table, write_report, write_results
 from deviloc_jax.pnp import PnPOptions
 
-from .presets import Preset, get_preset
+from .presets import Preset
 
 DATASETS = ("strecha", "7scenes", "cambridge", "aachen", "robotcar", "cmu")
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "deviloc_jax" / "weights"
