@@ -157,26 +157,23 @@ class ConvBlock(nn.Module):
         return _gelu(FrozenBatchNorm(name="norm")(x))
 
 
-def _upsample2x_matrix(n: int) -> np.ndarray:
-    """[2n, n] bilinear interpolation weights, torch interpolate(scale 2, align_corners=True)."""
-    out = 2 * n
-    scale = np.float32((n - 1) / (out - 1)) if out > 1 else np.float32(0)
-    src = np.arange(out, dtype=np.float32) * scale
-    i0 = np.minimum(np.floor(src).astype(np.int64), n - 1)
+def _upsample2x_axis(x, axis: int):
+    """Doubles one axis by linear interpolation with align_corners=True (torch's formula:
+    src = i * (n-1)/(2n-1), out = (1-l) * x[floor] + l * x[floor+1])."""
+    n = x.shape[axis]
+    scale = np.float32((n - 1) / (2 * n - 1)) if n > 1 else np.float32(0)
+    src = np.arange(2 * n, dtype=np.float32) * scale
+    i0 = np.minimum(np.floor(src).astype(np.int32), n - 1)
     i1 = np.minimum(i0 + 1, n - 1)
-    w1 = (src - i0).astype(np.float32)
-    m = np.zeros((out, n), np.float32)
-    m[np.arange(out), i0] += 1 - w1
-    m[np.arange(out), i1] += w1
-    return m
+    shape = [1] * x.ndim
+    shape[axis] = 2 * n
+    lam = jnp.asarray((src - i0).astype(np.float32), x.dtype).reshape(shape)
+    return jnp.take(x, i0, axis=axis) * (1 - lam) + jnp.take(x, i1, axis=axis) * lam
 
 
 def upsample2x(x):
     """x [B, H, W, C] -> [B, 2H, 2W, C], bilinear with align_corners=True."""
-    mh = jnp.asarray(_upsample2x_matrix(x.shape[1]), x.dtype)
-    mw = jnp.asarray(_upsample2x_matrix(x.shape[2]), x.dtype)
-    x = jnp.einsum("ph,bhwc->bpwc", mh, x)
-    return jnp.einsum("qw,bpwc->bpqc", mw, x)
+    return _upsample2x_axis(_upsample2x_axis(x, 1), 2)
 
 
 class FPN(nn.Module):
@@ -749,7 +746,9 @@ def resized_size(w: int, h: int, long_side: int | None, df: int = 16) -> tuple[i
 def preprocess(image: np.ndarray, long_side: int | None) -> tuple[np.ndarray, np.ndarray]:
     """RGB uint8 [H, W, 3] (or grey [H, W]) -> (grey float32 [h, w, 1] in [0, 1], scale [2] = (W/w, H/h)).
 
-    Grey conversion cv2 RGB2GRAY, bilinear cv2.resize, as DeViLoc's read_img_gray."""
+    Grey conversion cv2 RGB2GRAY, bilinear cv2.resize, as DeViLoc's read_img_gray (which reads
+    grey straight from the file with cv2.IMREAD_GRAYSCALE; for JPEGs that decode can differ from
+    RGB2GRAY of the colour decode by about one grey level)."""
     import cv2
 
     image = np.asarray(image)
