@@ -303,3 +303,25 @@ def test_topic_sampling_equals_per_topic_gathering(params):
     np.testing.assert_allclose(got0[0], want0, atol=1e-4, rtol=1e-4)
     np.testing.assert_allclose(got1[0], want1, atol=1e-4, rtol=1e-4)
     assert not np.allclose(got0[0], feat0[0], atol=1e-2)  # the sampled topics' tokens did change
+
+
+def test_attention_kernels_follow_the_original_formulas():
+    rng = np.random.default_rng(6)
+    q, k, v = (rng.standard_normal((2, n, 2, 8)).astype(np.float32) for n in (5, 7, 7))
+    qm = np.array([[1, 1, 1, 0, 1], [1, 1, 1, 1, 1]], bool)
+    km = np.array([[1, 0, 1, 1, 1, 1, 0], [1, 1, 1, 1, 1, 1, 1]], bool)
+    # linear: elu+1 maps, masked Q/K/V zeroed, normalised by Q . sum K (+1e-6)
+    elu1 = lambda x: np.where(x > 0, x + 1, np.exp(x))  # noqa: E731
+    Q, K, V = elu1(q) * qm[..., None, None], elu1(k) * km[..., None, None], v * km[..., None, None]
+    kv = np.einsum("nshd,nshv->nhdv", K, V)
+    z = 1 / (np.einsum("nlhd,nhd->nlh", Q, K.sum(1)) + 1e-6)
+    want = np.einsum("nlhd,nhdv,nlh->nlhv", Q, kv, z)
+    np.testing.assert_allclose(tf.linear_attention(q, k, v, qm, km), want, rtol=1e-5, atol=1e-6)
+    # full: scores /sqrt(D), masked to -1e9 (a masked query row attends uniformly)
+    s = np.einsum("nlhd,nshd->nlsh", q / np.sqrt(8), k)
+    s = np.where(qm[:, :, None, None] & km[:, None, :, None], s, -1e9)
+    a = np.exp(s - s.max(2, keepdims=True))
+    a /= a.sum(2, keepdims=True)
+    want = np.einsum("nlsh,nshd->nlhd", a, v)
+    np.testing.assert_allclose(tf.full_attention(q, k, v, qm, km), want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(tf.full_attention(q, k, v, qm, km))[0, 3], v[0].mean(0), rtol=1e-5)
