@@ -425,7 +425,8 @@ def coarse_matching(feat0, feat1, hw0, hw1, thr, border_rm, mask0=None, mask1=No
     confidence), valid [B, L] (a match of the original), row_max [B, L], col_max [B, S].
     """
     c = feat0.shape[-1]
-    sim = jnp.einsum("blc,bsc->bls", feat0, feat1) / c ** 0.5
+    # scaling the smaller operand is cheaper than the L x S product, and exact for C = 4^k (256)
+    sim = jnp.einsum("blc,bsc->bls", feat0 / c ** 0.5, feat1)
     if mask0 is not None:
         sim = jnp.where(mask0[:, :, None] & mask1[:, None, :], sim, -INF)
     conf = jax.nn.softmax(sim, axis=1) * jax.nn.softmax(sim, axis=2)
