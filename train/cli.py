@@ -24,6 +24,8 @@ def register(subparsers) -> None:
     p.add_argument("--cache", default=None, help="feature cache directory (default WORKDIR/cache)")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --workdir")
     p.add_argument("--max-steps", type=int, default=None, help="override the number of steps")
+    p.add_argument("--init", default=None, metavar="DIR",
+                   help="start from these PIN params (another run's pin_final or shipped weights)")
     p.add_argument("--export", default=None, metavar="DIR",
                    help="after training, write the final PIN as float16 shipping weights to DIR "
                         "(deviloc_jax.weights format, e.g. deviloc_jax/weights/pin_xfeat)")
@@ -46,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config, data=args.data, max_steps=args.max_steps)
     summary = fit(cfg, Path(args.workdir), _datasets_root(args.datasets), resume=args.resume,
-                  cache_root=Path(args.cache) if args.cache else None, progress=not args.no_progress)
+                  cache_root=Path(args.cache) if args.cache else None, progress=not args.no_progress,
+                  init=Path(args.init) if args.init else None)
     if args.export:
         from deviloc_jax.checkpoint import load_params
         from deviloc_jax.weights import export_pin

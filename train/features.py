@@ -97,12 +97,12 @@ def featurize(sample: QuerySample, matcher, cfg: TrainConfig, rng: np.random.Gen
         fr, sr = extract(ref.image, ref.name)
         m = matcher.match(fq, fr)
         valid = np.asarray(m.valid, bool)
-        kq = np.asarray(m.kq, np.float32) * sq
+        kq = _to_original(np.asarray(m.kq, np.float32), sq)
         kr_net = np.asarray(m.kr, np.float32)
         o2, o3, ov = pad_points(ref.obs_pts2d, ref.obs_pts3d, cfg.n_obs, rng)
-        feats = np.asarray(matcher.sample(fr, np.concatenate([kr_net, o2 / sr])), np.float16)
+        feats = np.asarray(matcher.sample(fr, np.concatenate([kr_net, (o2 + 0.5) / sr - 0.5])), np.float16)
         n = len(kr_net)
-        vals = {"kq": np.where(valid[:, None], kq, 0), "kr": np.where(valid[:, None], kr_net * sr, 0),
+        vals = {"kq": np.where(valid[:, None], kq, 0), "kr": np.where(valid[:, None], _to_original(kr_net, sr), 0),
                 "kr_feats": feats[:n], "valid": valid, "obs_pts2d": o2, "obs_pts3d": o3,
                 "obs_feats": np.where(ov[:, None], feats[n:], 0).astype(np.float16), "obs_valid": ov,
                 "K": np.asarray(ref.K, np.float32), "T": np.asarray(ref.T, np.float32)}
@@ -110,6 +110,11 @@ def featurize(sample: QuerySample, matcher, cfg: TrainConfig, rng: np.random.Gen
             per_ref[k].append(vals[k])
     out = {k: np.stack(v) for k, v in per_ref.items()}
     return out | _query_arrays(sample, cfg)
+
+
+def _to_original(xy: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """Resized-image pixels -> original pixels (integer = pixel centre in both)."""
+    return ((xy + 0.5) * scale - 0.5).astype(np.float32)
 
 
 def _patch_projection(dim: int) -> np.ndarray:

@@ -58,12 +58,14 @@ def _host(tree):
 
 
 def fit(cfg: TrainConfig, workdir: str | Path, datasets_root: Path | None, resume: bool = False,
-        cache_root: Path | None = None, progress: bool = True) -> dict:
+        cache_root: Path | None = None, progress: bool = True, init: Path | None = None) -> dict:
     """Trains PIN as configured. Returns the last validation metrics with "step" and "wall_s".
 
     workdir: the run directory (see module docstring). resume: continue from its latest
     checkpoint (refused if the saved config differs). cache_root: where feature caches
     live (default workdir/cache). datasets_root: the shared small real datasets (or None).
+    init: start a new run from these PIN params (a save_params directory, e.g. another
+    run's pin_final) instead of a random init; optimizer state and step start fresh.
     """
     from tqdm import tqdm
 
@@ -91,6 +93,13 @@ def fit(cfg: TrainConfig, workdir: str | Path, datasets_root: Path | None, resum
     total = cfg.max_steps if cfg.max_steps is not None else cfg.epochs * spe
 
     state = init_state(cfg, spe)
+    if init is not None and not (resume and ckpt.latest_step() is not None):
+        from deviloc_jax.weights import load_pin
+
+        params, init_cfg = load_pin(directory=init)
+        if init_cfg != pin_config(cfg):
+            raise ValueError(f"--init {init}: PIN config {init_cfg} differs from the run's {pin_config(cfg)}")
+        state = state._replace(params=jax.tree_util.tree_map(jax.numpy.asarray, params))
     if resume and ckpt.latest_step() is not None:
         state, meta = ckpt.restore(state)
         batches.position = (int(meta["epoch"]), int(meta["index"]))
