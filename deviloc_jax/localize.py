@@ -160,7 +160,8 @@ class Localizer:
 
     pin_params/pin_cfg: PIN weights and PINConfig (needed for deviloc and pin-only).
     cache_dir: folder for per-pair match caches (None: no disk cache).
-    feature_cache_size: images whose features stay in memory.
+    feature_cache_size: images whose features stay in memory (at least topk + 1, so that a
+      query's references are still there when PIN samples them after matching).
     """
 
     def __init__(self, smap: SceneMap, matcher, cfg: LocalizeConfig, pin_params=None, pin_cfg=None,
@@ -177,7 +178,7 @@ class Localizer:
         tag = hashlib.sha1(repr(getattr(matcher, "config", "")).encode()).hexdigest()[:10]
         self.cache_dir = None if cache_dir is None else \
             Path(cache_dir) / "matches" / f"{matcher.name}-n{matcher.n_matches}-{tag}"
-        self._feats = _LRU(feature_cache_size)
+        self._feats = _LRU(max(feature_cache_size, cfg.topk + 1))
         self._obs = _LRU(256)
         self._lift = _lift_fn(pin_cfg, cfg.qt_size) if cfg.method != "baseline" else None
 

@@ -265,3 +265,10 @@ def test_match_padding_is_trimmed_losslessly(world):
     assert kq.shape == (4, 1 << (n - 1).bit_length(), 2) and kq.shape[1] <= 512
     assert valid.sum() == sum(int(m.valid.sum()) for m in full)
     np.testing.assert_array_equal(kr[1][valid[1]], full[1].kr[full[1].valid])
+
+
+def test_features_extracted_once_with_many_references(world, pin):
+    m = ExactMatcher(world)
+    loc = Localizer(world.smap, m, _cfg("pin-only"), *pin, feature_cache_size=1, read_image=world.read_image)
+    loc.localize(world.queries()[0])
+    assert m.calls["extract"] == 4  # query + 3 references, none re-extracted for PIN sampling
