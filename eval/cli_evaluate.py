@@ -38,7 +38,7 @@ def register(sub) -> None:
     p.add_argument("--slice", type=int, help="cmu: slice number")
     p.add_argument("--covis-clustering", action="store_true", help="localize per covisible reference cluster")
     p.add_argument("--json", help="metrics JSON path (default OUT_DIR/metrics.json)")
-    p.add_argument("--out-dir", help="run folder (default deviloc_outputs/DATASET-SCENE-METHOD-MATCHER)")
+    p.add_argument("--out-dir", help="run folder (default outputs/DATASET-SCENE-METHOD-MATCHER)")
     p.add_argument("--cache-dir", help="maps/matches cache (default $DEVILOC_CACHE or ~/.cache/deviloc_jax)")
     p.add_argument("--shard", help="K/N: run every N-th query from the K-th; merged when all are done")
     p.add_argument("--pictures", type=int, default=2, help="queries to draw (2D-3D matches), plus camera plot")
@@ -75,7 +75,7 @@ def run(args) -> int:
     evset = load_dataset(args.dataset, args.scene, preset, cache_dir=cache, **kw)
     matcher = make_matcher(args.matcher, preset, args.matcher_weights)
     pin = load_pin(args.weights, args.matcher) if args.method != "baseline" else None
-    out = Path(args.out_dir or f"deviloc_outputs/{args.dataset}-{evset.scene}-{args.method}-{args.matcher}")
+    out = Path(args.out_dir or f"outputs/{args.dataset}-{evset.scene}-{args.method}-{args.matcher}")
     run_evaluation(evset, method=args.method, matcher=matcher, matcher_name=args.matcher, preset=preset,
                    out_dir=out, pin=pin, shard=parse_shard(args.shard), cache_dir=cache,
                    covis_clustering=args.covis_clustering, json_path=args.json, pictures=args.pictures,
