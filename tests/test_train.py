@@ -304,3 +304,18 @@ def test_config_files_and_presets(tmp_path):
         TrainConfig.from_dict({"learning_rate": 1})
     with pytest.raises(ValueError, match="neither a preset"):
         load_config("nope")
+
+
+def test_shipped_pin_loads_and_fits_the_xfeat_preset():
+    from deviloc_jax.models.pin import PRESETS, param_shapes
+    from deviloc_jax.weights import WEIGHTS_DIR, load_pin
+
+    params, cfg = load_pin("xfeat")
+    assert cfg == PRESETS["xfeat"]
+    want = param_shapes(cfg)
+    assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(want)
+    for g, w in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(want)):
+        assert g.shape == w.shape and g.dtype == np.float32 and np.isfinite(g).all()
+    assert (WEIGHTS_DIR / "pin_xfeat" / "MODEL_CARD.md").exists()
+    size = sum(f.stat().st_size for f in (WEIGHTS_DIR / "pin_xfeat").rglob("*") if f.is_file())
+    assert size < 10e6

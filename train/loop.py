@@ -102,6 +102,7 @@ def fit(cfg: TrainConfig, workdir: str | Path, datasets_root: Path | None, resum
         state = state._replace(params=jax.tree_util.tree_map(jax.numpy.asarray, params))
     if resume and ckpt.latest_step() is not None:
         state, meta = ckpt.restore(state)
+        state = jax.tree_util.tree_map(jax.numpy.asarray, state)
         batches.position = (int(meta["epoch"]), int(meta["index"]))
     mesh = data_mesh() if jax.device_count() > 1 else None
     state = replicate(state, mesh)

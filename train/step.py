@@ -68,7 +68,8 @@ def init_state(cfg: TrainConfig, steps_per_epoch: int, key=None) -> TrainState:
     """Fresh params (key = PRNGKey(cfg.seed) by default), optimizer state, step 0."""
     key = jax.random.PRNGKey(cfg.seed) if key is None else key
     k_init, k_run = jax.random.split(key)
-    params = init_params(pin_config(cfg), k_init)
+    params = jax.tree_util.tree_map(jnp.asarray, init_params(pin_config(cfg), k_init))  # device arrays:
+    # the same input signature as the step's outputs, so the step compiles once
     opt_state = make_optimizer(cfg, steps_per_epoch).init(params)
     return TrainState(params, opt_state, jnp.zeros((), jnp.int32), jax.random.key_data(k_run))
 
