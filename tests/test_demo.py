@@ -7,7 +7,7 @@ from deviloc_jax.metrics import read_results
 
 
 def test_demo_small(tmp_path, capsys):
-    reports = run_demo(tmp_path / "demo", seed=1, n_mapping=5, n_queries=2, hw=(240, 320), topk=3,
+    reports = run_demo(tmp_path / "demo", seed=1, n_mapping=5, n_queries=2, hw=(360, 480), topk=3,
                        pictures=1, progress=False)
     out = capsys.readouterr().out
     assert set(reports) == {"deviloc", "baseline"}, out
