@@ -45,9 +45,14 @@ def export_pin(params, pin_config, directory: str | os.PathLike, meta: dict | No
     """Writes PIN params for shipping: `save_params` format, arrays cast to `dtype`.
 
     params: nested dict of arrays; pin_config: PINConfig; meta: extra JSON (training summary).
+    An existing MODEL_CARD.md in `directory` is kept.
     """
     cast = _tree_map(lambda x: np.asarray(x, dtype), params)
+    card = Path(directory) / "MODEL_CARD.md"
+    kept = card.read_bytes() if card.is_file() else None       # save_params replaces the folder
     save_params(directory, cast, {"pin": pin_config.to_dict(), "dtype": np.dtype(dtype).name, **(meta or {})})
+    if kept is not None:
+        card.write_bytes(kept)
 
 
 def _tree_map(fn, tree):
