@@ -319,3 +319,24 @@ def test_shipped_pin_loads_and_fits_the_xfeat_preset():
     assert (WEIGHTS_DIR / "pin_xfeat" / "MODEL_CARD.md").exists()
     size = sum(f.stat().st_size for f in (WEIGHTS_DIR / "pin_xfeat").rglob("*") if f.is_file())
     assert size < 10e6
+
+
+def test_padding_values_never_change_the_loss(cache, fixed_batch_run):
+    """Garbage in masked-out matches / observed points leaves the loss bit-identical."""
+    from train.validate import _loss
+
+    _, files = cache
+    *_, state, _m = fixed_batch_run
+    b = data.Batches(files, TINY.batch_size, TINY.n_refs, False, TINY.seed).batch(0, 1)
+    b["obs_valid"][..., 40:] = False
+    b["valid"][..., 60:] = False
+    rng = np.random.default_rng(0)
+    noisy = {k: v.copy() for k, v in b.items()}
+    for key, mask in (("obs_pts2d", "obs_valid"), ("obs_pts3d", "obs_valid"), ("obs_feats", "obs_valid"),
+                      ("kq", "valid"), ("kr", "valid"), ("kr_feats", "valid")):
+        pad = ~noisy[mask]
+        noisy[key][pad] = rng.uniform(-500, 500, noisy[key][pad].shape).astype(noisy[key].dtype)
+    pin_cfg = step.pin_config(TINY)
+    clean = float(_loss(state.params, step.put_batch(b, None), pin_cfg=pin_cfg, qt_size=TINY.qt_size))
+    dirty = float(_loss(state.params, step.put_batch(noisy, None), pin_cfg=pin_cfg, qt_size=TINY.qt_size))
+    assert np.isfinite(clean) and clean == dirty
