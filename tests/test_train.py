@@ -340,3 +340,14 @@ def test_padding_values_never_change_the_loss(cache, fixed_batch_run):
     clean = float(_loss(state.params, step.put_batch(b, None), pin_cfg=pin_cfg, qt_size=TINY.qt_size))
     dirty = float(_loss(state.params, step.put_batch(noisy, None), pin_cfg=pin_cfg, qt_size=TINY.qt_size))
     assert np.isfinite(clean) and clean == dirty
+
+
+def test_fit_on_megadepth_layout(tmp_path, datasets):
+    """The megadepth source end to end (oracle matches): cache, 2 steps, validation, export."""
+    _write_megadepth_layout(tmp_path / "md", datasets)
+    cfg = dataclasses.replace(TINY, source="megadepth", data=str(tmp_path / "md"), train_scenes=("0015",),
+                              val_scenes=("0015",), depth_hw=(1600, 1600), max_steps=2, batch_size=1,
+                              random_topk=False, min_obs=50)
+    out = fit(cfg, tmp_path / "run", None, progress=False)
+    assert out["step"] == 2 and out["n_queries"] == 2 and np.isfinite(out["loss"])
+    assert (tmp_path / "run" / "pin_final" / "config.json").exists()

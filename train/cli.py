@@ -17,6 +17,8 @@ def register(subparsers) -> None:
     p.add_argument("--config", required=True,
                    help="preset name or JSON file ({\"base\": preset, field: value, ...})")
     p.add_argument("--data", default=None, help="dataset root for source 'megadepth' (upstream layout)")
+    p.add_argument("--matcher-weights", default=None,
+                   help="TopicFM checkpoint for matcher 'topicfm' (topicfm_fast.ckpt or the DeViLoc .ckpt)")
     p.add_argument("--datasets", default=None,
                    help="the small shared real datasets (7-Scenes, MegaDepth pair) "
                         "(default $DEVILOC_DATASETS or ../shared/datasets; 'none' to skip)")
@@ -46,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     from .config import load_config
     from .loop import fit
 
-    cfg = load_config(args.config, data=args.data, max_steps=args.max_steps)
+    cfg = load_config(args.config, data=args.data, max_steps=args.max_steps, matcher_weights=args.matcher_weights)
     summary = fit(cfg, Path(args.workdir), _datasets_root(args.datasets), resume=args.resume,
                   cache_root=Path(args.cache) if args.cache else None, progress=not args.no_progress,
                   init=Path(args.init) if args.init else None)

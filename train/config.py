@@ -31,7 +31,8 @@ class TrainConfig:
       data: dataset root (megadepth) or None; train_scenes / val_scenes: its scene ids
         (empty: the first 90 % of the index's scenes train, the rest validate).
       matcher: "xfeat" | "topicfm" | "oracle" (ground-truth matches with patch features;
-        for tests and debugging only).
+        for tests and debugging only); matcher_weights: the TopicFM checkpoint (topicfm_fast.ckpt
+        or the DeViLoc .ckpt; XFeat* fetches its own weights).
       pin: PIN preset name (deviloc_jax.models.pin.PRESETS); pin_overrides: (field, value)
         pairs of PINConfig replaced on top of it (the tiny preset's small PIN); a JSON
         file may give them as an object.
@@ -61,6 +62,7 @@ class TrainConfig:
     source: str = "synthetic"
     data: str | None = None
     matcher: str = "xfeat"
+    matcher_weights: str | None = None
     pin: str = "xfeat"
     train_scenes: tuple[str, ...] = ()
     val_scenes: tuple[str, ...] = ()

@@ -46,9 +46,16 @@ def make_matcher(cfg: TrainConfig):
 
         return XFeatStarMatcher(n_matches=cfg.n_matches)
     if cfg.matcher == "topicfm":
-        from deviloc_jax.models import topicfm
+        import dataclasses
 
-        return topicfm.TopicFMMatcher(n_matches=cfg.n_matches)
+        from deviloc_jax.checkpoint import load_torch_checkpoint
+        from deviloc_jax.models.topicfm import TopicFMConfig, TopicFMMatcher
+
+        if not cfg.matcher_weights:
+            raise ValueError("matcher 'topicfm' needs matcher_weights (--matcher-weights: topicfm_fast.ckpt "
+                             "or the DeViLoc .ckpt)")
+        tcfg = dataclasses.replace(TopicFMConfig.fast(), n_matches=cfg.n_matches, image_size=cfg.img_size)
+        return TopicFMMatcher.from_checkpoint(load_torch_checkpoint(cfg.matcher_weights), tcfg)
     raise ValueError(f"unknown matcher {cfg.matcher!r}: 'xfeat', 'topicfm' or 'oracle'")
 
 
@@ -175,6 +182,8 @@ def cache_key(cfg: TrainConfig, split: str) -> str:
     fields = ("source", "data", "matcher", "pin", "n_scenes", "n_val_scenes", "scene_views", "image_hw",
               "real_sources", "n_refs", "random_topk", "n_matches", "n_obs", "min_obs", "img_size", "depth_hw", "seed")
     d = {k: cfg.to_dict()[k] for k in fields} | {"split": split, "format": 1}
+    if cfg.matcher_weights:
+        d["matcher_weights"] = cfg.matcher_weights
     return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
