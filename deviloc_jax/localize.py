@@ -17,7 +17,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -26,7 +25,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .io import read_rgb
+from .io import atomic_savez, read_rgb
 from .maps import Camera, MapError, SceneMap
 from .matching import MatchSet
 from .pnp import PnPError, PnPOptions, estimate_pose
@@ -213,11 +212,7 @@ class Localizer:
         m = MatchSet(*(np.asarray(x) for x in m))
         timings["match"] = timings.get("match", 0.0) + time.perf_counter() - t0
         if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
-            os.close(fd)
-            np.savez(tmp, kq=m.kq, kr=m.kr, conf=m.conf, valid=m.valid, pair=np.array(key))
-            os.replace(tmp, path)
+            atomic_savez(path, kq=m.kq, kr=m.kr, conf=m.conf, valid=m.valid, pair=np.array(key))
         return m
 
     def observed(self, rname: str, size: int):

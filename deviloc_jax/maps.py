@@ -25,6 +25,7 @@ from typing import Iterable, NamedTuple
 
 import numpy as np
 
+from .io import atomic_savez
 # Parameter layouts of the COLMAP camera models this package reads (fx, fy, cx, cy indices).
 _FOCAL_PP = {
     "SIMPLE_PINHOLE": ((0, 0), (1, 2)),
@@ -291,10 +292,7 @@ class SceneMap:
             arrays[f"pose_{i}"] = self.poses[n]
             arrays[f"xy_{i}"] = self.obs_xy[n]
             arrays[f"ids_{i}"] = self.obs_ids[n]
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
-        os.close(fd)
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
+        atomic_savez(path, **arrays)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "SceneMap":

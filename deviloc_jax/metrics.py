@@ -7,26 +7,16 @@ format of visuallocalization.net and hloc). Failed queries are absent (or carry
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from .io import atomic_write_text
 from .maps import qvec_to_rotmat, rotmat_to_qvec
 
 # (name, metres, degrees), in the order tables print them.
 THRESHOLDS = (("5cm_1deg", 0.05, 1.0), ("10cm_2deg", 0.10, 2.0), ("5cm_5deg", 0.05, 5.0),
               ("0.25m_2deg", 0.25, 2.0), ("0.5m_5deg", 0.5, 5.0), ("5m_10deg", 5.0, 10.0))
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def write_results(path, poses: dict[str, np.ndarray]) -> None:
@@ -35,7 +25,7 @@ def write_results(path, poses: dict[str, np.ndarray]) -> None:
     for name, T in poses.items():
         q, t = rotmat_to_qvec(np.asarray(T)[:3, :3]), np.asarray(T)[:3, 3]
         lines.append(" ".join([name] + [f"{v:.10g}" for v in q] + [f"{v:.10g}" for v in t]))
-    _atomic_write(Path(path), "\n".join(lines) + ("\n" if lines else ""))
+    atomic_write_text(Path(path), "\n".join(lines) + ("\n" if lines else ""))
 
 
 def read_results(path) -> dict[str, np.ndarray]:
@@ -119,7 +109,7 @@ def _json_safe(x):
 
 def write_report(path, report: dict) -> None:
     """Writes the metrics JSON atomically (infinite errors are written as "inf")."""
-    _atomic_write(Path(path), json.dumps(_json_safe(report), indent=1) + "\n")
+    atomic_write_text(Path(path), json.dumps(_json_safe(report), indent=1) + "\n")
 
 
 def read_report(path) -> dict:

@@ -5,12 +5,11 @@ hloc pairs file `query ref` per line).
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from .io import atomic_write_text
 
 def read_pairs(path) -> dict[str, list[str]]:
     """hloc pairs file -> query -> references in file order (duplicates dropped)."""
@@ -29,14 +28,7 @@ def read_pairs(path) -> dict[str, list[str]]:
 
 def write_pairs(path, pairs: dict[str, list[str]]) -> None:
     """Writes an hloc pairs file atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".")
-    with os.fdopen(fd, "w") as f:
-        for q, refs in pairs.items():
-            for r in refs:
-                f.write(f"{q} {r}\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, "".join(f"{q} {r}\n" for q, refs in pairs.items() for r in refs))
 
 
 def _centre_and_axis(T):

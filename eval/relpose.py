@@ -31,11 +31,11 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from deviloc_jax.io import atomic_write_text
 SCENES = ("fountain-P11", "Herz-Jesus-P8")
 THRESHOLDS = (5.0, 10.0, 20.0)
 # name -> (query, reference) shift in network pixels of each keypoint's XFeat* scale
@@ -326,12 +326,7 @@ def run(args) -> int:
     res = evaluate(root, matcher, args.scenes.split(","))
     print(format_summary(res))
     if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=".tmp-")
-        with os.fdopen(fd, "w") as f:
-            json.dump(res, f, indent=1)
-        os.replace(tmp, out)
+        atomic_write_text(args.out, json.dumps(res, indent=1))
     return 0
 
 

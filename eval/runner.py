@@ -10,8 +10,6 @@ import dataclasses
 import os
 from pathlib import Path
 
-import numpy as np
-
 from deviloc_jax.localize import LocalizeConfig, Localizer, merge_shards, poses_of, run_queries
 from deviloc_jax.metrics import build_report, evaluate, format_table, write_report, write_results
 from deviloc_jax.pnp import PnPOptions
@@ -19,7 +17,6 @@ from deviloc_jax.pnp import PnPOptions
 from .presets import Preset
 
 DATASETS = ("strecha", "7scenes", "cambridge", "aachen", "robotcar", "cmu")
-WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "deviloc_jax" / "weights"
 
 
 def load_dataset(dataset: str, scene: str | os.PathLike, preset: Preset, cache_dir=None, **kw):
@@ -74,35 +71,22 @@ def make_matcher(name: str, preset: Preset, weights: str | None = None):
     raise ValueError(f"unknown matcher {name!r}; known: xfeat, topicfm")
 
 
-def default_pin_weights(matcher: str) -> Path | None:
-    """deviloc_jax/weights/pin_<matcher> if it was shipped (converted-params folder)."""
-    p = WEIGHTS_DIR / f"pin_{matcher}"
-    return p if (p / "config.json").exists() else None
-
-
 def load_pin(weights: str | os.PathLike | None, matcher: str):
-    """(params, PINConfig) from a converted-params folder (save_params / weights.export_pin format;
-    default: the shipped deviloc_jax/weights/pin_<matcher>) or a torch checkpoint (.ckpt)."""
-    from deviloc_jax.models.pin import PINConfig, params_from_checkpoint
+    """(params, PINConfig) from a converted-params folder (`deviloc-jax convert`'s pin/ or
+    `weights.export_pin`), a torch checkpoint (.ckpt), or, when weights is None, the PIN
+    shipped for `matcher` (deviloc_jax/weights)."""
+    from deviloc_jax.weights import load_pin as load_pin_folder
 
-    path = Path(weights) if weights is not None else default_pin_weights(matcher)
-    if path is None:
-        raise FileNotFoundError(f"no PIN weights for matcher {matcher!r}: pass --weights (a folder written by "
-                                f"save_params or a DeViLoc .ckpt), or ship {WEIGHTS_DIR}/pin_{matcher}")
-    if path.is_dir():
-        from deviloc_jax.checkpoint import load_params
-
-        import jax
-
-        params, config = load_params(path)  # shipped weights may be float16: compute in float32
-        params = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), params)
-        config = config.get("pin", config)
-    else:
+    path = Path(weights) if weights is not None else None
+    if path is not None and path.is_file():
         from deviloc_jax.checkpoint import load_torch_checkpoint
+        from deviloc_jax.models.pin import PINConfig, params_from_checkpoint
 
         params, config = params_from_checkpoint(load_torch_checkpoint(path))
-    cfg_fields = {f.name for f in dataclasses.fields(PINConfig)}
-    return params, PINConfig.from_dict({k: v for k, v in config.items() if k in cfg_fields})
+        return params, PINConfig.from_dict(config)
+    if path is not None and not path.is_dir():
+        raise FileNotFoundError(f"PIN weights not found: {path}")
+    return load_pin_folder(matcher, path)
 
 
 def localize_config(method: str, preset: Preset, covis_clustering: bool = False) -> LocalizeConfig:

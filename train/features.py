@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
@@ -30,6 +28,7 @@ import numpy as np
 
 from deviloc_jax.datasets import QuerySample, pad_points
 from deviloc_jax.datasets.megadepth_train import resize_long_side
+from deviloc_jax.io import atomic_savez, atomic_write_text
 
 from .config import TrainConfig
 
@@ -187,13 +186,6 @@ def cache_key(cfg: TrainConfig, split: str) -> str:
     return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
-def _atomic_savez(path: Path, arrays: dict) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-    with os.fdopen(fd, "wb") as f:
-        np.savez(f, **arrays)
-    os.replace(tmp, path)
-
-
 def build_cache(cfg: TrainConfig, split: str, cache_root: Path, datasets_root: Path | None,
                 progress: bool = True) -> list[Path]:
     """Featurizes every sample of a split into cache_root/<split>-<key>/NNNNNN.npz (resumable:
@@ -212,12 +204,10 @@ def build_cache(cfg: TrainConfig, split: str, cache_root: Path, datasets_root: P
         f = out / f"{i:06d}.npz"
         if not f.exists():
             rng = np.random.default_rng([cfg.seed, i, 0 if split == "train" else 1])
-            _atomic_savez(f, featurize(samples_of(i), matcher, cfg, rng, memo))
+            atomic_savez(f, **featurize(samples_of(i), matcher, cfg, rng, memo))
         files.append(f)
-    tmp = done.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"config": cfg.to_dict(), "names": names, "files": [f.name for f in files]},
-                              default=str, indent=1))
-    os.replace(tmp, done)
+    atomic_write_text(done, json.dumps({"config": cfg.to_dict(), "names": names,
+                                        "files": [f.name for f in files]}, default=str, indent=1))
     return files
 
 

@@ -17,8 +17,6 @@ all hosts and each host feeds the global batch (put_batch shards it).
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -26,6 +24,7 @@ import jax
 import numpy as np
 
 from deviloc_jax.checkpoint import save_params
+from deviloc_jax.io import atomic_write_text
 
 from .checkpoints import Checkpoints
 from .config import TrainConfig
@@ -47,10 +46,7 @@ class MetricsLog:
 
 
 def _write_json_atomic(path: Path, obj) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=1, default=str)
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=1, default=str))
 
 
 def _host(tree):

@@ -31,7 +31,6 @@ def _texture(h: int, w: int, seed: int) -> np.ndarray:
 def _star_pair(h: int, w: int, runs: int) -> Record:
     import dataclasses
 
-    import jax
     import jax.numpy as jnp
 
     from deviloc_jax.models import xfeat as X

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,6 +36,7 @@ import cv2
 import numpy as np
 
 from deviloc_jax.datasets import QuerySample, RefView
+from deviloc_jax.io import atomic_save_npy, atomic_write_bytes, atomic_write_text
 
 _GLYPHS = "ABCDEFGHKLMNPRSTUVWXYZ0123456789#@&%"
 _FONTS = (cv2.FONT_HERSHEY_SIMPLEX, cv2.FONT_HERSHEY_DUPLEX, cv2.FONT_HERSHEY_COMPLEX,
@@ -336,8 +336,8 @@ class SyntheticScene:
             ok, buf = cv2.imencode(".png", cv2.cvtColor(v.image, cv2.COLOR_RGB2BGR))
             if not ok:
                 raise RuntimeError(f"could not encode image {v.name}")
-            _atomic_bytes(out / "images" / f"{v.name}.png", buf.tobytes())
-            _atomic_npy(out / "depth" / f"{v.name}.npy", v.depth)
+            atomic_write_bytes(out / "images" / f"{v.name}.png", buf.tobytes())
+            atomic_save_npy(out / "depth" / f"{v.name}.npy", v.depth)
         cams, imgs = [], []
         point_tracks: dict[int, list[tuple[int, int]]] = {}
         for i, m in enumerate(self.mapping):
@@ -358,12 +358,12 @@ class SyntheticScene:
             x, y, z = self.points3d[pid]
             track = " ".join(f"{im} {k}" for im, k in point_tracks[pid])
             pts.append(f"{pid + 1} {x:.8g} {y:.8g} {z:.8g} 128 128 128 1.0 {track}")
-        _atomic_text(out / "sfm" / "cameras.txt", "\n".join(cams) + "\n")
-        _atomic_text(out / "sfm" / "images.txt", "\n".join(imgs) + "\n")
-        _atomic_text(out / "sfm" / "points3D.txt", "\n".join(pts) + "\n")
+        atomic_write_text(out / "sfm" / "cameras.txt", "\n".join(cams) + "\n")
+        atomic_write_text(out / "sfm" / "images.txt", "\n".join(imgs) + "\n")
+        atomic_write_text(out / "sfm" / "points3D.txt", "\n".join(pts) + "\n")
         queries = [{"name": f"{q.name}.png", "K": q.K.tolist(), "T": q.T.tolist(),
                     "width": int(q.depth.shape[1]), "height": int(q.depth.shape[0])} for q in self.queries]
-        _atomic_text(out / "queries.json", json.dumps({"seed": self.seed, "queries": queries}, indent=1))
+        atomic_write_text(out / "queries.json", json.dumps({"seed": self.seed, "queries": queries}, indent=1))
         return out
 
 
@@ -378,24 +378,6 @@ def _rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
     z = np.copysign(z, R[1, 0] - R[0, 1])
     q = np.array([w, x, y, z])
     return q / np.linalg.norm(q)
-
-
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    _atomic_bytes(path, text.encode())
-
-
-def _atomic_npy(path: Path, arr: np.ndarray) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npy")
-    with os.fdopen(fd, "wb") as f:
-        np.save(f, arr)
-    os.replace(tmp, path)
 
 
 def visible_points(points: np.ndarray, view: View, rel_tol: float = 0.01) -> np.ndarray:

@@ -22,7 +22,8 @@ DEFAULT_PIN = {"xfeat": "pin_xfeat"}
 
 
 def load_pin(matcher: str = "xfeat", directory: str | os.PathLike | None = None):
-    """The shipped PIN for a matcher (or the PIN saved in `directory`).
+    """The shipped PIN for a matcher, or the PIN saved in `directory` (by `export_pin`, or
+    the `pin/` folder `deviloc-jax convert` writes).
 
     Returns (params: nested dict of float32 np.ndarray, PINConfig).
     Raises CheckpointError when no weights exist for the matcher or the files are unreadable.
@@ -34,10 +35,12 @@ def load_pin(matcher: str = "xfeat", directory: str | os.PathLike | None = None)
             raise CheckpointError(f"no shipped PIN for matcher {matcher!r}; shipped: {sorted(DEFAULT_PIN)}")
         directory = WEIGHTS_DIR / DEFAULT_PIN[matcher]
     params, config = load_params(directory)
-    if "pin" not in config:
-        raise CheckpointError(f"{directory}/config.json has no 'pin' entry (PINConfig fields)")
-    params = _tree_map(lambda x: np.asarray(x, np.float32), params)
-    return params, PINConfig.from_dict(config["pin"])
+    config = config.get("pin", config)  # export_pin nests it; convert writes it bare
+    try:
+        pin_config = PINConfig.from_dict(config)
+    except (TypeError, KeyError, ValueError) as e:
+        raise CheckpointError(f"{directory}/config.json is not a PIN config: {e}") from e
+    return _tree_map(lambda x: np.asarray(x, np.float32), params), pin_config
 
 
 def export_pin(params, pin_config, directory: str | os.PathLike, meta: dict | None = None,
