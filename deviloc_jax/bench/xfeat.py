@@ -42,8 +42,8 @@ def _star_pair(h: int, w: int, runs: int) -> Record:
         return matcher.match(matcher.extract(a), matcher.extract(b))
 
     fa, fb = matcher.extract(a), matcher.extract(b)
-    inputs = matcher._inputs(jnp.asarray(a, jnp.float32) / 255.0)
-    parts = [flops_of(matcher._inputs, jnp.asarray(a, jnp.float32)),
+    inputs = matcher._inputs(jnp.asarray(a))
+    parts = [flops_of(matcher._inputs, jnp.asarray(a)),
              flops_of(matcher._extract, matcher.params, inputs, (h, w)), flops_of(matcher._match, matcher.params, fa, fb)]
     flops = None if None in parts else 2 * parts[0] + 2 * parts[1] + parts[2]
     cfg = matcher.config

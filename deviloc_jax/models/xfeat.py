@@ -589,8 +589,10 @@ def _scaled_size(n: int, s: float) -> int:
 def scale_inputs(image, scales=(0.6, 1.3)) -> tuple:
     """XFeat* network inputs of one image [H, W, C] float: per scale s, the image resized by
     factor s (torch scale_factor semantics) and then to multiples of 32. Returns a tuple of
-    [1, h_s, w_s, C] arrays."""
+    [1, h_s, w_s, 1] arrays: the network's grey channel mean is taken first (resizing is
+    linear, so only rounding differs; C times less resizing work)."""
     H, W = image.shape[0], image.shape[1]
+    image = jnp.mean(image, axis=-1, keepdims=True)
     out = []
     for s in scales:
         xs = resize_bilinear(image[None], (_scaled_size(H, s), _scaled_size(W, s)), (1.0 / s, 1.0 / s))
@@ -719,7 +721,7 @@ class XFeatStarMatcher:
         self.params = jax.tree_util.tree_map(jnp.asarray, params if params is not None
                                              else load_xfeat_params(weights))
         c = self.config
-        self._inputs = jax.jit(functools.partial(scale_inputs, scales=c.star_scales))
+        self._inputs = jax.jit(lambda image: scale_inputs(image.astype(jnp.float32) / 255.0, c.star_scales))
         self._extract = jax.jit(functools.partial(dense_from_inputs, top_k=c.top_k, scales=c.star_scales,
                                                   split=c.star_split), static_argnums=2)
         self._match = jax.jit(functools.partial(_match_pair, fine_conf=c.fine_conf, n_matches=c.n_matches,
@@ -738,7 +740,7 @@ class XFeatStarMatcher:
             import cv2
 
             image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
-        inputs = self._inputs(jnp.asarray(image, jnp.float32) / 255.0)
+        inputs = self._inputs(image)
         d = self._extract(self.params, inputs, (h, w))
         return _to_original(d, jnp.array([W / w, H / h], jnp.float32))
 
