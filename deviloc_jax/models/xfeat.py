@@ -520,16 +520,21 @@ def detect_and_compute(params, image, top_k: int = 4096, detection_threshold: fl
 def mutual_nn(desc0, desc1, valid0, valid1, min_cossim: float = -1.0, block: int = 256):
     """Mutual nearest neighbours by dot product, padding excluded.
 
-    desc0 [N, D], desc1 [M, D]; valid0 [N], valid1 [M].
+    desc0 [N, D], desc1 [M, D]; valid0 [N], valid1 [M] (None: all valid, skips the masking).
     Returns (idx1 [N] best match in 1 of each row of 0 (first index on ties, as argmax),
     sim [N] its similarity, mutual [N] bool: a valid mutual match (and sim > min_cossim
     when min_cossim > 0)). The [N, M] similarities are scanned in blocks of `block` rows,
     keeping running column maxima: the same result as a full argmax both ways, 3-4x
-    faster on CPU (cache-sized blocks, no variadic argmax reductions).
+    faster on CPU (cache-sized blocks, no variadic argmax reductions); `block` is lowered
+    to a divisor of N when one lies above block / 2 (no padding rows to mask).
     """
     n0, n1 = desc0.shape[0], desc1.shape[0]
+    block = next((b for b in range(block, block // 2, -1) if n0 % b == 0), block)  # no padding rows if possible
     nb = -(-n0 // block)
     pad = nb * block - n0
+    masked = valid0 is not None or valid1 is not None
+    valid0 = jnp.ones(n0, bool) if valid0 is None else valid0
+    valid1 = jnp.ones(n1, bool) if valid1 is None else valid1
     d0 = jnp.pad(desc0, ((0, pad), (0, 0))).reshape(nb, block, desc0.shape[1])
     v0 = jnp.pad(valid0, (0, pad)).reshape(nb, block)
     cols = jnp.arange(n1)
@@ -538,7 +543,8 @@ def mutual_nn(desc0, desc1, valid0, valid1, min_cossim: float = -1.0, block: int
         col_best, col_arg = carry
         d, v, b = xs
         sim = jnp.einsum("nd,md->nm", d, desc1, precision=jax.lax.Precision.HIGHEST)
-        sim = jnp.where(v[:, None] & valid1[None, :], sim, -jnp.inf)
+        if masked or pad:
+            sim = jnp.where(v[:, None] & valid1[None, :], sim, -jnp.inf)
         row_best = jnp.max(sim, axis=1)
         row_arg = jnp.min(jnp.where(sim == row_best[:, None], cols[None, :], n1), axis=1)
         blk_best = jnp.max(sim, axis=0)
@@ -665,8 +671,8 @@ def star_match(params, d0: DenseFeatures, d1: DenseFeatures, fine_conf: float = 
       highest cosine similarity: identical results while there are <= R mutual matches
       (typically 40-65% of K), the least similar dropped beyond; saves refinement FLOPs.
     """
-    n0, n1 = d0.descriptors.shape[0], d1.descriptors.shape[0]
-    m01, _, mutual = mutual_nn(d0.descriptors, d1.descriptors, jnp.ones(n0, bool), jnp.ones(n1, bool))
+    n0 = d0.descriptors.shape[0]
+    m01, _, mutual = mutual_nn(d0.descriptors, d1.descriptors, None, None)
     cossim = jnp.sum(_l2_normalize(d0.descriptors) * _l2_normalize(d1.descriptors[m01]), axis=-1)
     if max_refine is None or max_refine >= n0:
         idx0 = jnp.arange(n0)
