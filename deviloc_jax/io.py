@@ -9,6 +9,12 @@ from pathlib import Path
 import numpy as np
 
 
+def default_cache_dir() -> Path:
+    """Where converted weights, SIFT maps and match caches go: $DEVILOC_CACHE, else
+    ~/.cache/deviloc_jax (never the read-only datasets folder)."""
+    return Path(os.environ.get("DEVILOC_CACHE") or Path.home() / ".cache" / "deviloc_jax")
+
+
 class ImageReadError(OSError):
     """An image file is missing or cannot be decoded."""
 

@@ -25,7 +25,7 @@ from typing import Iterable, NamedTuple
 
 import numpy as np
 
-from .io import atomic_savez
+from .io import atomic_savez, default_cache_dir
 # Parameter layouts of the COLMAP camera models this package reads (fx, fy, cx, cy indices).
 _FOCAL_PP = {
     "SIMPLE_PINHOLE": ((0, 0), (1, 2)),
@@ -353,11 +353,6 @@ class SiftMapOptions:
     max_num_features: int = 8192
     min_track_length: int = 2        # points seen by fewer images are dropped
     num_threads: int = -1
-
-
-def default_cache_dir() -> Path:
-    """$DEVILOC_CACHE, else ~/.cache/deviloc_jax."""
-    return Path(os.environ.get("DEVILOC_CACHE", Path.home() / ".cache" / "deviloc_jax"))
 
 
 def _cache_key(image_dir: Path, names, cameras, poses, options: SiftMapOptions) -> str:

@@ -53,6 +53,23 @@ def pose_error(T_est, T_gt) -> tuple[float, float]:
     return float(np.linalg.norm(c_est - c_gt)), float(np.degrees(np.arccos(cos)))
 
 
+def pose_auc(errors, thresholds) -> dict[str, float]:
+    """Area under the recall curve of pose errors (deg, inf = failure) up to each threshold,
+    normalised to [0, 1] (trapezoids, as LoFTR / upstream DeViLoc) -> {"auc@<t>": value}."""
+    e = np.sort(np.asarray(errors, np.float64))
+    if len(e) == 0:
+        raise ValueError("pose_auc of no errors")
+    e = np.concatenate([[0.0], e])
+    recall = np.linspace(0, 1, len(e))
+    out = {}
+    for t in thresholds:
+        last = int(np.searchsorted(e, t))
+        x = np.concatenate([e[:last], [t]])
+        y = np.concatenate([recall[:last], [recall[last - 1]]])
+        out[f"auc@{t:g}"] = float(np.trapezoid(y, x) / t)
+    return out
+
+
 def summarize(errors_t_m, errors_R_deg) -> dict:
     """Median errors (cm, deg) and recalls at THRESHOLDS; failures are np.inf."""
     t = np.asarray(errors_t_m, np.float64)

@@ -48,7 +48,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from deviloc_jax.localize import parse_shard
-    from deviloc_jax.maps import default_cache_dir
+    from deviloc_jax.io import default_cache_dir
 
     from .presets import get_preset
     from .runner import load_dataset, load_pin, make_matcher, run_evaluation

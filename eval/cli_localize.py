@@ -40,7 +40,8 @@ def register(sub) -> None:
 def run(args) -> int:
     from deviloc_jax.datasets.evalset import queries_from_pairs, read_query_list
     from deviloc_jax.localize import Localizer, merge_shards, parse_shard, poses_of, run_queries
-    from deviloc_jax.maps import SceneMap, default_cache_dir
+    from deviloc_jax.io import default_cache_dir
+    from deviloc_jax.maps import SceneMap
     from deviloc_jax.metrics import write_results
     from deviloc_jax.retrieval import read_pairs
 

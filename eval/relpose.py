@@ -35,26 +35,14 @@ from pathlib import Path
 
 import numpy as np
 
-from deviloc_jax.io import atomic_write_text
+from deviloc_jax.io import atomic_write_text, read_rgb
+from deviloc_jax.metrics import pose_auc
 SCENES = ("fountain-P11", "Herz-Jesus-P8")
 THRESHOLDS = (5.0, 10.0, 20.0)
 # name -> (query, reference) shift in network pixels of each keypoint's XFeat* scale
 VARIANTS = {"as_is": (0.0, 0.0), "query+1": (1.0, 0.0), "geometric": (4.0, 3.0)}
 # similarity warps (zoom, rotation deg) of `warp_offsets`
 WARPS = ((1.2, 0.0), (0.85, 0.0), (1.15, -10.0), (0.9, 8.0))
-
-
-def pose_auc(errors, thresholds=THRESHOLDS) -> list[float]:
-    """Area under the recall curve of pose errors (deg) up to each threshold, normalised to [0, 1]."""
-    errors = np.sort(np.asarray(errors, np.float64))
-    recall = (np.arange(len(errors)) + 1) / len(errors)
-    errors, recall = np.r_[0.0, errors], np.r_[0.0, recall]
-    aucs = []
-    for t in thresholds:
-        i = np.searchsorted(errors, t)
-        e, r = np.r_[errors[:i], t], np.r_[recall[:i], recall[i - 1]]
-        aucs.append(float(np.trapezoid(r, x=e) / t))
-    return aucs
 
 
 def relative_pose(T_q: np.ndarray, T_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -186,15 +174,6 @@ def warp_offsets(matcher, image: np.ndarray, warps=WARPS, gate_px: float = 12.0)
     return out
 
 
-def _read_rgb(path: Path) -> np.ndarray:
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise FileNotFoundError(f"cannot read image {path}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
 def _resized(img: np.ndarray, max_side: int) -> tuple[np.ndarray, np.ndarray]:
     """(image resized like XFeatStarMatcher does (INTER_AREA), [2] original / resized ratio)."""
     import cv2
@@ -227,7 +206,7 @@ def evaluate(strecha_dir: Path, matcher, scenes=SCENES) -> dict:
     records, fit_pairs, sparse_pairs = [], [], []
     for scene_name in scenes:
         scene = load_scene(Path(strecha_dir) / scene_name)
-        images = {n: _read_rgb(scene.image_dir / n) for n in scene.names}
+        images = {n: read_rgb(scene.image_dir / n) for n in scene.names}
         feats = {n: matcher.extract(img) for n, img in images.items()}
         sparse = {}
         for n, img in images.items():
@@ -260,10 +239,9 @@ def evaluate(strecha_dir: Path, matcher, scenes=SCENES) -> dict:
             sparse_pairs.append({"F": F, "kq": skq, "kr": skr, "sq": np.ones_like(skq), "sr": np.ones_like(skr)})
             print(f"{scene_name} {q}->{r}: {rec['n_matches']} matches, "
                   + ", ".join(f"{k} {rec[k]['err']:.2f} deg" for k in VARIANTS), flush=True)
-    auc = {name: dict(zip([f"auc@{int(t)}" for t in THRESHOLDS], pose_auc([r[name]["err"] for r in records])))
-           for name in VARIANTS}
+    auc = {name: pose_auc([r[name]["err"] for r in records], THRESHOLDS) for name in VARIANTS}
     scene = load_scene(Path(strecha_dir) / scenes[0])
-    middle, _ = _resized(_read_rgb(scene.image_dir / scene.names[len(scene.names) // 2]), matcher.config.max_side)
+    middle, _ = _resized(read_rgb(scene.image_dir / scene.names[len(scene.names) // 2]), matcher.config.max_side)
     return {"pairs": records, "auc": auc, "offset_fit": fit_offsets(fit_pairs),
             "sparse_offset_fit": fit_offsets(sparse_pairs), "warp_offsets": warp_offsets(matcher, middle),
             "matcher": {"max_side": matcher.config.max_side, "top_k": matcher.config.top_k,

@@ -17,7 +17,6 @@ from deviloc_jax.datasets.megadepth_train import MegaDepth2D3D, MegaDepthError, 
 from train import data, features, sources, step
 from train.config import TrainConfig, load_config
 from train.loop import fit
-from train.validate import pose_auc
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -209,7 +208,9 @@ def test_step_decay_schedule():
 
 
 def test_pose_auc():
-    auc = pose_auc([1.0, 3.0, np.inf])
+    from deviloc_jax.metrics import pose_auc
+
+    auc = pose_auc([1.0, 3.0, np.inf], (2, 5, 10))
     assert auc["auc@2"] == pytest.approx(0.25)
     assert auc["auc@10"] == pytest.approx((0.5 / 3 + 2 * 0.5 + 7 * 2 / 3) / 10)
 

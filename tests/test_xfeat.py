@@ -9,6 +9,7 @@ import jax.numpy as jnp
 
 from deviloc_jax.checkpoint import CheckpointError, load_torch_checkpoint
 from deviloc_jax.crosscheck.xfeat import check_xfeat_pair
+from deviloc_jax.io import default_cache_dir
 from deviloc_jax.models import xfeat as X
 
 
@@ -39,9 +40,9 @@ def test_crosscheck_xfeat_pair(reference, xfeat_params):
 
 
 def test_weights_cached_and_loadable_from_wheel(xfeat_params):
-    converted = X.cache_dir() / "xfeat"
+    converted = default_cache_dir() / "xfeat"
     assert (converted / "config.json").exists()
-    wheel = X.cache_dir() / "wheels" / X.WHEEL_FILE
+    wheel = default_cache_dir() / "wheels" / X.WHEEL_FILE
     from_wheel = X.load_xfeat_params(wheel)
     a, b = jax.tree_util.tree_leaves(from_wheel), jax.tree_util.tree_leaves(xfeat_params)
     assert len(a) == len(b) == len(X.key_map()) == 95  # xfeat.pt tensors minus num_batches_tracked
@@ -51,7 +52,7 @@ def test_weights_cached_and_loadable_from_wheel(xfeat_params):
 def test_strict_key_map_names_problems(tmp_path):
     import zipfile
 
-    with zipfile.ZipFile(X.cache_dir() / "wheels" / X.WHEEL_FILE) as zf:
+    with zipfile.ZipFile(default_cache_dir() / "wheels" / X.WHEEL_FILE) as zf:
         (tmp_path / "xfeat.pt").write_bytes(zf.read(X.WEIGHTS_IN_WHEEL))
     sd = dict(load_torch_checkpoint(tmp_path / "xfeat.pt"))
     del sd["fine_matcher.9.bias"]
@@ -228,12 +229,16 @@ def test_blocked_mutual_nn_equals_full_argmax():
 
 
 def test_relpose_auc_and_offset_fit_recover_known_values():
-    from eval.relpose import angle_errors, fit_offsets, fundamental, pose_auc, relative_pose, sampson
+    from deviloc_jax.metrics import pose_auc
+    from eval.relpose import THRESHOLDS, angle_errors, fit_offsets, fundamental, relative_pose, sampson
 
-    np.testing.assert_allclose(pose_auc([0.0, 0.0]), [1.0, 1.0, 1.0])
+    def auc(errors):
+        return list(pose_auc(errors, THRESHOLDS).values())
+
+    np.testing.assert_allclose(auc([0.0, 0.0]), [1.0, 1.0, 1.0])
     # errors 0, 10, 30 deg; recall curve (0, 1/3), (10, 2/3) integrated by trapezoids as in LoFTR:
     # AUC@20 = (10 * (1/3 + 2/3) / 2 + 10 * 2/3) / 20 = 7/12
-    np.testing.assert_allclose(pose_auc([0.0, 10.0, 30.0]), [1 / 3, 1 / 3, 7 / 12], atol=1e-9)
+    np.testing.assert_allclose(auc([0.0, 10.0, 30.0]), [1 / 3, 1 / 3, 7 / 12], atol=1e-9)
     rng = np.random.default_rng(0)
     K = np.array([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])
     th = np.radians(5)

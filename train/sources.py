@@ -17,7 +17,8 @@ import cv2
 import numpy as np
 
 from deviloc_jax.datasets import QuerySample, RefView
-from deviloc_jax.datasets.megadepth_train import read_depth_h5, read_rgb
+from deviloc_jax.datasets.megadepth_train import read_depth_h5
+from deviloc_jax.io import read_rgb
 
 from .config import TrainConfig
 

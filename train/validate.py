@@ -16,7 +16,7 @@ import numpy as np
 
 from deviloc_jax.cpa import valid_cells
 from deviloc_jax.maps import Camera
-from deviloc_jax.metrics import pose_error
+from deviloc_jax.metrics import pose_auc, pose_error
 from deviloc_jax.model import infer_2d3d
 from deviloc_jax.pnp import PnPError, PnPOptions, estimate_pose
 
@@ -25,22 +25,6 @@ from .data import load_sample, select_refs
 from .step import batch_loss, pin_config
 
 AUC_THRESHOLDS = (2, 5, 10)
-
-
-def pose_auc(errors, thresholds=AUC_THRESHOLDS) -> dict:
-    """errors: [n] pose errors in degrees (inf = failure) -> {"auc@t": area / t}."""
-    e = np.sort(np.asarray(errors, np.float64))
-    if len(e) == 0:
-        raise ValueError("pose_auc of no errors")
-    e = np.concatenate([[0.0], e])
-    recall = np.linspace(0, 1, len(e))
-    out = {}
-    for t in thresholds:
-        last = int(np.searchsorted(e, t))
-        x = np.concatenate([e[:last], [t]])
-        y = np.concatenate([recall[:last], [recall[last - 1]]])
-        out[f"auc@{t}"] = float(np.trapezoid(y, x) / t)
-    return out
 
 
 def angular_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
@@ -94,6 +78,6 @@ def validate(params, cfg: TrainConfig, files: list[Path]) -> dict:
         t_err, R_err = angular_errors(T, T_gt)
         errs.append(max(t_err, R_err)), rot.append(R_err), trans.append(t_err)
         centre.append(pose_error(T, T_gt)[0])
-    return {"loss": float(np.mean(losses)), **pose_auc(errs), "median_R_deg": float(np.median(rot)),
+    return {"loss": float(np.mean(losses)), **pose_auc(errs, AUC_THRESHOLDS), "median_R_deg": float(np.median(rot)),
             "median_t_deg": float(np.median(trans)), "median_center_err": float(np.median(centre)),
             "pnp_failures": fails, "n_queries": len(files), "n_matches": float(np.mean(n_matches))}

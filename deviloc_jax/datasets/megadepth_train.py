@@ -37,6 +37,7 @@ import cv2
 import numpy as np
 
 from deviloc_jax.datasets import QuerySample, RefView, pad_points
+from deviloc_jax.io import read_rgb
 
 _REQUIRED = ("img_path", "depth_path", "K", "R", "t", "pt3d_ids", "pts2d", "topk")
 
@@ -147,14 +148,6 @@ def read_depth_h5(path: str | os.PathLike) -> np.ndarray:
         if "depth" not in f:
             raise MegaDepthError(f"{path} has no dataset 'depth' (has {list(f.keys())})")
         return np.asarray(f["depth"], np.float32)
-
-
-def read_rgb(path: str | os.PathLike) -> np.ndarray:
-    """An image file -> [H, W, 3] uint8 RGB."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise MegaDepthError(f"could not read image {path}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 class MegaDepth2D3D:

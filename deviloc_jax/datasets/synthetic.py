@@ -37,6 +37,7 @@ import numpy as np
 
 from deviloc_jax.datasets import QuerySample, RefView
 from deviloc_jax.io import atomic_save_npy, atomic_write_bytes, atomic_write_text
+from deviloc_jax.maps import rotmat_to_qvec
 
 _GLYPHS = "ABCDEFGHKLMNPRSTUVWXYZ0123456789#@&%"
 _FONTS = (cv2.FONT_HERSHEY_SIMPLEX, cv2.FONT_HERSHEY_DUPLEX, cv2.FONT_HERSHEY_COMPLEX,
@@ -345,7 +346,7 @@ class SyntheticScene:
             K = m.K
             cams.append(f"{i + 1} PINHOLE {W} {H} {K[0, 0]:.10g} {K[1, 1]:.10g} {K[0, 2] + 0.5:.10g} "
                         f"{K[1, 2] + 0.5:.10g}")
-            qvec = _rotmat_to_qvec(m.T[:3, :3].astype(np.float64))
+            qvec = rotmat_to_qvec(m.T[:3, :3].astype(np.float64))
             tvec = m.T[:3, 3]
             line = f"{i + 1} " + " ".join(f"{x:.12g}" for x in (*qvec, *tvec)) + f" {i + 1} {m.name}.png"
             obs = []
@@ -365,19 +366,6 @@ class SyntheticScene:
                     "width": int(q.depth.shape[1]), "height": int(q.depth.shape[0])} for q in self.queries]
         atomic_write_text(out / "queries.json", json.dumps({"seed": self.seed, "queries": queries}, indent=1))
         return out
-
-
-def _rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix -> unit quaternion (w, x, y, z), w >= 0 (COLMAP order)."""
-    w = np.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    x = np.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2
-    y = np.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2
-    z = np.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2
-    x = np.copysign(x, R[2, 1] - R[1, 2])
-    y = np.copysign(y, R[0, 2] - R[2, 0])
-    z = np.copysign(z, R[1, 0] - R[0, 1])
-    q = np.array([w, x, y, z])
-    return q / np.linalg.norm(q)
 
 
 def visible_points(points: np.ndarray, view: View, rel_tol: float = 0.01) -> np.ndarray:

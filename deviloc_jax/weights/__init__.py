@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from deviloc_jax.checkpoint import CheckpointError, load_params, save_params
@@ -40,7 +41,7 @@ def load_pin(matcher: str = "xfeat", directory: str | os.PathLike | None = None)
         pin_config = PINConfig.from_dict(config)
     except (TypeError, KeyError, ValueError) as e:
         raise CheckpointError(f"{directory}/config.json is not a PIN config: {e}") from e
-    return _tree_map(lambda x: np.asarray(x, np.float32), params), pin_config
+    return jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), params), pin_config
 
 
 def export_pin(params, pin_config, directory: str | os.PathLike, meta: dict | None = None,
@@ -50,15 +51,9 @@ def export_pin(params, pin_config, directory: str | os.PathLike, meta: dict | No
     params: nested dict of arrays; pin_config: PINConfig; meta: extra JSON (training summary).
     An existing MODEL_CARD.md in `directory` is kept.
     """
-    cast = _tree_map(lambda x: np.asarray(x, dtype), params)
+    cast = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), params)
     card = Path(directory) / "MODEL_CARD.md"
     kept = card.read_bytes() if card.is_file() else None       # save_params replaces the folder
     save_params(directory, cast, {"pin": pin_config.to_dict(), "dtype": np.dtype(dtype).name, **(meta or {})})
     if kept is not None:
         card.write_bytes(kept)
-
-
-def _tree_map(fn, tree):
-    if isinstance(tree, dict):
-        return {k: _tree_map(fn, v) for k, v in tree.items()}
-    return fn(tree)
