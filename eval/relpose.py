@@ -174,17 +174,6 @@ def warp_offsets(matcher, image: np.ndarray, warps=WARPS, gate_px: float = 12.0)
     return out
 
 
-def _resized(img: np.ndarray, max_side: int) -> tuple[np.ndarray, np.ndarray]:
-    """(image resized like XFeatStarMatcher does (INTER_AREA), [2] original / resized ratio)."""
-    import cv2
-
-    from deviloc_jax.models.xfeat import _fit_size
-
-    h, w = _fit_size(img.shape[0], img.shape[1], max_side)
-    small = img if (h, w) == img.shape[:2] else cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
-    return small, np.array([img.shape[1] / w, img.shape[0] / h])
-
-
 def evaluate(strecha_dir: Path, matcher, scenes=SCENES) -> dict:
     """Runs every consecutive pair of `scenes`.
 
@@ -210,7 +199,7 @@ def evaluate(strecha_dir: Path, matcher, scenes=SCENES) -> dict:
         feats = {n: matcher.extract(img) for n, img in images.items()}
         sparse = {}
         for n, img in images.items():
-            small, ratio = _resized(img, matcher.config.max_side)
+            small, ratio = matcher.fit_image(img)
             sparse[n] = (jax.device_get(detect(matcher.params, jnp.asarray(small, jnp.float32))), ratio)
         for q, r in zip(scene.names[:-1], scene.names[1:]):
             fq, fr = feats[q], feats[r]
@@ -241,7 +230,7 @@ def evaluate(strecha_dir: Path, matcher, scenes=SCENES) -> dict:
                   + ", ".join(f"{k} {rec[k]['err']:.2f} deg" for k in VARIANTS), flush=True)
     auc = {name: pose_auc([r[name]["err"] for r in records], THRESHOLDS) for name in VARIANTS}
     scene = load_scene(Path(strecha_dir) / scenes[0])
-    middle, _ = _resized(read_rgb(scene.image_dir / scene.names[len(scene.names) // 2]), matcher.config.max_side)
+    middle, _ = matcher.fit_image(read_rgb(scene.image_dir / scene.names[len(scene.names) // 2]))
     return {"pairs": records, "auc": auc, "offset_fit": fit_offsets(fit_pairs),
             "sparse_offset_fit": fit_offsets(sparse_pairs), "warp_offsets": warp_offsets(matcher, middle),
             "matcher": {"max_side": matcher.config.max_side, "top_k": matcher.config.top_k,

@@ -730,7 +730,9 @@ class XFeatStarMatcher:
                                                 refine_fraction=c.refine_fraction))
         self._sample = jax.jit(functools.partial(_sample_map, ref_shift=c.keypoint_shift[1]))
 
-    def extract(self, image: np.ndarray) -> DenseFeatures:
+    def fit_image(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """image [H, W, 3] uint8 RGB -> (the image the network sees: resized with INTER_AREA
+        when a side exceeds config.max_side, [2] original / resized ratio (x, y))."""
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(f"XFeatStarMatcher.extract wants an [H, W, 3] uint8 RGB image, "
@@ -741,9 +743,12 @@ class XFeatStarMatcher:
             import cv2
 
             image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
-        inputs = self._inputs(image)
-        d = self._extract(self.params, inputs, (h, w))
-        return _to_original(d, jnp.array([W / w, H / h], jnp.float32))
+        return image, np.array([W / w, H / h], np.float32)
+
+    def extract(self, image: np.ndarray) -> DenseFeatures:
+        image, ratio = self.fit_image(image)
+        d = self._extract(self.params, self._inputs(image), image.shape[:2])
+        return _to_original(d, jnp.asarray(ratio))
 
     def match(self, query: DenseFeatures, ref: DenseFeatures) -> MatchSet:
         return self._match(self.params, query, ref)
