@@ -127,11 +127,10 @@ def lift_observed(kq, kr, valid, o2d, o3d, ovalid, qt_size: float):
 
 
 def _lift_fn(pin_cfg, qt_size: float):
-    import jax
-
     from .model import lift_views
+    from .xla_options import jit as xla_jit
 
-    return jax.jit(lambda p, *a, dist=None: lift_views(p, pin_cfg, *a, qt_size=qt_size, dist=dist))
+    return xla_jit(lambda p, *a, dist=None: lift_views(p, pin_cfg, *a, qt_size=qt_size, dist=dist), preset="attention")
 
 
 class _LRU(OrderedDict):

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 
 from deviloc_jax.cpa import CPAResult, cpa
 from deviloc_jax.models.pin import PIN, PINConfig
+from deviloc_jax.xla_options import jit as xla_jit
 
 
 def assign_observed(kr, kr_valid, obs_pts2d, obs_pts3d, obs_valid, qt_size: float):
@@ -102,7 +103,7 @@ class Deviloc2D3D(NamedTuple):
     views: ViewPoints
 
 
-@partial(jax.jit, static_argnames=("pin_cfg", "qt_size", "conf_thr", "max_cells"))
+@xla_jit(preset="attention", static_argnames=("pin_cfg", "qt_size", "conf_thr", "max_cells"))
 def infer_2d3d(pin_params, pin_cfg: PINConfig, kq, kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats,
                obs_valid, K, T, dist=None, *, qt_size: float, conf_thr: float | None,
                max_cells: int) -> Deviloc2D3D:

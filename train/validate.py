@@ -19,6 +19,7 @@ from deviloc_jax.maps import Camera
 from deviloc_jax.metrics import pose_auc, pose_error
 from deviloc_jax.model import infer_2d3d
 from deviloc_jax.pnp import PnPError, PnPOptions, estimate_pose
+from deviloc_jax.xla_options import jit as xla_jit
 
 from .config import TrainConfig
 from .data import load_sample, select_refs
@@ -37,7 +38,7 @@ def angular_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
     return t_err, float(np.degrees(np.arccos(cos)))
 
 
-@partial(jax.jit, static_argnames=("pin_cfg", "qt_size", "conf_thr"))
+@xla_jit(preset="attention", static_argnames=("pin_cfg", "qt_size", "conf_thr"))
 def _infer(params, b, *, pin_cfg, qt_size, conf_thr):
     V, N = b["kq"].shape[:2]
     return infer_2d3d(params, pin_cfg, b["kq"], b["kr"], b["kr_feats"].astype(jnp.float32), b["valid"],
@@ -45,7 +46,7 @@ def _infer(params, b, *, pin_cfg, qt_size, conf_thr):
                       b["T"], qt_size=qt_size, conf_thr=conf_thr, max_cells=V * N).merged
 
 
-@partial(jax.jit, static_argnames=("pin_cfg", "qt_size"))
+@xla_jit(preset="attention", static_argnames=("pin_cfg", "qt_size"))
 def _loss(params, batch, *, pin_cfg, qt_size):
     return batch_loss(params, batch, pin_cfg, qt_size)[0]
 

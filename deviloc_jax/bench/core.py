@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from deviloc_jax.bench import Record, flops_of, time_call
+from deviloc_jax.xla_options import jit as xla_jit
 
 
 def _pin_inputs(nk: int, no: int, dim_feat: int, seed: int = 0):
@@ -27,7 +28,7 @@ def _pin(nk: int, no: int, runs: int) -> Record:
     cfg = PRESETS["topicfm"]
     params = init_params(cfg)
     args = _pin_inputs(nk, no, cfg.dim_feat)
-    fn = jax.jit(lambda p, *a: PIN(cfg).apply({"params": p}, *a))
+    fn = xla_jit(lambda p, *a: PIN(cfg).apply({"params": p}, *a), preset="attention")
     # XLA counts a while loop's body once: take the FLOPs of the same graph without query blocks
     unblocked = jax.jit(lambda p, *a: PIN(cfg, attn_block_bytes=None).apply({"params": p}, *a))
     return time_call(f"pin_{nk}x{no}", lambda: fn(params, *args), runs=runs,

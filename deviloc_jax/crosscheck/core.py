@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from deviloc_jax.crosscheck import Check, compare, compare_exact
+from deviloc_jax.xla_options import jit as xla_jit
 
 
 @lru_cache(maxsize=4)
@@ -42,7 +43,7 @@ def check_pin(ref: Path) -> list[Check]:
     params, cfg, n_torch = _pin_from_checkpoint(str(ref / "deviloc_random.ckpt"))
     n_jax = sum(int(np.size(x)) for x in jax.tree_util.tree_leaves(params))
     checks = [compare_exact(fx, "PIN params converted from deviloc_random.ckpt (count)", n_jax, n_torch)]
-    fn = jax.jit(lambda p, *a: PIN(cfg).apply({"params": p}, *a))
+    fn = xla_jit(lambda p, *a: PIN(cfg).apply({"params": p}, *a), preset="attention")
     no, nk = len(d["obs_pts3d"]), len(d["kpts2d"])
     want3d, wantc = d["kpts3d"], d["conf"][:, 0]
     tol3d = 1e-4  # attention-chain atol of the README (values up to ~7)

@@ -54,19 +54,20 @@ def check_xfeat_pair(reference_dir: Path) -> list[Check]:
     import jax.numpy as jnp
 
     from deviloc_jax.models import xfeat as X
+    from deviloc_jax.xla_options import jit as xla_jit
 
     ref = np.load(Path(reference_dir) / FIXTURE)
     params = X.load_xfeat_params()
     checks = []
 
     x = jnp.asarray(ref["net_input"]).transpose(0, 2, 3, 1)
-    feats, logits, heat = jax.jit(X._model_apply)(params, x)
+    feats, logits, heat = xla_jit(X._model_apply, preset="conv")(params, x)  # as XFeatStarMatcher runs it
     for name, got, atol in (("net_feats", feats, 1e-5), ("net_keypoint_logits", logits, 1e-4),
                             ("net_heatmap", heat, 1e-5)):
         checks.append(compare(FIXTURE, name, np.asarray(got).transpose(0, 3, 1, 2), ref[name], atol=atol))
 
     # sparse: the fixture ran detectAndCompute(top_k=1024) on 0..255 images
-    detect = jax.jit(functools.partial(X.detect_and_compute, top_k=1024))
+    detect = xla_jit(functools.partial(X.detect_and_compute, top_k=1024), preset="conv")
     sparse = []
     for i in (0, 1):
         out = jax.device_get(detect(params, jnp.asarray(ref[f"image{i}"], jnp.float32)))
@@ -84,7 +85,7 @@ def check_xfeat_pair(reference_dir: Path) -> list[Check]:
     checks.append(compare_sets("match_xfeat", pairs, want)[0])
 
     # XFeat*: match_xfeat_star(top_k=4000) on numpy images, i.e. 0..1 after parse_input
-    dense = jax.jit(functools.partial(X.dense_features, top_k=4000))
+    dense = xla_jit(functools.partial(X.dense_features, top_k=4000), preset="conv")
     d0, d1 = (dense(params, jnp.asarray(ref[f"image{i}"], jnp.float32) / 255.0) for i in (0, 1))
     m = jax.device_get(jax.jit(X.star_match)(params, d0, d1))
     pairs = np.concatenate([m.kpts0[m.valid], m.kpts1[m.valid]], axis=1)

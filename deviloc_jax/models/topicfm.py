@@ -26,6 +26,7 @@ import flax.linen as nn
 from deviloc_jax.checkpoint import (CheckpointError, conv_kernel, convert_state_dict, identity,
                                     linear_kernel, state_dict_from_checkpoint)
 from deviloc_jax.matching import MatchSet
+from deviloc_jax.xla_options import jit as xla_jit
 
 INF = 1e9  # the original's masking constant
 
@@ -801,7 +802,7 @@ class TopicFMMatcher:
             self.trace_counts["sample"] += 1
             return sample_fine(fr["fine"], fr["scale"], xy, self.cfg.resolution[1])
 
-        self._extract, self._match, self._sample = jax.jit(_extract), jax.jit(_match), jax.jit(_sample)
+        self._extract, self._match, self._sample = (xla_jit(f, preset="attention") for f in (_extract, _match, _sample))
 
     @classmethod
     def from_checkpoint(cls, obj: Any, cfg: TopicFMConfig | None = None, **kw) -> "TopicFMMatcher":

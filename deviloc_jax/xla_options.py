@@ -1,0 +1,89 @@
+"""XLA:CPU compiler options the models are jitted with.
+
+Recent XLA:CPU hands some convolutions, dots and reductions to its YNNPACK library by
+default (`xla_cpu_experimental_ynn_fusion_type`). Measured on the 2-core benchmark machine
+(docs/benchmarks.md, "Compiler options"), that default is slower for this project's models:
+
+    "conv"      no YNNPACK fusions: XFeat's CNN ~25% faster (its YNNPACK convolutions and
+                full-image reductions are slower than XLA's own kernels).
+    "attention" YNNPACK for reductions only: PIN and TopicFM 5-10% faster (dots go to
+                XLA's own matmul, LayerNorm/softmax reductions stay in YNNPACK).
+
+`jit(fun, preset=..., **jit_kwargs)` is `jax.jit` with the preset's options where this jaxlib
+knows them (older ones do not: plain `jax.jit` then), on every backend (other backends
+ignore CPU options). DEVILOC_XLA_DEFAULTS=1 turns the presets off (XLA's defaults).
+Results agree with XLA's defaults to float32 rounding (~1e-5).
+"""
+from __future__ import annotations
+
+import functools
+import os
+
+import jax
+
+YNN_FUSION = "xla_cpu_experimental_ynn_fusion_type"
+
+PRESETS: dict[str, dict[str, str]] = {
+    "conv": {YNN_FUSION: ""},
+    "attention": {YNN_FUSION: "LIBRARY_FUSION_TYPE_REDUCE"},
+}
+
+
+@functools.cache
+def _known(option: str) -> bool:
+    try:
+        jax.jit(lambda x: x + 1, compiler_options={option: ""}).lower(1.0).compile()
+    except jax.errors.JaxRuntimeError:
+        return False
+    return True
+
+
+def _check(preset: str) -> None:
+    if preset not in PRESETS:
+        raise ValueError(f"unknown XLA options preset {preset!r}; known: {sorted(PRESETS)}")
+
+
+def compiler_options(preset: str) -> dict[str, str]:
+    """The options of `preset` ("conv" or "attention") this jaxlib accepts ({} when disabled)."""
+    _check(preset)
+    if os.environ.get("DEVILOC_XLA_DEFAULTS") == "1":
+        return {}
+    return {k: v for k, v in PRESETS[preset].items() if _known(k)}
+
+
+class _LazyJit:
+    """jax.jit of `fun` with a preset's options, created at first use (importing a module that
+    wraps functions does not initialise a backend); attributes pass through to it."""
+
+    def __init__(self, fun, preset: str, jit_kwargs: dict):
+        _check(preset)
+        self._fun, self._preset, self._kwargs = fun, preset, jit_kwargs
+        self._jitted = self._nested = None
+        functools.update_wrapper(self, fun)
+
+    def _get(self):
+        if self._jitted is None:
+            self._jitted = jax.jit(self._fun, compiler_options=compiler_options(self._preset) or None,
+                                   **self._kwargs)
+        return self._jitted
+
+    def __call__(self, *args, **kwargs):
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((args, kwargs))):
+            # inside another jit: options belong to the outermost one only
+            if self._nested is None:
+                self._nested = jax.jit(self._fun, **self._kwargs)
+            return self._nested(*args, **kwargs)
+        return self._get()(*args, **kwargs)
+
+    def __getattr__(self, name):  # lower, eval_shape, _cache_size, ...
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self._get(), name)
+
+
+def jit(fun=None, *, preset: str, **jit_kwargs):
+    """`jax.jit(fun, **jit_kwargs)` compiled with `compiler_options(preset)`; also a decorator
+    (`@jit(preset="attention", static_argnames=...)`)."""
+    if fun is None:
+        return lambda f: _LazyJit(f, preset, jit_kwargs)
+    return _LazyJit(fun, preset, jit_kwargs)
