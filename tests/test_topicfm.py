@@ -10,7 +10,7 @@ from deviloc_jax.checkpoint import CheckpointError, load_torch_checkpoint
 from deviloc_jax.models import topicfm as tf
 from deviloc_jax.models.topicfm import TopicFM, TopicFMConfig
 
-GRID = (32, 32)  # coarse grid of the synthetic tests: 1024 cells -> fine buckets 512, 1024
+GRID = (32, 32)  # coarse grid of the synthetic tests: 1024 cells -> fine buckets 128, 512, 1024
 
 
 @pytest.fixture(scope="module")
@@ -325,3 +325,30 @@ def test_attention_kernels_follow_the_original_formulas():
     want = np.einsum("nlsh,nshd->nlhd", a, v)
     np.testing.assert_allclose(tf.full_attention(q, k, v, qm, km), want, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(tf.full_attention(q, k, v, qm, km))[0, 3], v[0].mean(0), rtol=1e-5)
+
+
+@pytest.mark.parametrize("n0,block,masked", [(60, 16, False), (61, 16, True), (48, 96, True)])
+def test_dual_softmax_maxima_equals_the_materialised_softmax(n0, block, masked):
+    """Blocked log-domain maxima == softmax(S, 0) * softmax(S, 1) maxima, with masks and with
+    a block that does not divide L (padding rows)."""
+    rng = np.random.default_rng(n0)
+    f0 = rng.normal(size=(n0, 16)).astype(np.float32) / 2
+    f1 = np.concatenate([f0[rng.permutation(n0)[:40]], rng.normal(size=(13, 16))]).astype(np.float32)
+    f1 += 0.1 * rng.normal(size=f1.shape).astype(np.float32)
+    m0 = rng.random(n0) > 0.2 if masked else None
+    m1 = rng.random(len(f1)) > 0.2 if masked else None
+    s = f0.astype(np.float64) @ f1.T.astype(np.float64)
+    if masked:
+        s = np.where(m0[:, None] & m1[None, :], s, -tf.INF)
+    e0, e1 = np.exp(s - s.max(0)), np.exp(s - s.max(1, keepdims=True))
+    conf = e0 / e0.sum(0) * e1 / e1.sum(1, keepdims=True)
+    args = (f0, f1) + ((m0, m1) if masked else ())
+    row_max, j, col_max, mutual = jax.jit(lambda *a: tf.dual_softmax_maxima(*a, block=block))(*args)
+    real0 = np.ones(n0, bool) if m0 is None else m0     # padding rows / columns: maxima 0 here,
+    real1 = np.ones(len(f1), bool) if m1 is None else m1  # 1 / (L * S) in the original
+    np.testing.assert_allclose(row_max, np.where(real0, conf.max(1), 0), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(col_max, np.where(real1, conf.max(0), 0), rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(j)[real0], conf.argmax(1)[real0])
+    want_mutual = (conf.argmax(0)[conf.argmax(1)] == np.arange(n0)) & real0 & real1[conf.argmax(1)]
+    np.testing.assert_array_equal(mutual, want_mutual)
+    assert 10 < int(np.sum(want_mutual & (conf.max(1) > 1e-3))) < n0   # mutual matches and non-matches

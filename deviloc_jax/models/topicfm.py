@@ -416,6 +416,65 @@ def _border_ok(hw, border, mask):
     return ok[None] & (y[None] < (h_valid - border)[:, None]) & (x[None] < (w_valid - border)[:, None])
 
 
+def dual_softmax_maxima(f0, f1, m0=None, m1=None, block: int = 96):
+    """Row/column maxima of the dual softmax softmax(S, 0) * softmax(S, 1), S = f0 f1^T, one pair.
+
+    f0 [L, C] (already scaled by 1/sqrt(C)), f1 [S, C]; m0 [L], m1 [S] bool masks or None
+    (masked entries of S are -INF, as the original). Works in the log domain,
+    log conf = 2 S - lse_rows - lse_cols, in blocks of `block` rows (a divisor of L when one
+    lies above block / 2): the first pass stores S and accumulates both log-sum-exps (the
+    column one online), the second takes the maxima, so no [L, S] softmax is materialised
+    (~25% faster on CPU, equal to float32 rounding). Masked entries get confidence 0: the
+    original's are exp(-1e9)-small, or 1 / (L * S) where a whole row and column are padding,
+    far below any threshold (here 0, and such rows are never mutual).
+    Returns (row_max [L], j_ids [L] first argmax per row, col_max [S], mutual [L]: the row
+    maximum is also its column's maximum).
+    """
+    n0, n1 = f0.shape[0], f1.shape[0]
+    rows = next((b for b in range(block, block // 2, -1) if n0 % b == 0), block)
+    nb = -(-n0 // rows)
+    pad = nb * rows - n0
+    real = (jnp.arange(nb * rows) < n0).reshape(nb, rows)
+    m0b = jnp.pad(m0, (0, pad)).reshape(nb, rows) if m0 is not None else real
+    f0b = jnp.pad(f0, ((0, pad), (0, 0))).reshape(nb, rows, f0.shape[1])
+
+    def sim_block(fb, mb, ok):
+        s = fb @ f1.T                                                       # [rows, S]
+        if m0 is not None or m1 is not None:
+            s = jnp.where(mb[:, None] & (True if m1 is None else m1[None, :]), s, -INF)
+        return jnp.where(ok[:, None], s, -jnp.inf) if pad else s           # padding rows: no mass
+
+    def stats(carry, xs):
+        cmax, csum = carry
+        s = sim_block(*xs)
+        rmax = jnp.max(s, axis=1)
+        lse_row = rmax + jnp.log(jnp.sum(jnp.exp(s - rmax[:, None]), axis=1))
+        new_max = jnp.maximum(cmax, jnp.max(s, axis=0))
+        csum = csum * jnp.exp(cmax - new_max) + jnp.sum(jnp.exp(s - new_max[None, :]), axis=0)
+        return (new_max, csum), (s, lse_row)
+
+    init = (jnp.full((n1,), -jnp.inf, f0.dtype), jnp.zeros((n1,), f0.dtype))
+    (cmax, csum), (sims, lse_rows) = jax.lax.scan(stats, init, (f0b, m0b, real))
+    lse_col = cmax + jnp.log(csum)
+    cols = jnp.arange(n1)
+
+    def maxima(col_best, xs):
+        s, lse_row, mb, ok = xs
+        logc = (2 * s - lse_col[None, :]) - lse_row[:, None]
+        if m0 is not None or m1 is not None:   # masked entries: conf 0 (the original: ~0, see above)
+            logc = jnp.where(mb[:, None] & (True if m1 is None else m1[None, :]), logc, -jnp.inf)
+        if pad:
+            logc = jnp.where(ok[:, None], logc, -jnp.inf)
+        best = jnp.max(logc, axis=1)
+        arg = jnp.min(jnp.where(logc == best[:, None], cols[None, :], n1), axis=1)
+        return jnp.maximum(col_best, jnp.max(logc, axis=0)), (best, arg)
+
+    col_best, (row_best, j) = jax.lax.scan(maxima, jnp.full((n1,), -jnp.inf, f0.dtype),
+                                           (sims, lse_rows, m0b, real))
+    row_best, j = row_best.reshape(-1)[:n0], jnp.minimum(j.reshape(-1)[:n0], n1 - 1)
+    return jnp.exp(row_best), j, jnp.exp(col_best), (row_best == col_best[j]) & (row_best > -jnp.inf)
+
+
 def coarse_matching(feat0, feat1, hw0, hw1, thr, border_rm, mask0=None, mask1=None):
     """Dual-softmax mutual-nearest-neighbour matching, one candidate per image0 cell.
 
@@ -427,13 +486,12 @@ def coarse_matching(feat0, feat1, hw0, hw1, thr, border_rm, mask0=None, mask1=No
     """
     c = feat0.shape[-1]
     # scaling the smaller operand is cheaper than the L x S product, and exact for C = 4^k (256)
-    sim = jnp.einsum("blc,bsc->bls", feat0 / c ** 0.5, feat1)
-    if mask0 is not None:
-        sim = jnp.where(mask0[:, :, None] & mask1[:, None, :], sim, -INF)
-    conf = jax.nn.softmax(sim, axis=1) * jax.nn.softmax(sim, axis=2)
-    row_max, j_ids = conf.max(axis=2), jnp.argmax(conf, axis=2)
-    col_max = conf.max(axis=1)
-    valid = (row_max > thr) & (row_max == jnp.take_along_axis(col_max, j_ids, axis=1))
+    f0 = feat0 / c ** 0.5
+    if mask0 is None:
+        row_max, j_ids, col_max, mutual = jax.vmap(dual_softmax_maxima)(f0, feat1)
+    else:
+        row_max, j_ids, col_max, mutual = jax.vmap(dual_softmax_maxima)(f0, feat1, mask0, mask1)
+    valid = (row_max > thr) & mutual
     ok0, ok1 = _border_ok(hw0, border_rm, mask0), _border_ok(hw1, border_rm, mask1)
     if ok0 is not None:
         ok1 = jnp.broadcast_to(ok1, col_max.shape)
@@ -442,11 +500,11 @@ def coarse_matching(feat0, feat1, hw0, hw1, thr, border_rm, mask0=None, mask1=No
                 col_max=col_max)
 
 
-MIN_FINE_BUCKET = 512
+MIN_FINE_BUCKET = 128
 
 
 def fine_buckets(n_cells: int) -> list[int]:
-    """Static sizes the fine stage may run at on a grid of n_cells: 512, 2048, ... (x4, each at
+    """Static sizes the fine stage may run at on a grid of n_cells: 128, 512, 2048, ... (x4, each at
     most half the grid), then n_cells. Few sizes keep the compile time small."""
     sizes, k = [], MIN_FINE_BUCKET
     while 2 * k <= n_cells:
