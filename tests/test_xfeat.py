@@ -197,19 +197,25 @@ def test_extract_rejects_bad_images(matcher):
         matcher.extract(np.zeros((20, 64, 3), np.uint8))
 
 
-def test_max_refine_is_exact_while_mutual_matches_fit(matcher, xfeat_params, pair):
+def test_refining_only_mutual_matches_equals_refining_all(matcher, xfeat_params, pair):
     fq, fr = matcher.extract(pair[0]), matcher.extract(pair[1])
     full = jax.device_get(jax.jit(X.star_match)(xfeat_params, fq, fr))
     k = fq.descriptors.shape[0]
-    n_mutual = int(np.sum(np.asarray(X.mutual_nn(fq.descriptors, fr.descriptors, np.ones(k, bool),
-                                                 np.ones(k, bool))[2])))
+    n_mutual = int(np.sum(np.asarray(X.mutual_nn(fq.descriptors, fr.descriptors, None, None)[2])))
+    sizes = X.refine_buckets(k)
+    assert X.refine_buckets(4000) == [512, 768, 1024, 1536, 2048, 3072, 4000] and sizes[-1] == k
     assert 1000 < n_mutual < 3000
-    capped = jax.device_get(jax.jit(X.star_match, static_argnums=(3, 4))(xfeat_params, fq, fr, 0.25, n_mutual))
-    assert capped.kpts0.shape == (n_mutual, 2) and int(capped.valid.sum()) == int(full.valid.sum())
-    order = np.argsort(capped.idx0)
-    keep = capped.valid[order]
-    np.testing.assert_array_equal(capped.idx0[order][keep], np.flatnonzero(full.valid))
-    np.testing.assert_allclose(capped.kpts0[order][keep], full.kpts0[full.valid], atol=1e-4)
+    assert next(b for b in sizes if b >= n_mutual) < k          # a smaller bucket actually ran
+    star = jax.jit(X.star_match, static_argnums=(3, 4))
+    for mode in ("mutual", n_mutual):                             # run-time bucket; fixed cap
+        got = jax.device_get(star(xfeat_params, fq, fr, 0.25, mode))
+        assert got.kpts0.shape == ((k if mode == "mutual" else n_mutual), 2)
+        keep = got.valid
+        assert int(keep.sum()) == int(full.valid.sum()) > 500
+        order = np.argsort(got.idx0[keep])
+        np.testing.assert_array_equal(got.idx0[keep][order], np.flatnonzero(full.valid))
+        np.testing.assert_allclose(got.kpts0[keep][order], full.kpts0[full.valid], atol=1e-4)
+        np.testing.assert_allclose(got.fine_conf[keep][order], full.fine_conf[full.valid], atol=1e-6)
 
 
 def test_blocked_mutual_nn_equals_full_argmax():

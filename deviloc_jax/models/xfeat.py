@@ -78,9 +78,6 @@ class XFeatConfig:
     keypoint_shift: (query, reference) shift XFeatStarMatcher adds to its XFeat* keypoints,
       in network pixels of each keypoint's scale, both axes: (0, 0) reproduces the
       original's coordinates, GEOMETRIC_SHIFT gives true positions.
-    refine_fraction: XFeat* refines at most this share of the K dense features (at least
-      n_matches), taking the mutual matches of highest cosine similarity; None: all, as the
-      original. Exact while a pair has no more mutual matches (typically 40-65% of K).
     """
 
     top_k: int = 4000
@@ -90,7 +87,6 @@ class XFeatConfig:
     max_side: int = 1024
     n_matches: int = 2048
     keypoint_shift: tuple[float, float] = (0.0, 0.0)
-    refine_fraction: float | None = 0.75
 
 
 # (query = refined, reference = coarse) keypoint shift, network pixels, that puts XFeat*
@@ -641,7 +637,7 @@ def _subpixel_offsets(logits, temp: float = 3.0):
 
 
 class StarMatches(NamedTuple):
-    """XFeat* match candidates: one per image-0 feature (or per refined slot with max_refine).
+    """XFeat* match candidates: one row per image-0 feature (R = K), or per refined slot.
 
     kpts0 [R, 2] refined keypoints of image 0 (its entries idx0 [R]); kpts1 [R, 2] coarse
     keypoints of image 1 (its entries idx1 [R]); cossim [R] cosine similarity of the pair;
@@ -658,29 +654,56 @@ class StarMatches(NamedTuple):
     valid: Any
 
 
+def refine_buckets(k: int) -> list[int]:
+    """Row counts the "mutual" refinement may run at for K features: 512, 768, 1024, 1536, ...
+    below K, then K."""
+    sizes, b = [], 512
+    while b < k:
+        sizes += [b] + ([b * 3 // 2] if b * 3 // 2 < k else [])
+        b *= 2
+    return sizes + [k]
+
+
 def star_match(params, d0: DenseFeatures, d1: DenseFeatures, fine_conf: float = 0.25,
-               max_refine: int | None = None) -> StarMatches:
+               max_refine: int | str | None = None) -> StarMatches:
     """XFeat* matching: MNN of raw dense descriptors, then sub-pixel refinement of image 0.
 
-    max_refine: None refines every image-0 feature (R = K, idx0 = arange, as the original
-      refines every mutual match). An int R < K refines only the R mutual matches of
-      highest cosine similarity: identical results while there are <= R mutual matches
-      (typically 40-65% of K), the least similar dropped beyond; saves refinement FLOPs.
+    max_refine: None refines every image-0 feature (R = K, idx0 = arange), as the original
+      computes it. "mutual" refines exactly the mutual matches (the rest can never be
+      valid): the smallest of `refine_buckets(K)` rows that holds them, chosen at run time
+      (lax.switch), mutual matches by descending cosine similarity first; R = K rows, the
+      unrefined ones invalid. Same valid matches as None, at a fraction of the MLP cost.
+      An int R < K refines the R mutual matches of highest cosine similarity (R rows; the
+      least similar are dropped when a pair has more mutual matches).
     """
     n0 = d0.descriptors.shape[0]
     m01, _, mutual = mutual_nn(d0.descriptors, d1.descriptors, None, None)
     cossim = jnp.sum(_l2_normalize(d0.descriptors) * _l2_normalize(d1.descriptors[m01]), axis=-1)
-    if max_refine is None or max_refine >= n0:
-        idx0 = jnp.arange(n0)
-    else:
-        _, idx0 = jax.lax.top_k(jnp.where(mutual, cossim, -2.0), max_refine)
-    idx1 = m01[idx0]
-    pair = jnp.concatenate([d0.descriptors[idx0], d1.descriptors[idx1]], axis=-1)
-    logits = XFeatModel().apply({"params": params}, pair, method=XFeatModel.fine_matcher)
-    off, conf = _subpixel_offsets(logits)
-    kpts0 = d0.keypoints[idx0] + off * d0.scales[idx0]
-    return StarMatches(kpts0, d1.keypoints[idx1], idx0, idx1, cossim[idx0], conf,
-                       mutual[idx0] & (conf > fine_conf))
+
+    def refine(idx0):
+        idx1 = m01[idx0]
+        pair = jnp.concatenate([d0.descriptors[idx0], d1.descriptors[idx1]], axis=-1)
+        logits = XFeatModel().apply({"params": params}, pair, method=XFeatModel.fine_matcher)
+        off, conf = _subpixel_offsets(logits)
+        kpts0 = d0.keypoints[idx0] + off * d0.scales[idx0]
+        return StarMatches(kpts0, d1.keypoints[idx1], idx0, idx1, cossim[idx0], conf,
+                           mutual[idx0] & (conf > fine_conf))
+
+    def best_mutual(r):
+        return jax.lax.top_k(jnp.where(mutual, cossim, -2.0), r)[1]
+
+    if max_refine is None or (not isinstance(max_refine, str) and max_refine >= n0):
+        return refine(jnp.arange(n0))
+    if max_refine != "mutual":
+        return refine(best_mutual(max_refine))
+    sizes = refine_buckets(n0)
+
+    def run(r):
+        m = refine(best_mutual(r))
+        return jax.tree_util.tree_map(lambda a: jnp.pad(a, [(0, n0 - r)] + [(0, 0)] * (a.ndim - 1)), m)
+
+    branch = jnp.searchsorted(jnp.asarray(sizes), jnp.sum(mutual))
+    return jax.lax.switch(branch, [functools.partial(run, r) for r in sizes])
 
 
 # ----------------------------------------------------------------------------- matcher
@@ -728,8 +751,7 @@ class XFeatStarMatcher:
         self._extract = xla_jit(functools.partial(dense_from_inputs, top_k=c.top_k, scales=c.star_scales,
                                                   split=c.star_split), preset="conv", static_argnums=2)
         self._match = jax.jit(functools.partial(_match_pair, fine_conf=c.fine_conf, n_matches=c.n_matches,
-                                                keypoint_shift=c.keypoint_shift,
-                                                refine_fraction=c.refine_fraction))  # XLA's defaults: fastest here
+                                                keypoint_shift=c.keypoint_shift))  # XLA's defaults: fastest here
         self._sample = jax.jit(functools.partial(_sample_map, ref_shift=c.keypoint_shift[1]))
 
     def fit_image(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -767,11 +789,8 @@ def _to_original(d: DenseFeatures, ratio) -> DenseFeatures:
 
 
 def _match_pair(params, q: DenseFeatures, r: DenseFeatures, fine_conf: float, n_matches: int,
-                keypoint_shift: tuple[float, float] = (0.0, 0.0),
-                refine_fraction: float | None = None) -> MatchSet:
-    k = q.descriptors.shape[0]
-    max_refine = None if refine_fraction is None else max(n_matches, int(np.ceil(refine_fraction * k)))
-    m = star_match(params, q, r, fine_conf, max_refine)
+                keypoint_shift: tuple[float, float] = (0.0, 0.0)) -> MatchSet:
+    m = star_match(params, q, r, fine_conf, "mutual")
     kpts0 = m.kpts0 + keypoint_shift[0] * q.scales[m.idx0]
     kpts1 = m.kpts1 + keypoint_shift[1] * r.scales[m.idx1]
     conf = jnp.where(m.valid, jnp.maximum(m.cossim, 0.0) * m.fine_conf, 0.0)
