@@ -1,12 +1,13 @@
 """XFeat* benchmarks: the full semi-dense matching of one image pair, as the original's
 `match_xfeat_star` does it (both images extracted at scales 0.6 and 1.3, top-k 4000,
-mutual NN, refinement MLP on up to 75% of the features = 3000 mutual matches), plus
-padding to the matcher's default 2048-entry MatchSet: XFeatStarMatcher.extract twice and
-match once, as the pipeline runs it.
+mutual NN, refinement MLP on the mutual matches), plus padding to the matcher's default
+2048-entry MatchSet: XFeatStarMatcher.extract twice and match once, as the pipeline runs it.
 
-Inputs are deterministic synthetic textures: with static shapes the run time does not
-depend on the content. Reference on the same machine kind (brief): PyTorch XFeat*
-~0.8-1.0 s at 768x512 and ~0.9-1.3 s at 1024x683.
+Inputs are deterministic synthetic textures (1084 mutual matches at 1024x683). Run time
+depends on the content only through the refinement bucket (`xfeat.refine_buckets`: the
+smallest of 512, 768, 1024, 1536, ... rows holding the mutual matches), as the original's
+refinement cost depends on its mutual-match count. Reference on the same machine kind
+(brief): PyTorch XFeat* ~0.8-1.0 s at 768x512 and ~0.9-1.3 s at 1024x683.
 """
 from __future__ import annotations
 
