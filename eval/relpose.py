@@ -188,9 +188,10 @@ def evaluate(strecha_dir: Path, matcher, scenes=SCENES) -> dict:
 
     from deviloc_jax.datasets.strecha import load_scene
     from deviloc_jax.models import xfeat as X
+    from deviloc_jax.xla_options import jit as xla_jit
 
     star = jax.jit(lambda p, q, r: X.star_match(p, q, r, matcher.config.fine_conf))
-    detect = jax.jit(functools.partial(X.detect_and_compute, top_k=4096))
+    detect = xla_jit(functools.partial(X.detect_and_compute, top_k=4096), preset="conv")  # as the matcher's CNN
     sparse_mnn = jax.jit(functools.partial(X.mutual_nn, min_cossim=0.82))  # the original's match() default
     records, fit_pairs, sparse_pairs = [], [], []
     for scene_name in scenes:
