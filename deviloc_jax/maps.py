@@ -26,6 +26,7 @@ from typing import Iterable, NamedTuple
 import numpy as np
 
 from .io import atomic_savez, default_cache_dir
+
 # Parameter layouts of the COLMAP camera models this package reads (fx, fy, cx, cy indices).
 _FOCAL_PP = {
     "SIMPLE_PINHOLE": ((0, 0), (1, 2)),

@@ -11,6 +11,7 @@ import numpy as np
 
 from .io import atomic_write_text
 
+
 def read_pairs(path) -> dict[str, list[str]]:
     """hloc pairs file -> query -> references in file order (duplicates dropped)."""
     pairs: dict[str, list[str]] = {}

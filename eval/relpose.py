@@ -37,6 +37,7 @@ import numpy as np
 
 from deviloc_jax.io import atomic_write_text, read_rgb
 from deviloc_jax.metrics import pose_auc
+
 SCENES = ("fountain-P11", "Herz-Jesus-P8")
 THRESHOLDS = (5.0, 10.0, 20.0)
 # name -> (query, reference) shift in network pixels of each keypoint's XFeat* scale

@@ -7,10 +7,8 @@ up to t, divided by t. The camera-centre error (map units) is reported too.
 """
 from __future__ import annotations
 
-from functools import partial
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
