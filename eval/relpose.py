@@ -28,6 +28,7 @@ and b separately observable; pure translation would give only a - b).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -132,6 +133,16 @@ def fit_offsets(pairs: list[dict], gate_px: float = 4.0) -> dict:
             "rms_after_px": float(np.sqrt(np.mean(residuals(sol.x) ** 2)))}
 
 
+@functools.lru_cache(maxsize=4)
+def _star_match(fine_conf: float):
+    """The jitted XFeat* match with every feature refined (as the original), one per threshold."""
+    import jax
+
+    from deviloc_jax.models import xfeat as X
+
+    return jax.jit(functools.partial(X.star_match, fine_conf=fine_conf))
+
+
 def warp_offsets(matcher, image: np.ndarray, warps=WARPS, gate_px: float = 12.0) -> list[dict]:
     """a, b (network px, x y) of XFeat* matches between similarity-warped copies of `image`.
 
@@ -142,11 +153,9 @@ def warp_offsets(matcher, image: np.ndarray, warps=WARPS, gate_px: float = 12.0)
     import cv2
     import jax
 
-    from deviloc_jax.models import xfeat as X
-
     h, w = image.shape[:2]
     o = np.array([w / 2, h / 2])
-    star = jax.jit(lambda p, q, r: X.star_match(p, q, r, matcher.config.fine_conf))
+    star = _star_match(matcher.config.fine_conf)
     fr = matcher.extract(image)
     out = []
     for zoom, deg in warps:
@@ -182,8 +191,6 @@ def evaluate(strecha_dir: Path, matcher, scenes=SCENES) -> dict:
     XFeat matches (control: shifts in original pixels, expected ~0) and `warp_offsets` on the
     middle image of the first scene.
     """
-    import functools
-
     import jax
     import jax.numpy as jnp
 
@@ -191,7 +198,7 @@ def evaluate(strecha_dir: Path, matcher, scenes=SCENES) -> dict:
     from deviloc_jax.models import xfeat as X
     from deviloc_jax.xla_options import jit as xla_jit
 
-    star = jax.jit(lambda p, q, r: X.star_match(p, q, r, matcher.config.fine_conf))
+    star = _star_match(matcher.config.fine_conf)
     detect = xla_jit(functools.partial(X.detect_and_compute, top_k=4096), preset="conv")  # as the matcher's CNN
     sparse_mnn = jax.jit(functools.partial(X.mutual_nn, min_cossim=0.82))  # the original's match() default
     records, fit_pairs, sparse_pairs = [], [], []
