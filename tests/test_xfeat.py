@@ -206,16 +206,14 @@ def test_refining_only_mutual_matches_equals_refining_all(matcher, xfeat_params,
     assert X.refine_buckets(4000) == [512, 768, 1024, 1536, 2048, 3072, 4000] and sizes[-1] == k
     assert 1000 < n_mutual < 3000
     assert next(b for b in sizes if b >= n_mutual) < k          # a smaller bucket actually ran
-    star = jax.jit(X.star_match, static_argnums=(3, 4))
-    for mode in ("mutual", n_mutual):                             # run-time bucket; fixed cap
-        got = jax.device_get(star(xfeat_params, fq, fr, 0.25, mode))
-        assert got.kpts0.shape == ((k if mode == "mutual" else n_mutual), 2)
-        keep = got.valid
-        assert int(keep.sum()) == int(full.valid.sum()) > 500
-        order = np.argsort(got.idx0[keep])
-        np.testing.assert_array_equal(got.idx0[keep][order], np.flatnonzero(full.valid))
-        np.testing.assert_allclose(got.kpts0[keep][order], full.kpts0[full.valid], atol=1e-4)
-        np.testing.assert_allclose(got.fine_conf[keep][order], full.fine_conf[full.valid], atol=1e-6)
+    got = jax.device_get(jax.jit(X.star_match, static_argnums=(3, 4))(xfeat_params, fq, fr, 0.25, True))
+    assert got.kpts0.shape == (k, 2)
+    keep = got.valid
+    assert int(keep.sum()) == int(full.valid.sum()) > 500
+    order = np.argsort(got.idx0[keep])
+    np.testing.assert_array_equal(got.idx0[keep][order], np.flatnonzero(full.valid))
+    np.testing.assert_allclose(got.kpts0[keep][order], full.kpts0[full.valid], atol=1e-4)
+    np.testing.assert_allclose(got.fine_conf[keep][order], full.fine_conf[full.valid], atol=1e-6)
 
 
 def test_blocked_mutual_nn_equals_full_argmax():

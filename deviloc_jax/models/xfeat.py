@@ -637,11 +637,11 @@ def _subpixel_offsets(logits, temp: float = 3.0):
 
 
 class StarMatches(NamedTuple):
-    """XFeat* match candidates: one row per image-0 feature (R = K), or per refined slot.
+    """XFeat* match candidates, K rows (image 0's feature count; see `star_match`).
 
-    kpts0 [R, 2] refined keypoints of image 0 (its entries idx0 [R]); kpts1 [R, 2] coarse
-    keypoints of image 1 (its entries idx1 [R]); cossim [R] cosine similarity of the pair;
-    fine_conf [R] refinement confidence; valid [R] mutual nearest neighbour with
+    kpts0 [K, 2] refined keypoints of image 0 (its entries idx0 [K]); kpts1 [K, 2] coarse
+    keypoints of image 1 (its entries idx1 [K]); cossim [K] cosine similarity of the pair;
+    fine_conf [K] refinement confidence; valid [K] mutual nearest neighbour with
     fine_conf > threshold.
     """
 
@@ -655,7 +655,7 @@ class StarMatches(NamedTuple):
 
 
 def refine_buckets(k: int) -> list[int]:
-    """Row counts the "mutual" refinement may run at for K features: 512, 768, 1024, 1536, ...
+    """Row counts the mutual-only refinement may run at for K features: 512, 768, 1024, 1536, ...
     below K, then K."""
     sizes, b = [], 512
     while b < k:
@@ -665,16 +665,15 @@ def refine_buckets(k: int) -> list[int]:
 
 
 def star_match(params, d0: DenseFeatures, d1: DenseFeatures, fine_conf: float = 0.25,
-               max_refine: int | str | None = None) -> StarMatches:
+               mutual_only: bool = False) -> StarMatches:
     """XFeat* matching: MNN of raw dense descriptors, then sub-pixel refinement of image 0.
 
-    max_refine: None refines every image-0 feature (R = K, idx0 = arange), as the original
-      computes it. "mutual" refines exactly the mutual matches (the rest can never be
-      valid): the smallest of `refine_buckets(K)` rows that holds them, chosen at run time
-      (lax.switch), mutual matches by descending cosine similarity first; R = K rows, the
-      unrefined ones invalid. Same valid matches as None, at a fraction of the MLP cost.
-      An int R < K refines the R mutual matches of highest cosine similarity (R rows; the
-      least similar are dropped when a pair has more mutual matches).
+    Returns K rows (K = image 0's features). mutual_only=False refines every image-0
+    feature (idx0 = arange), as the original computes it. mutual_only=True refines exactly
+    the mutual matches (the rest can never be valid): the smallest of `refine_buckets(K)`
+    rows that holds them, chosen at run time (lax.switch), mutual matches by descending
+    cosine similarity first, the unrefined rows invalid. Same valid matches, at a fraction
+    of the MLP cost.
     """
     n0 = d0.descriptors.shape[0]
     m01, _, mutual = mutual_nn(d0.descriptors, d1.descriptors, None, None)
@@ -689,17 +688,12 @@ def star_match(params, d0: DenseFeatures, d1: DenseFeatures, fine_conf: float = 
         return StarMatches(kpts0, d1.keypoints[idx1], idx0, idx1, cossim[idx0], conf,
                            mutual[idx0] & (conf > fine_conf))
 
-    def best_mutual(r):
-        return jax.lax.top_k(jnp.where(mutual, cossim, -2.0), r)[1]
-
-    if max_refine is None or (not isinstance(max_refine, str) and max_refine >= n0):
+    if not mutual_only:
         return refine(jnp.arange(n0))
-    if max_refine != "mutual":
-        return refine(best_mutual(max_refine))
     sizes = refine_buckets(n0)
 
-    def run(r):
-        m = refine(best_mutual(r))
+    def run(r):  # the r mutual matches of highest cosine similarity, padded to n0 rows
+        m = refine(jax.lax.top_k(jnp.where(mutual, cossim, -2.0), r)[1])
         return jax.tree_util.tree_map(lambda a: jnp.pad(a, [(0, n0 - r)] + [(0, 0)] * (a.ndim - 1)), m)
 
     branch = jnp.searchsorted(jnp.asarray(sizes), jnp.sum(mutual))
@@ -790,7 +784,7 @@ def _to_original(d: DenseFeatures, ratio) -> DenseFeatures:
 
 def _match_pair(params, q: DenseFeatures, r: DenseFeatures, fine_conf: float, n_matches: int,
                 keypoint_shift: tuple[float, float] = (0.0, 0.0)) -> MatchSet:
-    m = star_match(params, q, r, fine_conf, "mutual")
+    m = star_match(params, q, r, fine_conf, mutual_only=True)
     kpts0 = m.kpts0 + keypoint_shift[0] * q.scales[m.idx0]
     kpts1 = m.kpts1 + keypoint_shift[1] * r.scales[m.idx1]
     conf = jnp.where(m.valid, jnp.maximum(m.cossim, 0.0) * m.fine_conf, 0.0)
