@@ -53,5 +53,11 @@ def to_colmap_pixels(xy):
     return xy + 0.5
 
 
+def row_block(n: int, target: int) -> int:
+    """Rows per block when scanning an [n, M] similarity matrix in blocks of about `target`
+    rows: the largest divisor of n in (target / 2, target] (no padding rows), else target."""
+    return next((b for b in range(target, target // 2, -1) if n % b == 0), target)
+
+
 class EmptyMatchesError(RuntimeError):
     """A pair (or a query) produced no valid matches."""

@@ -25,7 +25,7 @@ import flax.linen as nn
 
 from deviloc_jax.checkpoint import (CheckpointError, conv_kernel, convert_state_dict, identity,
                                     linear_kernel, state_dict_from_checkpoint)
-from deviloc_jax.matching import MatchSet
+from deviloc_jax.matching import MatchSet, row_block
 from deviloc_jax.xla_options import jit as xla_jit
 
 INF = 1e9  # the original's masking constant
@@ -431,17 +431,21 @@ def dual_softmax_maxima(f0, f1, m0=None, m1=None, block: int = 96):
     maximum is also its column's maximum).
     """
     n0, n1 = f0.shape[0], f1.shape[0]
-    rows = next((b for b in range(block, block // 2, -1) if n0 % b == 0), block)
+    rows = row_block(n0, block)
     nb = -(-n0 // rows)
     pad = nb * rows - n0
     real = (jnp.arange(nb * rows) < n0).reshape(nb, rows)
     m0b = jnp.pad(m0, (0, pad)).reshape(nb, rows) if m0 is not None else real
     f0b = jnp.pad(f0, ((0, pad), (0, 0))).reshape(nb, rows, f0.shape[1])
+    masked = m0 is not None or m1 is not None
+
+    def unmasked(mb):  # [rows, S] (or [rows, 1]) entries both of whose cells are real
+        return mb[:, None] & (True if m1 is None else m1[None, :])
 
     def sim_block(fb, mb, ok):
         s = fb @ f1.T                                                       # [rows, S]
-        if m0 is not None or m1 is not None:
-            s = jnp.where(mb[:, None] & (True if m1 is None else m1[None, :]), s, -INF)
+        if masked:
+            s = jnp.where(unmasked(mb), s, -INF)
         return jnp.where(ok[:, None], s, -jnp.inf) if pad else s           # padding rows: no mass
 
     def stats(carry, xs):
@@ -461,8 +465,8 @@ def dual_softmax_maxima(f0, f1, m0=None, m1=None, block: int = 96):
     def maxima(col_best, xs):
         s, lse_row, mb, ok = xs
         logc = (2 * s - lse_col[None, :]) - lse_row[:, None]
-        if m0 is not None or m1 is not None:   # masked entries: conf 0 (the original: ~0, see above)
-            logc = jnp.where(mb[:, None] & (True if m1 is None else m1[None, :]), logc, -jnp.inf)
+        if masked:   # masked entries: conf 0 (the original: ~0, see above)
+            logc = jnp.where(unmasked(mb), logc, -jnp.inf)
         if pad:
             logc = jnp.where(ok[:, None], logc, -jnp.inf)
         best = jnp.max(logc, axis=1)
