@@ -168,7 +168,7 @@ def test_camera_from_colmap():
 
 
 def test_query_blocks_equal_one_block_with_gradients():
-    """The cache-blocked attention (padded last block) gives the values and gradients of one block."""
+    """Blocked attention (per head, padded last block) gives the values and gradients of one block."""
     rng = np.random.default_rng(6)
     qh, kh, vh = (jnp.asarray(rng.normal(size=(2, n, 8)).astype(np.float32)) for n in (40, 24, 24))
     kv_valid = np.arange(24) < 17
@@ -179,7 +179,7 @@ def test_query_blocks_equal_one_block_with_gradients():
 
     grads = jax.jit(jax.value_and_grad(f, argnums=(0, 1, 2), has_aux=True), static_argnums=3)
     (_, o1), g1 = grads(qh, kh, vh, None)
-    (_, o2), g2 = grads(qh, kh, vh, 4 * 2 * 24 * 4)   # 16-query blocks: 3 blocks, the last one padded
+    (_, o2), g2 = grads(qh, kh, vh, 16 * 24 * 4)   # 16-query blocks: 2 heads x 3 blocks, the last padded
     np.testing.assert_allclose(o2, o1, rtol=1e-5, atol=1e-6)
     for a, b in zip(g1, g2):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)

@@ -92,32 +92,39 @@ class MLP(nn.Module):
         return nn.Dense(self.out_dim, name="fc2")(x)
 
 
-def _attention_block(qh, kh, vh, bias):
-    logits = jnp.einsum("hqd,hkd->hqk", qh, kh) + bias[None, None, :]
+def _attention_block(qh, kh, vh1, bias):
+    """qh [..., n, D]; kh [..., Nk, D]; vh1 [..., Nk, D + 1] (values, then ones); bias [Nk].
+    Returns [..., n, D]: softmax(qh kh^T + bias) vh, the denominators from the ones column."""
+    logits = jnp.einsum("...qd,...kd->...qk", qh, kh) + bias.reshape((1,) * (qh.ndim - 1) + (-1,))
     e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
-    return jnp.einsum("hqk,hkd->hqd", e, vh) / jnp.sum(e, axis=-1, keepdims=True)
+    out = jnp.einsum("...qk,...kd->...qd", e, vh1)
+    return out[..., :-1] / out[..., -1:]
 
 
-def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 22):
-    """Softmax attention, processed in blocks of queries so the logits stay in cache.
+def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 24):
+    """Softmax attention, one head and one block of queries at a time.
 
     qh: [H, Nq, D] scaled queries; kh, vh: [H, Nk, D]; kv_valid: [Nk] bool (False = masked key).
-    block_bytes: target size of one block of logits (the block has >= 16 queries);
-      None = one block (XLA's cost analysis then counts every FLOP, see bench/core.py).
-    Returns [H, Nq, D]. Normalisation is applied after the value product (one pass fewer).
+    block_bytes: target size of one block of logits [rows, Nk] (16 <= rows <= Nq, a power of two
+      unless all of Nq); None = all heads and queries at once (XLA's cost analysis then counts
+      every FLOP, see bench/core.py).
+    Returns [H, Nq, D].
+    Each block is a pair of plain 2D matmuls (lax.map over head x query block), which XLA:CPU
+    runs faster than head-batched blocks; the row sums come from a ones column appended to the
+    values, so no separate reduction pass over the logits (docs/benchmarks.md).
     """
     h, nq, d = qh.shape
+    nk = kh.shape[1]
     bias = jnp.where(kv_valid.astype(bool), 0.0, _NEG).astype(qh.dtype)
+    vh1 = jnp.concatenate([vh, jnp.ones((h, nk, 1), vh.dtype)], axis=-1)   # [H, Nk, D + 1]
     if block_bytes is None:
-        return _attention_block(qh, kh, vh, bias)
-    rows = max(16, 1 << int(np.log2(max(1, block_bytes // (4 * h * kh.shape[1])))))
-    if nq <= rows:
-        return _attention_block(qh, kh, vh, bias)
-    n_blocks = -(-nq // rows)
-    qp = jnp.pad(qh, ((0, 0), (0, n_blocks * rows - nq), (0, 0)))
-    blocks = qp.reshape(h, n_blocks, rows, d).transpose(1, 0, 2, 3)
-    out = jax.lax.map(lambda qb: _attention_block(qb, kh, vh, bias), blocks)   # [n_blocks, H, rows, D]
-    return out.transpose(1, 0, 2, 3).reshape(h, n_blocks * rows, d)[:, :nq]
+        return _attention_block(qh, kh, vh1, bias)
+    rows = min(nq, max(16, 1 << int(np.log2(max(1, block_bytes // (4 * nk))))))
+    nb = -(-nq // rows)
+    blocks = jnp.pad(qh, ((0, 0), (0, nb * rows - nq), (0, 0))).reshape(h * nb, rows, d)
+    head = jnp.arange(h * nb) // nb
+    out = jax.lax.map(lambda x: _attention_block(x[0], kh[x[1]], vh1[x[1]], bias), (blocks, head))
+    return out.reshape(h, nb * rows, d)[:, :nq]
 
 
 class AttentionLayer(nn.Module):
@@ -129,7 +136,7 @@ class AttentionLayer(nn.Module):
 
     dim: int
     nhead: int
-    block_bytes: int | None = 1 << 22
+    block_bytes: int | None = 1 << 24
 
     @nn.compact
     def __call__(self, q, kv, kv_valid):
@@ -236,7 +243,7 @@ class PIN(nn.Module):
     """
 
     cfg: PINConfig
-    attn_block_bytes: int | None = 1 << 22   # implementation only: see `attention`
+    attn_block_bytes: int | None = 1 << 24   # implementation only: see `attention`
 
     @nn.compact
     def __call__(self, obs_pts3d, obs_feats, obs_valid, kpts2d, kpts_feats, kpts_valid, K, T, dist=None):
