@@ -438,12 +438,13 @@ def dual_softmax_maxima(f0, f1, m0=None, m1=None, block: int = 96):
     m0b = jnp.pad(m0, (0, pad)).reshape(nb, rows) if m0 is not None else real
     f0b = jnp.pad(f0, ((0, pad), (0, 0))).reshape(nb, rows, f0.shape[1])
     masked = m0 is not None or m1 is not None
+    f1t = f1.T   # [C, S], transposed once here: inside the scan XLA would copy it in every block
 
     def unmasked(mb):  # [rows, S] (or [rows, 1]) entries both of whose cells are real
         return mb[:, None] & (True if m1 is None else m1[None, :])
 
     def sim_block(fb, mb, ok):
-        s = fb @ f1.T                                                       # [rows, S]
+        s = fb @ f1t                                                        # [rows, S]
         if masked:
             s = jnp.where(unmasked(mb), s, -INF)
         return jnp.where(ok[:, None], s, -jnp.inf) if pad else s           # padding rows: no mass
