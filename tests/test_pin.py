@@ -186,3 +186,13 @@ def test_query_blocks_equal_one_block_with_gradients():
     assert np.all(np.asarray(g1[1])[:, 17:] == 0)                # masked keys get no gradient
     w = jax.nn.softmax(jnp.einsum("hqd,hkd->hqk", qh, kh) + jnp.where(kv_valid, 0, -jnp.inf)[None, None, :], axis=-1)
     np.testing.assert_allclose(o1, jnp.einsum("hqk,hkd->hqd", w, vh), rtol=1e-5, atol=1e-6)
+
+
+def test_gelu_is_the_exact_erf_gelu():
+    """models.layers.gelu (torch's formula) equals jax.nn.gelu(approximate=False) in float32
+    (up to the cancellation in 1 + erf for x << 0, which torch's kernel shares: < 1e-6 absolute)."""
+    from deviloc_jax.models.layers import gelu
+
+    x = jnp.linspace(-8.0, 8.0, 4001, dtype=jnp.float32)
+    np.testing.assert_allclose(gelu(x), jax.nn.gelu(x, approximate=False), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(gelu(jnp.array([-1.0, 0.0, 1.0])), [-0.15865525, 0.0, 0.84134475], rtol=1e-6)

@@ -37,6 +37,7 @@ import numpy as np
 from deviloc_jax.checkpoint import (CheckpointError, KeyMap, convert_state_dict, identity, linear_kernel,
                                     state_dict_from_checkpoint)
 from deviloc_jax.geometry import cam_to_world, world_to_cam
+from deviloc_jax.models.layers import gelu
 
 _LN_EPS = 1e-5  # torch.nn.LayerNorm default
 _NEG = -1e30    # attention logit of a masked key (finite: an all-masked row stays NaN-free)
@@ -88,7 +89,7 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x):
         x = nn.Dense(self.hidden, name="fc1")(x)
-        x = jax.nn.gelu(x, approximate=False)
+        x = gelu(x)
         return nn.Dense(self.out_dim, name="fc2")(x)
 
 

@@ -26,6 +26,7 @@ import flax.linen as nn
 from deviloc_jax.checkpoint import (CheckpointError, conv_kernel, convert_state_dict, identity,
                                     linear_kernel, state_dict_from_checkpoint)
 from deviloc_jax.matching import MatchSet, row_block
+from deviloc_jax.models.layers import gelu
 from deviloc_jax.xla_options import jit as xla_jit
 
 INF = 1e9  # the original's masking constant
@@ -117,10 +118,6 @@ class TopicFMConfig:
 
 # --------------------------------------------------------------------------- backbone
 
-def _gelu(x):
-    return jax.nn.gelu(x, approximate=False)  # torch nn.GELU() default (erf)
-
-
 class FrozenBatchNorm(nn.Module):
     """BatchNorm in inference mode: running statistics are parameters (x [..., C])."""
 
@@ -155,7 +152,7 @@ class ConvBlock(nn.Module):
     @nn.compact
     def __call__(self, x):
         x = _conv(self.features, self.kernel, self.stride, name="conv", dtype=self.dtype)(x)
-        return _gelu(FrozenBatchNorm(name="norm")(x))
+        return gelu(FrozenBatchNorm(name="norm")(x))
 
 
 def _upsample2x_axis(x, axis: int):
@@ -268,7 +265,7 @@ class EncoderLayer(nn.Module):
         msg = attn(q, k, v, x_mask, source_mask).reshape(b, -1, c)
         msg = nn.LayerNorm(name="norm1", use_fast_variance=False)(dense(c, "merge")(msg))
         msg = dense(2 * c, "mlp_0")(jnp.concatenate([x, msg], axis=-1))
-        msg = dense(c, "mlp_2")(_gelu(msg))
+        msg = dense(c, "mlp_2")(gelu(msg))
         return x + nn.LayerNorm(name="norm2", use_fast_variance=False)(msg)
 
 
@@ -365,9 +362,9 @@ class MixerLayer(nn.Module):
     @nn.compact
     def __call__(self, x):
         t = jnp.swapaxes(x, 1, 2)                                  # [M, C, T]
-        t = nn.Dense(self.n_tokens, name="mlp1_2")(_gelu(nn.Dense(self.n_tokens, name="mlp1_0")(t)))
+        t = nn.Dense(self.n_tokens, name="mlp1_2")(gelu(nn.Dense(self.n_tokens, name="mlp1_0")(t)))
         x = x + nn.LayerNorm(name="norm1", use_fast_variance=False)(jnp.swapaxes(t, 1, 2))
-        m = nn.Dense(self.dim, name="mlp2_2")(_gelu(nn.Dense(self.dim, name="mlp2_0")(x)))
+        m = nn.Dense(self.dim, name="mlp2_2")(gelu(nn.Dense(self.dim, name="mlp2_0")(x)))
         return x + nn.LayerNorm(name="norm2", use_fast_variance=False)(m)
 
 
