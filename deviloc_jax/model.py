@@ -18,7 +18,6 @@ per view, C feature width (PIN's dim_feat). All padded, with validity masks.
 """
 from __future__ import annotations
 
-from functools import partial
 from typing import Any, NamedTuple
 
 import jax
@@ -83,13 +82,27 @@ def lift_view(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, ob
 
 
 def lift_views(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats,
-               obs_valid, K, T, *, qt_size: float, dist=None) -> ViewPoints:
-    """`lift_view` over V views: every array argument gets a leading [V] axis (dist [V, 8])."""
-    fn = partial(lift_view, pin_params, pin_cfg, qt_size=qt_size)
-    if dist is None:
-        return jax.vmap(fn)(kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats, obs_valid, K, T)
-    return jax.vmap(lambda *a: fn(*a[:-1], dist=a[-1]))(kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats,
-                                                         obs_valid, K, T, dist)
+               obs_valid, K, T, *, qt_size: float, dist=None, view_batching: str | None = None) -> ViewPoints:
+    """`lift_view` over V views: every array argument gets a leading [V] axis (dist [V, 8]).
+
+    view_batching: "vmap" (all views at once) or "map" (one view after the other, `lax.map`);
+      None = "map" on the CPU backend, where it is 1.5-2.2x faster (PIN's attention blocks keep
+      their size instead of growing V-fold, docs/benchmarks.md), else "vmap". Same results.
+    """
+    if view_batching is None:
+        view_batching = "map" if jax.default_backend() == "cpu" else "vmap"
+    if view_batching not in ("vmap", "map"):
+        raise ValueError(f"view_batching must be 'vmap', 'map' or None, got {view_batching!r}")
+    xs = (kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats, obs_valid, K, T)
+    if dist is not None:
+        xs = xs + (dist,)
+
+    def one(*a):
+        return lift_view(pin_params, pin_cfg, *a[:9], qt_size=qt_size, dist=a[9] if len(a) > 9 else None)
+
+    if view_batching == "vmap":
+        return jax.vmap(one)(*xs)
+    return jax.lax.map(lambda a: one(*a), xs)
 
 
 class Deviloc2D3D(NamedTuple):
@@ -103,10 +116,10 @@ class Deviloc2D3D(NamedTuple):
     views: ViewPoints
 
 
-@xla_jit(preset="attention", static_argnames=("pin_cfg", "qt_size", "conf_thr", "max_cells"))
+@xla_jit(preset="attention", static_argnames=("pin_cfg", "qt_size", "conf_thr", "max_cells", "view_batching"))
 def infer_2d3d(pin_params, pin_cfg: PINConfig, kq, kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats,
                obs_valid, K, T, dist=None, *, qt_size: float, conf_thr: float | None,
-               max_cells: int) -> Deviloc2D3D:
+               max_cells: int, view_batching: str | None = None) -> Deviloc2D3D:
     """The whole DeViLoc 2D-3D step after matching, for one query and V reference views (jitted).
 
     kq: [V, N, 2] query keypoints (query pixels); kr: [V, N, 2] reference keypoints;
@@ -116,11 +129,12 @@ def infer_2d3d(pin_params, pin_cfg: PINConfig, kq, kr, kr_feats, valid, obs_pts2
     qt_size: pixels, used for both the observed assignment and CPA (upstream config qt_size).
     conf_thr: CPA threshold (inference, upstream 0.1); None = training (keep all).
     max_cells: static size of the merged output (>= V * N is always enough).
+    view_batching: how the views are lifted, see `lift_views` (None = by backend).
     Returns Deviloc2D3D. `cpa.valid_cells(out.merged)` raises if cells were dropped (never with
     max_cells >= V * N).
     """
     views = lift_views(pin_params, pin_cfg, kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats, obs_valid,
-                       K, T, qt_size=qt_size, dist=dist)
+                       K, T, qt_size=qt_size, dist=dist, view_batching=view_batching)
     n = kq.shape[0] * kq.shape[1]
     merged = cpa(kq.reshape(n, 2), views.pts3d.reshape(n, 3), views.conf.reshape(n), views.valid.reshape(n),
                  qt_size=qt_size, conf_thr=conf_thr, max_cells=max_cells)

@@ -87,9 +87,10 @@ def test_lift_view_substitutes_observed_points(params):
     np.testing.assert_allclose(np.asarray(out.conf)[6:], np.asarray(c)[6:], rtol=1e-5, atol=1e-6)
 
 
-def test_infer_2d3d_is_views_then_cpa_and_vmap_equals_loop(params):
+@pytest.mark.parametrize("view_batching", ["vmap", "map"])
+def test_infer_2d3d_is_views_then_cpa_and_batched_equals_loop(params, view_batching):
     x = _views(np.random.default_rng(2))
-    out = infer_2d3d(params, CFG, *(x[k] for k in ORDER), **KW)
+    out = infer_2d3d(params, CFG, *(x[k] for k in ORDER), **KW, view_batching=view_batching)
     for i in range(V):
         vi = _lift1(params, CFG, *(x[k][i] for k in ORDER[1:]), qt_size=2.0)
         for a, b in zip(jax.tree_util.tree_map(lambda t: t[i], out.views), vi):
@@ -120,6 +121,12 @@ def test_infer_2d3d_padding_and_no_retrace(params):
     # same shapes, new values: no new trace
     infer_2d3d(params, CFG, *(x[k] + np.float32(0.25) if x[k].dtype == np.float32 else x[k] for k in ORDER), **KW)
     assert infer_2d3d._cache_size() == size + 1   # only the padded shape was new
+
+
+def test_lift_views_rejects_unknown_batching(params):
+    x = _views(np.random.default_rng(2))
+    with pytest.raises(ValueError, match="view_batching"):
+        lift_views(params, CFG, *(x[k] for k in ORDER[1:]), qt_size=2.0, view_batching="pmap")
 
 
 def test_lift_views_with_zero_distortion_equals_plain(params):
