@@ -3,7 +3,7 @@
 Per query: top-k references -> matcher (query vs each reference) -> observed points of
 each reference -> 2D-3D matches by one of three methods -> pycolmap PnP-RANSAC.
 
-  "deviloc"   observed assignment + PIN for the rest (vmapped over references) + CPA;
+  "deviloc"   observed assignment + PIN for the rest (over all references) + CPA;
   "pin-only"  observed assignment + PIN, all views concatenated, no CPA (paper Model-B);
   "baseline"  hloc-style lifting: a match becomes 2D-3D only if its reference keypoint lies
               within qt_size px of an observed point; no PIN, no CPA (paper Model-A).
