@@ -93,16 +93,13 @@ def lift_views(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, o
         view_batching = "map" if jax.default_backend() == "cpu" else "vmap"
     if view_batching not in ("vmap", "map"):
         raise ValueError(f"view_batching must be 'vmap', 'map' or None, got {view_batching!r}")
-    xs = (kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats, obs_valid, K, T)
-    if dist is not None:
-        xs = xs + (dist,)
+    xs = (kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats, obs_valid, K, T, dist)   # dist may be None
 
-    def one(*a):
-        return lift_view(pin_params, pin_cfg, *a[:9], qt_size=qt_size, dist=a[9] if len(a) > 9 else None)
+    def one(x):
+        *arrays, d = x
+        return lift_view(pin_params, pin_cfg, *arrays, qt_size=qt_size, dist=d)
 
-    if view_batching == "vmap":
-        return jax.vmap(one)(*xs)
-    return jax.lax.map(lambda a: one(*a), xs)
+    return jax.vmap(one)(xs) if view_batching == "vmap" else jax.lax.map(one, xs)
 
 
 class Deviloc2D3D(NamedTuple):

@@ -83,7 +83,7 @@ def query_terms(params, pin_cfg: PINConfig, b: dict, qt_size: float):
     out = infer_2d3d(params, pin_cfg, b["kq"], b["kr"], b["kr_feats"].astype(jnp.float32), b["valid"],
                      b["obs_pts2d"], b["obs_pts3d"], b["obs_feats"].astype(jnp.float32), b["obs_valid"],
                      b["K"], b["T"], qt_size=qt_size, conf_thr=None, max_cells=V * N,
-                     view_batching="vmap")   # under grad, vmap beats lax.map on CPU too (docs/benchmarks.md)
+                     view_batching="vmap")   # lax.map measured slower under grad, CPU included (docs/benchmarks.md)
     m = out.merged
     point, bce, n = query_loss_terms(m.pts2d, m.pts3d, m.conf, m.valid, b["q_depth"].astype(jnp.float32),
                                      b["q_K"], b["q_T"])
