@@ -4,10 +4,12 @@ Recent XLA:CPU hands some convolutions, dots and reductions to its YNNPACK libra
 default (`xla_cpu_experimental_ynn_fusion_type`). Measured on the 2-core benchmark machine
 (docs/benchmarks.md, "Compiler options"), that default is slower for this project's models:
 
-    "conv"      no YNNPACK fusions: XFeat's CNN ~25% faster (its YNNPACK convolutions and
-                full-image reductions are slower than XLA's own kernels).
-    "attention" YNNPACK for reductions only: PIN and TopicFM 5-10% faster (dots go to
-                XLA's own matmul, LayerNorm/softmax reductions stay in YNNPACK).
+    "conv"      no YNNPACK fusions: XFeat's CNN ~25% and TopicFM's backbone ~8% faster (their
+                YNNPACK convolutions and full-image reductions are slower than XLA's own
+                kernels).
+    "attention" YNNPACK for reductions only: PIN and TopicFM's matching 5-10% faster
+                (LayerNorm/softmax reductions and what XLA fuses with them, e.g. PIN's
+                attention blocks, run in YNNPACK; other dots in XLA's own matmul).
 
 `jit(fun, preset=..., **jit_kwargs)` is `jax.jit` with the preset's options where this jaxlib
 knows them (older ones do not: plain `jax.jit` then), on every backend (other backends

@@ -327,6 +327,33 @@ def test_attention_kernels_follow_the_original_formulas():
     np.testing.assert_allclose(np.asarray(tf.full_attention(q, k, v, qm, km))[0, 3], v[0].mean(0), rtol=1e-5)
 
 
+@pytest.mark.parametrize("masked", [False, True])
+def test_few_query_attention_equals_projecting_the_source(masked):
+    """(q wk^T) source^T and (a source) wv == attention on source @ wk, source @ wv; and
+    EncoderLayer gives the same rows through either path (queries are independent rows)."""
+    rng = np.random.default_rng(7)
+    b, l, s_len, h, c = 2, 3, 40, 2, 16
+    q = rng.standard_normal((b, l, h, c // h)).astype(np.float32)
+    src = rng.standard_normal((b, s_len, c)).astype(np.float32)
+    wk, wv = (rng.standard_normal((c, c)).astype(np.float32) / 4 for _ in range(2))
+    km = rng.random((b, s_len)) > 0.3 if masked else None
+    proj = lambda w: (src @ w).reshape(b, s_len, h, c // h)  # noqa: E731
+    want = tf.full_attention(q, proj(wk), proj(wv), None, km)
+    np.testing.assert_allclose(tf.few_query_attention(q, src, wk, wv, km), want, rtol=1e-5, atol=1e-5)
+
+    layer = tf.EncoderLayer(c, h)
+    x = rng.standard_normal((b, 20, c)).astype(np.float32)   # 20 (h - 1) >= c: projections path
+    p = layer.init(jax.random.PRNGKey(0), x, src)["params"]
+    full = layer.apply({"params": p}, x, src, None, km)
+    few = layer.apply({"params": p}, x[:, :l], src, None, km)   # l (h - 1) < c: few-query path
+    np.testing.assert_allclose(few, full[:, :l], rtol=1e-5, atol=1e-5)
+
+    def projects_source(xx):   # does the layer multiply every source token by a kernel?
+        eqns = jax.make_jaxpr(lambda y: layer.apply({"params": p}, y, src, None, km))(xx).eqns
+        return any(e.primitive.name == "dot_general" and e.outvars[0].aval.shape == src.shape for e in eqns)
+    assert projects_source(x) and not projects_source(x[:, :l])
+
+
 @pytest.mark.parametrize("n0,block,masked", [(60, 16, False), (61, 16, True), (48, 96, True)])
 def test_dual_softmax_maxima_equals_the_materialised_softmax(n0, block, masked):
     """Blocked log-domain maxima == softmax(S, 0) * softmax(S, 1) maxima, with masks and with

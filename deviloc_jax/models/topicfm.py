@@ -244,10 +244,40 @@ def linear_attention(q, k, v, q_mask=None, kv_mask=None, eps=1e-6):
     return jnp.einsum("blhd,bhdv,blh->blhv", q, kv, z) * n
 
 
+class _Kernel(nn.Module):
+    """The kernel of a bias-free nn.Dense (same name, shape and init), for products taken in
+    another order than x @ kernel."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, in_features: int):
+        return self.param("kernel", nn.initializers.lecun_normal(), (in_features, self.features))
+
+
+def few_query_attention(q, source, wk, wv, kv_mask=None):
+    """full_attention of q on source's key/value projections, multiplied in the other order:
+    logits (q wk_h^T) source^T, message (a source) wv_h. Fewer FLOPs than projecting every
+    source token when L (H - 1) < C (TopicFormer's seed layers: 100 seeds, 9600 tokens).
+
+    q [B, L, H, D] queries; source [B, S, C]; wk, wv [C, H * D] projection kernels;
+    kv_mask [B, S] bool or None. Returns [B, L, H, D] (full_attention's, up to float32 rounding).
+    """
+    b, l, h, d = q.shape
+    c = source.shape[-1]
+    qk = jnp.einsum("blhd,chd->bhlc", q / d ** 0.5, wk.reshape(c, h, d))   # [B, H, L, C]
+    s = jnp.einsum("bhlc,bsc->bhls", qk, source)
+    if kv_mask is not None:
+        s = jnp.where(kv_mask[:, None, None, :], s, -INF)
+    a_src = jnp.einsum("bhls,bsc->bhlc", jax.nn.softmax(s, axis=-1), source)
+    return jnp.einsum("bhlc,chd->blhd", a_src, wv.reshape(c, h, d))
+
+
 class EncoderLayer(nn.Module):
     """LoFTR encoder layer: attention message, LayerNorm, MLP on [x, message], LayerNorm, residual.
 
     x [B, L, C], source [B, S, C], x_mask [B, L], source_mask [B, S] (bool or None) -> [B, L, C].
+    Full attention with few queries (L (nhead - 1) < C, no x_mask) runs as `few_query_attention`.
     """
 
     d_model: int
@@ -259,11 +289,15 @@ class EncoderLayer(nn.Module):
         b, c, h = x.shape[0], self.d_model, self.nhead
         dense = lambda n, name: nn.Dense(n, use_bias=False, name=name)  # noqa: E731
         q = dense(c, "q_proj")(x).reshape(b, -1, h, c // h)
-        k = dense(c, "k_proj")(source).reshape(b, -1, h, c // h)
-        v = dense(c, "v_proj")(source).reshape(b, -1, h, c // h)
-        attn = full_attention if self.attention == "full" else linear_attention
-        msg = attn(q, k, v, x_mask, source_mask).reshape(b, -1, c)
-        msg = nn.LayerNorm(name="norm1", use_fast_variance=False)(dense(c, "merge")(msg))
+        if self.attention == "full" and x_mask is None and x.shape[1] * (h - 1) < c:
+            wk, wv = (_Kernel(c, name=n)(source.shape[-1]) for n in ("k_proj", "v_proj"))
+            msg = few_query_attention(q, source, wk, wv, source_mask)
+        else:
+            k = dense(c, "k_proj")(source).reshape(b, -1, h, c // h)
+            v = dense(c, "v_proj")(source).reshape(b, -1, h, c // h)
+            attn = full_attention if self.attention == "full" else linear_attention
+            msg = attn(q, k, v, x_mask, source_mask)
+        msg = nn.LayerNorm(name="norm1", use_fast_variance=False)(dense(c, "merge")(msg.reshape(b, -1, c)))
         msg = dense(2 * c, "mlp_0")(jnp.concatenate([x, msg], axis=-1))
         msg = dense(c, "mlp_2")(gelu(msg))
         return x + nn.LayerNorm(name="norm2", use_fast_variance=False)(msg)
@@ -418,12 +452,12 @@ def dual_softmax_maxima(f0, f1, m0=None, m1=None, block: int = 96):
 
     f0 [L, C] (already scaled by 1/sqrt(C)), f1 [S, C]; m0 [L], m1 [S] bool masks or None
     (masked entries of S are -INF, as the original). Works in the log domain,
-    log conf = 2 S - lse_rows - lse_cols, in blocks of `block` rows (a divisor of L when one
-    lies above block / 2): the first pass stores S and accumulates both log-sum-exps (the
-    column one online), the second takes the maxima, so no [L, S] softmax is materialised
-    (~25% faster on CPU, equal to float32 rounding). Masked entries get confidence 0: the
-    original's are exp(-1e9)-small, or 1 / (L * S) where a whole row and column are padding,
-    far below any threshold (here 0, and such rows are never mutual).
+    log conf = 2 S - lse_rows - lse_cols: S is one matmul, then two passes over blocks of
+    `block` rows (a divisor of L when one lies above block / 2): the first accumulates both
+    log-sum-exps (the column one online), the second takes the maxima, so no [L, S] softmax
+    is materialised (~25% faster on CPU, equal to float32 rounding). Masked entries get
+    confidence 0: the original's are exp(-1e9)-small, or 1 / (L * S) where a whole row and
+    column are padding, far below any threshold (here 0, and such rows are never mutual).
     Returns (row_max [L], j_ids [L] first argmax per row, col_max [S], mutual [L]: the row
     maximum is also its column's maximum).
     """
@@ -433,15 +467,15 @@ def dual_softmax_maxima(f0, f1, m0=None, m1=None, block: int = 96):
     pad = nb * rows - n0
     real = (jnp.arange(nb * rows) < n0).reshape(nb, rows)
     m0b = jnp.pad(m0, (0, pad)).reshape(nb, rows) if m0 is not None else real
-    f0b = jnp.pad(f0, ((0, pad), (0, 0))).reshape(nb, rows, f0.shape[1])
+    # one [L, S] matmul: faster than one per block, and a scan's stacked output would be
+    # zero-filled first
+    sims = (jnp.pad(f0, ((0, pad), (0, 0))) @ f1.T).reshape(nb, rows, n1)
     masked = m0 is not None or m1 is not None
-    f1t = f1.T   # [C, S], transposed once here: inside the scan XLA would copy it in every block
 
     def unmasked(mb):  # [rows, S] (or [rows, 1]) entries both of whose cells are real
         return mb[:, None] & (True if m1 is None else m1[None, :])
 
-    def sim_block(fb, mb, ok):
-        s = fb @ f1t                                                        # [rows, S]
+    def sim_block(s, mb, ok):  # [rows, S] block of S, masked
         if masked:
             s = jnp.where(unmasked(mb), s, -INF)
         return jnp.where(ok[:, None], s, -jnp.inf) if pad else s           # padding rows: no mass
@@ -453,10 +487,10 @@ def dual_softmax_maxima(f0, f1, m0=None, m1=None, block: int = 96):
         lse_row = rmax + jnp.log(jnp.sum(jnp.exp(s - rmax[:, None]), axis=1))
         new_max = jnp.maximum(cmax, jnp.max(s, axis=0))
         csum = csum * jnp.exp(cmax - new_max) + jnp.sum(jnp.exp(s - new_max[None, :]), axis=0)
-        return (new_max, csum), (s, lse_row)
+        return (new_max, csum), lse_row
 
     init = (jnp.full((n1,), -jnp.inf, f0.dtype), jnp.zeros((n1,), f0.dtype))
-    (cmax, csum), (sims, lse_rows) = jax.lax.scan(stats, init, (f0b, m0b, real))
+    (cmax, csum), lse_rows = jax.lax.scan(stats, init, (sims, m0b, real))
     lse_col = cmax + jnp.log(csum)
     cols = jnp.arange(n1)
 
@@ -862,7 +896,10 @@ class TopicFMMatcher:
             self.trace_counts["sample"] += 1
             return sample_fine(fr["fine"], fr["scale"], xy, self.cfg.resolution[1])
 
-        self._extract, self._match, self._sample = (xla_jit(f, preset="attention") for f in (_extract, _match, _sample))
+        # the backbone is faster on XLA's own convolutions ("conv"), the rest with YNNPACK
+        # reductions ("attention"): docs/benchmarks.md, "Compiler options"
+        self._extract = xla_jit(_extract, preset="conv")
+        self._match, self._sample = (xla_jit(f, preset="attention") for f in (_match, _sample))
 
     @classmethod
     def from_checkpoint(cls, obj: Any, cfg: TopicFMConfig | None = None, **kw) -> "TopicFMMatcher":
