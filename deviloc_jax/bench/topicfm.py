@@ -39,6 +39,21 @@ def bench_pair(h: int, w: int, dtype=None):
     return TopicFMMatcher(params, cfg, dtype=dtype), grey[0], grey[1], np.array([2.0, 2.0], np.float32), source
 
 
+def _fine_flops(m, fq, fr, k: int) -> float | None:
+    """FLOPs of TopicFM's fine stage on k cells of the pair (fq, fr)."""
+    import jax
+    import jax.numpy as jnp
+
+    from deviloc_jax.models.topicfm import TopicFM
+
+    hw0, hw1 = fq["coarse"].shape[:2], fr["coarse"].shape[:2]
+    cells, mk = jnp.zeros((1, k), jnp.int32), jnp.zeros((1, k, 2), jnp.float32)
+    fine = jax.jit(lambda p, f0, f1: m.model.apply(
+        {"params": p}, cells, cells, f0, f1, hw0, hw1, mk, mk, fq["scale"][None], fr["scale"][None],
+        method=TopicFM._fine_stage))
+    return flops_of(fine, m.params, fq["fine"][None], fr["fine"][None])
+
+
 def _record(name: str, h: int, w: int, runs: int, dtype=None) -> Record:
     import jax.numpy as jnp
 
@@ -50,11 +65,14 @@ def _record(name: str, h: int, w: int, runs: int, dtype=None) -> Record:
         return m.match(m.extract_grey(g0, scale), m.extract_grey(g1, scale))
 
     fq, fr = m.extract_grey(g0, scale), m.extract_grey(g1, scale)
-    flops_e = flops_of(m._extract, m.params, jnp.asarray(g0))
-    flops_m = flops_of(m._match, m.params, fq, fr)
-    flops = None if flops_e is None or flops_m is None else 2 * flops_e + flops_m
     n_valid = int(np.sum(pair().valid))
-    bucket = next(k for k in fine_buckets((h // 8) * (w // 8)) if k >= n_valid)
+    n_cells = (h // 8) * (w // 8)
+    bucket = next(k for k in fine_buckets(n_cells) if k >= n_valid)
+    # XLA counts a lax.switch as its costliest branch: swap the all-cells fine stage for the
+    # bucket that runs
+    fl = [flops_of(m._extract, m.params, jnp.asarray(g0)), flops_of(m._match, m.params, fq, fr),
+          _fine_flops(m, fq, fr, n_cells), _fine_flops(m, fq, fr, bucket)]
+    flops = None if None in fl else 2 * fl[0] + fl[1] - fl[2] + fl[3]
     return time_call(name, pair, runs=runs, warmup=1, flops=flops,
                      note=f"{source}; {n_valid} matches, fine stage on {bucket} cells"
                           f"{'; ' + str(jnp.dtype(dtype)) + ' backbone' if dtype is not None else ''}")
