@@ -29,9 +29,22 @@ def _texture(h: int, w: int, seed: int) -> np.ndarray:
     return np.repeat(img[:, :, None], 3, axis=2)
 
 
+def _refine_flops(params, rows: int) -> float | None:
+    """FLOPs of XFeat*'s refinement MLP on `rows` descriptor pairs."""
+    import jax
+    import jax.numpy as jnp
+
+    from deviloc_jax.models.xfeat import XFeatModel
+
+    mlp = jax.jit(lambda p, x: XFeatModel().apply({"params": p}, x, method=XFeatModel.fine_matcher))
+    return flops_of(mlp, params, jnp.zeros((rows, 128), jnp.float32))
+
+
 def _star_pair(h: int, w: int, runs: int) -> Record:
     import dataclasses
+    import functools
 
+    import jax
     import jax.numpy as jnp
 
     from deviloc_jax.models import xfeat as X
@@ -44,12 +57,22 @@ def _star_pair(h: int, w: int, runs: int) -> Record:
 
     fa, fb = matcher.extract(a), matcher.extract(b)
     inputs = matcher._inputs(jnp.asarray(a))
+    # XLA's cost analysis counts a while loop's body once and a lax.switch at its costliest
+    # branch: add the MNN's other row blocks, count the refinement bucket that runs
+    k = fa.descriptors.shape[0]
+    n_mutual = int(jnp.sum(X.mutual_nn(fa.descriptors, fb.descriptors, None, None)[2]))
+    bucket = next(r for r in X.refine_buckets(k) if r >= n_mutual)
+    mnn = [flops_of(jax.jit(functools.partial(X.mutual_nn, valid0=None, valid1=None, **kw)),
+                    fa.descriptors, fb.descriptors) for kw in ({"block": k}, {})]   # one block, default
     parts = [flops_of(matcher._inputs, jnp.asarray(a)),
-             flops_of(matcher._extract, matcher.params, inputs, (h, w)), flops_of(matcher._match, matcher.params, fa, fb)]
-    flops = None if None in parts else 2 * parts[0] + 2 * parts[1] + parts[2]
+             flops_of(matcher._extract, matcher.params, inputs, (h, w)), flops_of(matcher._match, matcher.params, fa, fb),
+             *mnn, _refine_flops(matcher.params, k), _refine_flops(matcher.params, bucket)]
+    flops = None if None in parts else (2 * parts[0] + 2 * parts[1] + parts[2] + parts[3] - parts[4]
+                                        - parts[5] + parts[6])
     cfg = matcher.config
     return time_call(f"xfeat_star_{w}x{h}", pair, runs=runs, flops=flops,
-                     note=f"XFeat* pair {w}x{h}, top-k {cfg.top_k}, incl. refinement; torch ~0.8-1.3 s")
+                     note=f"XFeat* pair {w}x{h}, top-k {cfg.top_k}, {n_mutual} mutual, refinement on {bucket} rows; "
+                          "torch ~0.8-1.3 s")
 
 
 def xfeat_star_768x512(runs: int = 10) -> Record:
