@@ -70,9 +70,9 @@ def _record(name: str, h: int, w: int, runs: int, dtype=None) -> Record:
     bucket = next(k for k in fine_buckets(n_cells) if k >= n_valid)
     # XLA counts a lax.switch as its costliest branch: swap the all-cells fine stage for the
     # bucket that runs
-    fl = [flops_of(m._extract, m.params, jnp.asarray(g0)), flops_of(m._match, m.params, fq, fr),
-          _fine_flops(m, fq, fr, n_cells), _fine_flops(m, fq, fr, bucket)]
-    flops = None if None in fl else 2 * fl[0] + fl[1] - fl[2] + fl[3]
+    fl = dict(extract=flops_of(m._extract, m.params, jnp.asarray(g0)), match=flops_of(m._match, m.params, fq, fr),
+              fine_all=_fine_flops(m, fq, fr, n_cells), fine_run=_fine_flops(m, fq, fr, bucket))
+    flops = None if None in fl.values() else 2 * fl["extract"] + fl["match"] - fl["fine_all"] + fl["fine_run"]
     return time_call(name, pair, runs=runs, warmup=1, flops=flops,
                      note=f"{source}; {n_valid} matches, fine stage on {bucket} cells"
                           f"{'; ' + str(jnp.dtype(dtype)) + ' backbone' if dtype is not None else ''}")

@@ -62,13 +62,14 @@ def _star_pair(h: int, w: int, runs: int) -> Record:
     k = fa.descriptors.shape[0]
     n_mutual = int(jnp.sum(X.mutual_nn(fa.descriptors, fb.descriptors, None, None)[2]))
     bucket = next(r for r in X.refine_buckets(k) if r >= n_mutual)
-    mnn = [flops_of(jax.jit(functools.partial(X.mutual_nn, valid0=None, valid1=None, **kw)),
-                    fa.descriptors, fb.descriptors) for kw in ({"block": k}, {})]   # one block, default
-    parts = [flops_of(matcher._inputs, jnp.asarray(a)),
-             flops_of(matcher._extract, matcher.params, inputs, (h, w)), flops_of(matcher._match, matcher.params, fa, fb),
-             *mnn, _refine_flops(matcher.params, k), _refine_flops(matcher.params, bucket)]
-    flops = None if None in parts else (2 * parts[0] + 2 * parts[1] + parts[2] + parts[3] - parts[4]
-                                        - parts[5] + parts[6])
+    mnn_all, mnn_body = (flops_of(jax.jit(functools.partial(X.mutual_nn, valid0=None, valid1=None, **kw)),
+                                  fa.descriptors, fb.descriptors) for kw in ({"block": k}, {}))  # one block, default
+    fl = dict(inputs=flops_of(matcher._inputs, jnp.asarray(a)),
+              extract=flops_of(matcher._extract, matcher.params, inputs, (h, w)),
+              match=flops_of(matcher._match, matcher.params, fa, fb), mnn_all=mnn_all, mnn_body=mnn_body,
+              refine_all=_refine_flops(matcher.params, k), refine_run=_refine_flops(matcher.params, bucket))
+    flops = None if None in fl.values() else (2 * fl["inputs"] + 2 * fl["extract"] + fl["match"]
+                                              + fl["mnn_all"] - fl["mnn_body"] - fl["refine_all"] + fl["refine_run"])
     cfg = matcher.config
     return time_call(f"xfeat_star_{w}x{h}", pair, runs=runs, flops=flops,
                      note=f"XFeat* pair {w}x{h}, top-k {cfg.top_k}, {n_mutual} mutual, refinement on {bucket} rows; "
