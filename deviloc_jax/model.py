@@ -62,7 +62,7 @@ class ViewPoints(NamedTuple):
 
 
 def lift_view(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats,
-              obs_valid, K, T, *, qt_size: float, dist=None) -> ViewPoints:
+              obs_valid, K, T, *, qt_size: float, dist=None, softmax_shift: str = "bound") -> ViewPoints:
     """3D points for the reference keypoints of one view (observed assignment + PIN).
 
     pin_params: PIN params; pin_cfg: its PINConfig.
@@ -70,12 +70,13 @@ def lift_view(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, ob
     obs_pts2d: [No, 2]; obs_pts3d: [No, 3] world; obs_feats: [No, C]; obs_valid: [No] bool.
     K: [3, 3]; T: [4, 4] world-to-camera; qt_size: observed-assignment radius (pixels).
     dist: optional [8] OpenCV distortion of the reference keypoints (PIN only).
+    softmax_shift: PIN's (`models.pin.attention`); "max" under vmap.
     Returns ViewPoints.
     """
     valid = valid.astype(bool)
     obs_pts3d_kr, is_obs = assign_observed(kr, valid, obs_pts2d, obs_pts3d, obs_valid, qt_size)
-    pin_pts3d, pin_conf = PIN(pin_cfg).apply({"params": pin_params}, obs_pts3d, obs_feats, obs_valid, kr,
-                                             kr_feats, valid & ~is_obs, K, T, dist)
+    pin_pts3d, pin_conf = PIN(pin_cfg, softmax_shift=softmax_shift).apply(
+        {"params": pin_params}, obs_pts3d, obs_feats, obs_valid, kr, kr_feats, valid & ~is_obs, K, T, dist)
     pts3d = jnp.where(is_obs[:, None], obs_pts3d_kr, pin_pts3d)
     conf = jnp.where(is_obs, 1.0, pin_conf)
     return ViewPoints(pts3d, conf, is_obs, valid)
@@ -88,6 +89,7 @@ def lift_views(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, o
     view_batching: "vmap" (all views at once) or "map" (one view after the other, `lax.map`);
       None = "map" on the CPU backend, where it is 1.5-2.2x faster (PIN's attention blocks keep
       their size instead of growing V-fold, docs/benchmarks.md), else "vmap". Same results.
+      PIN's softmax shift is "bound" with "map" and "max" with "vmap" (see `models.pin.attention`).
     """
     if view_batching is None:
         view_batching = "map" if jax.default_backend() == "cpu" else "vmap"
@@ -97,7 +99,8 @@ def lift_views(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, o
 
     def one(x):
         *arrays, d = x
-        return lift_view(pin_params, pin_cfg, *arrays, qt_size=qt_size, dist=d)
+        return lift_view(pin_params, pin_cfg, *arrays, qt_size=qt_size, dist=d,
+                         softmax_shift="max" if view_batching == "vmap" else "bound")
 
     return jax.vmap(one)(xs) if view_batching == "vmap" else jax.lax.map(one, xs)
 

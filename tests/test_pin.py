@@ -167,14 +167,15 @@ def test_camera_from_colmap():
         camera_from_colmap("SIMPLE_RADIAL", [500, 320, 240])
 
 
-def test_query_blocks_equal_one_block_with_gradients():
+@pytest.mark.parametrize("softmax_shift", ["bound", "max"])
+def test_query_blocks_equal_one_block_with_gradients(softmax_shift):
     """Blocked attention (per head, padded last block) gives the values and gradients of one block."""
     rng = np.random.default_rng(6)
     qh, kh, vh = (jnp.asarray(rng.normal(size=(2, n, 8)).astype(np.float32)) for n in (40, 24, 24))
     kv_valid = np.arange(24) < 17
 
     def f(q, k, v, block_bytes):
-        out = attention(q, k, v, kv_valid, block_bytes)
+        out = attention(q, k, v, kv_valid, block_bytes, softmax_shift)
         return jnp.sum(out * jnp.cos(jnp.arange(8.0))[None, None, :]), out
 
     grads = jax.jit(jax.value_and_grad(f, argnums=(0, 1, 2), has_aux=True), static_argnums=3)
@@ -186,6 +187,35 @@ def test_query_blocks_equal_one_block_with_gradients():
     assert np.all(np.asarray(g1[1])[:, 17:] == 0)                # masked keys get no gradient
     w = jax.nn.softmax(jnp.einsum("hqd,hkd->hqk", qh, kh) + jnp.where(kv_valid, 0, -jnp.inf)[None, None, :], axis=-1)
     np.testing.assert_allclose(o1, jnp.einsum("hqk,hkd->hqd", w, vh), rtol=1e-5, atol=1e-6)
+
+
+def test_bound_shift_falls_back_to_the_row_max_where_the_bound_is_loose():
+    """softmax_shift="bound" equals the row-max softmax where the bound |q| max|k| lies far above
+    a row's logits (every exp underflows, so the block is recomputed) and with no valid key."""
+    rng = np.random.default_rng(7)
+    kh = jnp.asarray(np.tile([[[6.0] + [0.0] * 7]], (1, 24, 1)) + rng.normal(size=(1, 24, 8)) * 0.1, jnp.float32)
+    qh = jnp.asarray(rng.normal(size=(1, 40, 8)) * 0.3, jnp.float32)
+    qh = qh.at[0, :5, 0].set(-20.0)       # 5 rows: logits ~ -120, the bound ~ +120 above them
+    vh = jnp.asarray(rng.normal(size=(1, 24, 8)), jnp.float32)
+    shift = jnp.linalg.norm(qh[0, :5], axis=-1) * jnp.max(jnp.linalg.norm(kh[0], axis=-1)) - 40.0
+    assert float(jnp.max(jnp.exp(qh[0, :5] @ kh[0].T - shift[:, None]))) == 0.0   # the fast path alone fails
+    for kv_valid in (np.ones(24, bool), np.arange(24) < 9, np.zeros(24, bool)):
+        want = attention(qh, kh, vh, kv_valid, None)
+        got = jax.jit(lambda q, k, v, m: attention(q, k, v, m, 16 * 24 * 4, "bound"))(qh, kh, vh, kv_valid)
+        assert np.all(np.isfinite(np.asarray(got)))
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(want[0], np.broadcast_to(np.asarray(vh[0]).mean(0), (40, 8)), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="softmax_shift"):
+        attention(qh, kh, vh, np.ones(24, bool), softmax_shift="exact")
+
+
+def test_pin_softmax_shifts_agree(small):
+    """PIN with the bound shift (default) and with the row max give the same outputs."""
+    params, fn = small
+    v = _view(np.random.default_rng(8))
+    exact = jax.jit(lambda p, *a: PIN(SMALL, softmax_shift="max").apply({"params": p}, *a))
+    for a, b in zip(fn(params, *(v[k] for k in ORDER)), exact(params, *(v[k] for k in ORDER))):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
 def test_gelu_is_the_exact_erf_gelu():

@@ -93,38 +93,70 @@ class MLP(nn.Module):
         return nn.Dense(self.out_dim, name="fc2")(x)
 
 
-def _attention_block(qh, kh, vh1, bias):
+_SHIFT_MARGIN = 40.0                  # "bound": exp arguments stay <= 40, so they cannot overflow
+_MIN_ROW_SUM = float(np.exp(-40.0))   # a smaller row sum: the bound was > 80 above the row maximum
+
+
+def _block_max(qh, kh, vh1, bias):
     """qh [..., n, D]; kh [..., Nk, D]; vh1 [..., Nk, D + 1] (values, then ones); bias [Nk].
-    Returns [..., n, D]: softmax(qh kh^T + bias) vh, the denominators from the ones column."""
+    Returns [..., n, D]: softmax(qh kh^T + bias) vh, shifted by each row's maximum (as torch);
+    the denominators come from the ones column."""
     logits = jnp.einsum("...qd,...kd->...qk", qh, kh) + bias.reshape((1,) * (qh.ndim - 1) + (-1,))
     e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
     out = jnp.einsum("...qk,...kd->...qd", e, vh1)
     return out[..., :-1] / out[..., -1:]
 
 
-def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 24):
+def _block_bound(qh, kh, vh1, bias, shift):
+    """`_block_max` for 2D blocks with a given shift instead of a pass over the logits for the max.
+
+    qh [n, D]; kh [Nk, D]; vh1 [Nk, D + 1]; bias [Nk]; shift [n]: an upper bound of each row's
+    maximum logit minus _SHIFT_MARGIN. Each row sum is then >= exp(max - bound + margin); when one
+    is below _MIN_ROW_SUM (or anything is not finite) the block is recomputed by `_block_max`,
+    else terms the shift pushes below float32's range weigh < 1e-11 of the row. Returns [n, D].
+    """
+    out = jnp.exp(qh @ kh.T + (bias[None, :] - shift[:, None])) @ vh1
+    ok = jnp.all(jnp.isfinite(out)) & (jnp.min(out[:, -1]) >= _MIN_ROW_SUM)
+    return jax.lax.cond(ok, lambda: out[:, :-1] / out[:, -1:], lambda: _block_max(qh, kh, vh1, bias))
+
+
+def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 24, softmax_shift: str = "bound"):
     """Softmax attention, one head and one block of queries at a time.
 
     qh: [H, Nq, D] scaled queries; kh, vh: [H, Nk, D]; kv_valid: [Nk] bool (False = masked key).
     block_bytes: target size of one block of logits [rows, Nk] (16 <= rows <= Nq, a power of two
-      unless all of Nq); None = all heads and queries at once (XLA's cost analysis then counts
-      every FLOP, see bench/core.py).
+      unless all of Nq); None = all heads and queries at once, shifted by the row maximum
+      (XLA's cost analysis then counts every FLOP, see bench/core.py).
+    softmax_shift: what the logits are shifted by before exp (the result is the same to float32
+      rounding). "max": each row's maximum, as torch. "bound": the Cauchy-Schwarz bound
+      |q| max|k| over valid keys minus 40, which saves the max pass over the logits (10% of PIN
+      at 4096/2000 on CPU), with an exact recompute of a block whose row sums show the bound
+      was too loose (`_block_bound`). Under `vmap` that `lax.cond` runs both branches: use "max".
     Returns [H, Nq, D].
     Each block is a pair of plain 2D matmuls (lax.map over head x query block), which XLA:CPU
     runs faster than head-batched blocks; the row sums come from a ones column appended to the
     values, so no separate reduction pass over the logits (docs/benchmarks.md).
     """
+    if softmax_shift not in ("bound", "max"):
+        raise ValueError(f"softmax_shift must be 'bound' or 'max', got {softmax_shift!r}")
     h, nq, d = qh.shape
     nk = kh.shape[1]
-    bias = jnp.where(kv_valid.astype(bool), 0.0, _NEG).astype(qh.dtype)
+    kv_valid = kv_valid.astype(bool)
+    bias = jnp.where(kv_valid, 0.0, _NEG).astype(qh.dtype)
     vh1 = jnp.concatenate([vh, jnp.ones((h, nk, 1), vh.dtype)], axis=-1)   # [H, Nk, D + 1]
     if block_bytes is None:
-        return _attention_block(qh, kh, vh1, bias)
+        return _block_max(qh, kh, vh1, bias)
     rows = min(nq, max(16, 1 << int(np.log2(max(1, block_bytes // (4 * nk))))))
     nb = -(-nq // rows)
     blocks = jnp.pad(qh, ((0, 0), (0, nb * rows - nq), (0, 0))).reshape(h * nb, rows, d)
     head = jnp.arange(h * nb) // nb
-    out = jax.lax.map(lambda x: _attention_block(x[0], kh[x[1]], vh1[x[1]], bias), (blocks, head))
+    if softmax_shift == "max":
+        out = jax.lax.map(lambda x: _block_max(x[0], kh[x[1]], vh1[x[1]], bias), (blocks, head))
+    else:
+        k2max = jnp.max(jnp.where(kv_valid[None, :], jnp.sum(kh * kh, axis=-1), 0.0), axis=-1)   # [H]
+        shift = jax.lax.stop_gradient(
+            jnp.sqrt(jnp.sum(blocks * blocks, axis=-1) * k2max[head][:, None]) - _SHIFT_MARGIN)  # [H*nb, rows]
+        out = jax.lax.map(lambda x: _block_bound(x[0], kh[x[1]], vh1[x[1]], bias, x[2]), (blocks, head, shift))
     return out.reshape(h, nb * rows, d)[:, :nq]
 
 
@@ -133,11 +165,13 @@ class AttentionLayer(nn.Module):
 
     q: [Nq, dim] queries; kv: [Nkv, dim] keys/values; kv_valid: [Nkv] bool (False = ignored).
     Returns [Nq, dim] = x + gamma2 * MLP(norm2(x)), x = q + gamma1 * proj(attention).
+    block_bytes, softmax_shift: implementation choices of `attention`.
     """
 
     dim: int
     nhead: int
     block_bytes: int | None = 1 << 24
+    softmax_shift: str = "bound"
 
     @nn.compact
     def __call__(self, q, kv, kv_valid):
@@ -148,7 +182,8 @@ class AttentionLayer(nn.Module):
         qh = (qv.reshape(q.shape[0], self.nhead, head) * (head ** -0.5)).transpose(1, 0, 2)
         kh = kvv[:, :self.dim].reshape(kv.shape[0], self.nhead, head).transpose(1, 0, 2)
         vh = kvv[:, self.dim:].reshape(kv.shape[0], self.nhead, head).transpose(1, 0, 2)
-        x = attention(qh, kh, vh, kv_valid, self.block_bytes).transpose(1, 0, 2).reshape(q.shape[0], self.dim)
+        x = attention(qh, kh, vh, kv_valid, self.block_bytes, self.softmax_shift)           # [H, Nq, head]
+        x = x.transpose(1, 0, 2).reshape(q.shape[0], self.dim)
         x = nn.Dense(self.dim, name="proj")(x)
         gamma1 = self.param("gamma1", nn.initializers.ones, (self.dim,))
         gamma2 = self.param("gamma2", nn.initializers.ones, (self.dim,))
@@ -241,10 +276,13 @@ class PIN(nn.Module):
     Returns:
       kpts3d: [Nk, 3] predicted 3D points, world frame (0 where invalid).
       conf: [Nk] confidence in (0, 1) (0 where invalid or no valid observed point).
+    attn_block_bytes, softmax_shift: implementation choices of `attention` (same results to
+      float32 rounding); under `jax.vmap` pass softmax_shift="max" (`model.lift_views` does).
     """
 
     cfg: PINConfig
-    attn_block_bytes: int | None = 1 << 24   # implementation only: see `attention`
+    attn_block_bytes: int | None = 1 << 24
+    softmax_shift: str = "bound"
 
     @nn.compact
     def __call__(self, obs_pts3d, obs_feats, obs_valid, kpts2d, kpts_feats, kpts_valid, K, T, dist=None):
@@ -256,7 +294,7 @@ class PIN(nn.Module):
         pts2d_emb = MLP(c.dim_point, c.dim_point, name="pts2d_emb")
 
         def layer(dim, name):
-            return AttentionLayer(dim, c.nhead, self.attn_block_bytes, name=name)
+            return AttentionLayer(dim, c.nhead, self.attn_block_bytes, self.softmax_shift, name=name)
 
         obs_cam = world_to_cam(T, obs_pts3d)
         z = obs_cam[:, 2]
