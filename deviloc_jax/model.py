@@ -62,7 +62,7 @@ class ViewPoints(NamedTuple):
 
 
 def lift_view(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats,
-              obs_valid, K, T, *, qt_size: float, dist=None, softmax_shift: str = "bound") -> ViewPoints:
+              obs_valid, K, T, *, qt_size: float, dist=None, softmax_shift: str = "auto") -> ViewPoints:
     """3D points for the reference keypoints of one view (observed assignment + PIN).
 
     pin_params: PIN params; pin_cfg: its PINConfig.
@@ -89,7 +89,7 @@ def lift_views(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, o
     view_batching: "vmap" (all views at once) or "map" (one view after the other, `lax.map`);
       None = "map" on the CPU backend, where it is 1.5-2.2x faster (PIN's attention blocks keep
       their size instead of growing V-fold, docs/benchmarks.md), else "vmap". Same results.
-      PIN's softmax shift is "bound" with "map" and "max" with "vmap" (see `models.pin.attention`).
+      PIN's softmax shift is "auto" with "map" and "max" with "vmap" (see `models.pin.attention`).
     """
     if view_batching is None:
         view_batching = "map" if jax.default_backend() == "cpu" else "vmap"
@@ -100,7 +100,7 @@ def lift_views(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, o
     def one(x):
         *arrays, d = x
         return lift_view(pin_params, pin_cfg, *arrays, qt_size=qt_size, dist=d,
-                         softmax_shift="max" if view_batching == "vmap" else "bound")
+                         softmax_shift="max" if view_batching == "vmap" else "auto")
 
     return jax.vmap(one)(xs) if view_batching == "vmap" else jax.lax.map(one, xs)
 

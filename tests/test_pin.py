@@ -210,12 +210,28 @@ def test_bound_shift_falls_back_to_the_row_max_where_the_bound_is_loose():
 
 
 def test_pin_softmax_shifts_agree(small):
-    """PIN with the bound shift (default) and with the row max give the same outputs."""
-    params, fn = small
-    v = _view(np.random.default_rng(8))
-    exact = jax.jit(lambda p, *a: PIN(SMALL, softmax_shift="max").apply({"params": p}, *a))
-    for a, b in zip(fn(params, *(v[k] for k in ORDER)), exact(params, *(v[k] for k in ORDER))):
+    """PIN with the bound shift and with the row max give the same outputs."""
+    params, _ = small
+    v = [_view(np.random.default_rng(8))[k] for k in ORDER]
+    out = {sh: jax.jit(lambda p, *a, sh=sh: PIN(SMALL, softmax_shift=sh).apply({"params": p}, *a))(params, *v)
+           for sh in ("bound", "max")}
+    for a, b in zip(out["bound"], out["max"]):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    assert np.abs(np.asarray(out["bound"][0]) - np.asarray(out["max"][0])).max() > 0   # two paths ran
+
+
+def test_auto_softmax_shift_takes_the_bound_on_large_blocks_only():
+    """"auto" uses the bound (its jaxpr holds the recompute's cond) from 8 MiB logit blocks."""
+    def uses_bound(nq, nk, shift="auto"):
+        q = jax.ShapeDtypeStruct((2, nq, 64), jnp.float32)
+        kv = jax.ShapeDtypeStruct((2, nk, 64), jnp.float32)
+        jaxpr = jax.make_jaxpr(lambda q, k, v, m: attention(q, k, v, m, softmax_shift=shift))(
+            q, kv, kv, jax.ShapeDtypeStruct((nk,), jnp.bool_))
+        return "cond[" in str(jaxpr)
+
+    assert uses_bound(2048, 1024) and uses_bound(4096, 2048)   # blocks of 8 and 16 MiB
+    assert not uses_bound(2048, 1000) and not uses_bound(512, 256)
+    assert uses_bound(512, 256, "bound") and not uses_bound(4096, 2048, "max")
 
 
 def test_gelu_is_the_exact_erf_gelu():

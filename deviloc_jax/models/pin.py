@@ -95,6 +95,8 @@ class MLP(nn.Module):
 
 _SHIFT_MARGIN = 40.0                  # "bound": exp arguments stay <= 40, so they cannot overflow
 _MIN_ROW_SUM = float(np.exp(-40.0))   # a smaller row sum: the bound was > 80 above the row maximum
+_BOUND_MIN_BLOCK_BYTES = 1 << 23      # "auto": "bound" from logit blocks of 8 MiB (CPU break-even)
+_SHIFTS = ("auto", "bound", "max")
 
 
 def _block_max(qh, kh, vh1, bias):
@@ -120,7 +122,7 @@ def _block_bound(qh, kh, vh1, bias, shift):
     return jax.lax.cond(ok, lambda: out[:, :-1] / out[:, -1:], lambda: _block_max(qh, kh, vh1, bias))
 
 
-def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 24, softmax_shift: str = "bound"):
+def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 24, softmax_shift: str = "auto"):
     """Softmax attention, one head and one block of queries at a time.
 
     qh: [H, Nq, D] scaled queries; kh, vh: [H, Nk, D]; kv_valid: [Nk] bool (False = masked key).
@@ -129,16 +131,18 @@ def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 24, softmax_s
       (XLA's cost analysis then counts every FLOP, see bench/core.py).
     softmax_shift: what the logits are shifted by before exp (the result is the same to float32
       rounding). "max": each row's maximum, as torch. "bound": the Cauchy-Schwarz bound
-      |q| max|k| over valid keys minus 40, which saves the max pass over the logits (10% of PIN
-      at 4096/2000 on CPU), with an exact recompute of a block whose row sums show the bound
-      was too loose (`_block_bound`). Under `vmap` that `lax.cond` runs both branches: use "max".
+      |q| max|k| over valid keys minus 40, which saves the max pass over the logits, with an
+      exact recompute of a block whose row sums show the bound was too loose (`_block_bound`).
+      "auto": "bound" for blocks of >= 8 MiB of logits, where it is faster on CPU (PIN 4096/2000
+      ~10%), else "max" (its extra checks cost more on small blocks). Under `vmap` the
+      recompute's `lax.cond` runs both branches: use "max" there.
     Returns [H, Nq, D].
     Each block is a pair of plain 2D matmuls (lax.map over head x query block), which XLA:CPU
     runs faster than head-batched blocks; the row sums come from a ones column appended to the
     values, so no separate reduction pass over the logits (docs/benchmarks.md).
     """
-    if softmax_shift not in ("bound", "max"):
-        raise ValueError(f"softmax_shift must be 'bound' or 'max', got {softmax_shift!r}")
+    if softmax_shift not in _SHIFTS:
+        raise ValueError(f"softmax_shift must be one of {_SHIFTS}, got {softmax_shift!r}")
     h, nq, d = qh.shape
     nk = kh.shape[1]
     kv_valid = kv_valid.astype(bool)
@@ -150,6 +154,8 @@ def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 24, softmax_s
     nb = -(-nq // rows)
     blocks = jnp.pad(qh, ((0, 0), (0, nb * rows - nq), (0, 0))).reshape(h * nb, rows, d)
     head = jnp.arange(h * nb) // nb
+    if softmax_shift == "auto":
+        softmax_shift = "bound" if rows * nk * qh.dtype.itemsize >= _BOUND_MIN_BLOCK_BYTES else "max"
     if softmax_shift == "max":
         out = jax.lax.map(lambda x: _block_max(x[0], kh[x[1]], vh1[x[1]], bias), (blocks, head))
     else:
@@ -171,7 +177,7 @@ class AttentionLayer(nn.Module):
     dim: int
     nhead: int
     block_bytes: int | None = 1 << 24
-    softmax_shift: str = "bound"
+    softmax_shift: str = "auto"
 
     @nn.compact
     def __call__(self, q, kv, kv_valid):
@@ -282,7 +288,7 @@ class PIN(nn.Module):
 
     cfg: PINConfig
     attn_block_bytes: int | None = 1 << 24
-    softmax_shift: str = "bound"
+    softmax_shift: str = "auto"
 
     @nn.compact
     def __call__(self, obs_pts3d, obs_feats, obs_valid, kpts2d, kpts_feats, kpts_valid, K, T, dist=None):
