@@ -23,17 +23,22 @@ def _pin_inputs(nk: int, no: int, dim_feat: int, seed: int = 0):
 
 
 def _pin(nk: int, no: int, runs: int) -> Record:
+    from deviloc_jax.models import fused_attention
     from deviloc_jax.models.pin import PIN, PRESETS, init_params
 
     cfg = PRESETS["topicfm"]
     params = init_params(cfg)
     args = _pin_inputs(nk, no, cfg.dim_feat)
     fn = xla_jit(lambda p, *a: PIN(cfg).apply({"params": p}, *a), preset="attention")
-    # XLA counts a while loop's body once: take the FLOPs of the same graph without query blocks
-    unblocked = jax.jit(lambda p, *a: PIN(cfg, attn_block_bytes=None).apply({"params": p}, *a))
+    # XLA counts a while loop's body once and a custom call not at all: take the FLOPs of the same
+    # graph with XLA's attention and no query blocks
+    unblocked = jax.jit(lambda p, *a: PIN(cfg, attn_block_bytes=None, attention_impl="xla").apply(
+        {"params": p}, *a))
     return time_call(f"pin_{nk}x{no}", lambda: fn(params, *args), runs=runs,
                      flops=flops_of(unblocked, params, *args),
-                     note=f"PIN forward, {nk} keypoints, {no} observed points, dim_feat {cfg.dim_feat}")
+                     note=f"PIN forward, {nk} keypoints, {no} observed points, dim_feat {cfg.dim_feat}, attention "
+                          + ("fused C++ kernel" if jax.default_backend() == "cpu"
+                             and fused_attention.unavailable_reason() is None else "XLA"))
 
 
 def pin_2048x1000(runs: int = 10) -> Record:

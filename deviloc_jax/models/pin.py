@@ -26,6 +26,7 @@ every attention and of the depth min/max.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -37,6 +38,7 @@ import numpy as np
 from deviloc_jax.checkpoint import (CheckpointError, KeyMap, convert_state_dict, identity, linear_kernel,
                                     state_dict_from_checkpoint)
 from deviloc_jax.geometry import cam_to_world, world_to_cam
+from deviloc_jax.models import fused_attention
 from deviloc_jax.models.layers import gelu
 
 _LN_EPS = 1e-5  # torch.nn.LayerNorm default
@@ -166,30 +168,99 @@ def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 24, softmax_s
     return out.reshape(h, nb * rows, d)[:, :nq]
 
 
+_IMPLS = ("auto", "xla", "fused")
+
+
+def _xla_multihead(qv, kvv, kv_valid, nhead: int, block_bytes: int | None, softmax_shift: str):
+    """`multihead_attention` through `attention` (XLA's matmuls and softmax)."""
+    nq, c = qv.shape
+    d = c // nhead
+    qh = (qv.reshape(nq, nhead, d) * (d ** -0.5)).transpose(1, 0, 2)           # [H, Nq, d]
+    kh = kvv[:, :c].reshape(-1, nhead, d).transpose(1, 0, 2)                    # [H, Nk, d]
+    vh = kvv[:, c:].reshape(-1, nhead, d).transpose(1, 0, 2)
+    x = attention(qh, kh, vh, kv_valid, block_bytes, softmax_shift)              # [H, Nq, d]
+    return x.transpose(1, 0, 2).reshape(nq, c)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5))
+def _fused_multihead(qv, kvv, kv_valid, nhead: int, block_bytes: int | None, softmax_shift: str):
+    """`multihead_attention` through the CPU kernel. Differentiated, it runs XLA's attention instead
+    (forward and backward: the kernel keeps no residuals), so training costs what it did."""
+    bias = jnp.where(kv_valid, 0.0, _NEG).astype(qv.dtype)
+    return fused_attention.attention(qv, kvv, bias, qv.shape[1] // nhead)
+
+
+def _fused_fwd(qv, kvv, kv_valid, nhead, block_bytes, softmax_shift):
+    return jax.vjp(lambda q, kv: _xla_multihead(q, kv, kv_valid, nhead, block_bytes, softmax_shift), qv, kvv)
+
+
+def _fused_bwd(nhead, block_bytes, softmax_shift, vjp, g):
+    return (*vjp(g), None)
+
+
+_fused_multihead.defvjp(_fused_fwd, _fused_bwd)
+
+
+def multihead_attention(qv, kvv, kv_valid, nhead: int, block_bytes: int | None = 1 << 24,
+                        softmax_shift: str = "auto", impl: str = "auto"):
+    """Multi-head softmax attention on projected inputs (the layout of upstream's q / kv layers).
+
+    qv: [Nq, C] queries before the 1/sqrt(C / nhead) scaling; head h in columns h*C/H:(h+1)*C/H.
+    kvv: [Nk, 2C] keys (first C columns), then values, same head order.
+    kv_valid: [Nk] bool (False = masked key).
+    impl: "xla": `attention` (blocked, with block_bytes and softmax_shift). "fused": the C++ CPU
+      kernel (`models.fused_attention`, row-max softmax); its derivatives come from XLA's attention
+      (under `jax.grad` the forward runs there too); raises where it cannot run. "auto": "fused"
+      on the CPU backend where the kernel is available for this head width and float32 inputs,
+      else "xla" (`fused_attention.unavailable_reason` says why, and warns when a build failed).
+    Returns [Nq, C].
+    """
+    if impl not in _IMPLS:
+        raise ValueError(f"attention impl must be one of {_IMPLS}, got {impl!r}")
+    d = qv.shape[1] // nhead
+    usable = fused_attention.supports(d, kvv.shape[0]) and qv.dtype == kvv.dtype == jnp.float32
+
+    def xla(qv, kvv, kv_valid):
+        return _xla_multihead(qv, kvv, kv_valid, nhead, block_bytes, softmax_shift)
+
+    def fused(qv, kvv, kv_valid):
+        return _fused_multihead(qv, kvv, kv_valid, nhead, block_bytes, softmax_shift)
+
+    if impl == "fused":
+        if not usable:
+            raise ValueError(f"fused attention needs head width in {fused_attention.HEAD_DIMS}, >= 1 key and "
+                             f"float32; got head width {d}, {kvv.shape[0]} keys, {qv.dtype}/{kvv.dtype}")
+        reason = fused_attention.unavailable_reason()
+        if reason is not None:
+            raise RuntimeError(f"fused attention unavailable: {reason}")
+        return fused(qv, kvv, kv_valid)
+    if impl == "auto" and usable and jax.default_backend() == "cpu":
+        if fused_attention.unavailable_reason() is None:
+            return jax.lax.platform_dependent(qv, kvv, kv_valid, cpu=fused, default=xla)
+    return xla(qv, kvv, kv_valid)
+
+
 class AttentionLayer(nn.Module):
     """Pre-norm multi-head attention block of upstream PIN (shared norm1 for q and kv).
 
     q: [Nq, dim] queries; kv: [Nkv, dim] keys/values; kv_valid: [Nkv] bool (False = ignored).
     Returns [Nq, dim] = x + gamma2 * MLP(norm2(x)), x = q + gamma1 * proj(attention).
-    block_bytes, softmax_shift: implementation choices of `attention`.
+    block_bytes, softmax_shift, attention_impl: implementation choices of `multihead_attention`.
     """
 
     dim: int
     nhead: int
     block_bytes: int | None = 1 << 24
     softmax_shift: str = "auto"
+    attention_impl: str = "auto"
 
     @nn.compact
     def __call__(self, q, kv, kv_valid):
         norm1 = nn.LayerNorm(epsilon=_LN_EPS, name="norm1")
-        head = self.dim // self.nhead
-        qv = nn.Dense(self.dim, use_bias=False, name="q")(norm1(q))
-        kvv = nn.Dense(2 * self.dim, use_bias=False, name="kv")(norm1(kv))
-        qh = (qv.reshape(q.shape[0], self.nhead, head) * (head ** -0.5)).transpose(1, 0, 2)
-        kh = kvv[:, :self.dim].reshape(kv.shape[0], self.nhead, head).transpose(1, 0, 2)
-        vh = kvv[:, self.dim:].reshape(kv.shape[0], self.nhead, head).transpose(1, 0, 2)
-        x = attention(qh, kh, vh, kv_valid, self.block_bytes, self.softmax_shift)           # [H, Nq, head]
-        x = x.transpose(1, 0, 2).reshape(q.shape[0], self.dim)
+        qv = nn.Dense(self.dim, use_bias=False, name="q")(norm1(q))                 # [Nq, dim]
+        kvv = nn.Dense(2 * self.dim, use_bias=False, name="kv")(norm1(kv))          # [Nkv, 2 dim]
+        x = multihead_attention(qv, kvv, kv_valid.astype(bool), self.nhead, self.block_bytes,
+                                self.softmax_shift, self.attention_impl)
         x = nn.Dense(self.dim, name="proj")(x)
         gamma1 = self.param("gamma1", nn.initializers.ones, (self.dim,))
         gamma2 = self.param("gamma2", nn.initializers.ones, (self.dim,))
@@ -282,13 +353,16 @@ class PIN(nn.Module):
     Returns:
       kpts3d: [Nk, 3] predicted 3D points, world frame (0 where invalid).
       conf: [Nk] confidence in (0, 1) (0 where invalid or no valid observed point).
-    attn_block_bytes, softmax_shift: implementation choices of `attention` (same results to
-      float32 rounding); under `jax.vmap` pass softmax_shift="max" (`model.lift_views` does).
+    attn_block_bytes, softmax_shift, attention_impl: implementation choices of
+      `multihead_attention` (same results to float32 rounding). On the CPU "auto" runs the fused
+      C++ kernel; XLA's attention is blocked by attn_block_bytes and shifted by softmax_shift,
+      for which under `jax.vmap` pass "max" (`model.lift_views` does).
     """
 
     cfg: PINConfig
     attn_block_bytes: int | None = 1 << 24
     softmax_shift: str = "auto"
+    attention_impl: str = "auto"
 
     @nn.compact
     def __call__(self, obs_pts3d, obs_feats, obs_valid, kpts2d, kpts_feats, kpts_valid, K, T, dist=None):
@@ -300,7 +374,8 @@ class PIN(nn.Module):
         pts2d_emb = MLP(c.dim_point, c.dim_point, name="pts2d_emb")
 
         def layer(dim, name):
-            return AttentionLayer(dim, c.nhead, self.attn_block_bytes, self.softmax_shift, name=name)
+            return AttentionLayer(dim, c.nhead, self.attn_block_bytes, self.softmax_shift, self.attention_impl,
+                                  name=name)
 
         obs_cam = world_to_cam(T, obs_pts3d)
         z = obs_cam[:, 2]

@@ -1,0 +1,124 @@
+"""Fused softmax attention for XLA:CPU: a C++ kernel (AVX-512) behind the XLA FFI.
+
+XLA:CPU runs attention as a logits matmul, a softmax and a value matmul over the whole
+[Nq, Nk] logits. The kernel (fused_attention.cc) works on 48-query tiles whose logits stay
+in L2, with register-blocked AVX-512 FMAs, and shifts the softmax by the row maximum as
+torch does; at PIN's sizes it is ~1.3x faster than XLA's attention (docs/benchmarks.md).
+
+It is compiled with the system C++ compiler ($CXX, else g++ or c++) on first use into
+`$DEVILOC_CACHE/kernels/` (file name keyed by the source, flags, compiler and jaxlib) and
+registered as the FFI targets `deviloc_attention_d32` / `_d64`. Where that cannot happen
+(not x86-64 Linux, no AVX-512, no compiler, build failure, or DEVILOC_FUSED_ATTENTION=0),
+`unavailable_reason()` says why and PIN uses XLA's attention (same results, slower).
+
+    if unavailable_reason() is None and supports(head_dim=64, num_keys=1000):
+        out = attention(q, kv, bias, head_dim=64)   # q [Nq, H*64], kv [Nk, 2*H*64] -> [Nq, H*64]
+"""
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import jax
+import jaxlib
+
+from deviloc_jax.io import default_cache_dir
+
+HEAD_DIMS = (32, 64)
+_SOURCE = Path(__file__).with_suffix(".cc")
+_FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-mavx512f", "-mavx512dq", "-mfma")
+_CPU_FEATURES = ("avx512f", "avx512dq", "fma")
+_DISABLE_ENV = "DEVILOC_FUSED_ATTENTION"
+
+
+def _target(head_dim: int) -> str:
+    return f"deviloc_attention_d{head_dim}"
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return set()
+    line = next((ln for ln in text.splitlines() if ln.startswith("flags")), "")
+    return set(line.partition(":")[2].split())
+
+
+def _compiler() -> str | None:
+    return os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
+
+
+def build(out_dir: Path, cxx: str) -> Path:
+    """Compiles the kernel into out_dir (atomically; reused when present). Returns the .so path.
+    Raises RuntimeError with the compiler's message on failure."""
+    source = _SOURCE.read_bytes()
+    key = hashlib.sha256(b"\0".join([source, " ".join(_FLAGS).encode(), cxx.encode(),
+                                     jaxlib.__version__.encode()])).hexdigest()[:16]
+    lib = out_dir / f"fused_attention-{key}.so"
+    if lib.exists():
+        return lib
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out_dir)
+    os.close(fd)
+    cmd = [cxx, *_FLAGS, f"-I{jax.ffi.include_dir()}", str(_SOURCE), "-o", tmp]
+    try:
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:
+            raise RuntimeError(f"`{' '.join(cmd)}` failed:\n{res.stderr[-2000:]}")
+        os.replace(tmp, lib)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return lib
+
+
+@functools.cache
+def unavailable_reason() -> str | None:
+    """None once the kernel is built, loaded and registered; else why it cannot be used (with a
+    warning where it should have worked: no compiler, build or load failure)."""
+    if os.environ.get(_DISABLE_ENV, "1") == "0":
+        return f"disabled by {_DISABLE_ENV}=0"
+    if platform.system() != "Linux" or platform.machine() not in ("x86_64", "AMD64"):
+        return f"needs x86-64 Linux, this is {platform.system()} {platform.machine()}"
+    missing = [f for f in _CPU_FEATURES if f not in _cpu_flags()]
+    if missing:
+        return f"this CPU lacks {', '.join(missing)}"
+    cxx = _compiler()
+    try:
+        if cxx is None:
+            raise RuntimeError("no C++ compiler found (set CXX, or install g++)")
+        lib = ctypes.cdll.LoadLibrary(str(build(default_cache_dir() / "kernels", cxx)))
+    except (OSError, RuntimeError) as e:
+        reason = f"could not build or load {_SOURCE.name}: {e}"
+        warnings.warn(f"fused CPU attention unavailable, PIN falls back to XLA's (slower): {reason}", stacklevel=2)
+        return reason
+    for d in HEAD_DIMS:
+        jax.ffi.register_ffi_target(_target(d), jax.ffi.pycapsule(getattr(lib, f"AttentionD{d}")), platform="cpu")
+    return None
+
+
+def supports(head_dim: int, num_keys: int) -> bool:
+    """Whether the kernel handles this head width and key count (shapes are static)."""
+    return head_dim in HEAD_DIMS and num_keys >= 1
+
+
+def attention(q, kv, bias, head_dim: int):
+    """Multi-head softmax attention on the CPU (needs `unavailable_reason() is None`).
+
+    q: [Nq, H*D] float32 queries before the 1/sqrt(D) scaling (head h in columns h*D:(h+1)*D).
+    kv: [Nk, 2*H*D] float32: keys in the first H*D columns, then values, same head order.
+    bias: [Nk] float32 added to every logit (0 = valid key, -1e30 = masked).
+    head_dim: D, one of HEAD_DIMS.
+    Returns [Nq, H*D]: softmax(q_h k_h^T / sqrt(D) + bias) v_h per head. Not differentiable by
+    itself (PIN wraps it in a custom VJP); under vmap it runs once per batch element.
+    """
+    return jax.ffi.ffi_call(_target(head_dim), jax.ShapeDtypeStruct(q.shape, q.dtype),
+                            vmap_method="sequential")(q, kv, bias)
