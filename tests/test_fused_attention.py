@@ -128,3 +128,11 @@ def test_unavailable_kernel_falls_back_or_names_the_reason(monkeypatch, tmp_path
         multihead_attention(qv[:, :16], kvv[:, :32], kv_valid, 2, impl="fused")
     with pytest.raises(ValueError, match="impl"):
         multihead_attention(qv, kvv, kv_valid, 2, impl="triton")
+
+
+def test_build_compiles_once_and_leaves_no_temporary_files(kernel, tmp_path):
+    cxx = fused_attention._compiler()
+    lib = fused_attention.build(tmp_path / "kernels", cxx)
+    mtime = lib.stat().st_mtime_ns
+    assert fused_attention.build(tmp_path / "kernels", cxx) == lib and lib.stat().st_mtime_ns == mtime
+    assert [p.name for p in (tmp_path / "kernels").iterdir()] == [lib.name]
