@@ -37,8 +37,7 @@ def _pin(nk: int, no: int, runs: int) -> Record:
     return time_call(f"pin_{nk}x{no}", lambda: fn(params, *args), runs=runs,
                      flops=flops_of(unblocked, params, *args),
                      note=f"PIN forward, {nk} keypoints, {no} observed points, dim_feat {cfg.dim_feat}, attention "
-                          + ("fused C++ kernel" if jax.default_backend() == "cpu"
-                             and fused_attention.unavailable_reason() is None else "XLA"))
+                          + ("fused C++ kernel" if fused_attention.runs_by_default() else "XLA"))
 
 
 def pin_2048x1000(runs: int = 10) -> Record:

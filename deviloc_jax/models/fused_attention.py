@@ -105,6 +105,11 @@ def unavailable_reason() -> str | None:
     return None
 
 
+def runs_by_default() -> bool:
+    """Whether jitted code lowers for the CPU by default and the kernel is available there."""
+    return jax.default_backend() == "cpu" and unavailable_reason() is None
+
+
 def supports(head_dim: int, num_keys: int) -> bool:
     """Whether the kernel handles this head width and key count (shapes are static)."""
     return head_dim in HEAD_DIMS and num_keys >= 1

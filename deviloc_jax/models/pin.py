@@ -234,9 +234,8 @@ def multihead_attention(qv, kvv, kv_valid, nhead: int, block_bytes: int | None =
         if reason is not None:
             raise RuntimeError(f"fused attention unavailable: {reason}")
         return fused(qv, kvv, kv_valid)
-    if impl == "auto" and usable and jax.default_backend() == "cpu":
-        if fused_attention.unavailable_reason() is None:
-            return jax.lax.platform_dependent(qv, kvv, kv_valid, cpu=fused, default=xla)
+    if impl == "auto" and usable and fused_attention.runs_by_default():
+        return jax.lax.platform_dependent(qv, kvv, kv_valid, cpu=fused, default=xla)
     return xla(qv, kvv, kv_valid)
 
 
