@@ -1,12 +1,10 @@
 """Localization of query images against a SceneMap.
 
 Per query: top-k references -> matcher (query vs each reference) -> observed points of
-each reference -> 2D-3D matches by one of three methods -> pycolmap PnP-RANSAC.
-
-  "deviloc"   observed assignment + PIN for the rest (over all references) + CPA;
-  "pin-only"  observed assignment + PIN, all views concatenated, no CPA (paper Model-B);
-  "baseline"  hloc-style lifting: a match becomes 2D-3D only if its reference keypoint lies
-              within qt_size px of an observed point; no PIN, no CPA (paper Model-A).
+each reference -> 2D-3D matches by one of the lifting methods -> pycolmap PnP-RANSAC.
+The methods (`lifting.METHODS`) are described in deviloc_jax/lifting.py: "deviloc"
+(observed + triangulated + PIN, CPA; the default), "pin-cpa" (the paper's), "pin-only",
+"triangulation" and the hloc-style "baseline".
 
 Every image's features are extracted once per run (kept in a bounded in-memory cache),
 matches are cached on disk per pair (npz), and `run_queries` writes a per-query JSONL log
@@ -26,11 +24,11 @@ from typing import Any, Callable
 import numpy as np
 
 from .io import atomic_savez, read_rgb
+from .lifting import METHODS, USES_PIN, TriangulationConfig
 from .maps import Camera, MapError, SceneMap
 from .matching import MatchSet
 from .pnp import PnPError, PnPOptions, estimate_pose
 
-METHODS = ("deviloc", "baseline", "pin-only")
 
 
 @dataclass(frozen=True)
@@ -39,7 +37,7 @@ class LocalizeConfig:
 
     method: one of METHODS. topk: references per query (views padded to topk: one compile).
     qt_size: observed-assignment radius and CPA cell size, pixels (upstream qt_size).
-    conf_thr: drop PIN matches with confidence <= conf_thr (deviloc, pin-only).
+    conf_thr: drop PIN matches with confidence <= conf_thr (methods with PIN).
     max_obs: observed points per reference (subsampled above). Views are padded to the
       smallest power of two (>= 256) holding the largest reference of the query, capped at
       max_obs: few distinct shapes (compiles), little padding for PIN's attention.
@@ -47,6 +45,7 @@ class LocalizeConfig:
     covis_clustering: localize against each covisible cluster of references, keep the
       pose with most inliers (upstream --covis_clustering).
     pnp: PnP-RANSAC options (max_error per dataset).
+    triangulation: multi-view triangulation settings ("deviloc", "triangulation").
     """
 
     method: str = "deviloc"
@@ -57,6 +56,7 @@ class LocalizeConfig:
     min_obs: int = 10
     covis_clustering: bool = False
     pnp: PnPOptions = field(default_factory=PnPOptions)
+    triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -79,6 +79,8 @@ class Query:
 class QueryResult:
     """Outcome of one query. T is None when localization failed (error says why).
 
+    timings: seconds per stage (read, extract, match, observed, triangulate, sample, pin, cpa, pnp).
+    counts: matches lifted by each kind before CPA (observed, triangulated, inferred).
     pts2d/pts3d/conf/inliers: the final 2D-3D matches given to PnP (for pictures; not logged).
     """
 
@@ -89,6 +91,7 @@ class QueryResult:
     n_2d3d: int
     n_inliers: int
     timings: dict[str, float]
+    counts: dict[str, int] = field(default_factory=dict)
     error: str = ""
     pts2d: np.ndarray | None = None
     pts3d: np.ndarray | None = None
@@ -98,39 +101,21 @@ class QueryResult:
     def log_record(self) -> dict:
         return {"name": self.name, "T": None if self.T is None else np.asarray(self.T).tolist(),
                 "refs": self.refs, "n_matches": self.n_matches, "n_2d3d": self.n_2d3d,
-                "n_inliers": self.n_inliers, "timings": self.timings,
+                "n_inliers": self.n_inliers, "timings": self.timings, "counts": self.counts,
                 "seconds": float(sum(self.timings.values())), "error": self.error}
 
 
 # ----------------------------------------------------------------- 2D-3D steps
-def lift_observed(kq, kr, valid, o2d, o3d, ovalid, qt_size: float):
-    """hloc-style lifting (Model-A), on the host with a KD-tree: the rule of
-    `model.assign_observed` (nearest valid observed point strictly closer than qt_size).
-
-    kq, kr: [V, N, 2]; valid: [V, N]; o2d: [V, No, 2]; o3d: [V, No, 3]; ovalid: [V, No].
-    Returns (pts2d [M, 2] query keypoints, pts3d [M, 3], conf [M] ones), views concatenated.
-    """
-    from scipy.spatial import cKDTree
-
-    p2, p3 = [], []
-    for v in range(kq.shape[0]):
-        ov, kv = np.asarray(ovalid[v], bool), np.asarray(valid[v], bool)
-        if not ov.any() or not kv.any():
-            continue
-        dist, idx = cKDTree(o2d[v][ov]).query(kr[v][kv], k=1, distance_upper_bound=qt_size)
-        hit = dist < qt_size
-        p2.append(kq[v][kv][hit])
-        p3.append(o3d[v][ov][idx[hit]])
-    pts2d = np.concatenate(p2 + [np.zeros((0, 2), np.float32)]).astype(np.float32)
-    pts3d = np.concatenate(p3 + [np.zeros((0, 3), np.float32)]).astype(np.float32)
-    return pts2d, pts3d, np.ones(len(pts2d), np.float32)
-
-
 def _lift_fn(pin_cfg, qt_size: float):
-    from .model import lift_views
+    from .lifting import lift_views
     from .xla_options import jit as xla_jit
 
     return xla_jit(lambda p, *a, dist=None: lift_views(p, pin_cfg, *a, qt_size=qt_size, dist=dist), preset="attention")
+
+
+def _add(timings: dict, stage: str, t0: float) -> None:
+    """Adds the seconds since t0 to timings[stage]."""
+    timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
 
 
 class _LRU(OrderedDict):
@@ -165,9 +150,10 @@ class Localizer:
     def __init__(self, smap: SceneMap, matcher, cfg: LocalizeConfig, pin_params=None, pin_cfg=None,
                  cache_dir: str | os.PathLike | None = None, feature_cache_size: int = 32,
                  read_image: Callable[[Path], np.ndarray] = read_rgb):
-        if cfg.method != "baseline" and (pin_params is None or pin_cfg is None):
+        uses_pin = cfg.method in USES_PIN
+        if uses_pin and (pin_params is None or pin_cfg is None):
             raise ValueError(f"method {cfg.method!r} needs PIN weights (pin_params, pin_cfg)")
-        if pin_cfg is not None and cfg.method != "baseline" and pin_cfg.dim_feat != matcher.dim_feat:
+        if pin_cfg is not None and uses_pin and pin_cfg.dim_feat != matcher.dim_feat:
             raise ValueError(f"PIN expects {pin_cfg.dim_feat}-d features but matcher {matcher.name} gives "
                              f"{matcher.dim_feat}-d: use PIN weights trained for this matcher")
         self.smap, self.matcher, self.cfg = smap, matcher, cfg
@@ -178,7 +164,7 @@ class Localizer:
             Path(cache_dir) / "matches" / f"{matcher.name}-n{matcher.n_matches}-{tag}"
         self._feats = _LRU(max(feature_cache_size, cfg.topk + 1))
         self._obs = _LRU(256)
-        self._lift = _lift_fn(pin_cfg, cfg.qt_size) if cfg.method != "baseline" else None
+        self._lift = _lift_fn(pin_cfg, cfg.qt_size) if uses_pin else None
 
     # ------------------------------------------------------------ features, matches
     def features(self, key: str, path: Path):
@@ -253,16 +239,16 @@ class Localizer:
             kq, kr, valid, conf = kq[:, :n], kr[:, :n], valid[:, :n], conf[:, :n]
         return kq, kr, valid, conf, o2d, o3d, ovalid
 
-    def _pin_inputs(self, query: Query, refs: list[str], kr, o2d, timings: dict):
-        V = self.cfg.topk
-        C = self.matcher.dim_feat
+    def _pin_inputs(self, refs: list[str], kr, o2d, timings: dict):
+        """PIN's per-view inputs: features at kr [V, n, 2] and at the observed points, cameras."""
+        from .models.pin import camera_from_colmap
+
+        V, C = self.cfg.topk, self.matcher.dim_feat
         kr_feats = np.zeros(kr.shape[:2] + (C,), np.float32)
         o_feats = np.zeros(o2d.shape[:2] + (C,), np.float32)
         K = np.tile(np.eye(3, dtype=np.float32), (V, 1, 1))
         T = np.tile(np.eye(4, dtype=np.float32), (V, 1, 1))
         dist = np.zeros((V, 8), np.float32)
-        from .models.pin import camera_from_colmap
-
         t0 = time.perf_counter()
         for v, r in enumerate(refs):
             fr = self.features(str(self.smap.image_path(r).resolve()), self.smap.image_path(r))
@@ -271,38 +257,45 @@ class Localizer:
             cam = self.smap.cameras[r]
             _, dist[v] = camera_from_colmap(cam.model, cam.params)
             K[v], T[v] = cam.K_center(), self.smap.poses[r]
-        timings["sample"] = timings.get("sample", 0.0) + time.perf_counter() - t0
+        _add(timings, "sample", t0)
         return kr_feats, o_feats, K, T, (dist if np.any(dist) else None)
 
-    def matches_2d3d(self, query: Query, refs: list[str], timings: dict):
-        """2D-3D matches of a query from `refs` -> (pts2d [M,2], pts3d [M,3], conf [M], n_matches)."""
+    def _pin(self, refs, kr, mask, o2d, o3d, ovalid, timings: dict):
+        """PIN's points for the keypoints in `mask` [V, N] only, compacted to a power-of-two
+        bucket first (few shapes, no work on the rest). Returns (pts3d [V, N, 3], conf [V, N])."""
         import jax
 
-        from .cpa import valid_cells
-        from .model import infer_2d3d
+        V, N = mask.shape
+        n = min(N, max(256, 1 << (max(int(mask.sum(1).max()), 1) - 1).bit_length()))
+        order = np.argsort(~mask, axis=1, kind="stable")[:, :n]        # masked entries first
+        sub_valid = np.take_along_axis(mask, order, 1)
+        sub_kr = np.take_along_axis(kr, order[..., None], 1)
+        kr_feats, o_feats, K, T, dist = self._pin_inputs(refs, sub_kr, o2d, timings)
+        t0 = time.perf_counter()
+        views = jax.block_until_ready(self._lift(self.pin_params, sub_kr, kr_feats, sub_valid, o2d, o3d, o_feats,
+                                                 ovalid, K, T, dist=dist))
+        _add(timings, "pin", t0)
+        pts3d = np.zeros((V, N, 3), np.float32)
+        conf = np.zeros((V, N), np.float32)
+        rows = np.arange(V)[:, None]
+        pts3d[rows, order] = np.where(sub_valid[..., None], np.asarray(views.pts3d), 0)
+        conf[rows, order] = np.where(sub_valid, np.asarray(views.conf), 0)
+        return pts3d, conf
+
+    def matches_2d3d(self, query: Query, refs: list[str], timings: dict):
+        """2D-2D matches of a query against `refs`, lifted by cfg.method (`lifting.lift_query`).
+
+        Returns (lifting.Lifted, n_matches: valid 2D-2D matches over all references).
+        """
+        from .lifting import lift_query
 
         kq, kr, valid, _, o2d, o3d, ovalid = self._views(query, refs, timings)
-        n_matches = int(valid.sum())
-        t0 = time.perf_counter()
-        if self.cfg.method == "baseline":
-            out = lift_observed(kq, kr, valid, o2d, o3d, ovalid, self.cfg.qt_size)
-        else:
-            kr_feats, o_feats, K, T, dist = self._pin_inputs(query, refs, kr, o2d, timings)
-            t0 = time.perf_counter()
-            if self.cfg.method == "deviloc":
-                V, N = valid.shape
-                res = infer_2d3d(self.pin_params, self.pin_cfg, kq, kr, kr_feats, valid, o2d, o3d, o_feats,
-                                 ovalid, K, T, dist, qt_size=self.cfg.qt_size, conf_thr=self.cfg.conf_thr,
-                                 max_cells=V * N)
-                out = valid_cells(jax.block_until_ready(res.merged))
-            else:
-                views = jax.block_until_ready(self._lift(self.pin_params, kr, kr_feats, valid, o2d, o3d, o_feats,
-                                                         ovalid, K, T, dist=dist))
-                c = np.asarray(views.conf)
-                keep = np.asarray(views.valid) & (c > self.cfg.conf_thr)
-                out = kq[keep], np.asarray(views.pts3d)[keep], c[keep]
-        timings["lift"] = timings.get("lift", 0.0) + time.perf_counter() - t0
-        return (*out, n_matches)
+        lifted = lift_query(self.cfg.method, kq, kr, valid, o2d, o3d, ovalid, [self.smap.cameras[r] for r in refs],
+                            np.stack([self.smap.poses[r] for r in refs]),
+                            pin=lambda mask: self._pin(refs, kr, mask, o2d, o3d, ovalid, timings),
+                            qt_size=self.cfg.qt_size, conf_thr=self.cfg.conf_thr,
+                            triangulation=self.cfg.triangulation, timings=timings)
+        return lifted, int(valid.sum())
 
     # ------------------------------------------------------------------- one query
     def usable_refs(self, query: Query) -> list[str]:
@@ -320,14 +313,14 @@ class Localizer:
         for group in groups:
             if not group:
                 continue
-            pts2d, pts3d, conf, n_matches = self.matches_2d3d(query, group, timings)
+            (pts2d, pts3d, conf, counts), n_matches = self.matches_2d3d(query, group, timings)
             t0 = time.perf_counter()
             try:
                 pnp = estimate_pose(pts2d, pts3d, query.camera, self.cfg.pnp)
-                res = QueryResult(query.name, pnp.T, group, n_matches, len(pts2d), pnp.num_inliers, timings,
+                res = QueryResult(query.name, pnp.T, group, n_matches, len(pts2d), pnp.num_inliers, timings, counts,
                                   pts2d=pts2d, pts3d=pts3d, conf=conf, inliers=pnp.inliers)
             except PnPError as e:
-                res = QueryResult(query.name, None, group, n_matches, len(pts2d), 0, timings, error=str(e),
+                res = QueryResult(query.name, None, group, n_matches, len(pts2d), 0, timings, counts, error=str(e),
                                   pts2d=pts2d, pts3d=pts3d, conf=conf)
             timings["pnp"] = timings.get("pnp", 0.0) + time.perf_counter() - t0
             if best is None or res.n_inliers > best.n_inliers:

@@ -97,6 +97,12 @@ class Camera:
         p = self.params
         return np.array([[p[i_fx], 0, p[i_cx]], [0, p[i_fy], p[i_cy]], [0, 0, 1]], np.float64)
 
+    def cam_from_img(self, xy) -> np.ndarray:
+        """Pixels [n, 2] in the matcher convention (integer = pixel centre) -> normalised,
+        undistorted camera coordinates [n, 2] (x / z, y / z), distortion removed by pycolmap."""
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        return np.asarray(self.to_pycolmap().cam_from_img(xy + 0.5), np.float64).reshape(-1, 2)
+
     def K_center(self) -> np.ndarray:
         """[3,3] intrinsics for pixel coordinates with integer = pixel centre (matcher convention)."""
         K = self.K()

@@ -44,13 +44,39 @@ def read_results(path) -> dict[str, np.ndarray]:
     return poses
 
 
+def nearest_rotation(R) -> np.ndarray:
+    """The rotation matrix closest to R [3,3] (Frobenius; SVD projection onto SO(3))."""
+    U, _, Vt = np.linalg.svd(np.asarray(R, np.float64))
+    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+
+
+def rotation_error_deg(R_est, R_gt) -> float:
+    """Angle in degrees of the rotation taking R_gt to R_est ([3,3] each).
+
+    Both are first projected onto SO(3) (ground truth is often orthonormal only to ~1e-6), and
+    the angle is atan2(|skew part|, (trace - 1) / 2): exact near 0 and 180 deg, where arccos of
+    the trace loses half the digits (it returns 0 or ~0.06 deg for 0.02 deg)."""
+    R = nearest_rotation(R_gt).T @ nearest_rotation(R_est)
+    s = 0.5 * np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return float(np.degrees(np.arctan2(s, 0.5 * (np.trace(R) - 1.0))))
+
+
+def direction_error_deg(a, b) -> float:
+    """Angle in degrees between vectors a and b ([3] each), atan2 form (exact near 0 and 180)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), a @ b)))
+
+
+def camera_center(T) -> np.ndarray:
+    """Camera centre [3] in world coordinates of a [4,4] world-to-camera pose."""
+    T = np.asarray(T, np.float64)
+    return -T[:3, :3].T @ T[:3, 3]
+
+
 def pose_error(T_est, T_gt) -> tuple[float, float]:
     """(camera-centre error in map units, rotation error in degrees) of world-to-camera poses."""
-    T_est, T_gt = np.asarray(T_est, np.float64), np.asarray(T_gt, np.float64)
-    c_est = -T_est[:3, :3].T @ T_est[:3, 3]
-    c_gt = -T_gt[:3, :3].T @ T_gt[:3, 3]
-    cos = np.clip((np.trace(T_gt[:3, :3].T @ T_est[:3, :3]) - 1) / 2, -1.0, 1.0)
-    return float(np.linalg.norm(c_est - c_gt)), float(np.degrees(np.arccos(cos)))
+    return (float(np.linalg.norm(camera_center(T_est) - camera_center(T_gt))),
+            rotation_error_deg(np.asarray(T_est)[:3, :3], np.asarray(T_gt)[:3, :3]))
 
 
 def pose_auc(errors, thresholds) -> dict[str, float]:

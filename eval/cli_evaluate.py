@@ -3,6 +3,8 @@ report accuracy (results file, metrics JSON, table, pictures)."""
 from __future__ import annotations
 
 import argparse
+
+from deviloc_jax.lifting import METHODS, METHODS_HELP, USES_PIN
 from pathlib import Path
 
 from .presets import PRESETS
@@ -20,7 +22,7 @@ def register(sub) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("dataset", choices=sorted(PRESETS))
     p.add_argument("--scene", required=True, help="scene folder (dataset root for aachen/robotcar/cmu)")
-    p.add_argument("--method", default="deviloc", choices=["deviloc", "baseline", "pin-only"])
+    p.add_argument("--method", default="deviloc", choices=METHODS, help=METHODS_HELP)
     p.add_argument("--matcher", default="xfeat", choices=["xfeat", "topicfm"])
     p.add_argument("--weights", help="PIN weights: converted-params folder or DeViLoc .ckpt "
                                      "(default deviloc_jax/weights/pin_<matcher>)")
@@ -74,7 +76,7 @@ def run(args) -> int:
         kw = {"slice_id": args.slice}
     evset = load_dataset(args.dataset, args.scene, preset, cache_dir=cache, **kw)
     matcher = make_matcher(args.matcher, preset, args.matcher_weights)
-    pin = load_pin(args.weights, args.matcher) if args.method != "baseline" else None
+    pin = load_pin(args.weights, args.matcher) if args.method in USES_PIN else None
     out = Path(args.out_dir or f"outputs/{args.dataset}-{evset.scene}-{args.method}-{args.matcher}")
     run_evaluation(evset, method=args.method, matcher=matcher, matcher_name=args.matcher, preset=preset,
                    out_dir=out, pin=pin, shard=parse_shard(args.shard), cache_dir=cache,

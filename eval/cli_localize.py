@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import argparse
+
+from deviloc_jax.lifting import METHODS, METHODS_HELP, USES_PIN
 from pathlib import Path
 
 
@@ -9,7 +11,7 @@ def register(sub) -> None:
     p = sub.add_parser(
         "localize", help="localize query images against a COLMAP map -> results file",
         description="For each query in an hloc query list (`name MODEL W H params`), match it to its "
-                    "references from --pairs, lift the matches to 2D-3D (deviloc / pin-only / baseline) "
+                    "references from --pairs, lift the matches to 2D-3D (--method) "
                     "and solve PnP. Writes `name qw qx qy qz tx ty tz` (world-to-camera) to --out.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--map", required=True, help="COLMAP model folder (bin or txt) or a SceneMap .npz")
@@ -19,7 +21,7 @@ def register(sub) -> None:
     p.add_argument("--pairs", help="hloc pairs file: `query reference` per line, best first (default: "
                                    "global-descriptor retrieval from the matcher's dense features)")
     p.add_argument("--out", required=True, help="results file")
-    p.add_argument("--method", default="deviloc", choices=["deviloc", "baseline", "pin-only"])
+    p.add_argument("--method", default="deviloc", choices=METHODS, help=METHODS_HELP)
     p.add_argument("--matcher", default="xfeat", choices=["xfeat", "topicfm"])
     p.add_argument("--weights", help="PIN weights (converted folder or .ckpt)")
     p.add_argument("--matcher-weights", help="TopicFM checkpoint (for --matcher topicfm)")
@@ -64,7 +66,7 @@ def run(args) -> int:
         pairs = pairs_from_matcher(matcher, {n: qdir / n for n in cams}, {n: smap.image_path(n) for n in smap.names},
                                    args.topk)
     queries = queries_from_pairs(cams, pairs, qdir)
-    pin = load_pin(args.weights, args.matcher) if args.method != "baseline" else (None, None)
+    pin = load_pin(args.weights, args.matcher) if args.method in USES_PIN else (None, None)
     cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
     loc = Localizer(smap, matcher, localize_config(args.method, preset, args.covis_clustering), *pin,
                     cache_dir=cache)

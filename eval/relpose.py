@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from deviloc_jax.io import atomic_write_text, read_rgb
-from deviloc_jax.metrics import pose_auc
+from deviloc_jax.metrics import direction_error_deg, pose_auc, rotation_error_deg
 
 SCENES = ("fountain-P11", "Herz-Jesus-P8")
 THRESHOLDS = (5.0, 10.0, 20.0)
@@ -55,9 +55,7 @@ def relative_pose(T_q: np.ndarray, T_r: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 def angle_errors(R_gt, t_gt, R, t) -> tuple[float, float]:
     """(rotation error, translation-direction error) in degrees."""
-    cos_r = np.clip((np.trace(R_gt.T @ R) - 1) / 2, -1.0, 1.0)
-    cos_t = np.clip(t @ t_gt / (np.linalg.norm(t) * np.linalg.norm(t_gt) + 1e-12), -1.0, 1.0)
-    return float(np.degrees(np.arccos(cos_r))), float(np.degrees(np.arccos(cos_t)))
+    return rotation_error_deg(R, R_gt), direction_error_deg(t, t_gt)
 
 
 def estimate_pose(kq, kr, Kq, Kr, thr_px: float = 0.5):

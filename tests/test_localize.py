@@ -6,7 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deviloc_jax.localize import (LocalizeConfig, Localizer, Query, lift_observed, merge_shards, parse_shard,
+from deviloc_jax.lifting import lift_observed
+from deviloc_jax.localize import (LocalizeConfig, Localizer, Query, merge_shards, parse_shard,
                                   poses_of, run_queries)
 from deviloc_jax.maps import Camera, SceneMap, qvec_to_rotmat
 from deviloc_jax.matching import MatchSet
@@ -119,7 +120,8 @@ def test_baseline_exact_pose_and_view_padding(world):
         assert res.refs == ["r0.png", "r1.png", "r2.png"]  # topk 4: the 4th view is padding
         assert res.n_2d3d == res.n_inliers > 100
         assert res.n_matches > res.n_2d3d
-        assert set(res.timings) >= {"extract", "match", "lift", "pnp"}
+        assert set(res.timings) >= {"extract", "match", "observed", "pnp"}
+        assert res.counts == {"observed": res.n_2d3d}
 
 
 def test_lift_observed_rule():
@@ -133,7 +135,7 @@ def test_lift_observed_rule():
     assert c.tolist() == [1.0]
 
 
-@pytest.mark.parametrize("method", ["deviloc", "pin-only"])
+@pytest.mark.parametrize("method", ["pin-cpa", "pin-only"])
 def test_pin_methods_localize(world, pin, method):
     q = world.queries()[0]
     uv, ok = _project(world.poses[q.name], world.sfm)
@@ -157,6 +159,29 @@ def test_pin_methods_localize(world, pin, method):
     loose = Localizer(world.smap, ExactMatcher(world), _cfg(method), *pin, read_image=world.read_image).localize(q)
     assert loose.n_2d3d > strict.n_2d3d and exact(loose) == strict.n_2d3d and "sample" in loose.timings
     assert loose.conf.min() > 0.1 and np.sum(loose.conf == 1.0) == strict.n_2d3d
+    assert "triangulated" not in loose.timings and loose.counts["triangulated"] == 0
+
+
+def test_deviloc_triangulates_what_the_map_lacks(world, pin):
+    """Exact matches: points not in the map but seen by >= 2 references come out of the
+    triangulation at their true positions; observed ones keep their map point."""
+    q = world.queries()[0]
+    X = np.concatenate([world.sfm, world.extra])
+    in_q = _project(world.poses[q.name], X)[1]
+    n_refs = np.sum([_project(world.poses[r], X)[1] for r in world.smap.names], axis=0)
+    strict = Localizer(world.smap, ExactMatcher(world), _cfg("deviloc", conf_thr=0.9), *pin,
+                       read_image=world.read_image).localize(q)
+    assert {"observed", "triangulate", "pin", "cpa"} <= set(strict.timings)
+    from scipy.spatial import cKDTree
+
+    d, idx = cKDTree(X).query(strict.pts3d.astype(np.float64))
+    assert np.all(d < 1e-3 * 8)                                   # 1e-4 relative at depth ~8
+    found = set(idx.tolist())
+    extra_seen = {len(world.sfm) + i for i in np.flatnonzero(in_q[len(world.sfm):] & (n_refs[len(world.sfm):] >= 2))}
+    assert len(extra_seen) > 20 and extra_seen <= found
+    assert strict.counts["observed"] > 0 and strict.counts["triangulated"] > 0
+    t, r = pose_error(strict.T, world.poses[q.name])
+    assert t < 1e-3 and r < 1e-2, (t, r)
 
 
 def test_pin_dim_mismatch_is_an_error(world, pin):
@@ -187,7 +212,8 @@ def test_cache_features_once_resume_and_shards(world, tmp_path):
         np.testing.assert_allclose(merged[n]["T"], recs[n]["T"], atol=1e-9)
         assert merged[n]["n_inliers"] == recs[n]["n_inliers"]
     log = [json.loads(x) for x in (tmp_path / "run" / "log_1-of-1.jsonl").read_text().splitlines()]
-    assert set(log[0]) == {"name", "T", "refs", "n_matches", "n_2d3d", "n_inliers", "timings", "seconds", "error"}
+    assert set(log[0]) == {"name", "T", "refs", "n_matches", "n_2d3d", "n_inliers", "timings", "counts", "seconds",
+                           "error"}
     assert parse_shard("2/3") == (2, 3)
     with pytest.raises(ValueError, match="K/N"):
         parse_shard("2")

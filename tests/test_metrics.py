@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 
 from deviloc_jax.maps import qvec_to_rotmat
-from deviloc_jax.metrics import (THRESHOLDS, build_report, evaluate, format_table, pose_error, read_report,
-                                 read_results, summarize, write_report, write_results)
+from deviloc_jax.metrics import (THRESHOLDS, build_report, direction_error_deg, evaluate, format_table, pose_error,
+                                 read_report, read_results, rotation_error_deg, summarize, write_report,
+                                 write_results)
 
 
 def _pose(q, c):
@@ -30,11 +31,46 @@ def test_results_roundtrip(tmp_path):
         read_results(tmp_path / "bad.txt")
 
 
+def _axis_angle(axis, deg):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    h = np.radians(deg) / 2
+    return qvec_to_rotmat([np.cos(h), *(np.sin(h) * axis)])
+
+
 def test_pose_error_values():
     gt = _pose([1, 0, 0, 0], [0, 0, 0])
     est = _pose([np.cos(np.radians(5)), 0, np.sin(np.radians(5)), 0], [0.03, 0.04, 0])  # 10 deg about y
     t, r = pose_error(est, gt)
     assert t == pytest.approx(0.05) and r == pytest.approx(10.0)
+    # away from the identity: centres, not translations, are compared, and R_gt^T R_est is used
+    R_gt, c_gt = _axis_angle([1, 2, 3], 40), np.array([20.0, -10.0, 50.0])
+    R_est, c_est = _axis_angle([1, 2, 3], 40) @ _axis_angle([0, 0, 1], 3), c_gt + [0.0, 0.3, -0.4]
+    T_gt, T_est = np.eye(4), np.eye(4)
+    T_gt[:3, :3], T_gt[:3, 3] = R_gt, -R_gt @ c_gt
+    T_est[:3, :3], T_est[:3, 3] = R_est, -R_est @ c_est
+    t, r = pose_error(T_est, T_gt)
+    assert t == pytest.approx(0.5, abs=1e-12) and r == pytest.approx(3.0, abs=1e-9)
+    assert np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3]) > 1.0      # the translations differ far more
+    # the same 3 deg applied on the world side
+    R_est2 = _axis_angle([0, 0, 1], 3) @ R_gt
+    T_est[:3, :3] = R_est2
+    assert pose_error(T_est, T_gt)[1] == pytest.approx(3.0, abs=1e-9)
+    T_est[:3, :3] = R_gt.T                                       # transposed: 80 deg, not 0
+    assert pose_error(T_est, T_gt)[1] == pytest.approx(80.0, abs=1e-9)
+
+
+def test_rotation_error_is_exact_for_small_and_large_angles():
+    """Ground-truth rotations orthonormal only to ~1e-6 (Strecha) and 0.02 deg errors: arccos of
+    the trace gives 0 or ~0.06 deg; the exact angle comes back."""
+    rng = np.random.default_rng(0)
+    R = _axis_angle([0.3, -1, 0.2], 70)
+    R_noisy = R + rng.normal(0, 1e-6, (3, 3))
+    for deg in (0.0, 0.002, 0.02, 0.5, 179.9):
+        est = R @ _axis_angle([1, 1, 0], deg)
+        assert rotation_error_deg(est, R_noisy) == pytest.approx(deg, abs=2e-4)
+    assert rotation_error_deg(R @ _axis_angle([1, 0, 0], 180), R) == pytest.approx(180.0, abs=1e-9)
+    assert direction_error_deg([1, 0, 0], [np.cos(1e-7), np.sin(1e-7), 0]) == pytest.approx(np.degrees(1e-7), rel=1e-6)
+    assert direction_error_deg([1, 0, 0], [-1, 0, 0]) == pytest.approx(180.0)
 
 
 def test_summary_with_failures_and_report_keys(tmp_path):

@@ -26,7 +26,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from deviloc_jax.loss import query_loss_terms
-from deviloc_jax.model import infer_2d3d
+from deviloc_jax.lifting import infer_2d3d
 from deviloc_jax.models.pin import PRESETS as PIN_PRESETS, PINConfig, init_params
 
 from .config import TrainConfig

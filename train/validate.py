@@ -14,8 +14,8 @@ import numpy as np
 
 from deviloc_jax.cpa import valid_cells
 from deviloc_jax.maps import Camera
-from deviloc_jax.metrics import pose_auc, pose_error
-from deviloc_jax.model import infer_2d3d
+from deviloc_jax.metrics import direction_error_deg, pose_auc, pose_error, rotation_error_deg
+from deviloc_jax.lifting import infer_2d3d
 from deviloc_jax.pnp import PnPError, PnPOptions, estimate_pose
 from deviloc_jax.xla_options import jit as xla_jit
 
@@ -28,12 +28,8 @@ AUC_THRESHOLDS = (2, 5, 10)
 
 def angular_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
     """(translation-direction error, rotation error) in degrees, upstream `absolute_pose_error`."""
-    t, t_gt = T_est[:3, 3], T_gt[:3, 3]
-    n = np.linalg.norm(t) * np.linalg.norm(t_gt)
-    t_err = float(np.degrees(np.arccos(np.clip(t @ t_gt / max(n, 1e-12), -1, 1))))
-    t_err = min(t_err, 180 - t_err)
-    cos = np.clip((np.trace(T_est[:3, :3].T @ T_gt[:3, :3]) - 1) / 2, -1, 1)
-    return t_err, float(np.degrees(np.arccos(cos)))
+    t_err = direction_error_deg(T_est[:3, 3], T_gt[:3, 3])
+    return min(t_err, 180 - t_err), rotation_error_deg(T_est[:3, :3], T_gt[:3, :3])
 
 
 @xla_jit(preset="attention", static_argnames=("pin_cfg", "qt_size", "conf_thr"))

@@ -46,7 +46,7 @@ def infer_2d3d_5x2048x1024(runs: int) -> Record:
     import jax
     import jax.numpy as jnp
 
-    from ..model import infer_2d3d
+    from ..lifting import infer_2d3d
     from ..models.pin import PRESETS, init_params
 
     cfg = PRESETS["xfeat"]

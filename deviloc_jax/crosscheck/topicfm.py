@@ -187,7 +187,7 @@ def check_deviloc_forward(ref: Path) -> list[Check]:
     import jax.numpy as jnp
 
     from deviloc_jax.checkpoint import load_torch_checkpoint
-    from deviloc_jax.model import infer_2d3d
+    from deviloc_jax.lifting import infer_2d3d
     from deviloc_jax.models import pin as pin_model
 
     fx = "deviloc_forward.npz"

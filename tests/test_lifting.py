@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from deviloc_jax.cpa import cpa, valid_cells
-from deviloc_jax.model import assign_observed, infer_2d3d, lift_view, lift_views
+from deviloc_jax.lifting import assign_observed, infer_2d3d, lift_view, lift_views
 from deviloc_jax.models.pin import PIN, PINConfig, init_params
 
 CFG = PINConfig(dim_point=16, dim_model=32, nhead=2, n_propa_layers=1, n_infer_layers=1, dim_feat=8)
@@ -136,3 +136,143 @@ def test_lift_views_with_zero_distortion_equals_plain(params):
     a = f(params, *(x[k] for k in ORDER[1:]), np.zeros((V, 8), np.float32))
     np.testing.assert_allclose(a.pts3d, plain.pts3d, rtol=1e-4, atol=1e-4)
     np.testing.assert_array_equal(a.is_observed, plain.is_observed)
+
+
+# ------------------------------------------------------------ multi-view triangulation
+def _rig(centres, yaws_deg, look_at=(0.0, 0.0, 8.0)):
+    """World-to-camera poses looking roughly at `look_at`, and one PINHOLE camera."""
+    from deviloc_jax.maps import Camera
+
+    poses = []
+    for c, yaw in zip(centres, yaws_deg):
+        a = np.radians(yaw)
+        R = np.array([[np.cos(a), 0, -np.sin(a)], [0, 1, 0], [np.sin(a), 0, np.cos(a)]])  # camera-to-world y-rotation
+        T = np.eye(4)
+        T[:3, :3] = R.T
+        T[:3, 3] = -R.T @ np.asarray(c, float)
+        poses.append(T)
+    return np.stack(poses), Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))
+
+
+def _project(cam, T, X):
+    c = X @ T[:3, :3].T + T[:3, 3]
+    K = cam.K_center()
+    return c[:, :2] / c[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2], c[:, 2]
+
+
+def _facade(n=400, seed=0):
+    """Points on a gently curved surface ~8 m away (locally affine, as real facades)."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-2.5, 2.5, (n, 2))
+    return np.c_[xy, 8.0 + 0.3 * np.sin(xy[:, 0]) + 0.1 * xy[:, 1]]
+
+
+def _stack(cam, poses, q_T, X, q_jitter=0.0, seed=1):
+    """Exact matches query <-> each reference (query keypoints jittered per pair, as XFeat*'s
+    refined keypoints are), padded to one N."""
+    rng = np.random.default_rng(seed)
+    kq_true, _ = _project(cam, q_T, X)
+    V, N = len(poses), len(X)
+    kq, kr = np.zeros((V, N, 2)), np.zeros((V, N, 2))
+    for v, T in enumerate(poses):
+        kq[v] = kq_true + rng.uniform(-q_jitter, q_jitter, (N, 2))
+        # the reference keypoint of the jittered query keypoint: exact on the surface z(x, y)
+        kr[v] = _project(cam, T, _backproject_to_surface(cam, q_T, kq[v]))[0]
+    return kq, kr, np.ones((V, N), bool)
+
+
+def _backproject_to_surface(cam, T, kq, iters=30):
+    K = cam.K_center()
+    rays = np.c_[(kq - K[:2, 2]) / [K[0, 0], K[1, 1]], np.ones(len(kq))] @ T[:3, :3]   # world directions
+    o = -T[:3, :3].T @ T[:3, 3]
+    s = np.full(len(kq), 8.0)
+    for _ in range(iters):                       # fixed point on z = 8 + 0.3 sin x + 0.1 y
+        p = o + rays * s[:, None]
+        s = (8.0 + 0.3 * np.sin(p[:, 0]) + 0.1 * p[:, 1] - o[2]) / rays[:, 2]
+    return o + rays * s[:, None]
+
+
+def test_triangulation_recovers_exact_points():
+    from deviloc_jax.lifting import triangulate_matches
+
+    poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0), (0, 0.8, 0)], [6, -6, 0])
+    q_T, _ = _rig([(0.2, 0.1, 0.5)], [1])
+    X = _facade()
+    kq, kr, valid = _stack(cam, poses, q_T[0], X)
+    tri = triangulate_matches(kq, kr, valid, [cam] * 3, poses)
+    assert tri.ok.mean() > 0.95
+    rel = np.linalg.norm(tri.pts3d[tri.ok] - np.broadcast_to(X, tri.pts3d.shape)[tri.ok], axis=1) / 8.0
+    assert rel.max() < 1e-4, rel.max()
+    assert set(np.unique(tri.n_views[tri.ok])) == {3} and tri.reproj_px[tri.ok].max() < 1e-3
+    assert np.all(tri.pts3d[~tri.ok] == 0) and np.all(np.isinf(tri.reproj_px[~tri.ok]))
+
+
+def test_triangulation_moves_linked_keypoints_along_the_local_affine_map():
+    """Query keypoints a few px apart per pair still link, and the moved keypoints triangulate
+    the point of the anchor's own query keypoint (reprojection well under the 2 px check)."""
+    from deviloc_jax.lifting import triangulate_matches
+
+    poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0)], [6, -6])
+    q_T, _ = _rig([(0.0, 0.0, 0.5)], [0])
+    X = _facade(1500)
+    kq, kr, valid = _stack(cam, poses, q_T[0], X, q_jitter=1.5)
+    tri = triangulate_matches(kq, kr, valid, [cam] * 2, poses)
+    assert tri.ok.mean() > 0.9
+    for v in range(2):
+        truth = _backproject_to_surface(cam, q_T[0], kq[v])
+        err = np.linalg.norm(tri.pts3d[v][tri.ok[v]] - truth[tri.ok[v]], axis=1)
+        assert np.median(err) < 2e-3 and np.percentile(err, 95) < 1e-2     # metres at 8 m
+
+
+def test_triangulation_edge_cases():
+    from deviloc_jax.lifting import TriangulationConfig, triangulate_matches
+
+    X = _facade(200)
+    q_T, _ = _rig([(0.0, 0.0, 0.5)], [0])
+    # one reference: nothing to triangulate
+    poses, cam = _rig([(-1.0, 0, 0)], [6])
+    kq, kr, valid = _stack(cam, poses, q_T[0], X)
+    assert not triangulate_matches(kq, kr, valid, [cam], poses).ok.any()
+    # parallel rays: two references at one centre (a pure rotation) -> 0 deg between rays
+    poses, cam = _rig([(0.0, 0, 0), (0.0, 0, 0)], [3, -3])
+    kq, kr, valid = _stack(cam, poses, q_T[0], X)
+    assert not triangulate_matches(kq, kr, valid, [cam] * 2, poses).ok.any()
+    # a 1 m baseline at 8 m spans ~7 deg: rejected only when the bound asks for more
+    poses, cam = _rig([(-0.5, 0, 0), (0.5, 0, 0)], [3, -3])
+    kq, kr, valid = _stack(cam, poses, q_T[0], X)
+    assert triangulate_matches(kq, kr, valid, [cam] * 2, poses).ok.mean() > 0.95
+    assert not triangulate_matches(kq, kr, valid, [cam] * 2, poses, TriangulationConfig(min_angle_deg=8.0)).ok.any()
+    # points behind the cameras: mirrored keypoints of points behind both -> rejected, never "triangulated"
+    behind = X * [1, 1, -1]
+    kq_b, kr_b = kq.copy(), kr.copy()
+    for v in range(2):
+        kr_b[v] = _project(cam, poses[v], behind)[0]
+    tri = triangulate_matches(kq_b, kr_b, valid, [cam] * 2, poses)
+    assert not (tri.ok & (np.einsum("vnj,j->vn", tri.pts3d, [0, 0, 1.0]) < 0)).any()
+    # padding views may not carry matches; padded matches never become points
+    with pytest.raises(ValueError, match="no camera"):
+        triangulate_matches(kq, kr, valid, [cam], poses[:1])
+    valid[:, ::2] = False
+    tri = triangulate_matches(kq, kr, valid, [cam] * 2, poses)
+    assert not tri.ok[:, ::2].any() and tri.ok[:, 1::2].mean() > 0.95
+
+
+def test_triangulation_drops_the_worst_view():
+    """A wrong match in one of three references: that view is dropped, the point survives from
+    the other two. With only two references the same error (across the epipolar lines; two
+    views cannot see an error along them) rejects the point."""
+    from deviloc_jax.lifting import triangulate_matches
+
+    poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0), (0, 0.8, 0)], [6, -6, 0])
+    q_T, _ = _rig([(0.2, 0.1, 0.5)], [1])
+    X = _facade()
+    kq, kr, valid = _stack(cam, poses, q_T[0], X)
+    kr[2, :, 1] += 6.0                             # view 2 wrong everywhere by 6 px
+    tri = triangulate_matches(kq, kr, valid, [cam] * 3, poses)
+    # every anchor, view 2's own included, keeps the two good views
+    assert tri.ok.mean() > 0.95 and np.all(tri.n_views[tri.ok] == 2)
+    rel = np.linalg.norm(tri.pts3d[tri.ok] - np.broadcast_to(X, tri.pts3d.shape)[tri.ok], axis=1) / 8
+    assert rel.max() < 1e-4
+    kr[1, :, 1] += 6.0                             # views 0 and 1: a horizontal baseline
+    two = triangulate_matches(kq[:2], kr[:2], valid[:2], [cam] * 2, poses[:2])
+    assert not two.ok.any()

@@ -1,0 +1,471 @@
+"""Lifting: 2D-2D matches of a query against V reference views -> 2D-3D matches.
+
+The steps, each usable alone (shapes: V views, N matches per view, No observed points per
+view, C feature width; all padded with validity masks):
+
+  1. observed assignment  `assign_observed` (jit) / `lift_observed` (host, the hloc-style
+     baseline): a reference keypoint strictly within qt_size px of an observed map point
+     takes that point (confidence 1).
+  2. multi-view triangulation  `triangulate_matches` (host numpy): a query keypoint matched
+     into two or more references links reference keypoints whose cameras are known; their
+     rays are triangulated and checked (reprojection, ray angle). No query pose, no map points.
+  3. PIN  `lift_view` / `lift_views` (jit, vmap or lax.map over views): a depth and a
+     confidence for every keypoint from the view's observed points.
+  4. CPA  `cpa.cpa`: the 2D-3D matches of all views pooled per s-pixel query cell.
+
+Methods built from them (`METHODS`; `lift_query` runs one on a query's stacked views):
+
+  "deviloc"        observed assignment, then triangulation, then PIN for the rest (keypoints
+                   seen in one reference or failing the checks), pooled by CPA (default);
+  "pin-cpa"        the paper's DeViLoc: observed assignment + PIN + CPA (`infer_2d3d`);
+  "pin-only"       observed assignment + PIN, views concatenated, no CPA (paper Model-B);
+  "triangulation"  triangulated points only, pooled by CPA;
+  "baseline"       observed assignment only (hloc-style, paper Model-A).
+
+    views = lift_views(pin_params, pin_cfg, kr, kr_feats, valid, obs_pts2d, obs_pts3d,
+                       obs_feats, obs_valid, K, T, qt_size=2.0)           # [V, N] per view
+    out = infer_2d3d(pin_params, pin_cfg, kq, kr, kr_feats, valid, obs_pts2d, obs_pts3d,
+                     obs_feats, obs_valid, K, T, qt_size=2.0, conf_thr=0.1, max_cells=8192)
+    tri = triangulate_matches(kq, kr, valid, cameras, poses)             # host, [V, N] per match
+    lifted = lift_query("deviloc", kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, cameras, poses,
+                        pin=lambda mask: ..., qt_size=4.0, conf_thr=0.1)
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from deviloc_jax.cpa import CPAResult, cpa
+from deviloc_jax.models.pin import PIN, PINConfig
+from deviloc_jax.xla_options import jit as xla_jit
+
+
+def assign_observed(kr, kr_valid, obs_pts2d, obs_pts3d, obs_valid, qt_size: float):
+    """Matches reference keypoints to observed points (upstream `get_obs_data`, static shapes).
+
+    A keypoint is observed when its nearest valid observed point is closer than
+    qt_size pixels (strictly); it then takes that point's 3D position. Ties in the
+    nearest distance go to the lowest observed index. Distances are exact; upstream's torch.cdist
+    uses its matmul form for > 25 points, which can differ by ~1e-4 px right at the threshold.
+    kr: [Nk, 2] reference keypoints; kr_valid: [Nk] bool.
+    obs_pts2d: [No, 2] observed keypoints (same pixels); obs_pts3d: [No, 3]; obs_valid: [No] bool.
+    Returns (pts3d [Nk, 3] (0 where not observed), is_observed [Nk] bool).
+    """
+    diff = kr[:, None, :] - obs_pts2d[None, :, :]
+    sq = jnp.where(obs_valid[None, :].astype(bool), jnp.sum(diff * diff, axis=-1), jnp.inf)   # [Nk, No]
+    nearest = jnp.argmin(sq, axis=1)                          # one fused pass, [Nk, No] never stored
+    d = kr - obs_pts2d[nearest]
+    is_observed = kr_valid.astype(bool) & jnp.any(obs_valid) & (jnp.sqrt(jnp.sum(d * d, axis=-1)) < qt_size)
+    pts3d = jnp.where(is_observed[:, None], obs_pts3d[nearest], 0.0)
+    return pts3d, is_observed
+
+
+class ViewPoints(NamedTuple):
+    """Per-view 2D-3D matches before aggregation (a pytree; leading [V] when batched).
+
+    pts3d: [N, 3] world points of the reference keypoints; conf: [N] (1 for observed
+    points, PIN confidence otherwise, 0 on padding); is_observed: [N] bool; valid: [N] bool.
+    """
+
+    pts3d: Any
+    conf: Any
+    is_observed: Any
+    valid: Any
+
+
+def lift_view(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats,
+              obs_valid, K, T, *, qt_size: float, dist=None, softmax_shift: str = "auto") -> ViewPoints:
+    """3D points for the reference keypoints of one view (observed assignment + PIN).
+
+    pin_params: PIN params; pin_cfg: its PINConfig.
+    kr: [N, 2] reference keypoints (pixels of K); kr_feats: [N, C]; valid: [N] bool.
+    obs_pts2d: [No, 2]; obs_pts3d: [No, 3] world; obs_feats: [No, C]; obs_valid: [No] bool.
+    K: [3, 3]; T: [4, 4] world-to-camera; qt_size: observed-assignment radius (pixels).
+    dist: optional [8] OpenCV distortion of the reference keypoints (PIN only).
+    softmax_shift: PIN's (`models.pin.attention`); "max" under vmap.
+    Returns ViewPoints.
+    """
+    valid = valid.astype(bool)
+    obs_pts3d_kr, is_obs = assign_observed(kr, valid, obs_pts2d, obs_pts3d, obs_valid, qt_size)
+    pin_pts3d, pin_conf = PIN(pin_cfg, softmax_shift=softmax_shift).apply(
+        {"params": pin_params}, obs_pts3d, obs_feats, obs_valid, kr, kr_feats, valid & ~is_obs, K, T, dist)
+    pts3d = jnp.where(is_obs[:, None], obs_pts3d_kr, pin_pts3d)
+    conf = jnp.where(is_obs, 1.0, pin_conf)
+    return ViewPoints(pts3d, conf, is_obs, valid)
+
+
+def lift_views(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats,
+               obs_valid, K, T, *, qt_size: float, dist=None, view_batching: str | None = None) -> ViewPoints:
+    """`lift_view` over V views: every array argument gets a leading [V] axis (dist [V, 8]).
+
+    view_batching: "vmap" (all views at once) or "map" (one view after the other, `lax.map`);
+      None = "map" on the CPU backend, where it is 1.5-2.2x faster (PIN's attention blocks keep
+      their size instead of growing V-fold, docs/benchmarks.md), else "vmap". Same results.
+      PIN's softmax shift is "auto" with "map" and "max" with "vmap" (see `models.pin.attention`).
+    """
+    if view_batching is None:
+        view_batching = "map" if jax.default_backend() == "cpu" else "vmap"
+    if view_batching not in ("vmap", "map"):
+        raise ValueError(f"view_batching must be 'vmap', 'map' or None, got {view_batching!r}")
+    xs = (kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats, obs_valid, K, T, dist)   # dist may be None
+
+    def one(x):
+        *arrays, d = x
+        return lift_view(pin_params, pin_cfg, *arrays, qt_size=qt_size, dist=d,
+                         softmax_shift="max" if view_batching == "vmap" else "auto")
+
+    return jax.vmap(one)(xs) if view_batching == "vmap" else jax.lax.map(one, xs)
+
+
+class Deviloc2D3D(NamedTuple):
+    """Output of `infer_2d3d`: merged matches and the per-view matches they came from.
+
+    merged: CPAResult over all V*N matches (query keypoints -> world points).
+    views: ViewPoints with leading [V] axis.
+    """
+
+    merged: CPAResult
+    views: ViewPoints
+
+
+@xla_jit(preset="attention", static_argnames=("pin_cfg", "qt_size", "conf_thr", "max_cells", "view_batching"))
+def infer_2d3d(pin_params, pin_cfg: PINConfig, kq, kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats,
+               obs_valid, K, T, dist=None, *, qt_size: float, conf_thr: float | None,
+               max_cells: int, view_batching: str | None = None) -> Deviloc2D3D:
+    """The whole DeViLoc 2D-3D step after matching, for one query and V reference views (jitted).
+
+    kq: [V, N, 2] query keypoints (query pixels); kr: [V, N, 2] reference keypoints;
+    kr_feats: [V, N, C] reference features at kr; valid: [V, N] bool (MatchSet.valid).
+    obs_pts2d: [V, No, 2]; obs_pts3d: [V, No, 3]; obs_feats: [V, No, C]; obs_valid: [V, No].
+    K: [V, 3, 3]; T: [V, 4, 4]; dist: optional [V, 8] distortion of the reference views.
+    qt_size: pixels, used for both the observed assignment and CPA (upstream config qt_size).
+    conf_thr: CPA threshold (inference, upstream 0.1); None = training (keep all).
+    max_cells: static size of the merged output (>= V * N is always enough).
+    view_batching: how the views are lifted, see `lift_views` (None = by backend).
+    Returns Deviloc2D3D. `cpa.valid_cells(out.merged)` raises if cells were dropped (never with
+    max_cells >= V * N).
+    """
+    views = lift_views(pin_params, pin_cfg, kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats, obs_valid,
+                       K, T, qt_size=qt_size, dist=dist, view_batching=view_batching)
+    n = kq.shape[0] * kq.shape[1]
+    merged = cpa(kq.reshape(n, 2), views.pts3d.reshape(n, 3), views.conf.reshape(n), views.valid.reshape(n),
+                 qt_size=qt_size, conf_thr=conf_thr, max_cells=max_cells)
+    return Deviloc2D3D(merged, views)
+
+
+# ---------------------------------------------------------------- host-side lifting
+def observed_points(kr, valid, o2d, o3d, ovalid, qt_size: float):
+    """Observed assignment on the host (KD-tree), the rule of `assign_observed`: a reference
+    keypoint takes its nearest valid observed point when that is strictly closer than qt_size.
+
+    kr: [V, N, 2]; valid: [V, N]; o2d: [V, No, 2]; o3d: [V, No, 3]; ovalid: [V, No].
+    Returns (pts3d [V, N, 3] float32, 0 where not observed; is_observed [V, N] bool).
+    """
+    from scipy.spatial import cKDTree
+
+    V, N = np.shape(valid)
+    pts3d = np.zeros((V, N, 3), np.float32)
+    is_obs = np.zeros((V, N), bool)
+    for v in range(V):
+        ov, kv = np.flatnonzero(ovalid[v]), np.flatnonzero(valid[v])
+        if len(ov) == 0 or len(kv) == 0:
+            continue
+        dist, idx = cKDTree(np.asarray(o2d[v])[ov]).query(np.asarray(kr[v])[kv], k=1, distance_upper_bound=qt_size)
+        hit = dist < qt_size
+        pts3d[v, kv[hit]] = np.asarray(o3d[v])[ov[idx[hit]]]
+        is_obs[v, kv[hit]] = True
+    return pts3d, is_obs
+
+
+def lift_observed(kq, kr, valid, o2d, o3d, ovalid, qt_size: float):
+    """hloc-style lifting (Model-A): the observed matches of `observed_points`, views concatenated.
+
+    Returns (pts2d [M, 2] query keypoints, pts3d [M, 3], conf [M] ones), float32.
+    """
+    pts3d, is_obs = observed_points(kr, valid, o2d, o3d, ovalid, qt_size)
+    return np.asarray(kq, np.float32)[is_obs], pts3d[is_obs], np.ones(int(is_obs.sum()), np.float32)
+
+
+# Kinds of lifted matches (`combine`), in the order they take precedence.
+OBSERVED, TRIANGULATED, INFERRED = 1, 2, 3
+
+
+def combine(valid, obs_pts3d, is_obs, tri: "Triangulated", pin_pts3d, pin_conf):
+    """DeViLoc's per-match choice: an observed point, else a triangulated one, else PIN's.
+
+    valid: [V, N]; obs_pts3d, is_obs: `observed_points`; tri: `triangulate_matches`;
+    pin_pts3d: [V, N, 3], pin_conf: [V, N] PIN's output (read only where neither applies).
+    Returns (pts3d [V, N, 3] float32, conf [V, N] float32: 1 for observed and triangulated
+    points, PIN's confidence otherwise; kind [V, N] int8: OBSERVED / TRIANGULATED / INFERRED,
+    0 on padding).
+    """
+    valid = np.asarray(valid, bool)
+    tri_ok = tri.ok & ~is_obs
+    kind = np.where(is_obs, OBSERVED, np.where(tri_ok, TRIANGULATED, INFERRED)).astype(np.int8) * valid
+    pts3d = np.where(is_obs[..., None], obs_pts3d, np.where(tri_ok[..., None], tri.pts3d, pin_pts3d))
+    conf = np.where(is_obs | tri_ok, 1.0, pin_conf) * valid
+    return pts3d.astype(np.float32), conf.astype(np.float32), kind
+
+
+@dataclass(frozen=True)
+class TriangulationConfig:
+    """link_px: query keypoints of two references closer than this are the same query point.
+    affine_k: matches the local affine map kq -> kr that moves a linked keypoint is fitted to.
+    max_reproj_px: largest reprojection error in any reference used (pixels).
+    min_angle_deg: smallest largest angle between the rays of a point.
+    refine_iters: Gauss-Newton steps on the reprojection error after the DLT."""
+
+    link_px: float = 4.0
+    affine_k: int = 16
+    max_reproj_px: float = 2.0
+    min_angle_deg: float = 2.0
+    refine_iters: int = 3
+
+    def __post_init__(self):
+        if not (self.link_px > 0 and self.max_reproj_px > 0 and self.min_angle_deg >= 0):
+            raise ValueError(f"TriangulationConfig needs link_px > 0, max_reproj_px > 0, min_angle_deg >= 0: {self}")
+        if self.affine_k < 3:
+            raise ValueError(f"affine_k must be >= 3 (an affine map has 6 unknowns), got {self.affine_k}")
+
+
+class Triangulated(NamedTuple):
+    """Per match of a [V, N] MatchSet stack.
+
+    pts3d: [V, N, 3] float64 world points (0 where not ok).
+    ok: [V, N] bool, the point passed every check.
+    n_views: [V, N] int, references whose rays made the point (0 where not ok).
+    reproj_px: [V, N] largest reprojection error over those references (inf where not ok).
+    """
+
+    pts3d: np.ndarray
+    ok: np.ndarray
+    n_views: np.ndarray
+    reproj_px: np.ndarray
+
+
+def _local_jacobian(src, dst):
+    """Linear part of the least-squares affine map src -> dst of each row's neighbourhood.
+
+    src, dst: [A, k, 2] neighbour positions (query, reference). Returns J [A, 2, 2] with
+    dst - mean(dst) ~ (src - mean(src)) @ J. A tiny ridge keeps collinear neighbourhoods finite.
+    """
+    x = src - src.mean(axis=1, keepdims=True)
+    y = dst - dst.mean(axis=1, keepdims=True)
+    A = np.einsum("akc,akd->acd", x, x) + 1e-6 * np.eye(2)[None]
+    return np.linalg.solve(A, np.einsum("akc,akd->acd", x, y))
+
+
+def _triangulate(rays, P, use, refine_iters: int):
+    """Multi-view DLT + Gauss-Newton on normalised-plane residuals.
+
+    rays: [A, V, 2] normalised image coordinates; P: [V, 3, 4] world-to-camera [R | t];
+    use: [A, V] bool. Returns X [A, 3] (NaN where fewer than 2 views).
+    """
+    x, y = rays[..., 0:1], rays[..., 1:2]
+    rows = np.concatenate([x * P[None, :, 2] - P[None, :, 0], y * P[None, :, 2] - P[None, :, 1]], axis=1)
+    w = np.concatenate([use, use], axis=1)[..., None]
+    rows = rows * w                                                               # [A, 2V, 4]
+    rows /= np.linalg.norm(rows, axis=-1, keepdims=True) + 1e-300
+    _, _, vt = np.linalg.svd(rows)
+    Xh = vt[:, -1, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X = Xh[:, :3] / Xh[:, 3:4]
+    R, t = P[:, :, :3], P[:, :, 3]
+    for _ in range(refine_iters):
+        cam = np.einsum("vij,aj->avi", R, X) + t[None]                           # [A, V, 3]
+        z = cam[..., 2:3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            res = cam[..., :2] / z - rays                                         # [A, V, 2]
+            # d(cam_xy / z)/dX = (R[:2] - (cam_xy / z) R[2]) / z
+            J = (R[None, :, :2, :] - (cam[..., :2] / z)[..., None] * R[None, :, 2:3, :]) / z[..., None]
+        m = use[..., None, None] & np.isfinite(J)
+        J = np.where(m, J, 0.0)
+        res = np.where(m[..., 0], res, 0.0)
+        H = np.einsum("avki,avkj->aij", J, J) + 1e-12 * np.eye(3)
+        g = np.einsum("avki,avk->ai", J, res)
+        step = np.linalg.solve(H, g[..., None])[..., 0]
+        X = X - np.where(np.isfinite(step), step, 0.0)
+    X[use.sum(1) < 2] = np.nan
+    return X
+
+
+def _reprojection(X, rays, P, focal):
+    """Per-view reprojection error in pixels ([A, V]) and depths ([A, V])."""
+    cam = np.einsum("vij,aj->avi", P[:, :, :3], X) + P[None, :, :, 3]
+    z = cam[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.linalg.norm(cam[..., :2] / z[..., None] - rays, axis=-1) * focal[None]
+    return np.where(np.isfinite(err), err, np.inf), z
+
+
+def _max_ray_angle(X, centres, use):
+    """Largest angle (deg) between the rays from the used camera centres to X. X [A, 3]."""
+    d = X[:, None, :] - centres[None]                                              # [A, V, 3]
+    d /= np.linalg.norm(d, axis=-1, keepdims=True) + 1e-300
+    cos = np.einsum("avi,awi->avw", d, d)
+    pair = use[:, :, None] & use[:, None, :]
+    cos = np.where(pair, cos, 1.0)
+    return np.degrees(np.arccos(np.clip(cos.min(axis=(1, 2)), -1.0, 1.0)))
+
+
+def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: TriangulationConfig = TriangulationConfig()
+                        ) -> Triangulated:
+    """Triangulates every match of a query from the reference cameras (module docstring).
+
+    kq, kr: [V, N, 2] query / reference keypoints (matcher convention: integer = pixel centre);
+    valid: [V, N] bool; cameras: V reference `maps.Camera`s (COLMAP parameters, distortion
+    honoured); poses: [V, 4, 4] world-to-camera of the references.
+    Views beyond len(cameras) must be all-invalid padding.
+    Returns Triangulated.
+    """
+    from scipy.spatial import cKDTree
+
+    kq, kr = np.asarray(kq, np.float64), np.asarray(kr, np.float64)
+    valid = np.asarray(valid, bool)
+    V, N = valid.shape
+    nv = len(cameras)
+    if valid[nv:].any():
+        raise ValueError(f"{V - nv} views have valid matches but no camera")
+    out = Triangulated(np.zeros((V, N, 3)), np.zeros((V, N), bool), np.zeros((V, N), np.int64),
+                       np.full((V, N), np.inf))
+    if nv < 2:
+        return out
+    P = np.asarray(poses, np.float64)[:nv, :3, :]
+    centres = -np.einsum("vji,vj->vi", P[:, :, :3], P[:, :, 3])
+    focal = np.array([np.sqrt(abs(np.linalg.det(c.K()[:2, :2]))) for c in cameras])
+    idx = [np.flatnonzero(valid[v]) for v in range(nv)]
+    trees = [cKDTree(kq[v, i]) if len(i) >= 3 else None for v, i in enumerate(idx)]
+    for v in range(nv):
+        a = idx[v]
+        if len(a) == 0:
+            continue
+        anchors = kq[v, a]                                                         # [A, 2]
+        ref_xy = np.zeros((len(a), nv, 2))
+        use = np.zeros((len(a), nv), bool)
+        ref_xy[:, v], use[:, v] = kr[v, a], True
+        for u in range(nv):
+            if u == v or trees[u] is None:
+                continue
+            k = min(cfg.affine_k, len(idx[u]))
+            dist, nb = trees[u].query(anchors, k=k)
+            linked = dist[:, 0] < cfg.link_px
+            if not linked.any():
+                continue
+            # move the linked keypoint to the anchor's query position along the local affine map
+            sel = idx[u][nb[linked]]                                               # [L, k], nearest first
+            J = _local_jacobian(kq[u, sel], kr[u, sel])
+            near = sel[:, 0]
+            ref_xy[linked, u] = kr[u, near] + np.einsum("ac,acd->ad", anchors[linked] - kq[u, near], J)
+            use[linked, u] = True
+        rays = np.full((len(a), nv, 2), np.nan)
+        for u in range(nv):
+            m = use[:, u]
+            if m.any():
+                rays[m, u] = cameras[u].cam_from_img(ref_xy[m, u])
+        use &= np.isfinite(rays).all(-1)
+        rays = np.where(use[..., None], rays, 0.0)
+        cand = use.sum(1) >= 2
+        X = np.full((len(a), 3), np.nan)
+        worst_err = np.full(len(a), np.inf)
+        active = cand.copy()
+        for _ in range(nv - 1):                      # views drop one at a time while >= 3 remain
+            rows = np.flatnonzero(active)
+            if len(rows) == 0:
+                break
+            X[rows] = _triangulate(rays[rows], P, use[rows], cfg.refine_iters)
+            e, z = _reprojection(X[rows], rays[rows], P, focal)
+            e = np.where(use[rows], np.where(z > 0, e, np.inf), -np.inf)
+            worst_err[rows], worst = e.max(1), e.argmax(1)
+            drop = (worst_err[rows] > cfg.max_reproj_px) & (use[rows].sum(1) >= 3)
+            use[rows[drop], worst[drop]] = False
+            active[:] = False
+            active[rows[drop]] = True
+        ok = cand & (worst_err <= cfg.max_reproj_px) & np.isfinite(X).all(1)
+        ok[ok] &= _max_ray_angle(X[ok], centres, use[ok]) >= cfg.min_angle_deg
+        out.pts3d[v, a[ok]] = X[ok]
+        out.ok[v, a[ok]] = True
+        out.n_views[v, a[ok]] = use[ok].sum(1)
+        out.reproj_px[v, a[ok]] = worst_err[ok]
+    return out
+
+
+METHODS = ("deviloc", "pin-cpa", "pin-only", "triangulation", "baseline")
+USES_PIN = ("deviloc", "pin-cpa", "pin-only")
+METHODS_HELP = ("deviloc: observed map points, multi-view triangulation, PIN for the rest, CPA (default); "
+                "pin-cpa: the paper's observed + PIN + CPA; pin-only: observed + PIN without CPA; "
+                "triangulation: triangulated points only, CPA; baseline: hloc-style snap onto map points")
+
+
+class Lifted(NamedTuple):
+    """2D-3D matches of one query, as PnP takes them.
+
+    pts2d: [M, 2] query keypoints; pts3d: [M, 3] world points; conf: [M];
+    counts: matches each kind lifted before CPA ({"observed", "triangulated", "inferred"}).
+    """
+
+    pts2d: np.ndarray
+    pts3d: np.ndarray
+    conf: np.ndarray
+    counts: dict
+
+
+def lift_query(method: str, kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, cameras: Sequence, poses, *,
+               pin: Callable | None, qt_size: float, conf_thr: float,
+               triangulation: TriangulationConfig = TriangulationConfig(), timings: dict | None = None) -> Lifted:
+    """Runs lifting method `method` (one of METHODS, module docstring) on one query.
+
+    kq, kr: [V, N, 2]; valid: [V, N]; obs_pts2d: [V, No, 2]; obs_pts3d: [V, No, 3]; obs_valid:
+    [V, No]; cameras: the V' <= V reference `maps.Camera`s (views beyond are padding);
+    poses: [V', 4, 4] world-to-camera.
+    pin: mask [V, N] bool -> (pts3d [V, N, 3], conf [V, N]), PIN's points for the masked
+      keypoints (only called by the methods in USES_PIN).
+    qt_size: observed radius and CPA cell (px); conf_thr: PIN points with conf <= it are dropped.
+    timings: optional dict that gets the seconds of each step added (observed, triangulate, cpa;
+      PIN's own are the callable's business).
+    Returns Lifted.
+    """
+    import time
+
+    from deviloc_jax.cpa import aggregate, valid_cells
+
+    if method not in METHODS:
+        raise ValueError(f"lifting method must be one of {METHODS}, got {method!r}")
+    timings = {} if timings is None else timings
+
+    def timed(stage, fn, *args, **kw):
+        t0 = time.perf_counter()
+        out = fn(*args, **kw)
+        timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
+        return out
+
+    def pooled(pts3d, conf, keep, counts):
+        n = keep.size
+        res = timed("cpa", aggregate, kq.reshape(n, 2), pts3d.reshape(n, 3), conf.reshape(n), keep.reshape(n),
+                    qt_size=qt_size, conf_thr=conf_thr, max_cells=n)
+        return Lifted(*valid_cells(res), counts)
+
+    kq = np.asarray(kq, np.float32)
+    valid = np.asarray(valid, bool)
+    obs3d, is_obs = timed("observed", observed_points, kr, valid, obs_pts2d, obs_pts3d, obs_valid, qt_size)
+    if method == "baseline":
+        return Lifted(kq[is_obs], obs3d[is_obs], np.ones(int(is_obs.sum()), np.float32),
+                      {"observed": int(is_obs.sum())})
+    no_tri = Triangulated(np.zeros(valid.shape + (3,)), np.zeros(valid.shape, bool),
+                          np.zeros(valid.shape, np.int64), np.full(valid.shape, np.inf))
+    tri = (timed("triangulate", triangulate_matches, kq, kr, valid, cameras, poses, triangulation)
+           if method in ("deviloc", "triangulation") else no_tri)
+    if method == "triangulation":
+        return pooled(tri.pts3d.astype(np.float32), tri.ok.astype(np.float32), tri.ok,
+                      {"triangulated": int(tri.ok.sum())})
+    pin3d, pin_conf = pin(valid & ~is_obs & ~tri.ok)
+    pts3d, conf, kind = combine(valid, obs3d, is_obs, tri, pin3d, pin_conf)
+    counts = {"observed": int((kind == OBSERVED).sum()), "triangulated": int((kind == TRIANGULATED).sum()),
+              "inferred": int((kind == INFERRED).sum())}
+    if method == "pin-only":
+        keep = valid & (conf > conf_thr)
+        return Lifted(kq[keep], pts3d[keep], conf[keep], counts)
+    return pooled(pts3d, conf, valid, counts)
