@@ -12,10 +12,12 @@ arguments and is never called. No code from the file can run.
 from __future__ import annotations
 
 import collections
+import functools
 import io
 import os
 import pickle
 import zipfile
+from zlib import error as zlib_error
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
 
@@ -103,16 +105,38 @@ class _DType:
     dtype: Any
 
 
-def _rebuild_tensor(storage, offset, size, stride, *_unused):
+def _ints(x, what: str) -> tuple[int, ...]:
+    if not isinstance(x, (tuple, list)) or not all(isinstance(v, int) and not isinstance(v, bool) for v in x):
+        raise CheckpointError(f"tensor {what} must be a tuple of ints, got {x!r}")
+    return tuple(x)
+
+
+def _rebuild_tensor(storage, offset, size, stride, *_unused, max_bytes: int):
+    """A tensor as a numpy copy of its view into `storage`, every index checked first:
+    non-negative offset and strides, the whole view inside the storage, and at most
+    max_bytes (zero strides would otherwise blow a 1-element storage up)."""
     if not isinstance(storage, np.ndarray):
         raise CheckpointError(f"tensor refers to an unreadable storage ({storage!r})")
-    size, stride = tuple(size), tuple(stride)
-    if len(size) == 0:
+    size, stride = _ints(size, "size"), _ints(stride, "stride")
+    if not isinstance(offset, int) or isinstance(offset, bool) or offset < 0:
+        raise CheckpointError(f"tensor storage offset must be a non-negative int, got {offset!r}")
+    if len(size) != len(stride):
+        raise CheckpointError(f"tensor size {size} and stride {stride} differ in length")
+    if any(s < 0 for s in size) or any(st < 0 for st in stride):
+        raise CheckpointError(f"tensor of size {size} with stride {stride}: negative sizes or strides are refused")
+    numel = int(np.prod(size, dtype=np.int64)) if size else 1
+    if numel * storage.dtype.itemsize > max_bytes:
+        raise CheckpointError(f"tensor of size {size} ({numel * storage.dtype.itemsize} bytes) is larger than the "
+                              f"archive ({max_bytes} bytes with slack): refused")
+    if numel == 0:
+        return np.zeros(size, storage.dtype)
+    needed = offset + sum((s - 1) * st for s, st in zip(size, stride)) + 1
+    if needed > storage.size:
+        raise CheckpointError(f"tensor of size {size}, stride {stride} at offset {offset} runs past its storage "
+                              f"of {storage.size} elements")
+    if not size:
         return np.array(storage[offset])
     itemsize = storage.dtype.itemsize
-    needed = offset + sum((s - 1) * st for s, st in zip(size, stride)) + 1 if all(size) else 0
-    if needed > storage.size:
-        raise CheckpointError(f"tensor of size {size} runs past its storage of {storage.size} elements")
     view = np.lib.stride_tricks.as_strided(
         storage[offset:], shape=size, strides=tuple(st * itemsize for st in stride), writeable=False)
     return np.ascontiguousarray(view)
@@ -126,9 +150,8 @@ def _rebuild_from_type(func, _type, args, _state):
     return func(*args)
 
 
+_REBUILD_TENSOR = {("torch._utils", "_rebuild_tensor_v2"), ("torch._utils", "_rebuild_tensor")}
 _SAFE_GLOBALS: dict[tuple[str, str], Any] = {
-    ("torch._utils", "_rebuild_tensor_v2"): _rebuild_tensor,
-    ("torch._utils", "_rebuild_tensor"): _rebuild_tensor,
     ("torch._utils", "_rebuild_parameter"): _rebuild_parameter,
     ("torch._utils", "_rebuild_parameter_with_state"): _rebuild_parameter,
     ("torch._tensor", "_rebuild_from_type_v2"): _rebuild_from_type,
@@ -149,11 +172,14 @@ _SAFE_GLOBALS: dict[tuple[str, str], Any] = {
 
 
 class _RestrictedUnpickler(pickle.Unpickler):
-    def __init__(self, file, load_storage: Callable[[Any, str, int], np.ndarray]):
+    def __init__(self, file, load_storage: Callable[[Any, str, int], np.ndarray], max_tensor_bytes: int):
         super().__init__(file)
         self._load_storage = load_storage
+        self._max_tensor_bytes = max_tensor_bytes
 
     def find_class(self, module, name):
+        if (module, name) in _REBUILD_TENSOR:
+            return functools.partial(_rebuild_tensor, max_bytes=self._max_tensor_bytes)
         if (module, name) in _SAFE_GLOBALS:
             return _SAFE_GLOBALS[(module, name)]
         if module == "torch" and name in _STORAGE_DTYPES:
@@ -177,34 +203,61 @@ class _RestrictedUnpickler(pickle.Unpickler):
         return self._load_storage(_np_dtype(dtype), str(key), int(numel))
 
 
+# torch.save stores its entries uncompressed, so no entry (and no tensor, which views one
+# storage) is larger than the file; these caps allow that and refuse inflation bombs.
+_SLACK_BYTES = 1 << 20
+
+
 def load_torch_checkpoint(path: str | os.PathLike) -> Any:
     """Reads a `torch.save` zip archive without torch.
 
     Returns the saved object with every tensor as a numpy array (same dtype and
     shape). Raises CheckpointError naming what was found when the file is not a
-    readable torch zip archive (legacy tar/pickle formats included).
+    readable torch zip archive (legacy tar/pickle formats, truncated files included),
+    or when an entry or a tensor would be larger than the archive itself (+1 MiB):
+    torch.save writes uncompressed entries, so only a crafted file asks for more.
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise CheckpointError(f"checkpoint not found: {path}")
+    file_size = os.path.getsize(path)
     if not zipfile.is_zipfile(path):
         with open(path, "rb") as f:
             head = f.read(8)
-        kind = "a legacy (pre-1.6) torch pickle" if head[:2] == b"\x80\x02" else f"bytes {head!r}"
-        raise CheckpointError(
-            f"{path} is not a torch zip archive (found {kind}); re-save it with torch>=1.6 `torch.save`")
+        if head[:4] == b"PK\x03\x04":
+            raise CheckpointError(f"{path} is a truncated or corrupt zip archive ({file_size} bytes; its central "
+                                  "directory is missing): download or copy it again")
+        if head[:2] == b"\x80\x02":
+            raise CheckpointError(f"{path} is a legacy (pre-1.6) torch pickle, not a zip archive; re-save it "
+                                  "with torch>=1.6 `torch.save`")
+        raise CheckpointError(f"{path} is not a torch checkpoint (a torch.save zip archive); it starts with {head!r}")
+    cap = file_size + _SLACK_BYTES
     try:
         zf = zipfile.ZipFile(path)
-        names = zf.namelist()
+        infos = {i.filename: i for i in zf.infolist()}
     except (zipfile.BadZipFile, OSError) as e:
         raise CheckpointError(f"{path}: corrupt zip archive ({e})") from e
+    names = list(infos)
+    big = [n for n, i in infos.items() if i.file_size > cap]
+    if big:
+        raise CheckpointError(f"{path}: entry {big[0]} inflates to {infos[big[0]].file_size} bytes, more than the "
+                              f"archive's own {file_size}: refused (torch.save does not compress)")
     pkl = [n for n in names if n.endswith("data.pkl") and n.count("/") == 1]
     if not pkl:
         raise CheckpointError(f"{path}: zip archive without <name>/data.pkl (entries: {names[:5]}...)")
     root = pkl[0].split("/")[0]
+
+    def read(entry: str) -> bytes:
+        try:
+            return zf.read(entry)
+        except (zipfile.BadZipFile, OSError, EOFError, zlib_error) as e:
+            raise CheckpointError(f"{path}: entry {entry} is corrupt ({e})") from e
+
     byteorder = "little"
     if f"{root}/byteorder" in names:
-        byteorder = zf.read(f"{root}/byteorder").decode().strip()
+        byteorder = read(f"{root}/byteorder").decode(errors="replace").strip()
+        if byteorder not in ("little", "big"):
+            raise CheckpointError(f"{path}: byteorder must be 'little' or 'big', got {byteorder!r}")
     cache: dict[str, np.ndarray] = {}
 
     def load_storage(dtype: np.dtype, key: str, numel: int) -> np.ndarray:
@@ -212,16 +265,16 @@ def load_torch_checkpoint(path: str | os.PathLike) -> Any:
             entry = f"{root}/data/{key}"
             if entry not in names:
                 raise CheckpointError(f"{path}: storage {key} missing from archive")
-            raw = zf.read(entry)
-            if len(raw) < numel * dtype.itemsize:
-                raise CheckpointError(
-                    f"{path}: storage {key} has {len(raw)} bytes, {numel} x {dtype} needs {numel * dtype.itemsize}")
+            if numel < 0 or numel * dtype.itemsize > infos[entry].file_size:
+                raise CheckpointError(f"{path}: storage {key} claims {numel} x {dtype} but its entry has "
+                                      f"{infos[entry].file_size} bytes")
+            raw = read(entry)
             arr = np.frombuffer(raw, dtype=dtype.newbyteorder("<" if byteorder == "little" else ">"), count=numel)
             cache[key] = arr.astype(dtype, copy=False)
         return cache[key]
 
     try:
-        return _RestrictedUnpickler(io.BytesIO(zf.read(pkl[0])), load_storage).load()
+        return _RestrictedUnpickler(io.BytesIO(read(pkl[0])), load_storage, cap).load()
     except CheckpointError:
         raise
     except Exception as e:  # malformed pickle stream
@@ -269,20 +322,6 @@ def conv_kernel(w: np.ndarray) -> np.ndarray:
     return w.transpose(2, 3, 1, 0)
 
 
-def conv1d_kernel(w: np.ndarray) -> np.ndarray:
-    """torch Conv1d weight [out, in, k] -> flax Conv kernel [k, in, out]."""
-    return w.transpose(2, 1, 0)
-
-
-def _get_path(tree: Mapping, path: Sequence[str]):
-    node = tree
-    for p in path:
-        if not isinstance(node, Mapping) or p not in node:
-            return None
-        node = node[p]
-    return node
-
-
 def _flatten(tree: Mapping, prefix=()) -> dict[tuple[str, ...], Any]:
     out = {}
     for k, v in tree.items():
@@ -301,13 +340,14 @@ def convert_state_dict(state_dict: Mapping[str, np.ndarray], key_map: KeyMap,
     key_map: {torch_key: (flax_path, transform)} covering every expected key.
     template: the params the model expects (e.g. from `model.init`), used for
       shape checks and to find params no key fills; shapes or ShapeDtypeStructs work.
-    Raises CheckpointError listing all missing keys, unexpected keys and shape
-    mismatches by name. Returns the nested params dict of `dtype` arrays.
+    Raises CheckpointError listing all missing keys, unexpected keys, shape mismatches and
+    tensors with NaN or infinite values by name. Returns the nested params dict of `dtype` arrays.
     """
     sd = {k: v for k, v in state_dict.items() if not k.endswith("num_batches_tracked")}
     missing = sorted(k for k in key_map if k not in sd)
     unexpected = sorted(k for k in sd if k not in key_map)
     mismatched, params = [], {}
+    nonfinite = sorted(k for k in key_map if k in sd and not np.all(np.isfinite(np.asarray(sd[k], np.float64))))
     flat_template = _flatten(template) if template is not None else None
     for key, (path, transform) in key_map.items():
         if key not in sd:
@@ -330,10 +370,11 @@ def convert_state_dict(state_dict: Mapping[str, np.ndarray], key_map: KeyMap,
     if flat_template is not None:
         filled = {tuple(p) for p, _ in key_map.values()}
         unfilled = sorted("/".join(p) for p in flat_template if p not in filled)
-    if missing or unexpected or mismatched or unfilled:
+    if missing or unexpected or mismatched or unfilled or nonfinite:
         lines = []
         for title, items in (("missing keys", missing), ("unexpected keys", unexpected),
-                             ("shape mismatches", mismatched), ("model params no key fills", unfilled)):
+                             ("shape mismatches", mismatched), ("model params no key fills", unfilled),
+                             ("tensors with NaN or infinite values", nonfinite)):
             if items:
                 lines.append(f"{title} ({len(items)}):\n  " + "\n  ".join(items))
         raise CheckpointError("checkpoint does not fit the model:\n" + "\n".join(lines))

@@ -43,25 +43,24 @@ class _EvilNewObj(dict):
 
 
 class _Evil:
+    def __init__(self, marker):
+        self.marker = str(marker)
+
     def __reduce__(self):
         import os
-        return (os.system, ("echo pwned > /tmp/deviloc_pwned",))
+        return (os.system, (f"echo pwned > {self.marker}",))
 
 
 def test_malicious_pickle_never_runs(tmp_path):
-    import os
-
-    marker = "/tmp/deviloc_pwned"
-    if os.path.exists(marker):
-        os.remove(marker)
-    payload = pickle.dumps({"state_dict": {}, "hyper_parameters": _Evil()}, protocol=2)
+    marker = tmp_path / "pwned"
+    payload = pickle.dumps({"state_dict": {}, "hyper_parameters": _Evil(marker)}, protocol=2)
     path = tmp_path / "evil.ckpt"
     _write_archive(path, payload)
     obj = load_torch_checkpoint(path)
-    assert not os.path.exists(marker)
+    assert not marker.exists()
     hp = obj["hyper_parameters"]
     assert isinstance(hp, Placeholder) and hp.module in ("posix", "os") and hp.name == "system"
-    assert hp.args == ("echo pwned > /tmp/deviloc_pwned",)
+    assert hp.args == (f"echo pwned > {marker}",)
 
 
 def test_dict_subclass_and_unknown_objects_load_inert(tmp_path):
@@ -116,7 +115,7 @@ def _manual_pickle() -> bytes:
 def test_corrupt_and_legacy_files_are_named(tmp_path):
     bad = tmp_path / "bad.ckpt"
     bad.write_bytes(b"not a checkpoint at all")
-    with pytest.raises(CheckpointError, match="not a torch zip archive"):
+    with pytest.raises(CheckpointError, match="not a torch checkpoint"):
         load_torch_checkpoint(bad)
     legacy = tmp_path / "legacy.pt"
     legacy.write_bytes(pickle.dumps({"a": 1}, protocol=2))
@@ -129,10 +128,109 @@ def test_corrupt_and_legacy_files_are_named(tmp_path):
         load_torch_checkpoint(nopkl)
     with pytest.raises(CheckpointError, match="not found"):
         load_torch_checkpoint(tmp_path / "missing.ckpt")
-    truncated = tmp_path / "trunc.ckpt"
-    _write_archive(truncated, _manual_pickle(), {"0": b"\0" * 8})
-    with pytest.raises(CheckpointError, match="storage 0 has 8 bytes"):
-        load_torch_checkpoint(truncated)
+    short = tmp_path / "short.ckpt"
+    _write_archive(short, _manual_pickle(), {"0": b"\0" * 8})
+    with pytest.raises(CheckpointError, match="storage 0 claims 6 x float32 but its entry has 8 bytes"):
+        load_torch_checkpoint(short)
+    # a download cut short: the zip's central directory is gone; the advice is not "re-save"
+    whole = tmp_path / "whole.ckpt"
+    _write_archive(whole, _manual_pickle(), {"0": np.arange(6, dtype=np.float32).tobytes()})
+    cut = tmp_path / "cut.ckpt"
+    cut.write_bytes(whole.read_bytes()[: whole.stat().st_size // 2])
+    with pytest.raises(CheckpointError, match="truncated or corrupt zip") as e:
+        load_torch_checkpoint(cut)
+    assert "re-save" not in str(e.value)
+
+
+# ---------------------------------------------------------------- crafted tensors
+def _int(x: int) -> bytes:
+    import struct
+
+    return b"J" + struct.pack("<i", x)
+
+
+def _tensor_pickle(size, stride, offset=0, numel=6, storage="FloatStorage") -> bytes:
+    """Protocol-2 opcodes for {"state_dict": {"w": T}} with T's rebuild arguments as given."""
+    def glob(mod, name):
+        return b"c" + mod.encode() + b"\n" + name.encode() + b"\n"
+
+    def s(x):
+        return b"X" + len(x).to_bytes(4, "little") + x.encode()
+
+    t = (glob("torch._utils", "_rebuild_tensor_v2") + b"(" +
+         b"(" + s("storage") + glob("torch", storage) + s("0") + s("cpu") + _int(numel) + b"tQ" +
+         _int(offset) + b"(" + b"".join(map(_int, size)) + b"t" + b"(" + b"".join(map(_int, stride)) + b"t" +
+         b"\x89" + glob("collections", "OrderedDict") + b")R" + b"tR")
+    return b"\x80\x02}(" + s("state_dict") + b"}(" + s("w") + t + b"uu."
+
+
+def _load_w(tmp_path, pkl, raw, name="t.ckpt", **kw):
+    path = tmp_path / name
+    _write_archive(path, pkl, {"0": raw}, **kw)
+    return load_torch_checkpoint(path)["state_dict"]["w"]
+
+
+def test_storage_offset_and_views_are_honoured(tmp_path):
+    raw = np.arange(10, dtype=np.float32).tobytes()
+    w = _load_w(tmp_path, _tensor_pickle((2, 3), (3, 1), offset=4, numel=10), raw)
+    np.testing.assert_array_equal(w, [[4, 5, 6], [7, 8, 9]])
+    w = _load_w(tmp_path, _tensor_pickle((3, 2), (1, 3), offset=1, numel=10), raw)
+    np.testing.assert_array_equal(w, [[1, 4], [2, 5], [3, 6]])
+    w = _load_w(tmp_path, _tensor_pickle((2, 3), (0, 1), offset=7, numel=10), raw)      # an expanded view
+    np.testing.assert_array_equal(w, [[7, 8, 9], [7, 8, 9]])
+    assert _load_w(tmp_path, _tensor_pickle((0, 3), (3, 1), numel=10), raw).shape == (0, 3)
+
+
+@pytest.mark.parametrize("size,stride,offset,match", [
+    ((2, 3), (-128, -1), 0, "negative"),
+    ((2, 3), (-100000, -1000), 0, "negative"),     # segfaulted before
+    ((2, 3), (3, 1), -4, "offset must be a non-negative"),
+    ((2, 3), (3, 1), 5, "runs past its storage"),  # the last element would be storage[5 + 5]
+    ((2, 3), (3, 1), 10, "runs past its storage"),
+    ((4, 3), (3, 1), 0, "runs past its storage"),
+    ((-2, 3), (3, 1), 0, "negative"),
+    ((100000, 100000), (0, 0), 0, "larger than the archive"),   # 1-element storage -> 37 GiB
+    ((2, 3), (1,), 0, "differ in length"),
+])
+def test_crafted_tensor_views_are_refused(tmp_path, size, stride, offset, match):
+    raw = np.arange(10, dtype=np.float32).tobytes()
+    with pytest.raises(CheckpointError, match=match):
+        _load_w(tmp_path, _tensor_pickle(size, stride, offset, numel=10), raw)
+
+
+def test_big_endian_archives(tmp_path):
+    vals = np.arange(6, dtype=np.float32) * 1.5 - 2
+    path = tmp_path / "be.ckpt"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("archive/data.pkl", _tensor_pickle((2, 3), (3, 1)))
+        z.writestr("archive/byteorder", "big")
+        z.writestr("archive/data/0", vals.astype(">f4").tobytes())
+    w = load_torch_checkpoint(path)["state_dict"]["w"]
+    np.testing.assert_array_equal(w, vals.reshape(2, 3))
+    assert w.dtype == np.float32 and w.dtype.byteorder in ("=", "<", "|")
+    with zipfile.ZipFile(tmp_path / "odd.ckpt", "w") as z:
+        z.writestr("archive/data.pkl", _tensor_pickle((2, 3), (3, 1)))
+        z.writestr("archive/byteorder", "middle")
+        z.writestr("archive/data/0", vals.tobytes())
+    with pytest.raises(CheckpointError, match="byteorder must be"):
+        load_torch_checkpoint(tmp_path / "odd.ckpt")
+
+
+def test_inflation_bombs_are_refused(tmp_path):
+    path = tmp_path / "bomb.ckpt"
+    n = 16 << 20                                     # 64 MiB of float32 zeros, deflated to ~64 KiB
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        z.writestr("archive/data.pkl", _tensor_pickle((n,), (1,), numel=n))
+        z.writestr("archive/data/0", bytes(4 * n))
+    assert path.stat().st_size < 1 << 20
+    with pytest.raises(CheckpointError, match="inflates to 67108864 bytes"):
+        load_torch_checkpoint(path)
+
+
+def test_nan_weights_are_refused_by_name():
+    key_map = {"a": (("a",), identity), "b": (("b",), identity)}
+    with pytest.raises(CheckpointError, match=r"NaN or infinite values \(2\):\n  a\n  b"):
+        convert_state_dict({"a": np.array([1.0, np.nan]), "b": np.array([np.inf])}, key_map)
 
 
 def test_convert_state_dict_lists_every_problem():
