@@ -17,15 +17,21 @@ import io
 import os
 import pickle
 import zipfile
-from zlib import error as zlib_error
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
+from zlib import error as zlib_error
 
 import numpy as np
 
+from .errors import DevilocError
 
-class CheckpointError(ValueError):
+
+class CheckpointError(DevilocError, ValueError):
     """A checkpoint could not be read or does not fit the model."""
+
+
+class ModelNotInCheckpoint(CheckpointError):
+    """The checkpoint holds no tensors of the requested model (no key has its prefix)."""
 
 
 _STORAGE_DTYPES = {
@@ -300,7 +306,7 @@ def state_dict_from_checkpoint(obj: Any, prefix: str | Sequence[str] = "") -> di
     for p in prefixes:
         if not p or any(k.startswith(p) for k in arrays):
             return {k[len(p):]: v for k, v in arrays.items() if k.startswith(p)}
-    raise CheckpointError(f"no key starts with any of {prefixes}; first keys: {sorted(arrays)[:8]}")
+    raise ModelNotInCheckpoint(f"no key starts with any of {prefixes}; first keys: {sorted(arrays)[:8]}")
 
 
 # A key map says, for every torch key, where it goes in the Flax params and how

@@ -1,5 +1,7 @@
-"""The `deviloc-jax` command. Each subcommand lives in its own module, which
-exposes `register(subparsers)`; modules are imported only for their command."""
+"""The `deviloc-jax` command. Each subcommand lives in its own module, which exposes
+`register(subparsers)` (argument definitions only: heavy imports wait for the command's
+`run`). Errors derived from `errors.DevilocError` and missing files print one line
+`deviloc-jax: error: ...` (exit 1; 2 for bad usage); anything else keeps its traceback."""
 from __future__ import annotations
 
 import argparse
@@ -16,6 +18,7 @@ COMMANDS = [
     ("evaluate", "eval.cli_evaluate"),
     ("relpose", "eval.relpose"),
     ("train", "train.cli"),
+    ("fetch-data", "train.public_data"),
 ]
 
 
@@ -31,8 +34,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .errors import DevilocError, UsageError
+
     args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except UsageError as e:
+        print(f"deviloc-jax {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except (DevilocError, FileNotFoundError) as e:
+        print(f"deviloc-jax: error: {e}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -30,30 +30,38 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("out_dir", help="output directory")
     p.add_argument("--models", default=None,
                    help=f"comma-separated subset of {','.join(CONVERTERS)} (default: every model the file holds)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace model folders already in OUT_DIR (without it a non-empty OUT_DIR is refused)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from deviloc_jax.checkpoint import CheckpointError
+    from pathlib import Path
 
-    obj = load_torch_checkpoint(args.ckpt)
+    from deviloc_jax.checkpoint import CheckpointError, ModelNotInCheckpoint
+    from deviloc_jax.errors import UsageError
+
     names = args.models.split(",") if args.models else list(CONVERTERS)
-    done = []
+    unknown = [n for n in names if n not in CONVERTERS]
+    if unknown:
+        raise UsageError(f"unknown models {unknown}; choose from {sorted(CONVERTERS)}")
+    out_dir = Path(args.out_dir)
+    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())) and not args.overwrite:
+        raise UsageError(f"{out_dir} exists and is not empty; pass --overwrite to replace the model folders "
+                         "in it (other files are kept)")
+    obj = load_torch_checkpoint(args.ckpt)
+    converted = []
     for name in names:
-        if name not in CONVERTERS:
-            raise SystemExit(f"unknown model {name!r}; choose from {sorted(CONVERTERS)}")
         try:
-            params, config = _converter(name)(obj)
+            converted.append((name, *_converter(name)(obj)))
+        except ModelNotInCheckpoint:
+            if args.models:              # asked for explicitly: its absence is an error
+                raise
         except CheckpointError as e:
-            if args.models:  # asked for explicitly: a failure is an error
-                raise SystemExit(f"{name}: {e}")
-            if "no key starts with" in str(e):
-                continue  # the file does not hold this model
-            raise SystemExit(f"{name}: {e}")
-        out = f"{args.out_dir}/{name}"
-        save_params(out, params, config)
-        done.append(out)
-        print(f"wrote {out}")
-    if not done:
-        raise SystemExit(f"{args.ckpt}: holds none of the models {names}")
+            raise CheckpointError(f"{name}: {e}") from None
+    if not converted:
+        raise CheckpointError(f"{args.ckpt}: holds none of the models {names}")
+    for name, params, config in converted:       # every model converted before anything is written
+        save_params(out_dir / name, params, config)
+        print(f"wrote {out_dir / name}")
     return 0

@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .errors import DevilocError
+
 
 class CPAResult(NamedTuple):
     """Aggregated 2D-3D matches, padded to max_cells (a pytree).
@@ -44,7 +46,7 @@ class CPAResult(NamedTuple):
     n_dropped: Any
 
 
-class CPAOverflowError(RuntimeError):
+class CPAOverflowError(DevilocError, RuntimeError):
     """More aggregated cells than the static bound max_cells."""
 
 

@@ -13,6 +13,7 @@ import argparse
 import json
 import traceback
 from pathlib import Path
+from deviloc_jax.errors import positive_int
 
 import numpy as np
 
@@ -143,10 +144,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", default=DEFAULT_OUT, help="output folder")
     p.add_argument("--seed", type=int, default=0, help="scene seed")
-    p.add_argument("--n-mapping", type=int, default=10, help="mapping views")
-    p.add_argument("--n-queries", type=int, default=6, help="query views")
-    p.add_argument("--size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"), help="view size")
-    p.add_argument("--topk", type=int, default=3, help="references per query")
+    p.add_argument("--n-mapping", type=positive_int, default=10, help="mapping views")
+    p.add_argument("--n-queries", type=positive_int, default=6, help="query views")
+    p.add_argument("--size", type=positive_int, nargs=2, default=(480, 640), metavar=("H", "W"), help="view size")
+    p.add_argument("--topk", type=positive_int, default=3, help="references per query")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 

@@ -217,13 +217,15 @@ class TriangulationConfig:
     affine_k: matches the local affine map kq -> kr that moves a linked keypoint is fitted to.
     max_reproj_px: largest reprojection error in any reference used (pixels).
     min_angle_deg: smallest largest angle between the rays of a point.
-    refine_iters: Gauss-Newton steps on the reprojection error after the DLT."""
+    refine_iters: Gauss-Newton steps on the reprojection error after the DLT.
+    min_views: fewest views a point keeps (2; training labels with the query ray ask for 3)."""
 
     link_px: float = 4.0
     affine_k: int = 16
     max_reproj_px: float = 2.0
     min_angle_deg: float = 2.0
     refine_iters: int = 3
+    min_views: int = 2
 
     def __post_init__(self):
         if not (self.link_px > 0 and self.max_reproj_px > 0 and self.min_angle_deg >= 0):
@@ -312,14 +314,17 @@ def _max_ray_angle(X, centres, use):
     return np.degrees(np.arccos(np.clip(cos.min(axis=(1, 2)), -1.0, 1.0)))
 
 
-def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: TriangulationConfig = TriangulationConfig()
-                        ) -> Triangulated:
+def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: TriangulationConfig = TriangulationConfig(),
+                        query=None) -> Triangulated:
     """Triangulates every match of a query from the reference cameras (module docstring).
 
     kq, kr: [V, N, 2] query / reference keypoints (matcher convention: integer = pixel centre);
-    valid: [V, N] bool; cameras: V reference `maps.Camera`s (COLMAP parameters, distortion
-    honoured); poses: [V, 4, 4] world-to-camera of the references.
+    valid: [V, N] bool; cameras: V' <= V reference `maps.Camera`s (COLMAP parameters, distortion
+    honoured); poses: [V', 4, 4] world-to-camera of the references.
     Views beyond len(cameras) must be all-invalid padding.
+    query: optional (Camera, [4, 4] world-to-camera) of the query, for training labels with
+      known query poses: its ray through each anchor's own query keypoint joins every point
+      (it is never dropped and counts in n_views).
     Returns Triangulated.
     """
     from scipy.spatial import cKDTree
@@ -332,11 +337,16 @@ def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: Triangulat
         raise ValueError(f"{V - nv} views have valid matches but no camera")
     out = Triangulated(np.zeros((V, N, 3)), np.zeros((V, N), bool), np.zeros((V, N), np.int64),
                        np.full((V, N), np.inf))
-    if nv < 2:
+    cams = list(cameras) + ([query[0]] if query is not None else [])
+    nc = len(cams)                                   # the query, if given, is column nv
+    min_views = max(2, cfg.min_views)
+    if nc < min_views:
         return out
-    P = np.asarray(poses, np.float64)[:nv, :3, :]
+    P = np.concatenate([np.asarray(poses, np.float64)[:nv]] + ([np.asarray(query[1], np.float64)[None]]
+                                                                if query is not None else []))[:, :3, :]
     centres = -np.einsum("vji,vj->vi", P[:, :, :3], P[:, :, 3])
-    focal = np.array([np.sqrt(abs(np.linalg.det(c.K()[:2, :2]))) for c in cameras])
+    focal = np.array([np.sqrt(abs(np.linalg.det(c.K()[:2, :2]))) for c in cams])
+    droppable = np.arange(nc) < nv
     idx = [np.flatnonzero(valid[v]) for v in range(nv)]
     trees = [cKDTree(kq[v, i]) if len(i) >= 3 else None for v, i in enumerate(idx)]
     for v in range(nv):
@@ -344,9 +354,11 @@ def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: Triangulat
         if len(a) == 0:
             continue
         anchors = kq[v, a]                                                         # [A, 2]
-        ref_xy = np.zeros((len(a), nv, 2))
-        use = np.zeros((len(a), nv), bool)
+        ref_xy = np.zeros((len(a), nc, 2))
+        use = np.zeros((len(a), nc), bool)
         ref_xy[:, v], use[:, v] = kr[v, a], True
+        if query is not None:
+            ref_xy[:, nv], use[:, nv] = anchors, True
         for u in range(nv):
             if u == v or trees[u] is None:
                 continue
@@ -361,26 +373,27 @@ def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: Triangulat
             near = sel[:, 0]
             ref_xy[linked, u] = kr[u, near] + np.einsum("ac,acd->ad", anchors[linked] - kq[u, near], J)
             use[linked, u] = True
-        rays = np.full((len(a), nv, 2), np.nan)
-        for u in range(nv):
+        rays = np.full((len(a), nc, 2), np.nan)
+        for u in range(nc):
             m = use[:, u]
             if m.any():
-                rays[m, u] = cameras[u].cam_from_img(ref_xy[m, u])
+                rays[m, u] = cams[u].cam_from_img(ref_xy[m, u])
         use &= np.isfinite(rays).all(-1)
         rays = np.where(use[..., None], rays, 0.0)
-        cand = use.sum(1) >= 2
+        cand = use.sum(1) >= min_views
         X = np.full((len(a), 3), np.nan)
         worst_err = np.full(len(a), np.inf)
         active = cand.copy()
-        for _ in range(nv - 1):                      # views drop one at a time while >= 3 remain
+        for _ in range(nc - 1):                # reference views drop one at a time while > min_views remain
             rows = np.flatnonzero(active)
             if len(rows) == 0:
                 break
             X[rows] = _triangulate(rays[rows], P, use[rows], cfg.refine_iters)
             e, z = _reprojection(X[rows], rays[rows], P, focal)
             e = np.where(use[rows], np.where(z > 0, e, np.inf), -np.inf)
-            worst_err[rows], worst = e.max(1), e.argmax(1)
-            drop = (worst_err[rows] > cfg.max_reproj_px) & (use[rows].sum(1) >= 3)
+            worst_err[rows] = e.max(1)
+            worst = np.where(droppable[None], e, -np.inf).argmax(1)
+            drop = (worst_err[rows] > cfg.max_reproj_px) & (use[rows].sum(1) > min_views)
             use[rows[drop], worst[drop]] = False
             active[:] = False
             active[rows[drop]] = True

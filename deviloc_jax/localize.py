@@ -23,12 +23,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .io import atomic_savez, read_rgb
+from .errors import DevilocError
+from .io import ImageReadError, atomic_savez, atomic_write_text, read_rgb
 from .lifting import METHODS, USES_PIN, TriangulationConfig
 from .maps import Camera, MapError, SceneMap
 from .matching import MatchSet
 from .pnp import PnPError, PnPOptions, estimate_pose
-
 
 
 @dataclass(frozen=True)
@@ -134,8 +134,13 @@ class _LRU(OrderedDict):
         return val
 
 
-def _safe(name: str) -> str:
-    return hashlib.sha1(name.encode()).hexdigest()[:16]
+def match_cache_name(matcher) -> str:
+    """The match-cache folder of a matcher: its name, image size and match count, readable,
+    then a hash of its whole config and weights (every setting that changes matches)."""
+    c = matcher.config
+    size = getattr(c, "max_side", None) or getattr(c, "image_size", None)
+    tag = hashlib.sha256(f"{c!r}|{matcher.weights_digest}".encode()).hexdigest()[:10]
+    return f"{matcher.name}-s{size}-n{matcher.n_matches}-{tag}"
 
 
 class Localizer:
@@ -159,9 +164,8 @@ class Localizer:
         self.smap, self.matcher, self.cfg = smap, matcher, cfg
         self.pin_params, self.pin_cfg = pin_params, pin_cfg
         self.read_image = read_image
-        tag = hashlib.sha1(repr(getattr(matcher, "config", "")).encode()).hexdigest()[:10]
-        self.cache_dir = None if cache_dir is None else \
-            Path(cache_dir) / "matches" / f"{matcher.name}-n{matcher.n_matches}-{tag}"
+        self.cache_dir = None if cache_dir is None else Path(cache_dir) / "matches" / match_cache_name(matcher)
+        self._digests: dict[Path, str] = {}
         self._feats = _LRU(max(feature_cache_size, cfg.topk + 1))
         self._obs = _LRU(256)
         self._lift = _lift_fn(pin_cfg, cfg.qt_size) if uses_pin else None
@@ -173,12 +177,23 @@ class Localizer:
 
         return self._feats.get_or(key, lambda: jax.block_until_ready(self.matcher.extract(self.read_image(path))))
 
+    def digest(self, path: Path) -> str:
+        """Content hash of an image file, computed once per Localizer (names repeat across
+        scenes, and a replaced file must not reuse the old file's matches)."""
+        path = Path(path).resolve()
+        if path not in self._digests:
+            try:
+                self._digests[path] = hashlib.sha256(path.read_bytes()).hexdigest()[:20]
+            except OSError as e:
+                raise ImageReadError(f"cannot read image {path}: {e}") from None
+        return self._digests[path]
+
     def _pair_key(self, query: Query, rname: str) -> str:
-        """Identifies a pair by both images' resolved paths (names repeat across scenes)."""
-        return f"{Path(query.image_path).resolve()}\n{self.smap.image_path(rname).resolve()}"
+        """Identifies a pair by both images' contents."""
+        return f"{self.digest(query.image_path)}-{self.digest(self.smap.image_path(rname))}"
 
     def _match_path(self, key: str) -> Path | None:
-        return None if self.cache_dir is None else self.cache_dir / f"{_safe(key)}.npz"
+        return None if self.cache_dir is None else self.cache_dir / f"{key}.npz"
 
     def match(self, query: Query, rname: str, timings: dict) -> MatchSet:
         """Matches query vs reference (numpy MatchSet), from the disk cache when there."""
@@ -333,19 +348,6 @@ class Localizer:
 
 
 # ------------------------------------------------------------------ batch runs
-def parse_shard(spec: str | None) -> tuple[int, int]:
-    """"K/N" (1-based K) -> (K, N); None -> (1, 1)."""
-    if spec is None:
-        return 1, 1
-    try:
-        k, n = map(int, spec.split("/"))
-    except ValueError:
-        raise ValueError(f"--shard must look like K/N (e.g. 2/4), got {spec!r}") from None
-    if not 1 <= k <= n:
-        raise ValueError(f"--shard {spec}: need 1 <= K <= N")
-    return k, n
-
-
 def shard_queries(queries: list[Query], k: int, n: int) -> list[Query]:
     """Every n-th query starting at k-1 (round-robin, so shards get similar work)."""
     return queries[k - 1::n]
@@ -364,12 +366,68 @@ def _read_log(path: Path) -> dict[str, dict]:
     return done
 
 
+class RunMismatch(DevilocError):
+    """A run folder holds results made with other settings or inputs."""
+
+
+def _json_digest(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:20]
+
+
+def run_settings(localizer: Localizer, queries: list[Query]) -> dict:
+    """Everything a run's results depend on: the localization config, matcher (config and
+    weights), PIN weights, the map, the queries (names, image contents, cameras,
+    references) and the match cache folder. `run_queries` resumes only under equal settings."""
+    import dataclasses
+
+    smap = localizer.smap
+    pin = None
+    if localizer.pin_params is not None:
+        from .matching import params_digest
+
+        pin = {"config": repr(localizer.pin_cfg), "weights": params_digest(localizer.pin_params)}
+    return {
+        "localize": json.loads(json.dumps(dataclasses.asdict(localizer.cfg), default=str)),
+        "matcher": {"name": localizer.matcher.name, "config": repr(localizer.matcher.config),
+                    "weights": localizer.matcher.weights_digest},
+        "pin": pin,
+        "map": _json_digest([smap.names, [smap.cameras[n].to_line(n) for n in smap.names],
+                             [np.round(smap.poses[n], 12).tolist() for n in smap.names],
+                             hashlib.sha256(np.ascontiguousarray(smap.points3d).tobytes()).hexdigest(),
+                             [hashlib.sha256(np.ascontiguousarray(smap.obs_ids[n]).tobytes()).hexdigest()
+                              for n in smap.names]]),
+        "queries": _json_digest([(q.name, localizer.digest(q.image_path), q.camera.to_line(q.name), q.refs)
+                                 for q in queries]),
+        "match_cache": str(localizer.cache_dir),
+    }
+
+
+def _check_run_folder(out: Path, settings: dict, restart: bool) -> None:
+    """Records `settings` in out/run.json, or checks them against the recorded ones: a folder
+    made with other settings is refused (RunMismatch naming what changed) or, with restart,
+    emptied of its logs first."""
+    run_file = out / "run.json"
+    logs = sorted(out.glob("log_*-of-*.jsonl"))
+    saved = json.loads(run_file.read_text()) if run_file.is_file() else None
+    if (saved is not None and saved != settings) or (saved is None and logs):
+        if not restart:
+            what = (sorted(k for k in set(saved) | set(settings) if saved.get(k) != settings.get(k))
+                    if saved is not None else ["no record of the settings (made by an older version)"])
+            raise RunMismatch(f"{out} holds results made with other settings ({', '.join(what)}); pass --overwrite "
+                              "to start over there, or choose another --out-dir")
+        for p in logs:
+            p.unlink()
+    atomic_write_text(run_file, json.dumps(settings, indent=1, sort_keys=True))
+
+
 def run_queries(localizer: Localizer, queries: list[Query], out_dir: str | os.PathLike,
                 shard: tuple[int, int] = (1, 1), progress: bool = True,
-                on_result: Callable[[QueryResult], None] | None = None) -> dict[str, dict]:
+                on_result: Callable[[QueryResult], None] | None = None, restart: bool = False) -> dict[str, dict]:
     """Localizes this shard's queries, appending one JSON line per query to
     out_dir/log_K-of-N.jsonl; queries already logged are skipped (resume).
 
+    The run's settings (`run_settings`) are recorded in out_dir/run.json; a folder holding a
+    run with other settings raises RunMismatch, unless restart (then its logs are deleted).
     on_result: called with each new QueryResult (e.g. to draw pictures).
     Returns name -> log record for all of this shard's queries.
     """
@@ -377,6 +435,7 @@ def run_queries(localizer: Localizer, queries: list[Query], out_dir: str | os.Pa
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    _check_run_folder(out, run_settings(localizer, queries), restart)
     log_path = out / f"log_{shard[0]}-of-{shard[1]}.jsonl"
     done = _read_log(log_path)
     mine = shard_queries(queries, *shard)

@@ -25,6 +25,7 @@ from typing import Iterable, NamedTuple
 
 import numpy as np
 
+from .errors import DevilocError
 from .io import atomic_savez, default_cache_dir
 
 # Parameter layouts of the COLMAP camera models this package reads (fx, fy, cx, cy indices).
@@ -43,7 +44,7 @@ _N_PARAMS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5,
              "FULL_OPENCV": 12, "SIMPLE_RADIAL_FISHEYE": 4, "RADIAL_FISHEYE": 5, "OPENCV_FISHEYE": 8}
 
 
-class MapError(ValueError):
+class MapError(DevilocError, ValueError):
     """A map (or its inputs) is unusable: missing files, unknown names, bad cameras."""
 
 
@@ -63,6 +64,13 @@ class Camera:
             raise MapError(f"camera model {self.model} takes {_N_PARAMS[self.model]} parameters, "
                            f"got {len(self.params)}: {self.params}")
         object.__setattr__(self, "params", tuple(float(p) for p in self.params))
+        if not all(np.isfinite(self.params)):
+            raise MapError(f"{self.model} camera has non-finite parameters {self.params}")
+        (i_fx, i_fy), _ = _FOCAL_PP[self.model]
+        if self.params[i_fx] <= 0 or self.params[i_fy] <= 0:
+            raise MapError(f"{self.model} camera has a non-positive focal length: {self.params}")
+        if int(self.width) < 1 or int(self.height) < 1:
+            raise MapError(f"camera size must be positive, got {self.width}x{self.height}")
 
     @classmethod
     def from_line(cls, line: str) -> tuple[str, "Camera"]:
@@ -126,6 +134,23 @@ class Camera:
         return Camera(self.model, round(self.width * sx), round(self.height * sy), tuple(p))
 
 
+def check_pose(T, where: str) -> np.ndarray:
+    """T as a [4,4] float64 world-to-camera pose, or MapError naming `where`: every entry finite,
+    a rotation block orthonormal to 1e-3 with determinant +1, and a last row (0, 0, 0, 1)."""
+    T = np.asarray(T, np.float64)
+    if T.shape != (4, 4):
+        raise MapError(f"{where}: a pose is 4x4, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise MapError(f"{where}: the pose has non-finite entries")
+    R = T[:3, :3]
+    if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
+        raise MapError(f"{where}: the rotation is not a rotation (R R^T - I up to "
+                       f"{np.abs(R @ R.T - np.eye(3)).max():.2g}, det {np.linalg.det(R):.3g})")
+    if np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9:
+        raise MapError(f"{where}: the last row of a pose must be 0 0 0 1, got {T[3]}")
+    return T
+
+
 class ObservedPoints(NamedTuple):
     """The 3D points one reference view sees, padded to a static count (a pytree).
 
@@ -182,7 +207,11 @@ class SceneMap:
         model_dir = Path(model_dir)
         if not any((model_dir / f"images{ext}").exists() for ext in (".bin", ".txt")):
             raise MapError(f"no COLMAP model (images.bin or images.txt) in {model_dir}")
-        rec = pycolmap.Reconstruction(str(model_dir))
+        try:
+            rec = pycolmap.Reconstruction(str(model_dir))
+        except (ValueError, RuntimeError, IndexError) as e:     # pycolmap's checks on a broken file
+            raise MapError(f"cannot read the COLMAP model in {model_dir} (a truncated or malformed file?): "
+                           f"{str(e).strip().splitlines()[-1]}") from None
         return cls.from_reconstruction(rec, image_dir, names)
 
     @classmethod
@@ -223,6 +252,20 @@ class SceneMap:
         return SceneMap(names, {n: self.cameras[n] for n in names}, {n: self.poses[n] for n in names},
                         self.points3d[used], {n: self.obs_xy[n] for n in names},
                         {n: remap[self.obs_ids[n]] for n in names}, self.image_dir)
+
+    def thinned(self, fraction: float, seed: int = 0) -> "SceneMap":
+        """The map with a random `fraction` of its 3D points kept (seeded): a dropped point loses
+        every observation, as if SfM had never reconstructed it. Images and poses stay."""
+        if not 0 < fraction <= 1:
+            raise MapError(f"map fraction must be in (0, 1], got {fraction}")
+        n = len(self.points3d)
+        keep = np.zeros(n, bool)
+        keep[np.random.default_rng(seed).choice(n, int(round(fraction * n)), replace=False)] = True
+        remap = np.cumsum(keep) - 1
+        obs = {m: keep[self.obs_ids[m]] for m in self.names}
+        return SceneMap(list(self.names), dict(self.cameras), dict(self.poses), self.points3d[keep],
+                        {m: self.obs_xy[m][obs[m]] for m in self.names},
+                        {m: remap[self.obs_ids[m][obs[m]]] for m in self.names}, self.image_dir)
 
     def center(self, name: str) -> np.ndarray:
         """Camera centre [3] in world coordinates."""
@@ -360,11 +403,13 @@ class SiftMapOptions:
     max_num_features: int = 8192
     min_track_length: int = 2        # points seen by fewer images are dropped
     num_threads: int = -1
+    pairs_per_image: int | None = None  # match each image with its k pose-nearest only (None: all pairs)
 
 
 def _cache_key(image_dir: Path, names, cameras, poses, options: SiftMapOptions) -> str:
     h = hashlib.sha256()
-    h.update(json.dumps(options.__dict__, sort_keys=True).encode())
+    # unset options are left out, so adding one keeps the keys of existing caches
+    h.update(json.dumps({k: v for k, v in options.__dict__.items() if v is not None}, sort_keys=True).encode())
     for n in names:
         st = (image_dir / n).stat()
         h.update(f"{n}|{st.st_size}|{cameras[n].to_line(n)}|".encode())
@@ -379,7 +424,8 @@ def build_sift_map(image_dir: str | os.PathLike, names: list[str], cameras: dict
 
     image_dir: folder of the images (read only). names: image names relative to it.
     cameras: name -> Camera; poses: name -> [4,4] world-to-camera. Exhaustive matching
-    with geometric verification, then `pycolmap.triangulate_points` with poses and
+    with geometric verification (or of each image with its options.pairs_per_image
+    pose-nearest), then `pycolmap.triangulate_points` with poses and
     intrinsics fixed. The result is cached in cache_dir/sift_maps/<key>.npz (key: image
     names and sizes, cameras, poses, options) and loaded from there on later calls.
     """
@@ -398,6 +444,10 @@ def build_sift_map(image_dir: str | os.PathLike, names: list[str], cameras: dict
         smap.image_dir = image_dir
         return smap
 
+    from .io import read_rgb
+
+    for n in names:        # a broken image fails here by name, not deep inside pycolmap
+        read_rgb(image_dir / n)
     verbose_level = pycolmap.logging.minloglevel if hasattr(pycolmap, "logging") else None
     if not verbose and verbose_level is not None:
         pycolmap.logging.minloglevel = 2
@@ -415,6 +465,9 @@ def build_sift_map(image_dir: str | os.PathLike, names: list[str], cameras: dict
                                   extraction_options=ext, device=pycolmap.Device.cpu)
         with pycolmap.Database.open(db_path) as db:
             db_images = {img.name: img for img in db.read_all_images()}
+            lost = [n for n in names if n not in db_images]
+            if lost:
+                raise MapError(f"pycolmap extracted no features from {lost[:3]} in {image_dir}")
             for n in names:
                 cam = cameras[n].to_pycolmap()
                 cam.camera_id = db_images[n].camera_id
@@ -422,7 +475,17 @@ def build_sift_map(image_dir: str | os.PathLike, names: list[str], cameras: dict
                 db.update_camera(cam)
         match_opts = pycolmap.FeatureMatchingOptions()
         match_opts.num_threads = options.num_threads
-        pycolmap.match_exhaustive(db_path, matching_options=match_opts, device=pycolmap.Device.cpu)
+        if options.pairs_per_image is None or options.pairs_per_image >= len(names) - 1:
+            pycolmap.match_exhaustive(db_path, matching_options=match_opts, device=pycolmap.Device.cpu)
+        else:
+            from .retrieval import pairs_from_poses, write_pairs
+
+            sel = {n: poses[n] for n in names}
+            write_pairs(work / "pairs.txt", pairs_from_poses(sel, sel, options.pairs_per_image, max_angle_deg=90.0))
+            pairing = pycolmap.ImportedPairingOptions()
+            pairing.match_list_path = str(work / "pairs.txt")
+            pycolmap.match_image_pairs(db_path, matching_options=match_opts, pairing_options=pairing,
+                                       device=pycolmap.Device.cpu)
         model_dir = work / "known_poses"
         model_dir.mkdir()
         with open(model_dir / "cameras.txt", "w") as fc, open(model_dir / "images.txt", "w") as fi:

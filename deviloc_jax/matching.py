@@ -7,7 +7,7 @@
 
 All keypoints are in ORIGINAL image pixels (x, y), in the convention of the
 matcher's reference implementation (integer = pixel centre for both TopicFM
-and XFeat); add 0.5 for COLMAP's convention (`to_colmap_pixels`).
+and XFeat); add 0.5 for COLMAP's convention.
 """
 from __future__ import annotations
 
@@ -34,9 +34,11 @@ class MatchSet(NamedTuple):
 class Matcher(Protocol):
     """What the localization and training code need from a matcher."""
 
-    name: str        # "topicfm" | "xfeat"
-    dim_feat: int    # width of `sample` features (PIN's dim_feat)
-    n_matches: int   # static size of every MatchSet
+    name: str            # "topicfm" | "xfeat"
+    dim_feat: int        # width of `sample` features (PIN's dim_feat)
+    n_matches: int       # static size of every MatchSet
+    config: Any          # a frozen dataclass of every setting that changes matches
+    weights_digest: str  # `params_digest` of the weights (a different file = different matches)
 
     def extract(self, image: np.ndarray) -> Any:
         """image: [H, W, 3] uint8 RGB at original size -> per-image features (a pytree)."""
@@ -48,16 +50,21 @@ class Matcher(Protocol):
         """Visual features of the reference at xy [M, 2] (original pixels) -> [M, dim_feat]."""
 
 
-def to_colmap_pixels(xy):
-    """Pixel-centre-at-integer coordinates -> COLMAP's (pixel centre at +0.5)."""
-    return xy + 0.5
+def params_digest(params) -> str:
+    """A short hash of a params pytree (paths, shapes, dtypes and values)."""
+    import hashlib
+
+    import jax
+
+    h = hashlib.sha256()
+    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h.update(f"{jax.tree_util.keystr(path)}|{a.shape}|{a.dtype}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
 
 
 def row_block(n: int, target: int) -> int:
     """Rows per block when scanning an [n, M] similarity matrix in blocks of about `target`
     rows: the largest divisor of n in (target / 2, target] (no padding rows), else target."""
     return next((b for b in range(target, target // 2, -1) if n % b == 0), target)
-
-
-class EmptyMatchesError(RuntimeError):
-    """A pair (or a query) produced no valid matches."""

@@ -9,12 +9,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import DevilocError
 from .maps import Camera
 
 MIN_POINTS = 4
 
 
-class PnPError(RuntimeError):
+class PnPError(DevilocError, RuntimeError):
     """Pose estimation impossible (too few or degenerate matches) or failed."""
 
 

@@ -3,9 +3,10 @@ report accuracy (results file, metrics JSON, table, pictures)."""
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+from deviloc_jax.errors import UsageError, fraction, nonnegative_int, positive_float, positive_int, shard
 
 from deviloc_jax.lifting import METHODS, METHODS_HELP, USES_PIN
-from pathlib import Path
 
 from .presets import PRESETS
 
@@ -27,59 +28,77 @@ def register(sub) -> None:
     p.add_argument("--weights", help="PIN weights: converted-params folder or DeViLoc .ckpt "
                                      "(default deviloc_jax/weights/pin_<matcher>)")
     p.add_argument("--matcher-weights", help="TopicFM checkpoint (required for --matcher topicfm)")
-    p.add_argument("--topk", type=int, help="references per query (default: preset)")
-    p.add_argument("--image-size", type=int, help="matcher long side in px (default: preset)")
-    p.add_argument("--qt-size", type=float, help="observed snap / CPA cell in px (default: preset)")
-    p.add_argument("--ransac", type=float, help="PnP RANSAC max_error in px (default: preset)")
-    p.add_argument("--n-matches", type=int, help="matches kept per pair (default: preset)")
-    p.add_argument("--n-features", type=int, help="XFeat* features per image (default: preset)")
+    p.add_argument("--topk", type=positive_int, help="references per query (default: preset)")
+    p.add_argument("--image-size", type=positive_int, help="matcher long side in px (default: preset)")
+    p.add_argument("--qt-size", type=positive_float, help="observed snap / CPA cell in px (default: preset)")
+    p.add_argument("--ransac", type=positive_float, help="PnP RANSAC max_error in px (default: preset)")
+    p.add_argument("--n-matches", type=positive_int, help="matches kept per pair (default: preset)")
+    p.add_argument("--n-features", type=positive_int, help="XFeat* features per image (default: preset)")
     p.add_argument("--sfm", help="SfM model folder (7scenes: hloc triangulated; cambridge: model_train; "
                                  "aachen: 3D model)")
     p.add_argument("--pairs", help="hloc pairs file (default: dataset default or pose-based)")
     p.add_argument("--query-model", help="cambridge: model holding the test images (empty_all) for intrinsics")
-    p.add_argument("--slice", type=int, help="cmu: slice number")
+    p.add_argument("--slice", type=nonnegative_int, help="cmu: slice number")
+    p.add_argument("--map-fraction", type=fraction, default=1.0,
+                   help="keep this random fraction of the map's 3D points (a dropped point loses all its "
+                        "observations): localization against sparser maps")
+    p.add_argument("--map-seed", type=int, default=0, help="seed of --map-fraction's choice")
     p.add_argument("--covis-clustering", action="store_true", help="localize per covisible reference cluster")
     p.add_argument("--json", help="metrics JSON path (default OUT_DIR/metrics.json)")
-    p.add_argument("--out-dir", help="run folder (default outputs/DATASET-SCENE-METHOD-MATCHER)")
+    p.add_argument("--out-dir", help="run folder (default outputs/DATASET-SCENE-METHOD-MATCHER[-mapF])")
     p.add_argument("--cache-dir", help="maps/matches cache (default $DEVILOC_CACHE or ~/.cache/deviloc_jax)")
-    p.add_argument("--shard", help="K/N: run every N-th query from the K-th; merged when all are done")
-    p.add_argument("--pictures", type=int, default=2, help="queries to draw (2D-3D matches), plus camera plot")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start over in --out-dir when it holds a run made with other settings (else refused)")
+    p.add_argument("--shard", type=shard, default=(1, 1), help="K/N: run every N-th query from the K-th; merged when all are done")
+    p.add_argument("--pictures", type=nonnegative_int, default=2, help="queries to draw (2D-3D matches), plus camera plot")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
 
+def _check_args(args) -> None:
+    """Every argument checked before any heavy work (maps take seconds to build)."""
+    from deviloc_jax.errors import UsageError
+
+    if not Path(args.scene).is_dir():
+        raise UsageError(f"--scene {args.scene}: not a folder")
+    need = {"cambridge": ("sfm", "the scene's model_train"), "cmu": ("slice", "the slice number")}
+    if args.dataset in need and getattr(args, need[args.dataset][0]) is None:
+        flag, what = need[args.dataset]
+        raise UsageError(f"{args.dataset} needs --{flag} ({what})")
+    if args.matcher == "topicfm" and not args.matcher_weights:
+        raise UsageError("--matcher topicfm needs --matcher-weights (topicfm_fast.ckpt or the DeViLoc .ckpt)")
+    for flag in ("matcher_weights", "weights", "sfm", "pairs", "query_model"):
+        path = getattr(args, flag)
+        if path is not None and not Path(path).exists():
+            raise UsageError(f"--{flag.replace('_', '-')} {path}: not found")
+
+
 def run(args) -> int:
-    from deviloc_jax.localize import parse_shard
     from deviloc_jax.io import default_cache_dir
 
     from .presets import get_preset
     from .runner import load_dataset, load_pin, make_matcher, run_evaluation
 
+    _check_args(args)
     preset = get_preset(args.dataset, topk=args.topk, image_size=args.image_size, qt_size=args.qt_size,
-                        ransac=args.ransac, n_matches=args.n_matches,
-                        n_features=args.n_features)
+                        ransac=args.ransac, n_matches=args.n_matches, n_features=args.n_features)
     cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
-    kw = {}
-    if args.dataset == "7scenes":
-        kw = {"sfm_dir": args.sfm, "pairs": args.pairs, "topk": preset.topk}
-    elif args.dataset == "cambridge":
-        if not args.sfm:
-            raise SystemExit("cambridge needs --sfm (the scene's model_train)")
-        kw = {"sfm_dir": args.sfm, "pairs": args.pairs, "topk": preset.topk, "query_model_dir": args.query_model}
-    elif args.dataset == "aachen":
-        kw = {"sfm_dir": args.sfm, "pairs": args.pairs}
-    elif args.dataset == "robotcar":
-        kw = {"pairs": args.pairs}
-    elif args.dataset == "cmu":
-        if args.slice is None:
-            raise SystemExit("cmu needs --slice N")
-        kw = {"slice_id": args.slice}
-    evset = load_dataset(args.dataset, args.scene, preset, cache_dir=cache, **kw)
-    matcher = make_matcher(args.matcher, preset, args.matcher_weights)
+    kw = {"7scenes": {"sfm_dir": args.sfm, "pairs": args.pairs, "topk": preset.topk},
+          "cambridge": {"sfm_dir": args.sfm, "pairs": args.pairs, "topk": preset.topk,
+                        "query_model_dir": args.query_model},
+          "aachen": {"sfm_dir": args.sfm, "pairs": args.pairs}, "robotcar": {"pairs": args.pairs},
+          "cmu": {"slice_id": args.slice}}.get(args.dataset, {})
     pin = load_pin(args.weights, args.matcher) if args.method in USES_PIN else None
-    out = Path(args.out_dir or f"outputs/{args.dataset}-{evset.scene}-{args.method}-{args.matcher}")
+    matcher = make_matcher(args.matcher, preset, args.matcher_weights)
+    evset = load_dataset(args.dataset, args.scene, preset, cache_dir=cache, **kw)
+    if not evset.queries:
+        raise UsageError(f"{args.scene}: the {args.dataset} scene has no queries")
+    if args.map_fraction != 1.0:
+        evset.smap = evset.smap.thinned(args.map_fraction, args.map_seed)
+    thin = "" if args.map_fraction == 1.0 else f"-map{args.map_fraction:g}"
+    out = Path(args.out_dir or f"outputs/{args.dataset}-{evset.scene}-{args.method}-{args.matcher}{thin}")
     run_evaluation(evset, method=args.method, matcher=matcher, matcher_name=args.matcher, preset=preset,
-                   out_dir=out, pin=pin, shard=parse_shard(args.shard), cache_dir=cache,
+                   out_dir=out, pin=pin, shard=args.shard, cache_dir=cache,
                    covis_clustering=args.covis_clustering, json_path=args.json, pictures=args.pictures,
-                   progress=not args.no_progress)
+                   progress=not args.no_progress, restart=args.overwrite)
     return 0

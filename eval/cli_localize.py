@@ -2,9 +2,10 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+from deviloc_jax.errors import fraction, positive_float, positive_int, shard, unit_interval
 
 from deviloc_jax.lifting import METHODS, METHODS_HELP, USES_PIN
-from pathlib import Path
 
 
 def register(sub) -> None:
@@ -25,24 +26,30 @@ def register(sub) -> None:
     p.add_argument("--matcher", default="xfeat", choices=["xfeat", "topicfm"])
     p.add_argument("--weights", help="PIN weights (converted folder or .ckpt)")
     p.add_argument("--matcher-weights", help="TopicFM checkpoint (for --matcher topicfm)")
-    p.add_argument("--topk", type=int, default=10)
-    p.add_argument("--image-size", type=int, default=1024, help="matcher long side (px)")
-    p.add_argument("--n-matches", type=int, default=2048)
-    p.add_argument("--qt-size", type=float, default=4.0)
-    p.add_argument("--ransac", type=float, default=12.0, help="PnP RANSAC max_error (px)")
-    p.add_argument("--conf-thr", type=float, default=0.1)
-    p.add_argument("--max-obs", type=int, default=8192)
+    p.add_argument("--topk", type=positive_int, default=10)
+    p.add_argument("--image-size", type=positive_int, default=1024, help="matcher long side (px)")
+    p.add_argument("--n-matches", type=positive_int, default=2048)
+    p.add_argument("--qt-size", type=positive_float, default=4.0)
+    p.add_argument("--ransac", type=positive_float, default=12.0, help="PnP RANSAC max_error (px)")
+    p.add_argument("--conf-thr", type=unit_interval, default=0.1)
+    p.add_argument("--max-obs", type=positive_int, default=8192)
+    p.add_argument("--map-fraction", type=fraction, default=1.0,
+                   help="keep this random fraction of the map's 3D points (their observations go with them)")
+    p.add_argument("--map-seed", type=int, default=0, help="seed of --map-fraction's choice")
     p.add_argument("--covis-clustering", action="store_true")
     p.add_argument("--cache-dir", help="matches cache (default $DEVILOC_CACHE or ~/.cache/deviloc_jax)")
-    p.add_argument("--shard", help="K/N; the results file is written when all shards are done")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start over when OUT's log folder holds a run made with other settings (else refused)")
+    p.add_argument("--shard", type=shard, default=(1, 1), help="K/N; the results file is written when all shards are done")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     from deviloc_jax.datasets.evalset import queries_from_pairs, read_query_list
-    from deviloc_jax.localize import Localizer, merge_shards, parse_shard, poses_of, run_queries
+    from deviloc_jax.errors import UsageError
     from deviloc_jax.io import default_cache_dir
+    from deviloc_jax.localize import Localizer, merge_shards, poses_of, run_queries
     from deviloc_jax.maps import SceneMap
     from deviloc_jax.metrics import write_results
     from deviloc_jax.retrieval import read_pairs
@@ -50,34 +57,43 @@ def run(args) -> int:
     from .presets import Preset
     from .runner import load_pin, localize_config, make_matcher
 
+    for flag in ("map", "images", "queries", "pairs", "weights", "matcher_weights", "query_images"):
+        path = getattr(args, flag)
+        if path is not None and not Path(path).exists():
+            raise UsageError(f"--{flag.replace('_', '-')} {path}: not found")
+    if args.matcher == "topicfm" and not args.matcher_weights:
+        raise UsageError("--matcher topicfm needs --matcher-weights (topicfm_fast.ckpt or the DeViLoc .ckpt)")
+    cams = read_query_list(args.queries)
+    if not cams:
+        raise UsageError(f"--queries {args.queries}: the query list is empty")
+    pairs = read_pairs(args.pairs) if args.pairs else None
+    pin = load_pin(args.weights, args.matcher) if args.method in USES_PIN else (None, None)
     m = Path(args.map)
     smap = SceneMap.load(m) if m.suffix == ".npz" else SceneMap.from_colmap(m, args.images)
     smap.image_dir = Path(args.images)
-    cams = read_query_list(args.queries)
+    if args.map_fraction != 1.0:
+        smap = smap.thinned(args.map_fraction, args.map_seed)
     qdir = Path(args.query_images or args.images)
     preset = Preset(image_size=args.image_size, qt_size=args.qt_size, topk=args.topk, ransac=args.ransac,
                     conf_thr=args.conf_thr, max_obs=args.max_obs, min_obs=10, n_matches=args.n_matches)
     matcher = make_matcher(args.matcher, preset, args.matcher_weights)
-    if args.pairs:
-        pairs = read_pairs(args.pairs)
-    else:
+    if pairs is None:
         from deviloc_jax.retrieval import pairs_from_matcher
 
         pairs = pairs_from_matcher(matcher, {n: qdir / n for n in cams}, {n: smap.image_path(n) for n in smap.names},
                                    args.topk)
     queries = queries_from_pairs(cams, pairs, qdir)
-    pin = load_pin(args.weights, args.matcher) if args.method in USES_PIN else (None, None)
     cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
     loc = Localizer(smap, matcher, localize_config(args.method, preset, args.covis_clustering), *pin,
                     cache_dir=cache)
     out = Path(args.out)
     log_dir = out.with_name(out.stem + "_logs")
-    shard = parse_shard(args.shard)
-    run_queries(loc, queries, log_dir, shard=shard, progress=not args.no_progress)
+    run_queries(loc, queries, log_dir, shard=args.shard, progress=not args.no_progress, restart=args.overwrite)
     try:
         recs = merge_shards(log_dir, queries)
     except RuntimeError as e:
-        print(f"shard {shard[0]}/{shard[1]} done ({e}); run the other shards, then any shard again to merge")
+        print(f"shard {args.shard[0]}/{args.shard[1]} done ({e}); run the other shards, then any shard again "
+              "to merge")
         return 0
     poses = poses_of(recs)
     write_results(out, poses)

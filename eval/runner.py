@@ -97,12 +97,13 @@ def localize_config(method: str, preset: Preset, covis_clustering: bool = False)
 
 def run_evaluation(evset, *, method: str, matcher, matcher_name: str, preset: Preset, out_dir,
                    pin=None, shard=(1, 1), cache_dir=None, covis_clustering: bool = False,
-                   json_path=None, pictures: int = 0, progress: bool = True) -> dict | None:
+                   json_path=None, pictures: int = 0, progress: bool = True, restart: bool = False) -> dict | None:
     """Localizes this shard's queries; when every shard is done, merges them into
     out_dir/results.txt (+ metrics JSON and a table when ground truth exists).
 
-    pin: (params, PINConfig) for deviloc / pin-only. pictures: draw the first n queries'
-    2D-3D matches and, with ground truth, the camera-position plot.
+    pin: (params, PINConfig) for the methods with PIN. pictures: draw the first n queries'
+    2D-3D matches and, with ground truth, the camera-position plot. restart: start over in
+    an out_dir that holds a run with other settings (see `localize.run_queries`).
     Returns the metrics report (None while other shards are unfinished).
     """
     out = Path(out_dir)
@@ -121,7 +122,8 @@ def run_evaluation(evset, *, method: str, matcher, matcher_name: str, preset: Pr
                                out / "pictures" / f"{Path(res.name).stem}_2d3d.png", title=res.name)
             drawn.append(res.name)
 
-    run_queries(loc, evset.queries, out, shard=shard, progress=progress, on_result=draw if pictures else None)
+    run_queries(loc, evset.queries, out, shard=shard, progress=progress, on_result=draw if pictures else None,
+                restart=restart)
     try:
         records = merge_shards(out, evset.queries)
     except RuntimeError as e:

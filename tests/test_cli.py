@@ -27,3 +27,32 @@ def test_each_command_has_help(name, capsys):
 def test_console_script_runs():
     out = subprocess.run([sys.executable, "-m", "deviloc_jax.cli", "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "crosscheck" in out.stdout
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["evaluate", "strecha", "--scene", "x", "--qt-size", "0"], "--qt-size: expected a finite number > 0"),
+    (["evaluate", "strecha", "--scene", "x", "--image-size", "-5"], "--image-size: expected an integer >= 1"),
+    (["evaluate", "strecha", "--scene", "x", "--n-matches", "0"], "--n-matches: expected an integer >= 1"),
+    (["evaluate", "strecha", "--scene", "x", "--map-fraction", "1.5"], "--map-fraction: expected a number in (0, 1]"),
+    (["evaluate", "strecha", "--scene", "x", "--ransac", "nan"], "--ransac: expected a finite number > 0"),
+    (["evaluate", "strecha", "--scene", "x", "--shard", "3/2"], "--shard"),
+    (["localize", "--map", "m", "--images", "i", "--queries", "q", "--out", "o", "--topk", "0"], "--topk"),
+    (["localize", "--map", "m", "--images", "i", "--queries", "q", "--out", "o", "--conf-thr", "1"], "--conf-thr"),
+    (["bench", "--runs", "0"], "--runs: expected an integer >= 1"),
+    (["demo", "--topk", "0"], "--topk"),
+])
+def test_bad_numbers_are_usage_errors(argv, needle, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err
+
+
+def test_expected_errors_print_one_line(tmp_path, capsys):
+    from deviloc_jax.errors import DevilocError
+
+    assert main(["evaluate", "strecha", "--scene", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("deviloc-jax: error: ") and "is not a Strecha scene" in err and len(err.splitlines()) == 1
+    assert issubclass(__import__("deviloc_jax.maps", fromlist=["MapError"]).MapError, DevilocError)

@@ -63,3 +63,26 @@ def test_checkpoint_without_pin_is_skipped_by_cli(ckpt, tmp_path):
     matcher_only = {k: v for k, v in ckpt["state_dict"].items() if k.startswith("model.matcher.")}
     with pytest.raises(CheckpointError, match="no key starts with"):
         params_from_checkpoint({"state_dict": matcher_only})
+
+
+def test_convert_refuses_a_non_empty_output_folder(reference, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    ckpt = str(reference / "deviloc_random.ckpt")
+    assert main(["convert", ckpt, str(out), "--models", "pin"]) == 2
+    assert "not empty; pass --overwrite" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+    assert main(["convert", ckpt, str(out), "--models", "pin", "--overwrite"]) == 0
+    assert (out / "notes.txt").read_text() == "mine" and (out / "pin" / "config.json").is_file()
+
+
+def test_convert_errors_are_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"PK\x03\x04" + b"\0" * 100)
+    assert main(["convert", str(bad), str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("deviloc-jax: error: ") and "truncated or corrupt zip" in err and "Traceback" not in err
+    assert main(["convert", str(bad), str(tmp_path / "o"), "--models", "pin,nope"]) == 2
+    assert "unknown models ['nope']" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

@@ -40,17 +40,37 @@ def test_sevenscenes_splits_poses_depth(datasets):
     assert d.shape == (480, 640) and d.dtype == np.float32 and 0 < d[d > 0].min() and d.max() < 10
 
 
-def test_megadepth_scene_info(datasets):
-    from deviloc_jax.datasets.megadepth import load_scene_info, read_depth
+def test_megadepth_pair_reads_scene_info_without_pickle_code(datasets, tmp_path):
+    """The shared scene_info holds object arrays: they load through the data unpickler, and an
+    npz whose object array would call os.system when unpickled never runs it."""
+    from deviloc_jax.io import UnsafeFileError, load_npz
+    from train.sources import megadepth_pair_samples
 
-    info = load_scene_info(datasets / "megadepth_sample" / "sample.npz")
-    assert info.available() == [1462, 1474]
-    pairs = info.pairs_between(info.available(), min_overlap=0.3)
-    assert pairs.tolist() == [[1474, 1462]]
-    K, T = info.intrinsics[1474], info.poses[1474]
-    assert K.shape == (3, 3) and T.shape == (4, 4)
-    depth = read_depth(info.root / info.depth_paths[1474])
-    assert depth.ndim == 2 and depth.max() > 0
+    samples = megadepth_pair_samples(datasets / "megadepth_sample", long_side=320)
+    assert [s.name for s in samples] == ["megadepth/5122787062_7ef463a806_o.jpg", "megadepth/8583256543_96562c14f2_o.jpg"]
+    assert max(samples[0].image.shape[:2]) == 320 and samples[0].depth.max() > 0
+    marker = tmp_path / "pwned"
+
+    class Evil:
+        def __reduce__(self):
+            import os
+            return (os.system, (f"touch {marker}",))
+
+    evil = tmp_path / "md"
+    shutil.copytree(datasets / "megadepth_sample", evil)
+    info = load_npz(evil / "sample.npz", objects=True)
+    paths = list(info["image_paths"])
+    paths[1474] = Evil()
+    info["image_paths"] = np.array(paths, dtype=object)
+    np.savez(evil / "sample.npz", **info)
+    from deviloc_jax.io import ImageReadError
+
+    with pytest.raises(ImageReadError, match="Record"):
+        megadepth_pair_samples(evil, long_side=320)       # the payload is an inert Record, not a path
+    assert not marker.exists()
+    with pytest.raises(UnsafeFileError, match="pickled Python objects"):
+        load_npz(evil / "sample.npz")                     # objects=False refuses outright
+    assert not marker.exists()
 
 
 @pytest.fixture(scope="module")
@@ -186,4 +206,15 @@ def test_io_errors(tmp_path):
         read_rgb(tmp_path / "bad.jpg")
     cv2.imwrite(str(tmp_path / "g.png"), np.array([[10, 200]], np.uint8))
     assert read_rgb(tmp_path / "g.png").shape == (1, 2, 3)
+    (tmp_path / "empty.jpg").write_bytes(b"")
+    with pytest.raises(ImageReadError, match="empty file"):
+        read_rgb(tmp_path / "empty.jpg")
+    img = np.random.default_rng(0).integers(0, 255, (64, 96, 3), np.uint8)
+    for ext in (".jpg", ".png"):
+        ok, buf = cv2.imencode(ext, img)
+        (tmp_path / f"whole{ext}").write_bytes(buf.tobytes())
+        (tmp_path / f"cut{ext}").write_bytes(buf.tobytes()[: len(buf) * 2 // 3])
+        assert read_rgb(tmp_path / f"whole{ext}").shape == (64, 96, 3)
+        with pytest.raises(ImageReadError, match="truncated"):
+            read_rgb(tmp_path / f"cut{ext}")
     shutil.rmtree(tmp_path)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from deviloc_jax.lifting import lift_observed
-from deviloc_jax.localize import (LocalizeConfig, Localizer, Query, merge_shards, parse_shard,
+from deviloc_jax.localize import (LocalizeConfig, Localizer, Query, merge_shards,
                                   poses_of, run_queries)
 from deviloc_jax.maps import Camera, SceneMap, qvec_to_rotmat
 from deviloc_jax.matching import MatchSet
@@ -50,6 +50,8 @@ class World:
         self.extra = self.extra[keep]
         self.ids = {n: i for i, n in enumerate(self.poses)}
         self.dir = tmp
+        for n, i in self.ids.items():           # files exist (the match cache hashes their contents)
+            (tmp / n).write_bytes(bytes([i]) * 16)
         obs_xy, obs_ids = {}, {}
         for n in ("r0.png", "r1.png", "r2.png"):
             uv, ok = _project(self.poses[n], self.sfm)
@@ -68,6 +70,7 @@ class ExactMatcher:
     """Matches = projections of every scene point visible in both images (padded)."""
 
     name, dim_feat, n_matches = "exact", 8, N_MATCHES
+    config, weights_digest = ("exact", N_MATCHES), "none"
 
     def __init__(self, world):
         self.world, self.calls = world, {"extract": 0, "match": 0}
@@ -107,8 +110,8 @@ def pin():
 
 
 def _cfg(method, **kw):
-    return LocalizeConfig(method=method, topk=4, qt_size=0.5, max_obs=300, min_obs=10,
-                          pnp=PnPOptions(max_error=2.0), **kw)
+    return LocalizeConfig(**{"method": method, "topk": 4, "qt_size": 0.5, "max_obs": 300, "min_obs": 10,
+                             "pnp": PnPOptions(max_error=2.0), **kw})
 
 
 def test_baseline_exact_pose_and_view_padding(world):
@@ -214,9 +217,13 @@ def test_cache_features_once_resume_and_shards(world, tmp_path):
     log = [json.loads(x) for x in (tmp_path / "run" / "log_1-of-1.jsonl").read_text().splitlines()]
     assert set(log[0]) == {"name", "T", "refs", "n_matches", "n_2d3d", "n_inliers", "timings", "counts", "seconds",
                            "error"}
-    assert parse_shard("2/3") == (2, 3)
-    with pytest.raises(ValueError, match="K/N"):
-        parse_shard("2")
+    from argparse import ArgumentTypeError
+
+    from deviloc_jax.errors import shard
+
+    assert shard("2/3") == (2, 3)
+    with pytest.raises(ArgumentTypeError, match="K/N"):
+        shard("2")
     run_queries(loc, queries[:1], tmp_path / "partial", shard=(1, 2), progress=False)
     with pytest.raises(RuntimeError, match="unfinished shards"):
         merge_shards(tmp_path / "partial", queries)
@@ -230,6 +237,7 @@ def test_covisibility_clustering_keeps_best_cluster(world):
                       {**world.smap.obs_ids, "r3.png": np.arange(250, 270)}, world.dir)
     world.poses["r3.png"] = world.poses["q1.png"]
     world.ids["r3.png"] = len(world.ids)
+    (world.dir / "r3.png").write_bytes(bytes([world.ids["r3.png"]]) * 16)
     loc = Localizer(lonely, ExactMatcher(world), _cfg("baseline", covis_clustering=True), read_image=world.read_image)
     q = world.queries(refs=("r3.png", "r0.png", "r1.png"))[0]
     assert lonely.covisibility_clusters(q.refs) == [["r0.png", "r1.png"], ["r3.png"]]
@@ -298,3 +306,61 @@ def test_features_extracted_once_with_many_references(world, pin):
     loc = Localizer(world.smap, m, _cfg("pin-only"), *pin, feature_cache_size=1, read_image=world.read_image)
     loc.localize(world.queries()[0])
     assert m.calls["extract"] == 4  # query + 3 references, none re-extracted for PIN sampling
+
+
+def test_resume_only_with_the_same_settings(world, tmp_path):
+    from deviloc_jax.localize import RunMismatch
+
+    def run(cfg, cache="cache", restart=False):
+        loc = Localizer(world.smap, ExactMatcher(world), cfg, cache_dir=tmp_path / cache, read_image=world.read_image)
+        return run_queries(loc, world.queries(), tmp_path / "run", progress=False, restart=restart)
+
+    first = run(_cfg("baseline"))
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["localize"]["pnp"]["max_error"] == 2.0
+    assert run(_cfg("baseline")) == first                          # same settings: resumed as is
+    other = _cfg("baseline", pnp=PnPOptions(max_error=8.0))
+    with pytest.raises(RunMismatch, match=r"other settings \(localize\)"):
+        run(other)
+    with pytest.raises(RunMismatch, match="match_cache"):
+        run(_cfg("baseline"), cache="fresh")
+    redone = run(other, restart=True)
+    assert set(redone) == set(first)
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["localize"]["pnp"]["max_error"] == 8.0
+    # a query image replaced by another file is a different run too
+    (world.dir / "q0.png").write_bytes(b"\x07" * 16)
+    try:
+        with pytest.raises(RunMismatch, match="queries"):
+            run(other)
+    finally:
+        (world.dir / "q0.png").write_bytes(bytes([world.ids["q0.png"]]) * 16)
+
+
+def test_match_cache_keys_on_content_and_matcher_settings(world, tmp_path):
+    from deviloc_jax.localize import match_cache_name
+
+    class Configured(ExactMatcher):
+        def __init__(self, world, config=("exact", N_MATCHES), weights="w0"):
+            super().__init__(world)
+            self.config, self.weights_digest = config, weights
+
+    def matched(m):
+        loc = Localizer(world.smap, m, _cfg("baseline"), cache_dir=tmp_path, read_image=world.read_image)
+        loc.match(world.queries()[0], "r0.png", {})
+        return m.calls["match"]
+
+    assert matched(Configured(world)) == 1
+    assert matched(Configured(world)) == 0                                   # cached
+    assert matched(Configured(world, config=("exact", 256))) == 1            # another match count
+    assert matched(Configured(world, config=("exact", N_MATCHES, 0.5))) == 1  # another threshold
+    assert matched(Configured(world, weights="w1")) == 1                     # another weights file
+    (world.dir / "r0.png").write_bytes(b"\x09" * 16)                       # the reference image replaced
+    try:
+        assert matched(Configured(world)) == 1
+    finally:
+        (world.dir / "r0.png").write_bytes(bytes([world.ids["r0.png"]]) * 16)
+    assert matched(Configured(world)) == 0                                   # the original content again
+    from deviloc_jax.models.xfeat import PRESETS, XFeatStarMatcher
+
+    xf = XFeatStarMatcher.__new__(XFeatStarMatcher)
+    xf.config, xf.n_matches, xf.weights_digest = PRESETS["xfeat_star"], 8192, "abc"
+    assert match_cache_name(xf).startswith("xfeat-s1024-n8192-")

@@ -49,6 +49,30 @@ def test_observed_padding_and_subsampling(maupertuis):
         maupertuis.observed("nope.jpg", 10)
 
 
+def test_thinned_map_is_seeded_and_drops_whole_tracks(maupertuis):
+    import dataclasses
+
+    # label every point by its index (x coordinate): the model has repeated coordinates
+    m = dataclasses.replace(maupertuis, points3d=np.c_[np.arange(1039.0), maupertuis.points3d[:, 1:]])
+    thin = m.thinned(0.1, seed=3)
+    assert len(thin.points3d) == round(0.1 * 1039)
+    again, other = m.thinned(0.1, seed=3), m.thinned(0.1, seed=4)
+    np.testing.assert_array_equal(again.points3d, thin.points3d)
+    assert not np.array_equal(other.points3d, thin.points3d)
+    # every kept point keeps all its observations, a dropped one keeps none
+    kept = thin.points3d[:, 0].astype(int)
+    for n in m.names:
+        want = np.isin(m.obs_ids[n], kept)
+        assert 0 < want.sum() < len(want)
+        np.testing.assert_array_equal(thin.obs_xy[n], m.obs_xy[n][want])
+        np.testing.assert_array_equal(thin.points3d[thin.obs_ids[n]], m.points3d[m.obs_ids[n][want]])
+    assert thin.names == m.names and thin.poses.keys() == m.poses.keys()
+    assert len(maupertuis.thinned(1.0).points3d) == 1039
+    for bad in (0.0, -0.5, 1.5, float("nan")):
+        with pytest.raises(MapError, match="map fraction"):
+            maupertuis.thinned(bad)
+
+
 def test_subset_covisibility_and_roundtrips(maupertuis, tmp_path):
     sub = maupertuis.subset(["00.jpg", "02.jpg"])
     assert sub.names == ["00.jpg", "02.jpg"]
@@ -113,3 +137,42 @@ def test_sift_map_from_known_poses_is_cached(datasets, tmp_path):
     np.testing.assert_array_equal(again.points3d, smap.points3d)
     with pytest.raises(MapError, match="not found"):
         build_sift_map(scene.image_dir, ["missing.jpg", names[0]], scene.cameras, scene.poses, opts, tmp_path)
+
+
+def test_broken_inputs_are_named(datasets, tmp_path):
+    import shutil
+
+    from deviloc_jax.datasets.evalset import read_query_list
+    from deviloc_jax.datasets.strecha import read_camera_file
+    from deviloc_jax.io import ImageReadError
+
+    model = tmp_path / "model"
+    shutil.copytree(datasets / "maupertuis_colmap" / "reconstruction", model)
+    text = (model / "images.txt").read_text()
+    (model / "images.txt").write_text(text[: len(text) // 3])
+    with pytest.raises(MapError, match="cannot read the COLMAP model .* truncated or malformed"):
+        SceneMap.from_colmap(model, datasets / "maupertuis_colmap" / "images")
+    # a zero-byte map image: named before pycolmap sees it
+    imgs = tmp_path / "imgs"
+    shutil.copytree(datasets / "maupertuis_colmap" / "images", imgs)
+    (imgs / "02.jpg").write_bytes(b"")
+    cams = {n: Camera("PINHOLE", 1919, 1079, (1000.0, 1000.0, 960.0, 540.0)) for n in ("00.jpg", "02.jpg")}
+    with pytest.raises(ImageReadError, match="02.jpg is an empty file"):
+        build_sift_map(imgs, ["00.jpg", "02.jpg"], cams, {n: np.eye(4) for n in cams}, cache_dir=tmp_path / "c")
+    # Strecha camera files: NaN focal, a non-rotation, an infinite centre
+    good = (datasets / "strecha" / "fountain-P11" / "gt_dense_cameras" / "0000.jpg.camera").read_text().splitlines()
+    cases = {"nan_focal": (0, "nan 0 760.3"), "not_rotation": (4, "2 0 0"), "inf_centre": (7, "inf 0 0")}
+    for name, (line, value) in cases.items():
+        lines = list(good)
+        lines[line] = value
+        f = tmp_path / f"{name}.camera"
+        f.write_text("\n".join(lines) + "\n")
+        with pytest.raises(MapError, match=f"{name}.camera"):
+            read_camera_file(f)
+    q = tmp_path / "queries.txt"
+    q.write_text("a.jpg PINHOLE 640 480 500 500 320 240\nb.jpg PINHOLE 640 480 nan 500 320 240\n")
+    with pytest.raises(MapError, match="queries.txt:2: PINHOLE camera has non-finite parameters"):
+        read_query_list(q)
+    q.write_text("a.jpg SIMPLE_PINHOLE 640 480 -5 320 240\n")
+    with pytest.raises(MapError, match="non-positive focal"):
+        read_query_list(q)

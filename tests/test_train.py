@@ -13,7 +13,8 @@ import jax
 import numpy as np
 import pytest
 
-from deviloc_jax.datasets.megadepth_train import MegaDepth2D3D, MegaDepthError, Record, read_depth_h5
+from deviloc_jax.datasets.megadepth_train import MegaDepth2D3D, MegaDepthError, read_depth_h5
+from deviloc_jax.io import Record
 from train import data, features, sources, step
 from train.config import TrainConfig, load_config
 from train.loop import fit
@@ -244,6 +245,21 @@ def test_checkpoint_resume_equals_uninterrupted(cache, tmp_path):
     step4 = [r for r in logs if r["event"] == "train" and r["step"] == 4][0]
     full4 = [r for r in full_logs if r["event"] == "train" and r["step"] == 4][0]
     assert step4["loss"] == full4["loss"]
+    # a damaged newest checkpoint: resume falls back to the one before and says so
+    files = sorted((p for p in (tmp_path / "split" / "checkpoints" / "4").rglob("*") if p.is_file()),
+                   key=lambda p: p.stat().st_size)
+    files[-1].write_bytes(files[-1].read_bytes()[: files[-1].stat().st_size // 2])
+    from train.checkpoints import Checkpoints
+
+    ck = Checkpoints(tmp_path / "split" / "checkpoints", 2)
+    template = step.init_state(cfg, 2)
+    _, meta, at, skipped = ck.restore_intact(template)
+    assert at == 3 and [s for s, _ in skipped] == [4] and meta["config"]["max_steps"] == 4
+    ck.close()
+    again = fit(cfg, tmp_path / "split", None, resume=True, cache_root=root, progress=False)
+    assert again["step"] == 4
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(_params(tmp_path / "split"))):
+        np.testing.assert_array_equal(x, y)
 
 
 _SHARDED = textwrap.dedent("""
@@ -305,6 +321,11 @@ def test_config_files_and_presets(tmp_path):
         TrainConfig.from_dict({"learning_rate": 1})
     with pytest.raises(ValueError, match="neither a preset"):
         load_config("nope")
+    f.write_text(json.dumps({"base": "tiny", "lr": "fast"}))
+    with pytest.raises(ValueError, match="'lr' must be float, got 'fast'"):
+        load_config(str(f))
+    with pytest.raises(ValueError, match="batch_size"):
+        TrainConfig(batch_size=0)
 
 
 def test_shipped_pin_loads_and_fits_the_xfeat_preset():

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from deviloc_jax.errors import nonnegative_int
 
 
 def register(subparsers) -> None:
@@ -25,7 +26,7 @@ def register(subparsers) -> None:
     p.add_argument("--workdir", default="runs/pin", help="run directory (checkpoints, metrics, cache)")
     p.add_argument("--cache", default=None, help="feature cache directory (default WORKDIR/cache)")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --workdir")
-    p.add_argument("--max-steps", type=int, default=None, help="override the number of steps")
+    p.add_argument("--max-steps", type=nonnegative_int, default=None, help="override the number of steps")
     p.add_argument("--init", default=None, metavar="DIR",
                    help="start from these PIN params (another run's pin_final or shipped weights)")
     p.add_argument("--export", default=None, metavar="DIR",

@@ -12,6 +12,11 @@ Presets:
              features, 2 of 4 co-visible references, 512 matches and 512 observed points
              per view, 5 epochs (430 steps of 2 queries) with the decay at epochs 3 and 4
              (upstream's rule, shortened).
+  real       real posed images (train/public_data.py, `deviloc-jax fetch-data`): HoloLens
+             frames with measured depth, DTU scan 65 with labels triangulated from the known
+             poses, plus the 7-Scenes frames; validation on instant-ngp's fox and the
+             MegaDepth pair (scenes never trained on). XFeat* features, SIFT maps from the
+             poses as observed points, images at 640 px.
   tiny       a smoke run for tests: 2 small synthetic scenes, oracle matches, a few steps.
 """
 from __future__ import annotations
@@ -27,9 +32,12 @@ class TrainConfig:
     """Everything a training run depends on (saved next to its checkpoints).
 
     Data
-      source: "synthetic" | "megadepth" (upstream preprocessed layout under `data`).
-      data: dataset root (megadepth) or None; train_scenes / val_scenes: its scene ids
-        (empty: the first 90 % of the index's scenes train, the rest validate).
+      source: "synthetic" | "posed" (posed image sets, train/scenes.py) | "megadepth"
+        (upstream preprocessed layout under `data`).
+      data: dataset root (megadepth) or None; train_scenes / val_scenes: megadepth scene ids
+        (empty: the first 90 % of the index's scenes train, the rest validate), or for "posed"
+        public scene names (train/public_data.py) or folders of any `datasets.posed` layout.
+      max_side: long side posed images are prepared at (undistorted, resized; "posed").
       matcher: "xfeat" | "topicfm" | "oracle" (ground-truth matches with patch features;
         for tests and debugging only); matcher_weights: the TopicFM checkpoint (topicfm_fast.ckpt
         or the DeViLoc .ckpt; XFeat* fetches its own weights).
@@ -77,6 +85,7 @@ class TrainConfig:
     n_obs: int = 512
     min_obs: int = 50
     img_size: int = 864
+    max_side: int = 640
     depth_hw: tuple[int, int] = (480, 640)
     batch_size: int = 2
     epochs: int = 50
@@ -97,6 +106,24 @@ class TrainConfig:
     keep_checkpoints: int = 3
     pnp_max_error: float = 8.0
     pin_overrides: tuple[tuple[str, int], ...] = ()
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            value, default = getattr(self, f.name), f.default
+            if default is None and value is None:
+                continue
+            want = type(default) if default is not None else (int if f.name == "max_steps" else str)
+            ok = (isinstance(value, (int, float)) and not isinstance(value, bool) if want is float
+                  else isinstance(value, int) and not isinstance(value, bool) if want is int
+                  else isinstance(value, want))
+            if not ok:
+                raise ValueError(f"training config {f.name!r} must be {want.__name__}, got {value!r}")
+        positive = ("n_refs", "n_matches", "n_obs", "img_size", "max_side", "batch_size", "epochs", "val_every",
+                    "ckpt_every", "log_every", "keep_checkpoints", "lr", "qt_size", "pnp_max_error")
+        bad = [k for k in positive if not getattr(self, k) > 0]
+        if bad or not 0 <= self.obs_dropout < 1 or (self.max_steps is not None and self.max_steps < 0):
+            raise ValueError(f"training config: {bad or ['obs_dropout or max_steps']} out of range "
+                             f"(positive numbers; obs_dropout in [0, 1); max_steps >= 0)")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -129,6 +156,12 @@ PRESETS: dict[str, TrainConfig] = {
         log_every=50, pnp_max_error=5.0, obs_dropout=0.0),
     "synthetic": TrainConfig(n_scenes=16, n_val_scenes=3, scene_views=(7, 3), epochs=5, lr_milestones=(3, 4),
                              val_every=100, ckpt_every=50, log_every=10),
+    "real": TrainConfig(
+        source="posed", train_scenes=("hololens-000", "dtu-scan65"), val_scenes=("fox",),
+        real_sources=("7scenes", "megadepth_pair"), n_refs=2, random_topk=True, n_matches=1024, n_obs=1024,
+        min_obs=50, img_size=640, max_side=640, depth_hw=(640, 640), batch_size=2, epochs=12, lr=5e-4,
+        lr_milestones=(6, 9), qt_size=2.0, val_every=200, ckpt_every=100, log_every=10, pnp_max_error=8.0,
+        obs_dropout=0.1),
     "tiny": TrainConfig(
         matcher="oracle", n_scenes=2, n_val_scenes=1, scene_views=(5, 3), image_hw=(96, 128),
         depth_hw=(96, 128), real_sources=(), n_matches=96, n_obs=64, min_obs=8, batch_size=2, epochs=2,

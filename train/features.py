@@ -29,6 +29,7 @@ import numpy as np
 from deviloc_jax.datasets import QuerySample, pad_points
 from deviloc_jax.datasets.megadepth_train import resize_long_side
 from deviloc_jax.io import atomic_savez, atomic_write_text
+from deviloc_jax.maps import Camera
 
 from .config import TrainConfig
 
@@ -67,9 +68,40 @@ def _pad_depth(depth: np.ndarray, hw: tuple[int, int], name: str) -> np.ndarray:
     return out
 
 
-def _query_arrays(sample: QuerySample, cfg: TrainConfig) -> dict:
+def _query_arrays(sample: QuerySample, cfg: TrainConfig, depth: np.ndarray | None = None) -> dict:
+    depth = sample.depth if depth is None else depth
     return {"q_K": np.asarray(sample.K, np.float32), "q_T": np.asarray(sample.T, np.float32),
-            "q_depth": _pad_depth(np.asarray(sample.depth, np.float32), tuple(cfg.depth_hw), sample.name)}
+            "q_depth": _pad_depth(np.asarray(depth, np.float32), tuple(cfg.depth_hw), sample.name)}
+
+
+def _pinhole(K: np.ndarray, image: np.ndarray) -> Camera:
+    """A PINHOLE Camera (COLMAP convention) of a matcher-convention K and its image."""
+    K = np.asarray(K, np.float64) + np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
+    return Camera.pinhole(K, image.shape[1], image.shape[0])
+
+
+def triangulated_depth(sample: QuerySample, kq, kr, valid) -> np.ndarray:
+    """Sparse query depth labels where the query has none measured: each match triangulated
+    with the query's known pose and the references it links (at least 3 views: the query ray
+    and 2 references; `lifting.triangulate_matches` with its checks), its camera-frame z
+    written at the match's query pixel (rounded half to even, as the loss samples it).
+
+    kq, kr: [V, N, 2] (query / reference pixels of the sample's images); valid: [V, N].
+    Returns [H, W] float32, 0 where no label.
+    """
+    from deviloc_jax.lifting import TriangulationConfig, triangulate_matches
+
+    H, W = sample.image.shape[:2]
+    tri = triangulate_matches(kq, kr, valid, [_pinhole(r.K, r.image) for r in sample.refs],
+                              np.stack([r.T for r in sample.refs]), TriangulationConfig(min_views=3),
+                              query=(_pinhole(sample.K, sample.image), sample.T))
+    T = np.asarray(sample.T, np.float64)
+    z = (tri.pts3d[tri.ok] @ T[:3, :3].T + T[:3, 3])[:, 2]
+    px = np.round(np.asarray(kq, np.float64)[tri.ok]).astype(np.int64)
+    inside = (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H) & (z > 0)
+    depth = np.zeros((H, W), np.float32)
+    depth[px[inside, 1], px[inside, 0]] = z[inside]
+    return depth
 
 
 def featurize(sample: QuerySample, matcher, cfg: TrainConfig, rng: np.random.Generator,
@@ -115,7 +147,8 @@ def featurize(sample: QuerySample, matcher, cfg: TrainConfig, rng: np.random.Gen
         for k in FEATURE_KEYS:
             per_ref[k].append(vals[k])
     out = {k: np.stack(v) for k, v in per_ref.items()}
-    return out | _query_arrays(sample, cfg)
+    labels = None if sample.depth is not None else triangulated_depth(sample, out["kq"], out["kr"], out["valid"])
+    return out | _query_arrays(sample, cfg, labels)
 
 
 def _to_original(xy: np.ndarray, scale: np.ndarray) -> np.ndarray:
@@ -181,6 +214,9 @@ def cache_key(cfg: TrainConfig, split: str) -> str:
     fields = ("source", "data", "matcher", "pin", "n_scenes", "n_val_scenes", "scene_views", "image_hw",
               "real_sources", "n_refs", "random_topk", "n_matches", "n_obs", "min_obs", "img_size", "depth_hw", "seed")
     d = {k: cfg.to_dict()[k] for k in fields} | {"split": split, "format": 1}
+    if cfg.source == "posed":
+        d |= {"scenes": list(cfg.train_scenes if split == "train" else cfg.val_scenes), "max_side": cfg.max_side,
+              "labels": 1}
     if cfg.matcher_weights:
         d["matcher_weights"] = cfg.matcher_weights
     return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
@@ -197,7 +233,7 @@ def build_cache(cfg: TrainConfig, split: str, cache_root: Path, datasets_root: P
     if done.exists():
         return [out / n for n in json.loads(done.read_text())["files"]]
     out.mkdir(parents=True, exist_ok=True)
-    names, samples_of = _sample_source(cfg, split, datasets_root)
+    names, samples_of = _sample_source(cfg, split, datasets_root, Path(cache_root))
     matcher = make_matcher(cfg)
     files, memo = [], {}
     for i in tqdm(range(len(names)), desc=f"features {split}", disable=not progress):
@@ -211,15 +247,15 @@ def build_cache(cfg: TrainConfig, split: str, cache_root: Path, datasets_root: P
     return files
 
 
-def _sample_source(cfg: TrainConfig, split: str, datasets_root: Path | None):
+def _sample_source(cfg: TrainConfig, split: str, datasets_root: Path | None, cache_root: Path):
     """(names, i -> QuerySample) for a split of cfg.source."""
     from . import sources
 
-    if cfg.source == "synthetic":
-        samples = sources.build_samples(cfg, split, datasets_root)
+    if cfg.source in ("synthetic", "posed"):
+        samples = sources.build_samples(cfg, split, datasets_root, cache_root)
         return [s.name for s in samples], samples.__getitem__
     if cfg.source == "megadepth":
         ds, ids = sources.megadepth_samples(cfg, split)
         names = ["/".join(map(str, ds.items[i])) for i in ids]
         return names, lambda i: ds.load(ids[i], np.random.default_rng([cfg.seed, i]))
-    raise ValueError(f"unknown source {cfg.source!r}: 'synthetic' or 'megadepth'")
+    raise ValueError(f"unknown source {cfg.source!r}: 'synthetic', 'posed' or 'megadepth'")

@@ -97,7 +97,12 @@ def fit(cfg: TrainConfig, workdir: str | Path, datasets_root: Path | None, resum
             raise ValueError(f"--init {init}: PIN config {init_cfg} differs from the run's {pin_config(cfg)}")
         state = state._replace(params=jax.tree_util.tree_map(jax.numpy.asarray, params))
     if resume and ckpt.latest_step() is not None:
-        state, meta = ckpt.restore(state)
+        state, meta, step, skipped = ckpt.restore_intact(state)
+        for bad, reason in skipped:
+            print(f"resume: checkpoint step {bad} is unreadable ({reason}); moved it to "
+                  f"{ckpt.directory.name}_damaged/")
+        if skipped:
+            print(f"resume: continuing from step {step}")
         state = jax.tree_util.tree_map(jax.numpy.asarray, state)
         batches.position = (int(meta["epoch"]), int(meta["index"]))
     mesh = data_mesh() if jax.device_count() > 1 else None

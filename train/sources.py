@@ -18,7 +18,8 @@ import numpy as np
 
 from deviloc_jax.datasets import QuerySample, RefView
 from deviloc_jax.datasets.megadepth_train import read_depth_h5
-from deviloc_jax.io import read_rgb
+from deviloc_jax.io import load_npz, read_rgb
+from deviloc_jax.maps import check_pose
 
 from .config import TrainConfig
 
@@ -122,11 +123,12 @@ def megadepth_pair_samples(root: str | Path, long_side: int = 640, seed: int = 0
     Images and depth are resized to long_side (depth nearest) and K scaled accordingly.
     """
     root = Path(root)
-    info = np.load(root / "sample.npz", allow_pickle=True)
+    info = load_npz(root / "sample.npz", objects=True)   # object arrays, read without running code
     views = []
     for i in (1474, 1462):
-        image = read_rgb(root / str(info["image_paths"][i]))
-        depth = read_depth_h5(root / str(info["depth_paths"][i]))
+        image_path, depth_path = str(info["image_paths"][i]), str(info["depth_paths"][i])
+        image = read_rgb(root / image_path)
+        depth = read_depth_h5(root / depth_path)
         H, W = image.shape[:2]
         r = long_side / max(H, W)
         w, h = round(W * r), round(H * r)
@@ -135,8 +137,9 @@ def megadepth_pair_samples(root: str | Path, long_side: int = 640, seed: int = 0
         K[1] *= h / H
         image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
         depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
-        views.append((f"megadepth/{info['image_paths'][i]}", image, K.astype(np.float32),
-                      np.asarray(info["poses"][i], np.float32), depth))
+        views.append((f"megadepth/{image_path}", image, K.astype(np.float32),
+                      check_pose(np.asarray(info["poses"][i], np.float64), f"{root / 'sample.npz'} poses[{i}]")
+                      .astype(np.float32), depth))
     return _rgbd_samples(views, 1, np.random.default_rng(seed))
 
 
@@ -192,11 +195,42 @@ def megadepth_samples(cfg: TrainConfig, split: str):
     return ds, [i for i, (sid, _) in enumerate(ds.items) if sid in keep]
 
 
-def build_samples(cfg: TrainConfig, split: str, datasets_root: Path | None) -> list[QuerySample]:
-    """All in-memory QuerySamples of a split for the synthetic source (+ real_sources)."""
-    if cfg.source != "synthetic":
-        raise ValueError(f"build_samples handles source 'synthetic'; got {cfg.source!r}")
-    samples = synthetic_samples(cfg, split)
+def posed_samples(cfg: TrainConfig, split: str, cache_root: Path) -> list[QuerySample]:
+    """The posed-image scenes of a split (cfg.train_scenes / cfg.val_scenes): names of
+    train/public_data.py's scenes (fetched with `deviloc-jax fetch-data`) or folders of any
+    `datasets.posed` layout. Each is prepared at cfg.max_side, mapped with SIFT from its poses
+    and turned into one query per image (train/scenes.py)."""
+    from deviloc_jax.datasets.posed import read_posed
+
+    from .public_data import SCENES, scene_dir
+    from .scenes import prepare_scene, scene_map, scene_samples
+
+    out = []
+    for spec in (cfg.train_scenes if split == "train" else cfg.val_scenes):
+        if spec in SCENES:
+            path, every = scene_dir(spec), SCENES[spec].every
+            if not path.is_dir():
+                raise FileNotFoundError(f"public scene {spec!r} is not in the cache ({path}): run "
+                                        f"`deviloc-jax fetch-data {spec}` first")
+        else:
+            path, every = Path(spec), 1
+        name = spec if spec in SCENES else Path(spec).name
+        posed = prepare_scene(read_posed(path), Path(cache_root) / "prepared" / name, cfg.max_side, every)
+        smap = scene_map(posed, Path(cache_root))
+        n_cand = cfg.n_refs * (2 if cfg.random_topk and split == "train" else 1)
+        out += scene_samples(posed, smap, n_cand, prefix=name, min_obs=cfg.min_obs)
+    return out
+
+
+def build_samples(cfg: TrainConfig, split: str, datasets_root: Path | None,
+                  cache_root: Path | None = None) -> list[QuerySample]:
+    """All in-memory QuerySamples of a split: the synthetic or posed source, plus real_sources."""
+    if cfg.source == "synthetic":
+        samples = synthetic_samples(cfg, split)
+    elif cfg.source == "posed":
+        samples = posed_samples(cfg, split, Path(cache_root))
+    else:
+        raise ValueError(f"build_samples handles sources 'synthetic' and 'posed'; got {cfg.source!r}")
     if datasets_root is not None:
         if split == "train" and "7scenes" in cfg.real_sources:
             samples += sevenscenes_samples(datasets_root / "7scenes_stairs_sample", cfg.n_refs)

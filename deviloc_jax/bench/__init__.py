@@ -11,6 +11,7 @@ import json
 import time
 from dataclasses import asdict, dataclass
 from typing import Callable
+from deviloc_jax.errors import positive_int
 
 import numpy as np
 
@@ -94,7 +95,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Run benchmarks (median of repeated runs after warm-up) and "
                                    "print a table; --json writes the records.")
     p.add_argument("--only", default=None, help="comma-separated record names; known: " + ", ".join(BENCHES))
-    p.add_argument("--runs", type=int, default=10, help="timed runs per benchmark (default 10)")
+    p.add_argument("--runs", type=positive_int, default=10, help="timed runs per benchmark (default 10)")
     p.add_argument("--json", default=None, help="write the records as a JSON list to this file")
     p.set_defaults(func=run)
 

@@ -101,7 +101,7 @@ def bf16_drift(h: int = 480, w: int = 640, runs: int = 3) -> dict:
     out, times = {}, {}
     for tag, dtype in (("fp32", None), ("bf16", jnp.bfloat16)):
         m, g0, g1, scale, _ = bench_pair(h, w, dtype)
-        model = TopicFM(m.cfg, dtype=dtype)
+        model = TopicFM(m.config, dtype=dtype)
         dense = jax.jit(lambda p, *a: model.apply({"params": p}, *a, method=TopicFM.match))
 
         def pair():

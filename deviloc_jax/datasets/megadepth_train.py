@@ -24,12 +24,7 @@ for the matcher with `resize_long_side` (upstream img_size 864) and scale keypoi
 """
 from __future__ import annotations
 
-import builtins
-import collections
-import importlib
-import io
 import os
-import pickle
 from pathlib import Path
 from typing import Any
 
@@ -37,83 +32,22 @@ import cv2
 import numpy as np
 
 from deviloc_jax.datasets import QuerySample, RefView, pad_points
-from deviloc_jax.io import read_rgb
+from deviloc_jax.io import UnsafeFileError, load_pickled_npy, read_rgb
+
+from ..errors import DevilocError
 
 _REQUIRED = ("img_path", "depth_path", "K", "R", "t", "pt3d_ids", "pts2d", "topk")
 
-_NUMPY_GLOBALS = {
-    ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
-    ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
-    ("numpy", "ndarray"), ("numpy", "dtype"),
-}
-_BUILTINS = {"dict", "list", "tuple", "set", "frozenset", "int", "float", "bool", "str", "bytes", "complex"}
-
-
-class MegaDepthError(ValueError):
+class MegaDepthError(DevilocError, ValueError):
     """The preprocessed MegaDepth data is missing, malformed or unusable."""
 
 
-class Record:
-    """An object of an unknown pickled class: its attributes, nothing else (never runs code)."""
-
-    _class = ""
-
-    def __new__(cls, *args, **kwargs):
-        obj = object.__new__(cls)
-        obj.__dict__["_args"] = args
-        return obj
-
-    def __setstate__(self, state):
-        if isinstance(state, tuple) and len(state) == 2:   # (dict, slots)
-            state = {**(state[0] or {}), **(state[1] or {})}
-        if isinstance(state, dict):
-            self.__dict__.update(state)
-
-    def __setitem__(self, key, value):                       # dict subclasses (EasyDict, ...)
-        self.__dict__[key] = value
-
-    def __repr__(self):
-        return f"Record({self._class})"
-
-
-class _RestrictedUnpickler(pickle.Unpickler):
-    def find_class(self, module, name):
-        if (module, name) in _NUMPY_GLOBALS:
-            if module.startswith("numpy.core"):          # numpy 1.x pickles; same objects in numpy 2
-                module = "numpy._core" + module[len("numpy.core"):] if hasattr(np, "_core") else module
-            return getattr(importlib.import_module(module), name)
-        if module == "builtins" and name in _BUILTINS:
-            return getattr(builtins, name)
-        if module == "collections" and name == "OrderedDict":
-            return collections.OrderedDict
-        return type(name, (Record,), {"_class": f"{module}.{name}", "__module__": __name__})
-
-
-def load_pickled_npy(path: str | os.PathLike) -> Any:
-    """An object .npy file (what np.save writes for dicts) read without running code from it.
-
-    Returns the stored object (`.item()` of a 0-d object array), or the array itself.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise MegaDepthError(f"missing file {path}")
-    with open(path, "rb") as f:
-        try:
-            version = np.lib.format.read_magic(f)
-            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                           else np.lib.format.read_array_header_2_0)
-            shape, _, dtype = read_header(f)
-        except ValueError as e:
-            raise MegaDepthError(f"{path} is not a .npy file: {e}") from e
-        if not dtype.hasobject:
-            return np.lib.format.read_array(io.BytesIO(path.read_bytes()))
-        try:
-            arr = _RestrictedUnpickler(f, encoding="latin1").load()
-        except Exception as e:
-            raise MegaDepthError(f"could not unpickle {path}: {e}") from e
-    if not isinstance(arr, np.ndarray):
-        return arr
-    return arr.item() if arr.shape == () else arr
+def _load_npy(path: Path) -> Any:
+    """An index / scene-points .npy through the data unpickler; problems as MegaDepthError."""
+    try:
+        return load_pickled_npy(path)
+    except (FileNotFoundError, UnsafeFileError) as e:
+        raise MegaDepthError(str(e)) from None
 
 
 def _field(info: Any, key: str, where: str):
@@ -170,7 +104,7 @@ class MegaDepth2D3D:
         self.root = Path(root)
         self.scenes3d = self._path(scenes3d)
         self.topk, self.random_topk, self.n_pts = int(topk), bool(random_topk), tuple(n_pts)
-        index = load_pickled_npy(self._path(metadata))
+        index = _load_npy(self._path(metadata))
         if not isinstance(index, dict):
             raise MegaDepthError(f"index {metadata} holds {type(index).__name__}, expected a dict of scenes")
         rng = np.random.default_rng(seed)
@@ -199,7 +133,7 @@ class MegaDepth2D3D:
     def scene_points(self, sid: str) -> dict:
         """{point_id: [x, y, z, ...]} of a scene (cached)."""
         if sid not in self._points:
-            pts = load_pickled_npy(self.scenes3d / f"{sid}.npy")
+            pts = _load_npy(self.scenes3d / f"{sid}.npy")
             if not isinstance(pts, dict):
                 raise MegaDepthError(f"{self.scenes3d / f'{sid}.npy'} holds {type(pts).__name__}, expected a dict")
             self._points[sid] = pts

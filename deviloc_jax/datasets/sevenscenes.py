@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ..maps import Camera, MapError
-from .strecha import PosedImages
+from .posed import PosedImages
 
 COLOR_CAMERA = Camera("SIMPLE_PINHOLE", 640, 480, (525.0, 320.0, 240.0))
 DEPTH_FOCAL = 585.0

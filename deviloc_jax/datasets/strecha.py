@@ -9,26 +9,12 @@ ones are the queries.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ..maps import Camera, MapError
-
-
-@dataclass
-class PosedImages:
-    """Images with cameras and ground-truth world-to-camera poses.
-
-    image_dir: folder of the images; names: relative image names (sorted);
-    cameras: name -> Camera (COLMAP convention); poses: name -> [4,4] world-to-camera.
-    """
-
-    image_dir: Path
-    names: list[str]
-    cameras: dict[str, Camera]
-    poses: dict[str, np.ndarray]
+from ..maps import Camera, MapError, check_pose
+from .posed import PosedImages
 
 
 def read_camera_file(path: Path) -> tuple[Camera, np.ndarray]:
@@ -45,7 +31,11 @@ def read_camera_file(path: Path) -> tuple[Camera, np.ndarray]:
     T = np.eye(4)
     T[:3, :3] = R_c2w.T
     T[:3, 3] = -R_c2w.T @ C
-    return Camera.pinhole(K, int(vals[8][0]), int(vals[8][1])), T
+    try:
+        cam = Camera.pinhole(K, int(vals[8][0]), int(vals[8][1]))
+    except (MapError, ValueError, OverflowError) as e:
+        raise MapError(f"{path}: {e}") from None
+    return cam, check_pose(T, str(path))
 
 
 def load_scene(scene_dir: str | Path) -> PosedImages:

@@ -35,8 +35,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from deviloc_jax.checkpoint import (CheckpointError, KeyMap, convert_state_dict, identity, linear_kernel,
-                                    state_dict_from_checkpoint)
+from deviloc_jax.checkpoint import (CheckpointError, KeyMap, ModelNotInCheckpoint, convert_state_dict, identity,
+                                    linear_kernel, state_dict_from_checkpoint)
 from deviloc_jax.geometry import cam_to_world, world_to_cam
 from deviloc_jax.models import fused_attention
 from deviloc_jax.models.layers import gelu
@@ -553,8 +553,8 @@ def params_from_checkpoint(obj: Any, cfg: PINConfig | None = None) -> tuple[dict
     prefix = next((p for p in _PREFIXES if f"{p}pts2d_scale" in sd_all or f"{p}merge2d_layers.out.0.weight"
                    in sd_all), None)
     if prefix is None:
-        raise CheckpointError(f"no key starts with any of {list(_PREFIXES[:2])} (and no bare PIN keys); "
-                              f"first keys: {sorted(map(str, sd_all))[:8]}")
+        raise ModelNotInCheckpoint(f"no key starts with any of {list(_PREFIXES[:2])} (and no bare PIN keys); "
+                                   f"first keys: {sorted(map(str, sd_all))[:8]}")
     sd = state_dict_from_checkpoint(obj, prefix)
     cfg = cfg or config_from_state_dict(sd)
     params = convert_state_dict(sd, pin_key_map(cfg), param_shapes(cfg))

@@ -18,14 +18,14 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-import flax.linen as nn
 
-from deviloc_jax.checkpoint import (CheckpointError, conv_kernel, convert_state_dict, identity,
+from deviloc_jax.checkpoint import (CheckpointError, ModelNotInCheckpoint, conv_kernel, convert_state_dict, identity,
                                     linear_kernel, state_dict_from_checkpoint)
-from deviloc_jax.matching import MatchSet, row_block
+from deviloc_jax.matching import MatchSet, params_digest, row_block
 from deviloc_jax.models.layers import gelu
 from deviloc_jax.xla_options import jit as xla_jit
 
@@ -822,8 +822,8 @@ def params_from_checkpoint(obj: Any, cfg: TopicFMConfig | None = None) -> tuple[
     cfg = cfg or TopicFMConfig.fast()
     sd = state_dict_from_checkpoint(obj, ("model.matcher.", "matcher.", ""))
     if not any(k.startswith("backbone.") for k in sd):
-        raise CheckpointError("no key starts with model.matcher., matcher. or backbone.: "
-                              f"not a TopicFM / DeViLoc checkpoint (first keys: {sorted(sd)[:5]})")
+        raise ModelNotInCheckpoint("no key starts with model.matcher., matcher. or backbone.: "
+                                   f"not a TopicFM / DeViLoc checkpoint (first keys: {sorted(sd)[:5]})")
     params = convert_state_dict(sd, topicfm_key_map(cfg), param_template(cfg))
     return params, cfg.to_dict()
 
@@ -867,19 +867,21 @@ class TopicFMMatcher:
     match(fq, fr) -> MatchSet of n_matches (query = image0, reference = image1).
     sample(fr, xy [M, 2] original pixels) -> [M, 128] bilinear samples of the reference's
       backbone fine map (the original's `feat_map1`) at xy / (scale * 2), align_corners=True.
+    config: the TopicFMConfig; weights_digest: hash of the params (both key the match cache).
     Each jitted function compiles once per input shape (image size / size pair).
     """
 
     name = "topicfm"
 
     def __init__(self, params: Mapping, cfg: TopicFMConfig | None = None, dtype=None):
-        self.cfg = cfg or TopicFMConfig.fast()
+        self.config = cfg or TopicFMConfig.fast()
         self.params = jax.tree_util.tree_map(jnp.asarray, params)
-        self.dim_feat = self.cfg.block_dims[0]
-        self.n_matches = self.cfg.n_matches
-        model = TopicFM(self.cfg, dtype=dtype)
+        self.dim_feat = self.config.block_dims[0]
+        self.n_matches = self.config.n_matches
+        model = TopicFM(self.config, dtype=dtype)
         self.model = model
         self.trace_counts = {"extract": 0, "match": 0, "sample": 0}
+        self.weights_digest = params_digest(self.params)
 
         def _extract(p, img):
             self.trace_counts["extract"] += 1
@@ -894,7 +896,7 @@ class TopicFMMatcher:
 
         def _sample(fr, xy):
             self.trace_counts["sample"] += 1
-            return sample_fine(fr["fine"], fr["scale"], xy, self.cfg.resolution[1])
+            return sample_fine(fr["fine"], fr["scale"], xy, self.config.resolution[1])
 
         # the backbone is faster on XLA's own convolutions ("conv"), the rest with YNNPACK
         # reductions ("attention"): docs/benchmarks.md, "Compiler options"
@@ -907,7 +909,7 @@ class TopicFMMatcher:
         return cls(params, cfg, **kw)
 
     def extract(self, image: np.ndarray) -> dict:
-        grey, scale = preprocess(image, self.cfg.image_size)
+        grey, scale = preprocess(image, self.config.image_size)
         return self.extract_grey(grey, scale)
 
     def extract_grey(self, grey, scale) -> dict:

@@ -1,0 +1,187 @@
+"""Posed image sets: images with cameras and world-to-camera poses, and depth where it was
+measured, read from the layouts public data comes in. Every reader returns `PosedImages`;
+`read_posed` picks the reader from the folder's contents.
+
+  layout   folder contents                                            depth
+  colmap   a COLMAP model (cameras/images/points3D .bin or .txt) and   -
+           an image folder
+  strecha  images/NNNN.jpg + gt_dense_cameras/NNNN.jpg.camera          -
+  dvmvs    K.txt, poses.txt (one camera-to-world 4x4 per line),        depth/*.png (uint16 mm)
+           images/*.png (deep-video-mvs sample data)
+  idr      cameras.npz (world_mat_i = K [R | t]) + image/*.png         -
+           (IDR / NeuS DTU scans)
+  nerf     transforms.json (camera-to-world, OpenGL axes; fl_x, fl_y,  -
+           cx, cy, optional k1 k2 p1 p2) + the images it names
+
+Poses and intrinsics are checked on reading (`maps.check_pose`, `Camera`): a non-finite or
+non-rotation pose names its file.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..maps import Camera, MapError, check_pose
+
+
+@dataclass
+class PosedImages:
+    """Images with cameras and world-to-camera poses.
+
+    image_dir: folder of the images; names: relative image names (sorted);
+    cameras: name -> Camera (COLMAP convention); poses: name -> [4,4] world-to-camera;
+    depth: None, or name -> [H, W] float32 camera-frame z in metres at each pixel of the
+      image (0 = unknown), for images with measured depth.
+    """
+
+    image_dir: Path
+    names: list[str]
+    cameras: dict[str, Camera]
+    poses: dict[str, np.ndarray]
+    depth: Callable[[str], np.ndarray] | None = None
+
+    def subset(self, names) -> "PosedImages":
+        names = list(names)
+        return PosedImages(self.image_dir, names, {n: self.cameras[n] for n in names},
+                           {n: self.poses[n] for n in names}, self.depth)
+
+
+def _read_matrix_lines(path: Path, width: int) -> np.ndarray:
+    try:
+        vals = np.loadtxt(path, ndmin=2)
+    except (OSError, ValueError) as e:
+        raise MapError(f"cannot read {path}: {e}") from e
+    if vals.shape[1] != width:
+        raise MapError(f"{path}: expected {width} numbers per line, got {vals.shape[1]}")
+    return vals
+
+
+def read_dvmvs(scene_dir) -> PosedImages:
+    """deep-video-mvs layout: K.txt, poses.txt (camera-to-world, row-major 4x4 per line, in the
+    order of images/*.png), images/*.png, depth/*.png (uint16 millimetres, 0 = unknown)."""
+    import cv2
+
+    scene = Path(scene_dir)
+    K = _read_matrix_lines(scene / "K.txt", 3)
+    if K.shape != (3, 3):
+        raise MapError(f"{scene / 'K.txt'}: expected a 3x3 matrix")
+    c2w = _read_matrix_lines(scene / "poses.txt", 16).reshape(-1, 4, 4)
+    names = sorted(p.name for p in (scene / "images").glob("*.png"))
+    if len(names) != len(c2w):
+        raise MapError(f"{scene}: {len(names)} images but {len(c2w)} poses")
+    first = cv2.imread(str(scene / "images" / names[0]), cv2.IMREAD_UNCHANGED)
+    if first is None:
+        raise MapError(f"cannot decode {scene / 'images' / names[0]}")
+    cam = Camera.pinhole(K + np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]]), first.shape[1], first.shape[0])
+    poses = {n: check_pose(np.linalg.inv(T), f"{scene / 'poses.txt'} line {i + 1}")
+             for i, (n, T) in enumerate(zip(names, c2w))}
+
+    def depth(name: str) -> np.ndarray:
+        raw = cv2.imread(str(scene / "depth" / name), cv2.IMREAD_UNCHANGED)
+        if raw is None or raw.dtype != np.uint16:
+            raise MapError(f"depth {scene / 'depth' / name} is missing or not a uint16 PNG")
+        return raw.astype(np.float32) / 1000.0
+
+    return PosedImages(scene / "images", names, {n: cam for n in names}, poses, depth)
+
+
+def read_idr(scene_dir) -> PosedImages:
+    """IDR / NeuS layout (DTU scans): cameras.npz with world_mat_i (K [R | t], 4x4) for
+    image/NNNNNN.png in sorted order."""
+    import cv2
+
+    from ..io import load_npz
+
+    scene = Path(scene_dir)
+    cams = load_npz(scene / "cameras.npz")
+    names = sorted(p.name for p in (scene / "image").glob("*.png"))
+    if not names:
+        raise MapError(f"no images in {scene / 'image'}")
+    h, w = cv2.imread(str(scene / "image" / names[0]), cv2.IMREAD_UNCHANGED).shape[:2]
+    cameras, poses = {}, {}
+    for i, n in enumerate(names):
+        key = f"world_mat_{i}"
+        if key not in cams:
+            raise MapError(f"{scene / 'cameras.npz'} has no {key} for {n}")
+        K, R, c = cv2.decomposeProjectionMatrix(np.asarray(cams[key], np.float64)[:3, :4])[:3]
+        K = K / K[2, 2]
+        if abs(K[0, 1]) > 1e-3 * K[0, 0]:
+            raise MapError(f"{scene / 'cameras.npz'} {key}: skewed intrinsics are not supported")
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = -R @ (c[:3, 0] / c[3, 0])
+        cameras[n] = Camera("PINHOLE", w, h, (K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5))
+        poses[n] = check_pose(T, f"{scene / 'cameras.npz'} {key}")
+    return PosedImages(scene / "image", names, cameras, poses)
+
+
+def read_nerf(scene_dir) -> PosedImages:
+    """NeRF / instant-ngp transforms.json: per frame a camera-to-world transform_matrix in
+    OpenGL axes (x right, y up, z backwards), shared fl_x, fl_y, cx, cy, w, h and optional
+    OpenCV k1, k2, p1, p2. Frames whose image is missing are left out."""
+    scene = Path(scene_dir)
+    path = scene / "transforms.json"
+    try:
+        meta = json.loads(path.read_text())
+        w, h = int(meta["w"]), int(meta["h"])
+        params = [float(meta[k]) for k in ("fl_x", "fl_y", "cx", "cy")]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise MapError(f"cannot read {path}: {e}") from e
+    dist = [float(meta.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2")]
+    # cx, cy are COLMAP's (pixel centre at +0.5): colmap2nerf copies them, and NeRF rays go
+    # through pixel centres i + 0.5
+    cam = Camera("OPENCV", w, h, tuple(params + dist)) if any(dist) else Camera("PINHOLE", w, h, tuple(params))
+    gl_to_cv = np.diag([1.0, -1.0, -1.0, 1.0])
+    names, poses = [], {}
+    for k, frame in enumerate(meta.get("frames", [])):
+        name = str(frame["file_path"])
+        if not (scene / name).is_file():
+            continue
+        c2w = np.asarray(frame["transform_matrix"], np.float64) @ gl_to_cv
+        poses[name] = check_pose(np.linalg.inv(c2w), f"{path} frame {k}")
+        names.append(name)
+    if not names:
+        raise MapError(f"{path}: no frame has its image")
+    names.sort()
+    return PosedImages(scene, names, {n: cam for n in names}, poses)
+
+
+def read_colmap(model_dir, image_dir) -> PosedImages:
+    """The registered images of a COLMAP model with their cameras and poses."""
+    from ..maps import SceneMap
+
+    smap = SceneMap.from_colmap(model_dir, image_dir)
+    return PosedImages(Path(image_dir), smap.names, smap.cameras, smap.poses)
+
+
+def detect_layout(path) -> str:
+    """The layout of a folder (see the module docstring), or MapError naming what was looked for."""
+    p = Path(path)
+    checks = (("dvmvs", ("K.txt", "poses.txt", "images")), ("idr", ("cameras.npz", "image")),
+              ("nerf", ("transforms.json",)), ("strecha", ("gt_dense_cameras", "images")))
+    for layout, files in checks:
+        if all((p / f).exists() for f in files):
+            return layout
+    if any((p / f).exists() for f in ("images.bin", "images.txt")):
+        return "colmap"
+    raise MapError(f"{p}: not a known posed-image layout (looked for {[f for _, fs in checks for f in fs]} "
+                   "or a COLMAP model)")
+
+
+def read_posed(path, layout: str | None = None, image_dir=None) -> PosedImages:
+    """Reads a posed image set; layout None = `detect_layout`. image_dir: the images of a COLMAP model."""
+    from .strecha import load_scene
+
+    layout = layout or detect_layout(path)
+    if layout == "colmap":
+        if image_dir is None:
+            raise MapError(f"{path}: a COLMAP model needs its image folder")
+        return read_colmap(path, image_dir)
+    readers = {"dvmvs": read_dvmvs, "idr": read_idr, "nerf": read_nerf, "strecha": load_scene}
+    if layout not in readers:
+        raise MapError(f"unknown layout {layout!r}; known: {sorted(readers) + ['colmap']}")
+    return readers[layout](path)
