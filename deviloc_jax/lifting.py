@@ -174,7 +174,9 @@ def observed_points(kr, valid, o2d, o3d, ovalid, qt_size: float):
         ov, kv = np.flatnonzero(ovalid[v]), np.flatnonzero(valid[v])
         if len(ov) == 0 or len(kv) == 0:
             continue
-        dist, idx = cKDTree(np.asarray(o2d[v])[ov]).query(np.asarray(kr[v])[kv], k=1, distance_upper_bound=qt_size)
+        # the bound is a little looser than qt_size so that the strict rule below decides ties
+        dist, idx = cKDTree(np.asarray(o2d[v])[ov]).query(np.asarray(kr[v])[kv], k=1,
+                                                          distance_upper_bound=qt_size * (1 + 1e-6))
         hit = dist < qt_size
         pts3d[v, kv[hit]] = np.asarray(o3d[v])[ov[idx[hit]]]
         is_obs[v, kv[hit]] = True
@@ -413,17 +415,34 @@ METHODS_HELP = ("deviloc: observed map points, multi-view triangulation, PIN for
                 "triangulation: triangulated points only, CPA; baseline: hloc-style snap onto map points")
 
 
+KIND_NAMES = {OBSERVED: "observed", TRIANGULATED: "triangulated", INFERRED: "inferred"}
+
+
+class LiftedMatches(NamedTuple):
+    """Every lifted match of a query before CPA (for diagnostics): kq [M, 2] query keypoints,
+    pts3d [M, 3], conf [M], kind [M] int8 (OBSERVED / TRIANGULATED / INFERRED)."""
+
+    kq: np.ndarray
+    pts3d: np.ndarray
+    conf: np.ndarray
+    kind: np.ndarray
+
+    def counts(self) -> dict[str, int]:
+        """Matches per kind, by name."""
+        return {name: int(np.sum(self.kind == k)) for k, name in KIND_NAMES.items()}
+
+
 class Lifted(NamedTuple):
     """2D-3D matches of one query, as PnP takes them.
 
     pts2d: [M, 2] query keypoints; pts3d: [M, 3] world points; conf: [M];
-    counts: matches each kind lifted before CPA ({"observed", "triangulated", "inferred"}).
+    matches: the LiftedMatches they were pooled from.
     """
 
     pts2d: np.ndarray
     pts3d: np.ndarray
     conf: np.ndarray
-    counts: dict
+    matches: LiftedMatches
 
 
 def lift_query(method: str, kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, cameras: Sequence, poses, *,
@@ -455,30 +474,30 @@ def lift_query(method: str, kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, came
         timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
         return out
 
-    def pooled(pts3d, conf, keep, counts):
+    def pooled(pts3d, conf, keep, kind):
         n = keep.size
         res = timed("cpa", aggregate, kq.reshape(n, 2), pts3d.reshape(n, 3), conf.reshape(n), keep.reshape(n),
                     qt_size=qt_size, conf_thr=conf_thr, max_cells=n)
-        return Lifted(*valid_cells(res), counts)
+        return Lifted(*valid_cells(res), LiftedMatches(kq[keep], pts3d[keep], conf[keep], kind[keep]))
 
     kq = np.asarray(kq, np.float32)
     valid = np.asarray(valid, bool)
     obs3d, is_obs = timed("observed", observed_points, kr, valid, obs_pts2d, obs_pts3d, obs_valid, qt_size)
     if method == "baseline":
-        return Lifted(kq[is_obs], obs3d[is_obs], np.ones(int(is_obs.sum()), np.float32),
-                      {"observed": int(is_obs.sum())})
+        ones = np.ones(int(is_obs.sum()), np.float32)
+        raw = LiftedMatches(kq[is_obs], obs3d[is_obs], ones, np.full(len(ones), OBSERVED, np.int8))
+        return Lifted(raw.kq, raw.pts3d, raw.conf, raw)
     no_tri = Triangulated(np.zeros(valid.shape + (3,)), np.zeros(valid.shape, bool),
                           np.zeros(valid.shape, np.int64), np.full(valid.shape, np.inf))
     tri = (timed("triangulate", triangulate_matches, kq, kr, valid, cameras, poses, triangulation)
            if method in ("deviloc", "triangulation") else no_tri)
     if method == "triangulation":
         return pooled(tri.pts3d.astype(np.float32), tri.ok.astype(np.float32), tri.ok,
-                      {"triangulated": int(tri.ok.sum())})
+                      np.full(valid.shape, TRIANGULATED, np.int8))
     pin3d, pin_conf = pin(valid & ~is_obs & ~tri.ok)
     pts3d, conf, kind = combine(valid, obs3d, is_obs, tri, pin3d, pin_conf)
-    counts = {"observed": int((kind == OBSERVED).sum()), "triangulated": int((kind == TRIANGULATED).sum()),
-              "inferred": int((kind == INFERRED).sum())}
     if method == "pin-only":
         keep = valid & (conf > conf_thr)
-        return Lifted(kq[keep], pts3d[keep], conf[keep], counts)
-    return pooled(pts3d, conf, valid, counts)
+        raw = LiftedMatches(kq[keep], pts3d[keep], conf[keep], kind[keep])
+        return Lifted(raw.kq, raw.pts3d, raw.conf, raw)
+    return pooled(pts3d, conf, valid, kind)

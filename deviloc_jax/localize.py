@@ -82,6 +82,7 @@ class QueryResult:
     timings: seconds per stage (read, extract, match, observed, triangulate, sample, pin, cpa, pnp).
     counts: matches lifted by each kind before CPA (observed, triangulated, inferred).
     pts2d/pts3d/conf/inliers: the final 2D-3D matches given to PnP (for pictures; not logged).
+    lifted: lifting.LiftedMatches before CPA (for diagnostics; not logged).
     """
 
     name: str
@@ -97,6 +98,7 @@ class QueryResult:
     pts3d: np.ndarray | None = None
     conf: np.ndarray | None = None
     inliers: np.ndarray | None = None
+    lifted: Any = None
 
     def log_record(self) -> dict:
         return {"name": self.name, "T": None if self.T is None else np.asarray(self.T).tolist(),
@@ -328,15 +330,16 @@ class Localizer:
         for group in groups:
             if not group:
                 continue
-            (pts2d, pts3d, conf, counts), n_matches = self.matches_2d3d(query, group, timings)
+            (pts2d, pts3d, conf, lifted), n_matches = self.matches_2d3d(query, group, timings)
             t0 = time.perf_counter()
+            kw = dict(pts2d=pts2d, pts3d=pts3d, conf=conf, lifted=lifted)
             try:
                 pnp = estimate_pose(pts2d, pts3d, query.camera, self.cfg.pnp)
-                res = QueryResult(query.name, pnp.T, group, n_matches, len(pts2d), pnp.num_inliers, timings, counts,
-                                  pts2d=pts2d, pts3d=pts3d, conf=conf, inliers=pnp.inliers)
+                res = QueryResult(query.name, pnp.T, group, n_matches, len(pts2d), pnp.num_inliers, timings,
+                                  lifted.counts(), inliers=pnp.inliers, **kw)
             except PnPError as e:
-                res = QueryResult(query.name, None, group, n_matches, len(pts2d), 0, timings, counts, error=str(e),
-                                  pts2d=pts2d, pts3d=pts3d, conf=conf)
+                res = QueryResult(query.name, None, group, n_matches, len(pts2d), 0, timings, lifted.counts(),
+                                  error=str(e), **kw)
             timings["pnp"] = timings.get("pnp", 0.0) + time.perf_counter() - t0
             if best is None or res.n_inliers > best.n_inliers:
                 best = res

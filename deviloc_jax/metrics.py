@@ -1,8 +1,8 @@
 """Pose results files and localization metrics.
 
 Results file: one line per query, `name qw qx qy qz tx ty tz`, world-to-camera (the
-format of visuallocalization.net and hloc). Failed queries are absent (or carry
-`failed`) and count as infinitely wrong.
+format of visuallocalization.net and hloc). Failed queries are absent (written files) or
+`name failed` (accepted when reading) and count as infinitely wrong.
 """
 from __future__ import annotations
 
@@ -29,11 +29,12 @@ def write_results(path, poses: dict[str, np.ndarray]) -> None:
 
 
 def read_results(path) -> dict[str, np.ndarray]:
-    """Results file -> name -> [4,4] world-to-camera (lines that do not parse raise)."""
+    """Results file -> name -> [4,4] world-to-camera (lines that do not parse raise; `name failed`
+    lines are failures, left out)."""
     poses = {}
     for k, line in enumerate(Path(path).read_text().splitlines(), 1):
         elems = line.split()
-        if not elems or elems[0].startswith("#"):
+        if not elems or elems[0].startswith("#") or (len(elems) == 2 and elems[1] == "failed"):
             continue
         if len(elems) != 8:
             raise ValueError(f"{path}:{k}: expected 'name qw qx qy qz tx ty tz', got {line!r}")
@@ -136,6 +137,64 @@ def build_report(*, dataset: str, scene: str, method: str, matcher: str, topk: i
             "mean_inliers": float(np.mean([q["n_inliers"] for q in per_query])),
             "seconds_per_query": float(np.mean([q["seconds"] for q in per_query])),
             "per_query": per_query}
+
+
+CONF_BINS = (0.0, 0.1, 0.3, 0.5, 0.7, 0.9, 1.0)
+
+
+def reprojection_errors(pts2d, pts3d, camera, T) -> np.ndarray:
+    """Pixel distance of each 2D-3D match under a (ground-truth) pose: pts2d [M, 2] in the
+    matcher convention, pts3d [M, 3], camera a maps.Camera (distortion applied), T [4, 4]
+    world-to-camera. Points behind the camera get inf. Returns [M] float64."""
+    T = np.asarray(T, np.float64)
+    cam = np.asarray(pts3d, np.float64).reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]
+    err = np.full(len(cam), np.inf)
+    front = cam[:, 2] > 1e-9
+    if front.any():
+        uv = np.asarray(camera.to_pycolmap().img_from_cam(cam[front]), np.float64) - 0.5
+        err[front] = np.linalg.norm(uv - np.asarray(pts2d, np.float64).reshape(-1, 2)[front], axis=1)
+    return err
+
+
+def lifting_report(kind, conf, err) -> dict:
+    """How far each kind of lifted match lands from its query keypoint under the true pose.
+
+    kind: [M] int (lifting.OBSERVED / TRIANGULATED / INFERRED); conf: [M]; err: [M] px.
+    Returns {kind name: {n, median_px, within_2px, within_8px}, "inferred_by_conf": [{conf,
+    n, median_px}, ...] over CONF_BINS}: does PIN's confidence rank its errors?
+    """
+    from .lifting import INFERRED, KIND_NAMES
+
+    kind, conf, err = np.asarray(kind), np.asarray(conf, np.float64), np.asarray(err, np.float64)
+
+    def stats(m):
+        e = err[m]
+        return {"n": int(m.sum()), "median_px": float(np.median(e)) if m.any() else None,
+                "within_2px": float(np.mean(e < 2)) if m.any() else None,
+                "within_8px": float(np.mean(e < 8)) if m.any() else None}
+
+    out = {name: stats(kind == k) for k, name in KIND_NAMES.items()}
+    inf = kind == INFERRED
+    out["inferred_by_conf"] = [{"conf": f"{lo:.1f}-{hi:.1f}", **{k: v for k, v in
+                                stats(inf & (conf >= lo) & ((conf < hi) | (hi == 1.0) & (conf <= hi))).items()
+                                if k in ("n", "median_px")}}
+                               for lo, hi in zip(CONF_BINS[:-1], CONF_BINS[1:])]
+    return out
+
+
+def format_lifting(rep: dict) -> str:
+    """`lifting_report` as text: per kind, then PIN's confidence bins."""
+    lines = ["lifted matches under the true pose (px from their query keypoint):"]
+    for name in ("observed", "triangulated", "inferred"):
+        r = rep[name]
+        if r["n"]:
+            lines.append(f"  {name:12s} {r['n']:7d}  median {r['median_px']:7.2f}  <2 px {100 * r['within_2px']:5.1f}%"
+                         f"  <8 px {100 * r['within_8px']:5.1f}%")
+    bins = [b for b in rep["inferred_by_conf"] if b["n"]]
+    if bins:
+        lines.append("  inferred by confidence: " + ", ".join(f"{b['conf']}: {b['median_px']:.1f} px (n {b['n']})"
+                                                             for b in bins))
+    return "\n".join(lines)
 
 
 def _json_safe(x):

@@ -11,7 +11,11 @@ import os
 from pathlib import Path
 
 from deviloc_jax.localize import LocalizeConfig, Localizer, merge_shards, poses_of, run_queries
-from deviloc_jax.metrics import build_report, evaluate, format_table, write_report, write_results
+import numpy as np
+
+from deviloc_jax.io import atomic_savez
+from deviloc_jax.metrics import (build_report, evaluate, format_lifting, format_table, lifting_report,
+                                 reprojection_errors, write_report, write_results)
 from deviloc_jax.pnp import PnPOptions
 
 from .presets import Preset
@@ -95,6 +99,10 @@ def localize_config(method: str, preset: Preset, covis_clustering: bool = False)
                           pnp=PnPOptions(max_error=preset.ransac))
 
 
+def _diag_name(query: str) -> str:
+    return query.replace("/", "__") + ".npz"
+
+
 def run_evaluation(evset, *, method: str, matcher, matcher_name: str, preset: Preset, out_dir,
                    pin=None, shard=(1, 1), cache_dir=None, covis_clustering: bool = False,
                    json_path=None, pictures: int = 0, progress: bool = True, restart: bool = False) -> dict | None:
@@ -111,8 +119,14 @@ def run_evaluation(evset, *, method: str, matcher, matcher_name: str, preset: Pr
     params, pin_cfg = pin if pin is not None else (None, None)
     loc = Localizer(evset.smap, matcher, cfg, params, pin_cfg, cache_dir=cache_dir)
     drawn = []
+    diag = out / "lifting"
 
-    def draw(res):
+    def on_result(res):
+        if res.lifted is not None and res.name in evset.gt:       # lifting errors under the true pose
+            q = next(q for q in evset.queries if q.name == res.name)
+            m = res.lifted
+            atomic_savez(diag / _diag_name(res.name), kind=m.kind, conf=m.conf,
+                         err=reprojection_errors(m.kq, m.pts3d, q.camera, evset.gt[res.name]))
         if len(drawn) < pictures and res.pts2d is not None:
             from deviloc_jax.io import read_rgb
             from deviloc_jax.viz import plot_query_matches
@@ -122,8 +136,7 @@ def run_evaluation(evset, *, method: str, matcher, matcher_name: str, preset: Pr
                                out / "pictures" / f"{Path(res.name).stem}_2d3d.png", title=res.name)
             drawn.append(res.name)
 
-    run_queries(loc, evset.queries, out, shard=shard, progress=progress, on_result=draw if pictures else None,
-                restart=restart)
+    run_queries(loc, evset.queries, out, shard=shard, progress=progress, on_result=on_result, restart=restart)
     try:
         records = merge_shards(out, evset.queries)
     except RuntimeError as e:
@@ -142,6 +155,10 @@ def run_evaluation(evset, *, method: str, matcher, matcher_name: str, preset: Pr
                  for n, r in records.items()]
     report = build_report(dataset=evset.dataset, scene=evset.scene, method=method, matcher=matcher_name,
                           topk=preset.topk, per_query=per_query)
+    files = [diag / _diag_name(n) for n in records]
+    if all(f.is_file() for f in files):
+        arrays = [np.load(f) for f in files]
+        report["lifting"] = lifting_report(*(np.concatenate([a[k] for a in arrays]) for k in ("kind", "conf", "err")))
     write_report(json_path or out / "metrics.json", report)
     if pictures:
         from deviloc_jax.viz import plot_camera_positions
@@ -149,6 +166,8 @@ def run_evaluation(evset, *, method: str, matcher, matcher_name: str, preset: Pr
         plot_camera_positions(evset.gt, poses, out / "pictures" / "camera_positions.png",
                               title=f"{evset.dataset}/{evset.scene} {method} {matcher_name}")
     print(format_table([report]))
+    if "lifting" in report:
+        print(format_lifting(report["lifting"]))
     return report
 
 

@@ -14,6 +14,17 @@ from deviloc_jax.crosscheck import reference_dir  # noqa: E402
 DATASETS = Path(os.environ.get("DEVILOC_DATASETS", Path(__file__).resolve().parents[2] / "shared" / "datasets"))
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _per_run_cache(tmp_path_factory):
+    """Tests read nothing outside the repository but ../shared and this run's own cache
+    (weights are fetched into it once per run); DEVILOC_XFEAT_WEIGHTS would bypass the fetch."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("DEVILOC_CACHE", str(tmp_path_factory.mktemp("cache")))
+    mp.delenv("DEVILOC_XFEAT_WEIGHTS", raising=False)
+    yield
+    mp.undo()
+
+
 @pytest.fixture(scope="session")
 def reference() -> Path:
     """The PyTorch golden outputs ($DEVILOC_REFERENCE or ../shared/reference). Missing = failure."""

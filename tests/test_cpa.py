@@ -109,3 +109,15 @@ def test_no_retrace_on_new_values():
     size = cpa._cache_size()
     cpa(pts2d + 1, pts3d * 2, conf * 0.5, np.ones(5, bool), **args)
     assert cpa._cache_size() == size
+
+
+def test_confidence_exactly_at_the_threshold_is_dropped():
+    """Upstream keeps conf > conf_thr: a match at exactly the threshold goes, one just above stays."""
+    thr = np.float32(0.25)
+    pts2d = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]], np.float32)
+    conf = np.array([thr, np.nextafter(thr, np.float32(1)), np.nextafter(thr, np.float32(0))], np.float32)
+    res = cpa(pts2d, np.ones((3, 3), np.float32), conf, np.ones(3, bool), qt_size=2.0, conf_thr=float(thr),
+              max_cells=4)
+    p2, _, c = valid_cells(res)
+    np.testing.assert_array_equal(p2[:, 0] > 5, [True])        # only the row at 10 px
+    assert c.tolist() == [conf[1]]

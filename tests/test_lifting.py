@@ -47,6 +47,15 @@ def test_assign_observed_ignores_padding():
     np.testing.assert_array_equal(pts3d[0], obs3d[1])
 
 
+def test_assign_observed_with_no_valid_observed_point():
+    """A reference whose observed points are all padding (zeros): a keypoint on top of the
+    padding is still not observed."""
+    kr = np.array([[0.0, 0.0], [0.5, 0.2], [5.0, 5.0]], np.float32)
+    pts3d, is_obs = assign_observed(kr, np.ones(3, bool), np.zeros((4, 2), np.float32),
+                                    np.ones((4, 3), np.float32), np.zeros(4, bool), 2.0)
+    assert not np.asarray(is_obs).any() and np.all(np.asarray(pts3d) == 0)
+
+
 def _views(rng, n_obs_hits=6):
     K = np.tile(np.array([[200.0, 0, 80], [0, 200, 60], [0, 0, 1]], np.float32), (V, 1, 1))
     T = np.tile(np.eye(4, dtype=np.float32), (V, 1, 1))

@@ -124,18 +124,26 @@ def test_baseline_exact_pose_and_view_padding(world):
         assert res.n_2d3d == res.n_inliers > 100
         assert res.n_matches > res.n_2d3d
         assert set(res.timings) >= {"extract", "match", "observed", "pnp"}
-        assert res.counts == {"observed": res.n_2d3d}
+        assert res.counts == {"observed": res.n_2d3d, "triangulated": 0, "inferred": 0}
 
 
 def test_lift_observed_rule():
-    kr = np.array([[[10.0, 10.0], [20.0, 20.0], [30.0, 30.0]]])
+    kr = np.array([[[10.0, 10.0], [20.0, 20.0], [30.0, 30.0], [40.0, 40.0], [50.0, 50.0]]])
     kq = kr + 100
-    o2d = np.array([[[11.0, 10.0], [20.0, 22.5], [0.0, 0.0]]])
-    o3d = np.array([[[1.0, 1, 1], [2, 2, 2], [9, 9, 9]]])
-    p2, p3, c = lift_observed(kq, kr, np.array([[True, True, True]]), o2d, o3d, np.array([[True, True, False]]), 2.0)
-    np.testing.assert_array_equal(p2, [[110, 110]])      # 1 px away: lifted; 2.5 px: not; padding never
-    np.testing.assert_array_equal(p3, [[1, 1, 1]])
-    assert c.tolist() == [1.0]
+    # nearest valid observed points: 1 px (lifted), 2.5 px (not), exactly 2 px (not: strictly closer),
+    # an invalid one 0.1 px from keypoint 3 (ignored: its valid one 1.9 px away wins), none near 50
+    o2d = np.array([[[11.0, 10.0], [20.0, 22.5], [32.0, 30.0], [40.1, 40.0], [41.9, 40.0], [0.0, 0.0]]])
+    o3d = np.array([[[1.0, 1, 1], [2, 2, 2], [3, 3, 3], [8, 8, 8], [4, 4, 4], [9, 9, 9]]])
+    ovalid = np.array([[True, True, True, False, True, False]])
+    p2, p3, c = lift_observed(kq, kr, np.ones((1, 5), bool), o2d, o3d, ovalid, 2.0)
+    np.testing.assert_array_equal(p2, [[110, 110], [140, 140]])
+    np.testing.assert_array_equal(p3, [[1, 1, 1], [4, 4, 4]])
+    assert c.tolist() == [1.0, 1.0]
+    # every observed point invalid (a padded view): nothing is lifted, even on top of the padding
+    kr0 = np.zeros((1, 2, 2))
+    none = lift_observed(kr0, kr0, np.ones((1, 2), bool), np.zeros((1, 3, 2)), np.ones((1, 3, 3)),
+                         np.zeros((1, 3), bool), 2.0)
+    assert len(none[0]) == 0
 
 
 @pytest.mark.parametrize("method", ["pin-cpa", "pin-only"])

@@ -84,3 +84,83 @@ def test_weight_loss_scales():
     one = _loss(*args)
     np.testing.assert_allclose(_loss(*args, weight_loss=2.5), 2.5 * one, rtol=1e-6)
     assert float(one) > 0
+
+
+def _numpy_terms(pts2d, pts3d, conf, valid, depth, K, T):
+    """DevilocLoss of one query in float64 numpy, written from its definition."""
+    px = np.round(pts2d).astype(int)
+    H, W = depth.shape
+    inside = (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
+    d = np.zeros(len(px))
+    d[inside] = depth[px[inside, 1], px[inside, 0]]
+    m = valid & (d > 0) & (conf < 1 - 1e-3)
+    gt = np.c_[pts2d, np.ones(len(pts2d))] @ np.linalg.inv(K).T * d[:, None]
+    scale = max(np.std(gt[m, 2]), 1e-6)                          # population std (ddof 0)
+    cam = pts3d @ T[:3, :3].T + T[:3, 3]
+    point = np.mean(np.linalg.norm(cam[m] / scale - gt[m] / scale, axis=1)) if m.sum() > 50 else 0.0
+    proj = cam[:, :2] / cam[:, 2:] @ K[:2, :2].T + K[:2, 2]
+    label = (np.linalg.norm(pts2d - proj, axis=1) < 8).astype(float)
+    c = conf[m]
+    bce = -np.mean(label[m] * np.log(c) + (1 - label[m]) * np.log1p(-c)) if m.any() else 0.0
+    return point, bce, int(m.sum())
+
+
+def _query(n, seed=0, px_err=None):
+    rng = np.random.default_rng(seed)
+    h, w = 40, 50
+    K = np.array([[60.0, 0, 25], [0, 61, 20], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = np.array([[np.cos(0.2), 0, np.sin(0.2)], [0, 1, 0], [-np.sin(0.2), 0, np.cos(0.2)]])
+    T[:3, 3] = [0.3, -0.1, 0.5]
+    depth = rng.uniform(2, 5, (h, w))
+    pts2d = np.c_[rng.integers(0, w, n), rng.integers(0, h, n)].astype(float) + rng.uniform(-0.3, 0.3, (n, 2))
+    d = depth[np.round(pts2d[:, 1]).astype(int).clip(0, h - 1), np.round(pts2d[:, 0]).astype(int).clip(0, w - 1)]
+    d = d * rng.uniform(0.9, 1.1, n)
+    if px_err is not None:                # move the first keypoints' points by exactly px_err pixels
+        pts_proj = pts2d.copy()
+        pts_proj[: len(px_err), 0] += px_err
+    else:
+        pts_proj = pts2d + rng.normal(0, 6, (n, 2))
+    cam = np.c_[pts_proj, np.ones(n)] @ np.linalg.inv(K).T * d[:, None]
+    pts3d = (cam - T[:3, 3]) @ T[:3, :3]
+    conf = rng.uniform(0.05, 0.95, n)
+    return pts2d, pts3d, conf, np.ones(n, bool), depth, K, T
+
+
+def test_loss_terms_equal_an_independent_numpy_reference():
+    for n in (50, 51, 120):                     # the point term needs more than 50 supervised points
+        q = _query(n, seed=n)
+        want = _numpy_terms(*q)
+        point, bce, m = _terms(*(np.asarray(a, np.float32)[None] for a in q))
+        assert int(m[0]) == want[2] == n
+        np.testing.assert_allclose([float(point[0]), float(bce[0])], want[:2], rtol=2e-5, atol=1e-7)
+        assert (float(point[0]) > 0) == (n > 50)
+
+
+def test_confidence_label_is_strictly_under_8px():
+    """Keypoints exactly 8 px (in float32) from their point's projection are labelled wrong
+    (label 0), those 1 ulp closer right: the BCE of one supervised match tells which."""
+    from deviloc_jax.geometry import project
+
+    rng = np.random.default_rng(5)
+    n, h, w = 60, 48, 64
+    K = np.array([[50.0, 0, 32], [0, 50, 24], [0, 0, 1]], np.float32)
+    T = np.eye(4, dtype=np.float32)
+    pts3d = np.c_[rng.uniform(-0.4, 0.4, (n, 2)), rng.uniform(2, 3, n)].astype(np.float32)
+    P = np.asarray(jax.jit(project)(K, T, pts3d)[0])                 # float32 projections, as the loss sees them
+    pts2d = P.copy()
+    pts2d[:, 0] = P[:, 0] - np.float32(8)                            # exactly 8 px in float32 (exact subtraction)
+    pts2d[1::2, 0] = np.nextafter(pts2d[1::2, 0], P[1::2, 0])        # one ulp under 8 px
+    assert np.all((P[:, 0] - pts2d[:, 0])[::2] == 8) and np.all((P[:, 0] - pts2d[:, 0])[1::2] < 8)
+    depth = np.zeros((h, w), np.float32)
+    conf = np.full(n, 0.3, np.float32)
+    for i in range(2):                                               # one supervised match at a time
+        m = np.zeros((h, w), np.float32)
+        x, y = np.round(pts2d[i]).astype(int)
+        m[y, x] = 2.5
+        valid = np.zeros(n, bool)
+        valid[i] = True
+        _, bce, sup = _terms(pts2d[None], pts3d[None], conf[None], valid[None], m[None], K[None], T[None])
+        assert int(sup[0]) == 1
+        want = -np.log(1 - 0.3) if i % 2 == 0 else -np.log(0.3)      # 8 px: wrong; under: right
+        np.testing.assert_allclose(float(bce[0]), want, rtol=1e-6)

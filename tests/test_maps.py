@@ -1,6 +1,4 @@
 """Scene maps: COLMAP reading, observed-point padding, covisibility, persistence, SIFT builder."""
-import time
-
 import numpy as np
 import pycolmap
 import pytest
@@ -131,9 +129,11 @@ def test_sift_map_from_known_poses_is_cached(datasets, tmp_path):
         assert np.median(np.linalg.norm(uv - smap.obs_xy[n], axis=1)) < 1.5
     cached = list((tmp_path / "sift_maps").glob("*.npz"))
     assert len(cached) == 1
-    t0 = time.perf_counter()
-    again = build_sift_map(scene.image_dir, names, scene.cameras, scene.poses, opts, cache_dir=tmp_path)
-    assert time.perf_counter() - t0 < 0.5
+    calls = []
+    with pytest.MonkeyPatch.context() as mp:   # a cached map runs no feature extraction at all
+        mp.setattr(pycolmap, "extract_features", lambda *a, **k: calls.append(a))
+        again = build_sift_map(scene.image_dir, names, scene.cameras, scene.poses, opts, cache_dir=tmp_path)
+    assert calls == []
     np.testing.assert_array_equal(again.points3d, smap.points3d)
     with pytest.raises(MapError, match="not found"):
         build_sift_map(scene.image_dir, ["missing.jpg", names[0]], scene.cameras, scene.poses, opts, tmp_path)

@@ -29,6 +29,17 @@ def test_results_roundtrip(tmp_path):
     (tmp_path / "bad.txt").write_text("x 1 0 0\n")
     with pytest.raises(ValueError, match="expected 'name qw"):
         read_results(tmp_path / "bad.txt")
+    # a pose worked out by hand: 90 deg about z, camera centre (1, 2, 3): q = (cos 45, 0, 0, sin 45),
+    # t = -R c = -(-2, 1, 3)
+    T = np.eye(4)
+    T[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    T[:3, 3] = [2, -1, -3]
+    write_results(tmp_path / "z.txt", {"z.jpg": T})
+    name, *vals = (tmp_path / "z.txt").read_text().split()
+    assert name == "z.jpg"
+    np.testing.assert_allclose([float(v) for v in vals], [np.sqrt(0.5), 0, 0, np.sqrt(0.5), 2, -1, -3], atol=1e-9)
+    (tmp_path / "f.txt").write_text("a 1 0 0 0 0 0 0\nb failed\n")
+    assert list(read_results(tmp_path / "f.txt")) == ["a"]
 
 
 def _axis_angle(axis, deg):

@@ -72,9 +72,11 @@ def test_padding_does_not_change_valid_outputs(small):
         pad[key] = np.concatenate([v[key], junk])
     pad["obs_valid"] = np.arange(len(v["obs_valid"]) + po) < len(v["obs_valid"])
     pad["kpts_valid"] = np.arange(len(v["kpts_valid"]) + pk) < len(v["kpts_valid"])
-    # also move one valid keypoint to the padded area's position: keypoints never attend to each other
-    k3p, cp = fn(params, *(pad[k] for k in ORDER))
+    # one padded keypoint is a copy of a valid one (position and features): keypoints never attend
+    # to each other, so even a twin changes nothing
     nk = len(v["kpts2d"])
+    pad["kpts2d"][nk], pad["kpts_feats"][nk] = v["kpts2d"][3], v["kpts_feats"][3]
+    k3p, cp = fn(params, *(pad[k] for k in ORDER))
     np.testing.assert_allclose(np.asarray(k3p)[:nk], k3, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(cp)[:nk], c, rtol=1e-5, atol=1e-6)
     assert np.all(np.asarray(cp)[nk:] == 0) and np.all(np.asarray(k3p)[nk:] == 0)
