@@ -14,11 +14,11 @@ COMMANDS = [
     ("convert", "deviloc_jax.convert"),
     ("crosscheck", "deviloc_jax.crosscheck"),
     ("bench", "deviloc_jax.bench"),
-    ("localize", "eval.cli_localize"),
-    ("evaluate", "eval.cli_evaluate"),
-    ("relpose", "eval.relpose"),
-    ("train", "train.cli"),
-    ("fetch-data", "train.public_data"),
+    ("localize", "deviloc_jax.eval.cli_localize"),
+    ("evaluate", "deviloc_jax.eval.cli_evaluate"),
+    ("relpose", "deviloc_jax.eval.relpose"),
+    ("train", "deviloc_jax.train.cli"),
+    ("fetch-data", "deviloc_jax.train.public_data"),
 ]
 
 

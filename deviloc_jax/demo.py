@@ -71,11 +71,12 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, *, seed: int = 0, n_mapping: int
              hw: tuple[int, int] = (480, 640), topk: int = 3, methods=METHODS, pictures: int = 2,
              progress: bool = True) -> dict[str, dict]:
     """Runs the demo. Returns {method: metrics report} for the methods that completed."""
-    from eval.presets import Preset
-    from eval.runner import load_pin, make_matcher, run_evaluation
-
+    from deviloc_jax.datasets.evalset import Preset
     from deviloc_jax.datasets.synthetic_eval import load_eval
+    from deviloc_jax.eval.runner import run_evaluation
+    from deviloc_jax.matching import make_matcher
     from deviloc_jax.metrics import format_table
+    from deviloc_jax.weights import load_pin
 
     out = Path(out_dir).resolve()
     print(f"[demo] output folder: {out}", flush=True)
@@ -88,7 +89,7 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, *, seed: int = 0, n_mapping: int
 
     print("[demo] loading XFeat* (weights are fetched and converted on first use)", flush=True)
     try:
-        matcher = make_matcher("xfeat", preset)
+        matcher = make_matcher("xfeat", preset.image_size, preset.n_matches)
     except Exception as e:  # no network, no disk, ...
         _fail("loading XFeat* weights", e)
         return {}
@@ -104,7 +105,7 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, *, seed: int = 0, n_mapping: int
     pin = None
     if any(m != "baseline" for m in methods):
         try:
-            pin = load_pin(None, "xfeat")
+            pin = load_pin()
         except Exception as e:
             _fail("loading the shipped PIN weights (running the baseline only)", e)
             methods = [m for m in methods if m == "baseline"]

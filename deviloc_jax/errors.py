@@ -15,6 +15,10 @@ class DevilocError(Exception):
     """Bad input or an impossible step, explained in the message (no traceback needed)."""
 
 
+class MapError(DevilocError, ValueError):
+    """A map (or its inputs) is unusable: missing files, unknown names, bad cameras or poses."""
+
+
 class UsageError(DevilocError):
     """Command-line arguments that do not fit together (found after parsing; exit status 2)."""
 

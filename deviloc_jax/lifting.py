@@ -86,7 +86,7 @@ def lift_view(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, ob
     obs_pts2d: [No, 2]; obs_pts3d: [No, 3] world; obs_feats: [No, C]; obs_valid: [No] bool.
     K: [3, 3]; T: [4, 4] world-to-camera; qt_size: observed-assignment radius (pixels).
     dist: optional [8] OpenCV distortion of the reference keypoints (PIN only).
-    softmax_shift: PIN's (`models.pin.attention`); "max" under vmap.
+    softmax_shift: PIN's (`models.attention.attention`); "max" under vmap.
     Returns ViewPoints.
     """
     valid = valid.astype(bool)
@@ -105,7 +105,7 @@ def lift_views(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, o
     view_batching: "vmap" (all views at once) or "map" (one view after the other, `lax.map`);
       None = "map" on the CPU backend, where it is 1.5-2.2x faster (PIN's attention blocks keep
       their size instead of growing V-fold, docs/benchmarks.md), else "vmap". Same results.
-      PIN's softmax shift is "auto" with "map" and "max" with "vmap" (see `models.pin.attention`).
+      PIN's softmax shift is "auto" with "map" and "max" with "vmap" (see `models.attention.attention`).
     """
     if view_batching is None:
         view_batching = "map" if jax.default_backend() == "cpu" else "vmap"

@@ -23,10 +23,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .errors import DevilocError
+from .datasets.evalset import Query
+from .errors import DevilocError, MapError
 from .io import ImageReadError, atomic_savez, atomic_write_text, read_rgb
 from .lifting import METHODS, USES_PIN, TriangulationConfig
-from .maps import Camera, MapError, SceneMap
+from .maps import SceneMap
 from .matching import MatchSet
 from .pnp import PnPError, PnPOptions, estimate_pose
 
@@ -44,7 +45,7 @@ class LocalizeConfig:
     min_obs: references observing fewer points are skipped (upstream n_pts[0]).
     covis_clustering: localize against each covisible cluster of references, keep the
       pose with most inliers (upstream --covis_clustering).
-    pnp: PnP-RANSAC options (max_error per dataset).
+    pnp: PnP-RANSAC options (the inlier threshold per dataset).
     triangulation: multi-view triangulation settings ("deviloc", "triangulation").
     """
 
@@ -63,16 +64,6 @@ class LocalizeConfig:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if self.topk < 1:
             raise ValueError(f"topk must be >= 1, got {self.topk}")
-
-
-@dataclass
-class Query:
-    """name: result-file name; image_path; camera (COLMAP params); refs: ranked map names."""
-
-    name: str
-    image_path: Path
-    camera: Camera
-    refs: list[str]
 
 
 @dataclass
@@ -140,7 +131,7 @@ def match_cache_name(matcher) -> str:
     """The match-cache folder of a matcher: its name, image size and match count, readable,
     then a hash of its whole config and weights (every setting that changes matches)."""
     c = matcher.config
-    size = getattr(c, "max_side", None) or getattr(c, "image_size", None)
+    size = getattr(c, "image_size", None)
     tag = hashlib.sha256(f"{c!r}|{matcher.weights_digest}".encode()).hexdigest()[:10]
     return f"{matcher.name}-s{size}-n{matcher.n_matches}-{tag}"
 
@@ -258,8 +249,6 @@ class Localizer:
 
     def _pin_inputs(self, refs: list[str], kr, o2d, timings: dict):
         """PIN's per-view inputs: features at kr [V, n, 2] and at the observed points, cameras."""
-        from .models.pin import camera_from_colmap
-
         V, C = self.cfg.topk, self.matcher.dim_feat
         kr_feats = np.zeros(kr.shape[:2] + (C,), np.float32)
         o_feats = np.zeros(o2d.shape[:2] + (C,), np.float32)
@@ -272,7 +261,7 @@ class Localizer:
             kr_feats[v] = np.asarray(self.matcher.sample(fr, kr[v]))
             o_feats[v] = np.asarray(self.matcher.sample(fr, o2d[v]))
             cam = self.smap.cameras[r]
-            _, dist[v] = camera_from_colmap(cam.model, cam.params)
+            _, dist[v] = cam.opencv()
             K[v], T[v] = cam.K_center(), self.smap.poses[r]
         _add(timings, "sample", t0)
         return kr_feats, o_feats, K, T, (dist if np.any(dist) else None)
@@ -455,10 +444,14 @@ def run_queries(localizer: Localizer, queries: list[Query], out_dir: str | os.Pa
     return {q.name: done[q.name] for q in mine}
 
 
+class ShardsUnfinished(RuntimeError):
+    """Some queries have no record yet: a shard has not run or not finished."""
+
+
 def merge_shards(out_dir: str | os.PathLike, queries: list[Query] | None = None) -> dict[str, dict]:
     """All shard logs in out_dir -> name -> record, in query order (queries given) or by name.
 
-    Raises if `queries` is given and some have no record (a shard not run or unfinished).
+    Raises ShardsUnfinished if `queries` is given and some have no record.
     """
     recs: dict[str, dict] = {}
     logs = sorted(Path(out_dir).glob("log_*-of-*.jsonl"))
@@ -470,11 +463,35 @@ def merge_shards(out_dir: str | os.PathLike, queries: list[Query] | None = None)
         return dict(sorted(recs.items()))
     missing = [q.name for q in queries if q.name not in recs]
     if missing:
-        raise RuntimeError(f"{len(missing)} queries have no result in {out_dir} (unfinished shards?), "
-                           f"e.g. {missing[:3]}")
+        raise ShardsUnfinished(f"{len(missing)} queries have no result in {out_dir} (unfinished shards?), "
+                               f"e.g. {missing[:3]}")
     return {q.name: recs[q.name] for q in queries}
 
 
 def poses_of(records: dict[str, dict]) -> dict[str, np.ndarray]:
     """Localized poses (failed queries left out) from log records."""
     return {n: np.array(r["T"]) for n, r in records.items() if r["T"] is not None}
+
+
+def localize_and_merge(localizer: Localizer, queries: list[Query], log_dir, results_path, *,
+                       shard: tuple[int, int] = (1, 1), progress: bool = True,
+                       on_result: Callable[[QueryResult], None] | None = None, restart: bool = False,
+                       result_names: dict[str, str] | None = None) -> dict[str, dict] | None:
+    """`run_queries` for this shard into log_dir; once every shard is done, the merged poses go to
+    results_path (`metrics.write_results`; result_names renames queries for benchmarks).
+
+    Returns name -> log record of every query, or None while other shards are unfinished.
+    """
+    from .metrics import write_results
+
+    run_queries(localizer, queries, log_dir, shard=shard, progress=progress, on_result=on_result, restart=restart)
+    try:
+        records = merge_shards(log_dir, queries)
+    except ShardsUnfinished as e:
+        print(f"shard {shard[0]}/{shard[1]} done; the results file is written once every shard is ({e})")
+        return None
+    poses = poses_of(records)
+    names = result_names or {}
+    write_results(results_path, {names.get(n, n): T for n, T in poses.items()})
+    print(f"{len(poses)}/{len(records)} queries localized -> {results_path}")
+    return records

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .io import atomic_write_text
-from .maps import qvec_to_rotmat, rotmat_to_qvec
+from .cameras import qvec_to_rotmat, rotmat_to_qvec
 
 # (name, metres, degrees), in the order tables print them.
 THRESHOLDS = (("5cm_1deg", 0.05, 1.0), ("10cm_2deg", 0.10, 2.0), ("5cm_5deg", 0.05, 5.0),
@@ -137,6 +137,16 @@ def build_report(*, dataset: str, scene: str, method: str, matcher: str, topk: i
             "mean_inliers": float(np.mean([q["n_inliers"] for q in per_query])),
             "seconds_per_query": float(np.mean([q["seconds"] for q in per_query])),
             "per_query": per_query}
+
+
+def stage_seconds(records) -> dict[str, float]:
+    """Mean seconds per query of each logged stage, and their total (records: query log records)."""
+    records = list(records)
+    stages: dict[str, float] = {}
+    for r in records:
+        for k, v in r["timings"].items():
+            stages[k] = stages.get(k, 0.0) + v / len(records)
+    return {**stages, "total": sum(stages.values())}
 
 
 CONF_BINS = (0.0, 0.1, 0.3, 0.5, 0.7, 0.9, 1.0)

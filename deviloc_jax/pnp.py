@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import DevilocError
-from .maps import Camera
+from .cameras import Camera
 
 MIN_POINTS = 4
 
@@ -21,9 +21,9 @@ class PnPError(DevilocError, RuntimeError):
 
 @dataclass(frozen=True)
 class PnPOptions:
-    """RANSAC settings (upstream: 10000 trials, confidence 0.99999, max_error by dataset)."""
+    """RANSAC settings (upstream: 10000 trials, confidence 0.99999, the threshold by dataset)."""
 
-    max_error: float = 12.0      # inlier threshold in pixels
+    ransac: float = 12.0         # inlier threshold in pixels (pycolmap's ransac.max_error)
     max_num_trials: int = 10000
     confidence: float = 0.99999
     min_inlier_ratio: float = 0.01
@@ -56,7 +56,7 @@ def estimate_pose(pts2d, pts3d, camera: Camera, options: PnPOptions = PnPOptions
     if finite.sum() < MIN_POINTS:
         raise PnPError(f"PnP needs at least {MIN_POINTS} finite 2D-3D matches, got {int(finite.sum())}")
     est = pycolmap.AbsolutePoseEstimationOptions()
-    est.ransac.max_error = float(options.max_error)
+    est.ransac.max_error = float(options.ransac)
     est.ransac.max_num_trials = int(options.max_num_trials)
     est.ransac.confidence = float(options.confidence)
     est.ransac.min_inlier_ratio = float(options.min_inlier_ratio)
@@ -68,7 +68,7 @@ def estimate_pose(pts2d, pts3d, camera: Camera, options: PnPOptions = PnPOptions
                                                      camera.to_pycolmap(), est, ref)
     if ret is None:
         raise PnPError(f"RANSAC found no pose from {int(finite.sum())} matches "
-                       f"(max_error {options.max_error} px)")
+                       f"(RANSAC threshold {options.ransac} px)")
     T = np.eye(4)
     T[:3] = ret["cam_from_world"].matrix()
     inliers = np.zeros(len(pts2d), bool)

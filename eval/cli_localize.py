@@ -6,6 +6,7 @@ from pathlib import Path
 from deviloc_jax.errors import fraction, positive_float, positive_int, shard, unit_interval
 
 from deviloc_jax.lifting import METHODS, METHODS_HELP, USES_PIN
+from deviloc_jax.matching import MATCHERS
 
 
 def register(sub) -> None:
@@ -23,14 +24,14 @@ def register(sub) -> None:
                                    "global-descriptor retrieval from the matcher's dense features)")
     p.add_argument("--out", required=True, help="results file")
     p.add_argument("--method", default="deviloc", choices=METHODS, help=METHODS_HELP)
-    p.add_argument("--matcher", default="xfeat", choices=["xfeat", "topicfm"])
+    p.add_argument("--matcher", default="xfeat", choices=MATCHERS)
     p.add_argument("--weights", help="PIN weights (converted folder or .ckpt)")
     p.add_argument("--matcher-weights", help="TopicFM checkpoint (for --matcher topicfm)")
     p.add_argument("--topk", type=positive_int, default=10)
     p.add_argument("--image-size", type=positive_int, default=1024, help="matcher long side (px)")
     p.add_argument("--n-matches", type=positive_int, default=2048)
     p.add_argument("--qt-size", type=positive_float, default=4.0)
-    p.add_argument("--ransac", type=positive_float, default=12.0, help="PnP RANSAC max_error (px)")
+    p.add_argument("--ransac", type=positive_float, default=12.0, help="PnP-RANSAC inlier threshold (px)")
     p.add_argument("--conf-thr", type=unit_interval, default=0.1)
     p.add_argument("--max-obs", type=positive_int, default=8192)
     p.add_argument("--map-fraction", type=fraction, default=1.0,
@@ -40,22 +41,21 @@ def register(sub) -> None:
     p.add_argument("--cache-dir", help="matches cache (default $DEVILOC_CACHE or ~/.cache/deviloc_jax)")
     p.add_argument("--overwrite", action="store_true",
                    help="start over when OUT's log folder holds a run made with other settings (else refused)")
-    p.add_argument("--shard", type=shard, default=(1, 1), help="K/N; the results file is written when all shards are done")
+    p.add_argument("--shard", type=shard, default=(1, 1),
+                   help="K/N; the results file is written when all shards are done")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from deviloc_jax.datasets.evalset import queries_from_pairs, read_query_list
+    from deviloc_jax.datasets.evalset import Preset, queries_from_pairs, read_query_list
     from deviloc_jax.errors import UsageError
     from deviloc_jax.io import default_cache_dir
-    from deviloc_jax.localize import Localizer, merge_shards, poses_of, run_queries
+    from deviloc_jax.localize import Localizer, localize_and_merge
     from deviloc_jax.maps import SceneMap
-    from deviloc_jax.metrics import write_results
+    from deviloc_jax.matching import make_matcher
     from deviloc_jax.retrieval import read_pairs
-
-    from .presets import Preset
-    from .runner import load_pin, localize_config, make_matcher
+    from deviloc_jax.weights import load_pin
 
     for flag in ("map", "images", "queries", "pairs", "weights", "matcher_weights", "query_images"):
         path = getattr(args, flag)
@@ -76,7 +76,7 @@ def run(args) -> int:
     qdir = Path(args.query_images or args.images)
     preset = Preset(image_size=args.image_size, qt_size=args.qt_size, topk=args.topk, ransac=args.ransac,
                     conf_thr=args.conf_thr, max_obs=args.max_obs, min_obs=10, n_matches=args.n_matches)
-    matcher = make_matcher(args.matcher, preset, args.matcher_weights)
+    matcher = make_matcher(args.matcher, preset.image_size, preset.n_matches, weights=args.matcher_weights)
     if pairs is None:
         from deviloc_jax.retrieval import pairs_from_matcher
 
@@ -84,18 +84,8 @@ def run(args) -> int:
                                    args.topk)
     queries = queries_from_pairs(cams, pairs, qdir)
     cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
-    loc = Localizer(smap, matcher, localize_config(args.method, preset, args.covis_clustering), *pin,
-                    cache_dir=cache)
+    loc = Localizer(smap, matcher, preset.localize_config(args.method, args.covis_clustering), *pin, cache_dir=cache)
     out = Path(args.out)
-    log_dir = out.with_name(out.stem + "_logs")
-    run_queries(loc, queries, log_dir, shard=args.shard, progress=not args.no_progress, restart=args.overwrite)
-    try:
-        recs = merge_shards(log_dir, queries)
-    except RuntimeError as e:
-        print(f"shard {args.shard[0]}/{args.shard[1]} done ({e}); run the other shards, then any shard again "
-              "to merge")
-        return 0
-    poses = poses_of(recs)
-    write_results(out, poses)
-    print(f"{len(poses)}/{len(recs)} queries localized -> {out} (per-query log in {log_dir})")
+    localize_and_merge(loc, queries, out.with_name(out.stem + "_logs"), out, shard=args.shard,
+                       progress=not args.no_progress, restart=args.overwrite)
     return 0

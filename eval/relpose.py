@@ -2,7 +2,7 @@
 keypoint-coordinate convention measured against the ground-truth cameras.
 
     deviloc-jax relpose                       # fountain-P11 + Herz-Jesus-P8, 17 pairs
-    python -m eval.relpose --out relpose.json
+    python -m deviloc_jax.eval.relpose --out relpose.json
 
 For each consecutive pair (i, i+1) of a scene, image i is the query (refined side of
 XFeat*) and i+1 the reference. The essential matrix is estimated with cv2 RANSAC on
@@ -241,7 +241,7 @@ def evaluate(strecha_dir: Path, matcher, scenes=SCENES) -> dict:
     middle, _ = matcher.fit_image(read_rgb(scene.image_dir / scene.names[len(scene.names) // 2]))
     return {"pairs": records, "auc": auc, "offset_fit": fit_offsets(fit_pairs),
             "sparse_offset_fit": fit_offsets(sparse_pairs), "warp_offsets": warp_offsets(matcher, middle),
-            "matcher": {"max_side": matcher.config.max_side, "top_k": matcher.config.top_k,
+            "matcher": {"image_size": matcher.config.image_size, "top_k": matcher.config.top_k,
                         "fine_conf": matcher.config.fine_conf}}
 
 
@@ -297,7 +297,7 @@ def run(args) -> int:
     if not root.is_dir():
         print(f"Strecha folder not found: {root}", file=sys.stderr)
         return 2
-    matcher = XFeatStarMatcher(config=dataclasses.replace(PRESETS["xfeat_star_original"], max_side=args.max_side))
+    matcher = XFeatStarMatcher(config=dataclasses.replace(PRESETS["xfeat_star_original"], image_size=args.image_size))
     res = evaluate(root, matcher, args.scenes.split(","))
     print(format_summary(res))
     if args.out:
@@ -306,6 +306,6 @@ def run(args) -> int:
 
 
 if __name__ == "__main__":
-    p = argparse.ArgumentParser(prog="python -m eval.relpose")
+    p = argparse.ArgumentParser(prog="python -m deviloc_jax.eval.relpose")
     register(p.add_subparsers(dest="command"))
     sys.exit(run(p.parse_args(["relpose"] + sys.argv[1:])))

@@ -54,5 +54,5 @@ def test_live_matches_the_original(reference):
     pytest.importorskip("torch")
     from deviloc_jax.crosscheck.live import run_live
 
-    checks = run_live(os.environ["DEVILOC_UPSTREAM"], reference / "deviloc_random.ckpt", n_obs=300, n_kpts=500)
+    checks = run_live(os.environ["DEVILOC_UPSTREAM"], reference / "deviloc_random.ckpt", max_obs=300, n_kpts=500)
     assert len(checks) == 5 and all(c.passed for c in checks), checks

@@ -5,7 +5,9 @@ import cv2
 import numpy as np
 import pytest
 
-from deviloc_jax.maps import Camera, MapError, SceneMap, rotmat_to_qvec
+from deviloc_jax.cameras import Camera, rotmat_to_qvec
+from deviloc_jax.errors import MapError
+from deviloc_jax.maps import SceneMap
 from deviloc_jax.retrieval import write_pairs
 
 
@@ -44,7 +46,7 @@ def test_megadepth_pair_reads_scene_info_without_pickle_code(datasets, tmp_path)
     """The shared scene_info holds object arrays: they load through the data unpickler, and an
     npz whose object array would call os.system when unpickled never runs it."""
     from deviloc_jax.io import UnsafeFileError, load_npz
-    from train.sources import megadepth_pair_samples
+    from deviloc_jax.train.sources import megadepth_pair_samples
 
     samples = megadepth_pair_samples(datasets / "megadepth_sample", long_side=320)
     assert [s.name for s in samples] == ["megadepth/5122787062_7ef463a806_o.jpg", "megadepth/8583256543_96562c14f2_o.jpg"]

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from deviloc_jax.models import fused_attention
-from deviloc_jax.models.pin import PIN, PINConfig, init_params, multihead_attention
+from deviloc_jax.models.attention import multihead_attention
+from deviloc_jax.models.pin import PIN, PINConfig, init_params
 
 
 @pytest.fixture(scope="module")

@@ -150,7 +150,7 @@ def test_lift_views_with_zero_distortion_equals_plain(params):
 # ------------------------------------------------------------ multi-view triangulation
 def _rig(centres, yaws_deg, look_at=(0.0, 0.0, 8.0)):
     """World-to-camera poses looking roughly at `look_at`, and one PINHOLE camera."""
-    from deviloc_jax.maps import Camera
+    from deviloc_jax.cameras import Camera
 
     poses = []
     for c, yaw in zip(centres, yaws_deg):

@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 
 from deviloc_jax.lifting import lift_observed
-from deviloc_jax.localize import (LocalizeConfig, Localizer, Query, merge_shards,
+from deviloc_jax.datasets.evalset import Query
+from deviloc_jax.localize import (LocalizeConfig, Localizer, merge_shards,
                                   poses_of, run_queries)
-from deviloc_jax.maps import Camera, SceneMap, qvec_to_rotmat
+from deviloc_jax.cameras import Camera, qvec_to_rotmat
+from deviloc_jax.maps import SceneMap
 from deviloc_jax.matching import MatchSet
 from deviloc_jax.metrics import pose_error
 from deviloc_jax.pnp import PnPOptions
@@ -111,7 +113,7 @@ def pin():
 
 def _cfg(method, **kw):
     return LocalizeConfig(**{"method": method, "topk": 4, "qt_size": 0.5, "max_obs": 300, "min_obs": 10,
-                             "pnp": PnPOptions(max_error=2.0), **kw})
+                             "pnp": PnPOptions(ransac=2.0), **kw})
 
 
 def test_baseline_exact_pose_and_view_padding(world):
@@ -256,13 +258,13 @@ def test_covisibility_clustering_keeps_best_cluster(world):
 def test_run_evaluation_writes_results_metrics_pictures(world, tmp_path):
     from deviloc_jax.datasets.evalset import EvalSet
     from deviloc_jax.metrics import read_report, read_results
-    from eval.presets import Preset
-    from eval.runner import run_evaluation
+    from deviloc_jax.datasets.evalset import Preset
+    from deviloc_jax.eval.runner import run_evaluation
 
     ev = EvalSet("synthetic", "toy", world.smap, world.queries(), {n: world.poses[n] for n in ("q0.png", "q1.png")})
     preset = Preset(image_size=None, qt_size=0.5, topk=3, ransac=2.0, min_obs=10, max_obs=300, n_matches=N_MATCHES)
     m = ExactMatcher(world)
-    import eval.runner as runner
+    import deviloc_jax.eval.runner as runner
 
     orig = runner.Localizer
     runner.Localizer = lambda *a, **k: orig(*a, **k, read_image=world.read_image)
@@ -324,16 +326,16 @@ def test_resume_only_with_the_same_settings(world, tmp_path):
         return run_queries(loc, world.queries(), tmp_path / "run", progress=False, restart=restart)
 
     first = run(_cfg("baseline"))
-    assert json.loads((tmp_path / "run" / "run.json").read_text())["localize"]["pnp"]["max_error"] == 2.0
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["localize"]["pnp"]["ransac"] == 2.0
     assert run(_cfg("baseline")) == first                          # same settings: resumed as is
-    other = _cfg("baseline", pnp=PnPOptions(max_error=8.0))
+    other = _cfg("baseline", pnp=PnPOptions(ransac=8.0))
     with pytest.raises(RunMismatch, match=r"other settings \(localize\)"):
         run(other)
     with pytest.raises(RunMismatch, match="match_cache"):
         run(_cfg("baseline"), cache="fresh")
     redone = run(other, restart=True)
     assert set(redone) == set(first)
-    assert json.loads((tmp_path / "run" / "run.json").read_text())["localize"]["pnp"]["max_error"] == 8.0
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["localize"]["pnp"]["ransac"] == 8.0
     # a query image replaced by another file is a different run too
     (world.dir / "q0.png").write_bytes(b"\x07" * 16)
     try:

@@ -152,7 +152,6 @@ def test_confidence_label_is_strictly_under_8px():
     pts2d[:, 0] = P[:, 0] - np.float32(8)                            # exactly 8 px in float32 (exact subtraction)
     pts2d[1::2, 0] = np.nextafter(pts2d[1::2, 0], P[1::2, 0])        # one ulp under 8 px
     assert np.all((P[:, 0] - pts2d[:, 0])[::2] == 8) and np.all((P[:, 0] - pts2d[:, 0])[1::2] < 8)
-    depth = np.zeros((h, w), np.float32)
     conf = np.full(n, 0.3, np.float32)
     for i in range(2):                                               # one supervised match at a time
         m = np.zeros((h, w), np.float32)

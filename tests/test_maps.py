@@ -3,7 +3,10 @@ import numpy as np
 import pycolmap
 import pytest
 
-from deviloc_jax.maps import Camera, MapError, SceneMap, SiftMapOptions, build_sift_map, qvec_to_rotmat, rotmat_to_qvec
+from deviloc_jax.cameras import Camera, qvec_to_rotmat, rotmat_to_qvec
+from deviloc_jax.errors import MapError
+from deviloc_jax.maps import SceneMap
+from deviloc_jax.sfm import SiftMapOptions, build_sift_map
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +45,7 @@ def test_observed_padding_and_subsampling(maupertuis):
     again = maupertuis.observed("00.jpg", 100)
     np.testing.assert_array_equal(small.point_id, again.point_id)  # reproducible
     with pytest.raises(MapError, match="fewer than"):
-        maupertuis.observed("00.jpg", 10, min_points=n + 1)
+        maupertuis.observed("00.jpg", 10, min_obs=n + 1)
     with pytest.raises(MapError, match="not a map image"):
         maupertuis.observed("nope.jpg", 10)
 

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from deviloc_jax.maps import qvec_to_rotmat
+from deviloc_jax.cameras import qvec_to_rotmat
 from deviloc_jax.metrics import (THRESHOLDS, build_report, direction_error_deg, evaluate, format_table, pose_error,
                                  read_report, read_results, rotation_error_deg, summarize, write_report,
                                  write_results)

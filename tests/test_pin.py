@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from deviloc_jax.crosscheck.core import check_pin
-from deviloc_jax.models.pin import (PIN, PINConfig, attention, camera_from_colmap, init_params, pin_key_map,
-                                    undistort_points)
+from deviloc_jax.models.attention import attention
+from deviloc_jax.models.pin import PIN, PINConfig, init_params, pin_key_map
 
 SMALL = PINConfig(dim_point=16, dim_model=32, nhead=2, n_propa_layers=1, n_infer_layers=1, dim_feat=8)
 K = np.array([[400.0, 0, 160], [0, 420, 120], [0, 0, 1]], np.float32)
@@ -128,22 +128,6 @@ def test_vmap_over_views_equals_loop_and_no_retrace(small):
     assert len(traces) == 1
 
 
-def test_undistort_inverts_opencv_distortion():
-    rng = np.random.default_rng(4)
-    dist = np.array([-0.12, 0.03, 1e-3, -5e-4, 0, 0, 0, 0], np.float32)
-    und = rng.uniform([20, 20], [300, 220], (50, 2)).astype(np.float32)
-    x = (und[:, 0] - K[0, 2]) / K[0, 0]
-    y = (und[:, 1] - K[1, 2]) / K[1, 1]
-    r2 = x * x + y * y
-    rad = 1 + dist[0] * r2 + dist[1] * r2 ** 2
-    xd = x * rad + 2 * dist[2] * x * y + dist[3] * (r2 + 2 * x * x)
-    yd = y * rad + dist[2] * (r2 + 2 * y * y) + 2 * dist[3] * x * y
-    distorted = np.stack([xd * K[0, 0] + K[0, 2], yd * K[1, 1] + K[1, 2]], -1)
-    assert np.abs(distorted - und).max() > 1.0
-    np.testing.assert_allclose(undistort_points(jnp.asarray(distorted), K, dist, num_iters=20), und, atol=1e-3)
-    np.testing.assert_allclose(undistort_points(jnp.asarray(und), K, np.zeros(8, np.float32)), und, atol=1e-4)
-
-
 def test_pin_with_zero_distortion_equals_plain(small):
     params, fn = small
     v = _view(np.random.default_rng(5))
@@ -152,21 +136,6 @@ def test_pin_with_zero_distortion_equals_plain(small):
     b = jax.jit(lambda p, *x: PIN(SMALL).apply({"params": p}, *x))(params, *args, np.zeros(8, np.float32))
     np.testing.assert_allclose(a[0], b[0], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(a[1], b[1], atol=1e-5)
-
-
-def test_camera_from_colmap():
-    K1, d1 = camera_from_colmap("SIMPLE_RADIAL", [500, 320, 240, -0.1])
-    np.testing.assert_array_equal(K1, [[500, 0, 320], [0, 500, 240], [0, 0, 1]])
-    np.testing.assert_allclose(d1, [-0.1, 0, 0, 0, 0, 0, 0, 0])
-    K2, d2 = camera_from_colmap("OPENCV", [500, 510, 320, 240, -0.1, 0.01, 1e-3, 2e-3])
-    assert K2[1, 1] == 510
-    np.testing.assert_allclose(d2[:4], [-0.1, 0.01, 1e-3, 2e-3])
-    _, d3 = camera_from_colmap("RADIAL", [500, 320, 240, -0.1, 0.02])
-    np.testing.assert_allclose(d3[:2], [-0.1, 0.02])
-    with pytest.raises(ValueError, match="FISHEYE"):
-        camera_from_colmap("FISHEYE", [1, 2, 3])
-    with pytest.raises(ValueError, match="needs 4 params"):
-        camera_from_colmap("SIMPLE_RADIAL", [500, 320, 240])
 
 
 @pytest.mark.parametrize("softmax_shift", ["bound", "max"])

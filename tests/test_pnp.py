@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from deviloc_jax.maps import Camera, qvec_to_rotmat
+from deviloc_jax.cameras import Camera, qvec_to_rotmat
 from deviloc_jax.pnp import PnPError, PnPOptions, estimate_pose
 
 
@@ -36,7 +36,7 @@ def test_outliers_rejected_and_nonfinite_ignored():
     uv = uv.copy()
     uv[bad] = rng.uniform(0, 480, (60, 2))
     uv[0] = np.nan
-    res = estimate_pose(uv, world, cam, PnPOptions(max_error=4.0))
+    res = estimate_pose(uv, world, cam, PnPOptions(ransac=4.0))
     np.testing.assert_allclose(res.T, T, atol=1e-5)
     expect = np.ones(len(uv), bool)
     expect[bad] = False

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from deviloc_jax.maps import qvec_to_rotmat
+from deviloc_jax.cameras import qvec_to_rotmat
 from deviloc_jax.retrieval import (global_descriptor, pairs_from_descriptors, pairs_from_poses, read_pairs,
                                    retrieval_recall, write_pairs)
 

@@ -6,7 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from deviloc_jax.maps import Camera, MapError
+from deviloc_jax.cameras import Camera
+from deviloc_jax.errors import MapError
 
 
 def _rot(axis, deg):
@@ -94,14 +95,14 @@ def test_nerf_layout_axes(tmp_path):
 
 
 def test_rectify_undistorts_and_resizes():
-    from train.scenes import _rectify
+    from deviloc_jax.train.scenes import _rectify
 
     cam = Camera("OPENCV", 400, 300, (300.0, 310.0, 200.0, 150.0, -0.2, 0.05, 0.001, -0.002))
     X = np.array([[0.4, -0.3, 1.0], [-0.5, 0.35, 1.0], [0.0, 0.0, 1.0]])
     img = np.zeros((300, 400), np.uint8)
     for uv in np.asarray(cam.to_pycolmap().img_from_cam(X)) - 0.5:        # dots where the lens puts them
         cv2.circle(img, tuple(np.round(uv * 16).astype(int)), 3 * 16, 255, -1, shift=4)
-    out, pin = _rectify(img, cam, max_side=200)
+    out, pin = _rectify(img, cam, image_size=200)
     assert out.shape == (150, 200) and pin.model == "PINHOLE" and (pin.width, pin.height) == (200, 150)
     n, lab, stats, cents = cv2.connectedComponentsWithStats((out > 60).astype(np.uint8))
     want = np.asarray(pin.to_pycolmap().img_from_cam(X)) - 0.5
@@ -115,7 +116,7 @@ def test_triangulated_depth_labels_match_the_scene():
     exact, no affine move): labels (query ray + >= 2 references) equal the true depth at
     their pixels; pixels without a match stay 0."""
     from deviloc_jax.datasets.synthetic import make_scene
-    from train.features import triangulated_depth
+    from deviloc_jax.train.features import triangulated_depth
 
     scene = make_scene(seed=3, n_mapping=6, n_queries=1, hw=(96, 128), max_corners=100)
     sample = scene.query_samples(3)[0]

@@ -90,7 +90,7 @@ def test_textures_are_matchable():
 
 
 def test_samples_and_export(scene, tmp_path):
-    samples = scene.query_samples(n_refs=2)
+    samples = scene.query_samples(topk=2)
     assert len(samples) == 2 and all(len(s.refs) == 2 for s in samples)
     s = samples[0]
     assert s.image.shape == (120, 160, 3) and s.depth.shape == (120, 160)
@@ -112,6 +112,6 @@ def test_samples_and_export(scene, tmp_path):
     T[:3] = img.cam_from_world().matrix()
     np.testing.assert_allclose(T, scene.mapping[1].T, atol=1e-5)
     smap = SceneMap.from_colmap(out / "sfm", out / "images")
-    obs = smap.observed("map001.png", max_points=10_000)
+    obs = smap.observed("map001.png", max_obs=10_000)
     np.testing.assert_allclose(np.sort(obs.xy[obs.valid][:, 0]), np.sort(scene.obs_xy[1][:, 0]), atol=1e-4)
     assert (out / "queries.json").exists() and (out / "images" / "query000.png").exists()

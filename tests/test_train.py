@@ -15,9 +15,9 @@ import pytest
 
 from deviloc_jax.datasets.megadepth_train import MegaDepth2D3D, MegaDepthError, read_depth_h5
 from deviloc_jax.io import Record
-from train import data, features, sources, step
-from train.config import TrainConfig, load_config
-from train.loop import fit
+from deviloc_jax.train import data, features, sources, step
+from deviloc_jax.train.config import TrainConfig, load_config
+from deviloc_jax.train.loop import fit
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -129,7 +129,7 @@ def test_megadepth_layout_loader(tmp_path, datasets):
 
 
 def test_real_rgbd_sources(datasets):
-    seven = sources.sevenscenes_samples(datasets / "7scenes_stairs_sample", n_refs=2)
+    seven = sources.sevenscenes_samples(datasets / "7scenes_stairs_sample", topk=2)
     assert len(seven) == 12
     s = seven[0]
     assert s.image.shape == (480, 640, 3) and s.depth.shape == (480, 640)
@@ -159,7 +159,7 @@ def test_cached_features_and_batches(cache):
     _, files = cache
     assert len(files) == 16                                   # 2 scenes x (5 mapping + 3 query)
     s = data.load_sample(files[0])
-    V, N, No = 4, TINY.n_matches, TINY.n_obs                  # 2 x n_refs candidates (random top-k)
+    V, N, No = 4, TINY.n_matches, TINY.max_obs                  # 2 x topk candidates (random top-k)
     assert s["kq"].shape == (V, N, 2) and s["kr_feats"].shape == (V, N, 64)
     assert s["obs_pts3d"].shape == (V, No, 3) and s["obs_valid"].dtype == bool and s["q_depth"].shape == (96, 128)
     assert s["valid"].sum() > N // 2 and not s["kq"][~s["valid"]].any()
@@ -179,7 +179,7 @@ def test_cached_features_and_batches(cache):
 def fixed_batch_run(cache):
     """6 single-device steps on batch (0, 0): losses, params after step 2, the step function."""
     _, files = cache
-    b = data.Batches(files, TINY.batch_size, TINY.n_refs, True, TINY.seed)
+    b = data.Batches(files, TINY.batch_size, TINY.topk, True, TINY.seed)
     fn = step.make_train_step(TINY, b.steps_per_epoch)
     state = step.init_state(TINY, b.steps_per_epoch)
     batch = step.put_batch(b.batch(0, 0), None)
@@ -249,7 +249,7 @@ def test_checkpoint_resume_equals_uninterrupted(cache, tmp_path):
     files = sorted((p for p in (tmp_path / "split" / "checkpoints" / "4").rglob("*") if p.is_file()),
                    key=lambda p: p.stat().st_size)
     files[-1].write_bytes(files[-1].read_bytes()[: files[-1].stat().st_size // 2])
-    from train.checkpoints import Checkpoints
+    from deviloc_jax.train.checkpoints import Checkpoints
 
     ck = Checkpoints(tmp_path / "split" / "checkpoints", 2)
     template = step.init_state(cfg, 2)
@@ -266,12 +266,12 @@ _SHARDED = textwrap.dedent("""
     import sys
     import jax, numpy as np
     jax.config.update("jax_default_matmul_precision", "highest")
-    from train import data, step
-    from train.config import load_config
+    from deviloc_jax.train import data, step
+    from deviloc_jax.train.config import load_config
     assert jax.device_count() == 2, jax.devices()
     cfg = load_config("tiny")
     out, files = sys.argv[1], sys.argv[2:]
-    b = data.Batches(files, cfg.batch_size, cfg.n_refs, True, cfg.seed)
+    b = data.Batches(files, cfg.batch_size, cfg.topk, True, cfg.seed)
     mesh = step.data_mesh()
     state = step.replicate(step.init_state(cfg, b.steps_per_epoch), mesh)
     fn = step.make_train_step(cfg, b.steps_per_epoch, mesh)
@@ -310,7 +310,7 @@ def test_sharded_step_equals_single_device(cache, fixed_batch_run, tmp_path):
 
 
 def test_config_files_and_presets(tmp_path):
-    assert load_config("megadepth").n_obs == 8000 and load_config("megadepth").img_size == 864
+    assert load_config("megadepth").max_obs == 8000 and load_config("megadepth").image_size == 864
     assert load_config("megadepth").lr_milestones == (5, 10, 15, 20, 25, 30)
     f = tmp_path / "run.json"
     f.write_text(json.dumps({"base": "tiny", "lr": 5e-4, "pin_overrides": {"dim_model": 64, "dim_point": 32}}))
@@ -332,7 +332,7 @@ def test_shipped_pin_loads_and_fits_the_xfeat_preset():
     from deviloc_jax.models.pin import PRESETS, param_shapes
     from deviloc_jax.weights import WEIGHTS_DIR, load_pin
 
-    params, cfg = load_pin("xfeat")
+    params, cfg = load_pin(matcher="xfeat")
     assert cfg == PRESETS["xfeat"]
     want = param_shapes(cfg)
     assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(want)
@@ -345,11 +345,11 @@ def test_shipped_pin_loads_and_fits_the_xfeat_preset():
 
 def test_padding_values_never_change_the_loss(cache, fixed_batch_run):
     """Garbage in masked-out matches / observed points leaves the loss bit-identical."""
-    from train.validate import _loss
+    from deviloc_jax.train.validate import _loss
 
     _, files = cache
     *_, state, _m = fixed_batch_run
-    b = data.Batches(files, TINY.batch_size, TINY.n_refs, False, TINY.seed).batch(0, 1)
+    b = data.Batches(files, TINY.batch_size, TINY.topk, False, TINY.seed).batch(0, 1)
     b["obs_valid"][..., 40:] = False
     b["valid"][..., 60:] = False
     rng = np.random.default_rng(0)

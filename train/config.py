@@ -37,7 +37,6 @@ class TrainConfig:
       data: dataset root (megadepth) or None; train_scenes / val_scenes: megadepth scene ids
         (empty: the first 90 % of the index's scenes train, the rest validate), or for "posed"
         public scene names (train/public_data.py) or folders of any `datasets.posed` layout.
-      max_side: long side posed images are prepared at (undistorted, resized; "posed").
       matcher: "xfeat" | "topicfm" | "oracle" (ground-truth matches with patch features;
         for tests and debugging only); matcher_weights: the TopicFM checkpoint (topicfm_fast.ckpt
         or the DeViLoc .ckpt; XFeat* fetches its own weights).
@@ -48,11 +47,12 @@ class TrainConfig:
         queries) views per scene; image_hw: synthetic view size.
       real_sources: extra real sources added to training ("7scenes") and validation
         ("megadepth_pair") from the shared datasets folder.
-      n_refs: references per query (upstream topk_retrieval); random_topk: sample them at
-        random among the top 2*n_refs co-visible views in training.
-      n_matches: matches per query-reference pair; n_obs: observed points per view
+      topk: references per query (upstream topk_retrieval); random_topk: sample them at
+        random among the top 2*topk co-visible views in training.
+      n_matches: matches per query-reference pair; max_obs: observed points per view
         (upstream n_pts[1]); min_obs: references with fewer points are skipped (n_pts[0]).
-      img_size: long side images are resized to before matching (megadepth; upstream 864).
+      image_size: long side images are resized to before matching (upstream img_size 864);
+        posed images are prepared (undistorted, resized) at it.
       depth_hw: the fixed (H, W) query depth maps are padded to (megadepth).
     Optimisation (upstream values)
       batch_size (global, split over devices), epochs, lr, weight_decay, lr_milestones
@@ -64,7 +64,7 @@ class TrainConfig:
         params, optimizer and geometry stay float32).
       obs_dropout: augmentation, each observed point is dropped with this probability.
     Bookkeeping
-      val_every / ckpt_every / log_every (steps), keep_checkpoints, pnp_max_error (px).
+      val_every / ckpt_every / log_every (steps), keep_checkpoints, ransac (PnP inlier px).
     """
 
     source: str = "synthetic"
@@ -79,13 +79,12 @@ class TrainConfig:
     scene_views: tuple[int, int] = (10, 6)
     image_hw: tuple[int, int] = (480, 640)
     real_sources: tuple[str, ...] = ("7scenes", "megadepth_pair")
-    n_refs: int = 2
+    topk: int = 2
     random_topk: bool = True
     n_matches: int = 512
-    n_obs: int = 512
+    max_obs: int = 512
     min_obs: int = 50
-    img_size: int = 864
-    max_side: int = 640
+    image_size: int = 864
     depth_hw: tuple[int, int] = (480, 640)
     batch_size: int = 2
     epochs: int = 50
@@ -104,7 +103,7 @@ class TrainConfig:
     ckpt_every: int = 100
     log_every: int = 10
     keep_checkpoints: int = 3
-    pnp_max_error: float = 8.0
+    ransac: float = 8.0
     pin_overrides: tuple[tuple[str, int], ...] = ()
 
     def __post_init__(self):
@@ -118,8 +117,8 @@ class TrainConfig:
                   else isinstance(value, want))
             if not ok:
                 raise ValueError(f"training config {f.name!r} must be {want.__name__}, got {value!r}")
-        positive = ("n_refs", "n_matches", "n_obs", "img_size", "max_side", "batch_size", "epochs", "val_every",
-                    "ckpt_every", "log_every", "keep_checkpoints", "lr", "qt_size", "pnp_max_error")
+        positive = ("topk", "n_matches", "max_obs", "image_size", "batch_size", "epochs", "val_every",
+                    "ckpt_every", "log_every", "keep_checkpoints", "lr", "qt_size", "ransac")
         bad = [k for k in positive if not getattr(self, k) > 0]
         if bad or not 0 <= self.obs_dropout < 1 or (self.max_steps is not None and self.max_steps < 0):
             raise ValueError(f"training config: {bad or ['obs_dropout or max_steps']} out of range "
@@ -150,22 +149,22 @@ class TrainConfig:
 
 PRESETS: dict[str, TrainConfig] = {
     "megadepth": TrainConfig(
-        source="megadepth", data="data/megadepth", matcher="topicfm", pin="topicfm", n_refs=2,
-        random_topk=True, n_matches=2048, n_obs=8000, min_obs=50, img_size=864, depth_hw=(1600, 1600),
+        source="megadepth", data="data/megadepth", matcher="topicfm", pin="topicfm", topk=2,
+        random_topk=True, n_matches=2048, max_obs=8000, min_obs=50, image_size=864, depth_hw=(1600, 1600),
         batch_size=4, epochs=50, qt_size=4.0, real_sources=(), val_every=5000, ckpt_every=1000,
-        log_every=50, pnp_max_error=5.0, obs_dropout=0.0),
+        log_every=50, ransac=5.0, obs_dropout=0.0),
     "synthetic": TrainConfig(n_scenes=16, n_val_scenes=3, scene_views=(7, 3), epochs=5, lr_milestones=(3, 4),
                              val_every=100, ckpt_every=50, log_every=10),
     "real": TrainConfig(
         source="posed", train_scenes=("hololens-000", "dtu-scan65"), val_scenes=("fox",),
-        real_sources=("7scenes", "megadepth_pair"), n_refs=2, random_topk=True, n_matches=1024, n_obs=1024,
-        min_obs=50, img_size=640, max_side=640, depth_hw=(640, 640), batch_size=2, epochs=12, lr=5e-4,
-        lr_milestones=(6, 9), qt_size=2.0, val_every=200, ckpt_every=100, log_every=10, pnp_max_error=8.0,
+        real_sources=("7scenes", "megadepth_pair"), topk=2, random_topk=True, n_matches=1024, max_obs=1024,
+        min_obs=50, image_size=640, depth_hw=(640, 640), batch_size=2, epochs=12, lr=5e-4,
+        lr_milestones=(6, 9), qt_size=2.0, val_every=200, ckpt_every=100, log_every=10, ransac=8.0,
         obs_dropout=0.1),
     "tiny": TrainConfig(
         matcher="oracle", n_scenes=2, n_val_scenes=1, scene_views=(5, 3), image_hw=(96, 128),
-        depth_hw=(96, 128), real_sources=(), n_matches=96, n_obs=64, min_obs=8, batch_size=2, epochs=2,
-        max_steps=6, val_every=3, ckpt_every=2, log_every=1, keep_checkpoints=2, pnp_max_error=8.0,
+        depth_hw=(96, 128), real_sources=(), n_matches=96, max_obs=64, min_obs=8, batch_size=2, epochs=2,
+        max_steps=6, val_every=3, ckpt_every=2, log_every=1, keep_checkpoints=2, ransac=8.0,
         pin_overrides=(("dim_point", 32), ("dim_model", 32), ("nhead", 2), ("n_infer_layers", 1))),
 }
 

@@ -1,7 +1,7 @@
 """Deterministic, resumable batches over cached feature files.
 
 The order of epoch e is a permutation drawn from (seed, e); batch i of it, and the
-random choice of n_refs references among each sample's stored candidates
+random choice of topk references among each sample's stored candidates
 (upstream random_topk), are drawn from (seed, e, i). The iterator's whole state is
 its position (epoch, index): saving it with a checkpoint resumes the exact stream.
 """
@@ -23,15 +23,15 @@ def load_sample(path: Path) -> dict:
         return {k: z[k] for k in FEATURE_KEYS + QUERY_KEYS}
 
 
-def select_refs(sample: dict, n_refs: int, rng: np.random.Generator | None) -> dict:
-    """Keeps n_refs of the stored candidate references: a random subset (rng) or the first ones."""
+def select_refs(sample: dict, topk: int, rng: np.random.Generator | None) -> dict:
+    """Keeps topk of the stored candidate references: a random subset (rng) or the first ones."""
     V = sample["kq"].shape[0]
-    if V < n_refs:
-        ids = (list(range(V)) * n_refs)[:n_refs]          # upstream: repeat when too few
-    elif rng is not None and V > n_refs:
-        ids = sorted(rng.choice(V, n_refs, replace=False).tolist())
+    if V < topk:
+        ids = (list(range(V)) * topk)[:topk]          # upstream: repeat when too few
+    elif rng is not None and V > topk:
+        ids = sorted(rng.choice(V, topk, replace=False).tolist())
     else:
-        ids = list(range(n_refs))
+        ids = list(range(topk))
     return {k: (v[ids] if k in FEATURE_KEYS else v) for k, v in sample.items()}
 
 
@@ -42,15 +42,15 @@ def collate(samples: list[dict]) -> dict:
 class Batches:
     """Batches of `batch_size` samples from `files`, epoch after epoch (last partial batch dropped).
 
-    files: cached samples; n_refs: references per query; random_refs: choose them at random
+    files: cached samples; topk: references per query; random_refs: choose them at random
     among the stored candidates; seed: the stream's seed.
     position: (epoch, index of the next batch in the epoch), settable for resuming.
     """
 
-    def __init__(self, files: list[Path], batch_size: int, n_refs: int, random_refs: bool, seed: int):
+    def __init__(self, files: list[Path], batch_size: int, topk: int, random_refs: bool, seed: int):
         if len(files) < batch_size:
             raise ValueError(f"{len(files)} samples cannot fill one batch of {batch_size}")
-        self.files, self.batch_size, self.n_refs = list(files), batch_size, n_refs
+        self.files, self.batch_size, self.topk = list(files), batch_size, topk
         self.random_refs, self.seed = random_refs, seed
         self.position = (0, 0)
 
@@ -63,7 +63,7 @@ class Batches:
         perm = np.random.default_rng([self.seed, epoch]).permutation(len(self.files))
         ids = perm[index * self.batch_size:(index + 1) * self.batch_size]
         rng = np.random.default_rng([self.seed, epoch, index]) if self.random_refs else None
-        return collate([select_refs(load_sample(self.files[i]), self.n_refs, rng) for i in ids])
+        return collate([select_refs(load_sample(self.files[i]), self.topk, rng) for i in ids])
 
     def __iter__(self):
         return self

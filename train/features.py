@@ -8,8 +8,8 @@ once per (query, reference) pair and cached as one .npz per sample:
     K [V, 3, 3]  T [V, 4, 4]                                             reference cameras
     q_K [3, 3]  q_T [4, 4]  q_depth [Hd, Wd]                             query ground truth
 
-V is the number of candidate references stored (training picks n_refs of them),
-N = n_matches, No = n_obs, C = the matcher's dim_feat, (Hd, Wd) = depth_hw (the query
+V is the number of candidate references stored (training picks topk of them),
+N = n_matches, No = max_obs, C = the matcher's dim_feat, (Hd, Wd) = depth_hw (the query
 depth zero-padded). Features are stored as float16, depth as float16.
 
 Matchers: "xfeat" (XFeat*, 64-d), "topicfm" (TopicFM fine features, 128-d), and
@@ -29,7 +29,7 @@ import numpy as np
 from deviloc_jax.datasets import QuerySample, pad_points
 from deviloc_jax.datasets.megadepth_train import resize_long_side
 from deviloc_jax.io import atomic_savez, atomic_write_text
-from deviloc_jax.maps import Camera
+from deviloc_jax.cameras import Camera
 
 from .config import TrainConfig
 
@@ -37,26 +37,13 @@ FEATURE_KEYS = ("kq", "kr", "kr_feats", "valid", "obs_pts2d", "obs_pts3d", "obs_
 QUERY_KEYS = ("q_K", "q_T", "q_depth")
 
 
-def make_matcher(cfg: TrainConfig):
-    """The frozen matcher named by cfg.matcher (None for "oracle")."""
+def frozen_matcher(cfg: TrainConfig):
+    """The frozen matcher named by cfg.matcher (None for "oracle"), at cfg.image_size."""
+    from deviloc_jax.matching import make_matcher
+
     if cfg.matcher == "oracle":
         return None
-    if cfg.matcher == "xfeat":
-        from deviloc_jax.models.xfeat import XFeatStarMatcher
-
-        return XFeatStarMatcher(n_matches=cfg.n_matches)
-    if cfg.matcher == "topicfm":
-        import dataclasses
-
-        from deviloc_jax.checkpoint import load_torch_checkpoint
-        from deviloc_jax.models.topicfm import TopicFMConfig, TopicFMMatcher
-
-        if not cfg.matcher_weights:
-            raise ValueError("matcher 'topicfm' needs matcher_weights (--matcher-weights: topicfm_fast.ckpt "
-                             "or the DeViLoc .ckpt)")
-        tcfg = dataclasses.replace(TopicFMConfig.fast(), n_matches=cfg.n_matches, image_size=cfg.img_size)
-        return TopicFMMatcher.from_checkpoint(load_torch_checkpoint(cfg.matcher_weights), tcfg)
-    raise ValueError(f"unknown matcher {cfg.matcher!r}: 'xfeat', 'topicfm' or 'oracle'")
+    return make_matcher(cfg.matcher, cfg.image_size, cfg.n_matches, weights=cfg.matcher_weights)
 
 
 def _pad_depth(depth: np.ndarray, hw: tuple[int, int], name: str) -> np.ndarray:
@@ -108,9 +95,9 @@ def featurize(sample: QuerySample, matcher, cfg: TrainConfig, rng: np.random.Gen
               memo: dict | None = None) -> dict:
     """Runs the frozen matcher on a sample -> the arrays listed in the module docstring.
 
-    Images with a long side above cfg.img_size are resized to it for the matcher and its
+    Images with a long side above cfg.image_size are resized to it for the matcher and its
     keypoints scaled back to original pixels (upstream img_size, keypoints x scale).
-    rng subsamples observed points beyond cfg.n_obs. memo: optional {image name: features}
+    rng subsamples observed points beyond cfg.max_obs. memo: optional {image name: features}
     reused across samples (names must be unique per image); it is trimmed to 64 entries.
     """
     if matcher is None:
@@ -120,8 +107,8 @@ def featurize(sample: QuerySample, matcher, cfg: TrainConfig, rng: np.random.Gen
         if memo is not None and name and name in memo:
             return memo[name]
         scale = np.ones(2, np.float32)
-        if max(image.shape[:2]) > cfg.img_size:
-            image, scale = resize_long_side(image, cfg.img_size)
+        if max(image.shape[:2]) > cfg.image_size:
+            image, scale = resize_long_side(image, cfg.image_size)
         out = matcher.extract(image), scale
         if memo is not None and name:
             while len(memo) >= 64:
@@ -137,7 +124,7 @@ def featurize(sample: QuerySample, matcher, cfg: TrainConfig, rng: np.random.Gen
         valid = np.asarray(m.valid, bool)
         kq = _to_original(np.asarray(m.kq, np.float32), sq)
         kr_net = np.asarray(m.kr, np.float32)
-        o2, o3, ov = pad_points(ref.obs_pts2d, ref.obs_pts3d, cfg.n_obs, rng)
+        o2, o3, ov = pad_points(ref.obs_pts2d, ref.obs_pts3d, cfg.max_obs, rng)
         feats = np.asarray(matcher.sample(fr, np.concatenate([kr_net, (o2 + 0.5) / sr - 0.5])), np.float16)
         n = len(kr_net)
         vals = {"kq": np.where(valid[:, None], kq, 0), "kr": np.where(valid[:, None], _to_original(kr_net, sr), 0),
@@ -198,7 +185,7 @@ def oracle_featurize(sample: QuerySample, cfg: TrainConfig, rng: np.random.Gener
         kq_p = np.zeros((cfg.n_matches, 2), np.float32)
         kr_p = np.zeros((cfg.n_matches, 2), np.float32)
         kq_p[:n], kr_p[:n] = kq, kr
-        o2, o3, ov = pad_points(ref.obs_pts2d, ref.obs_pts3d, cfg.n_obs, rng)
+        o2, o3, ov = pad_points(ref.obs_pts2d, ref.obs_pts3d, cfg.max_obs, rng)
         feats = _patch_features(ref.image, np.concatenate([kr_p, o2]), proj)
         vals = {"kq": kq_p, "kr": kr_p, "kr_feats": np.where(valid[:, None], feats[: cfg.n_matches], 0),
                 "valid": valid, "obs_pts2d": o2, "obs_pts3d": o3,
@@ -212,10 +199,10 @@ def oracle_featurize(sample: QuerySample, cfg: TrainConfig, rng: np.random.Gener
 def cache_key(cfg: TrainConfig, split: str) -> str:
     """What a cache's content depends on (sources, matcher, sizes, seeds) -> short hash."""
     fields = ("source", "data", "matcher", "pin", "n_scenes", "n_val_scenes", "scene_views", "image_hw",
-              "real_sources", "n_refs", "random_topk", "n_matches", "n_obs", "min_obs", "img_size", "depth_hw", "seed")
+              "real_sources", "topk", "random_topk", "n_matches", "max_obs", "min_obs", "image_size", "depth_hw", "seed")
     d = {k: cfg.to_dict()[k] for k in fields} | {"split": split, "format": 1}
     if cfg.source == "posed":
-        d |= {"scenes": list(cfg.train_scenes if split == "train" else cfg.val_scenes), "max_side": cfg.max_side,
+        d |= {"scenes": list(cfg.train_scenes if split == "train" else cfg.val_scenes), "prepared": 1,
               "labels": 1}
     if cfg.matcher_weights:
         d["matcher_weights"] = cfg.matcher_weights
@@ -234,7 +221,7 @@ def build_cache(cfg: TrainConfig, split: str, cache_root: Path, datasets_root: P
         return [out / n for n in json.loads(done.read_text())["files"]]
     out.mkdir(parents=True, exist_ok=True)
     names, samples_of = _sample_source(cfg, split, datasets_root, Path(cache_root))
-    matcher = make_matcher(cfg)
+    matcher = frozen_matcher(cfg)
     files, memo = [], {}
     for i in tqdm(range(len(names)), desc=f"features {split}", disable=not progress):
         f = out / f"{i:06d}.npz"

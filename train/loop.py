@@ -84,7 +84,7 @@ def fit(cfg: TrainConfig, workdir: str | Path, datasets_root: Path | None, resum
     cache_root = Path(cache_root) if cache_root is not None else workdir / "cache"
     train_files = build_cache(cfg, "train", cache_root, datasets_root, progress)
     val_files = build_cache(cfg, "val", cache_root, datasets_root, progress)
-    batches = Batches(train_files, cfg.batch_size, cfg.n_refs, cfg.random_topk, cfg.seed)
+    batches = Batches(train_files, cfg.batch_size, cfg.topk, cfg.random_topk, cfg.seed)
     spe = batches.steps_per_epoch
     total = cfg.max_steps if cfg.max_steps is not None else cfg.epochs * spe
 
@@ -92,7 +92,7 @@ def fit(cfg: TrainConfig, workdir: str | Path, datasets_root: Path | None, resum
     if init is not None and not (resume and ckpt.latest_step() is not None):
         from deviloc_jax.weights import load_pin
 
-        params, init_cfg = load_pin(directory=init)
+        params, init_cfg = load_pin(init)
         if init_cfg != pin_config(cfg):
             raise ValueError(f"--init {init}: PIN config {init_cfg} differs from the run's {pin_config(cfg)}")
         state = state._replace(params=jax.tree_util.tree_map(jax.numpy.asarray, params))

@@ -1,11 +1,11 @@
 """Training samples from posed image sets: any `datasets.posed` layout (or a COLMAP model),
 the public scenes of train/public_data.py, or your own.
 
-    posed = prepare_scene(read_posed(path), cache / "prepared" / name, max_side=640)
+    posed = prepare_scene(read_posed(path), cache / "prepared" / name, image_size=640)
     smap = scene_map(posed, cache)               # observed points: a SIFT model from the known poses
     samples = scene_samples(posed, smap, n_cand=4)
 
-`prepare_scene` writes undistorted copies resized to max_side into the cache (PINHOLE
+`prepare_scene` writes undistorted copies resized to image_size into the cache (PINHOLE
 cameras, depth resized with it), so the rest of training sees plain pinhole images.
 Every image becomes a query with its n_cand most co-visible images (shared map points) as
 candidate references; their observed points come from the map, as at test time. Query
@@ -24,13 +24,15 @@ import numpy as np
 from deviloc_jax.datasets import QuerySample, RefView
 from deviloc_jax.datasets.posed import PosedImages
 from deviloc_jax.io import atomic_save_npy, atomic_write_text, read_rgb
-from deviloc_jax.maps import Camera, SceneMap, SiftMapOptions, build_sift_map
+from deviloc_jax.cameras import Camera
+from deviloc_jax.maps import SceneMap
+from deviloc_jax.sfm import SiftMapOptions, build_sift_map
 
 PREPARE_FORMAT = 1
 
 
-def _spec_hash(posed: PosedImages, names: list[str], max_side: int) -> str:
-    h = hashlib.sha256(json.dumps({"format": PREPARE_FORMAT, "max_side": max_side}).encode())
+def _spec_hash(posed: PosedImages, names: list[str], image_size: int) -> str:
+    h = hashlib.sha256(json.dumps({"format": PREPARE_FORMAT, "image_size": image_size}).encode())
     for n in names:
         st = (posed.image_dir / n).stat()
         h.update(f"{n}|{st.st_size}|{st.st_mtime_ns}|{posed.cameras[n].to_line(n)}|".encode())
@@ -38,9 +40,9 @@ def _spec_hash(posed: PosedImages, names: list[str], max_side: int) -> str:
     return h.hexdigest()[:16]
 
 
-def prepare_scene(posed: PosedImages, out_dir: Path, max_side: int, every: int = 1) -> PosedImages:
+def prepare_scene(posed: PosedImages, out_dir: Path, image_size: int, every: int = 1) -> PosedImages:
     """Undistorted copies of every `every`-th image, resized so the long side is at most
-    max_side (INTER_AREA), written under out_dir (reused while the inputs are unchanged).
+    image_size (INTER_AREA), written under out_dir (reused while the inputs are unchanged).
 
     Returns the prepared PosedImages: PINHOLE cameras in the resized images, the same poses,
     depth (where measured) undistorted and resized with nearest sampling.
@@ -48,12 +50,12 @@ def prepare_scene(posed: PosedImages, out_dir: Path, max_side: int, every: int =
     names = posed.names[::every]
     out_dir = Path(out_dir)
     stamp = out_dir / "prepared.json"
-    key = _spec_hash(posed, names, max_side)
+    key = _spec_hash(posed, names, image_size)
     cams_file = out_dir / "cameras.txt"
     if not (stamp.is_file() and json.loads(stamp.read_text()).get("key") == key):
         lines = []
         for n in names:
-            image, cam = _rectify(read_rgb(posed.image_dir / n), posed.cameras[n], max_side)
+            image, cam = _rectify(read_rgb(posed.image_dir / n), posed.cameras[n], image_size)
             dst = out_dir / "images" / n
             dst.parent.mkdir(parents=True, exist_ok=True)
             ok, buf = cv2.imencode(".png", image[:, :, ::-1])
@@ -63,7 +65,7 @@ def prepare_scene(posed: PosedImages, out_dir: Path, max_side: int, every: int =
             tmp.write_bytes(buf.tobytes())
             tmp.replace(dst)
             if posed.depth is not None:
-                d, _ = _rectify(posed.depth(n), posed.cameras[n], max_side, nearest=True)
+                d, _ = _rectify(posed.depth(n), posed.cameras[n], image_size, nearest=True)
                 atomic_save_npy(out_dir / "depth" / f"{n}.npy", d.astype(np.float32))
             lines.append(cam.to_line(n))
         atomic_write_text(cams_file, "\n".join(lines) + "\n")
@@ -76,16 +78,14 @@ def prepare_scene(posed: PosedImages, out_dir: Path, max_side: int, every: int =
     return PosedImages(out_dir / "images", names, cams, {n: posed.poses[n] for n in names}, depth)
 
 
-def _rectify(array: np.ndarray, cam: Camera, max_side: int, nearest: bool = False):
-    """(array undistorted and resized so its long side is at most max_side, its PINHOLE Camera).
+def _rectify(array: np.ndarray, cam: Camera, image_size: int, nearest: bool = False):
+    """(array undistorted and resized so its long side is at most image_size, its PINHOLE Camera).
 
     Undistortion runs at full size (bilinear, or nearest for depth), then the resize
     (INTER_AREA, or nearest). Camera parameters are in COLMAP's convention throughout.
     """
-    from deviloc_jax.models.pin import camera_from_colmap
-
     H, W = array.shape[:2]
-    K, dist = camera_from_colmap(cam.model, cam.params)
+    K, dist = cam.opencv()
     K = np.asarray(K, np.float64)
     if np.any(dist):
         shift = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1]])   # COLMAP -> OpenCV pixel centres
@@ -93,7 +93,7 @@ def _rectify(array: np.ndarray, cam: Camera, max_side: int, nearest: bool = Fals
                                            cv2.CV_32FC1)
         array = cv2.remap(array, *maps, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    s = min(1.0, max_side / max(H, W))
+    s = min(1.0, image_size / max(H, W))
     w, h = round(W * s), round(H * s)
     if (w, h) != (W, H):
         array = cv2.resize(array, (w, h), interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)

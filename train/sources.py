@@ -19,7 +19,7 @@ import numpy as np
 from deviloc_jax.datasets import QuerySample, RefView
 from deviloc_jax.datasets.megadepth_train import read_depth_h5
 from deviloc_jax.io import load_npz, read_rgb
-from deviloc_jax.maps import check_pose
+from deviloc_jax.cameras import check_pose
 
 from .config import TrainConfig
 
@@ -27,7 +27,7 @@ SYNTHETIC_VAL_SEED = 100_000  # validation scenes use seeds from here on, never 
 
 
 def observations_from_depth(image: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np.ndarray,
-                            rng: np.random.Generator, max_points: int = 1000, noise_px: float = 0.7,
+                            rng: np.random.Generator, max_obs: int = 1000, noise_px: float = 0.7,
                             outlier_ratio: float = 0.04) -> tuple[np.ndarray, np.ndarray]:
     """SfM-like observed points of an RGB-D view.
 
@@ -38,7 +38,7 @@ def observations_from_depth(image: np.ndarray, depth: np.ndarray, K: np.ndarray,
     Returns (pts2d [n, 2], pts3d [n, 3] world), float32.
     """
     gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    c = cv2.goodFeaturesToTrack(gray, max_points, 0.005, 5)
+    c = cv2.goodFeaturesToTrack(gray, max_obs, 0.005, 5)
     if c is None:
         return np.zeros((0, 2), np.float32), np.zeros((0, 3), np.float32)
     xy = np.round(c.reshape(-1, 2)).astype(int)
@@ -73,20 +73,20 @@ def _rank_by_pose(Ts: list[np.ndarray], i: int) -> list[int]:
     return [j for _, j in sorted(scores)]
 
 
-def _rgbd_samples(views: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]], n_refs: int,
+def _rgbd_samples(views: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]], topk: int,
                   rng: np.random.Generator) -> list[QuerySample]:
-    """views: (name, image, K, T, depth). Each view becomes a query with its n_refs nearest views."""
+    """views: (name, image, K, T, depth). Each view becomes a query with its topk nearest views."""
     obs = [observations_from_depth(im, d, K, T, rng) for _, im, K, T, d in views]
     Ts = [v[3] for v in views]
     out = []
     for i, (name, im, K, T, d) in enumerate(views):
         refs = [RefView(views[j][1], views[j][2], views[j][3], obs[j][0], obs[j][1], views[j][0])
-                for j in _rank_by_pose(Ts, i)[:n_refs]]
+                for j in _rank_by_pose(Ts, i)[:topk]]
         out.append(QuerySample(im, K, T, d, refs, name))
     return out
 
 
-def sevenscenes_samples(root: str | Path, n_refs: int = 2, seed: int = 0) -> list[QuerySample]:
+def sevenscenes_samples(root: str | Path, topk: int = 2, seed: int = 0) -> list[QuerySample]:
     """7-Scenes frames (seq-XX/frame-XXXXXX.{color.jpg,depth.png,pose.txt}) as QuerySamples.
 
     Depth (uint16 mm, 0/65535 invalid, f=585) is registered to the colour camera (f=525,
@@ -114,7 +114,7 @@ def sevenscenes_samples(root: str | Path, n_refs: int = 2, seed: int = 0) -> lis
         c2w = np.loadtxt(stem + ".pose.txt").reshape(4, 4)
         T = np.linalg.inv(c2w).astype(np.float32)
         views.append((f"7scenes/{f.parent.name}/{f.name}", image, K, T, depth))
-    return _rgbd_samples(views, n_refs, np.random.default_rng(seed))
+    return _rgbd_samples(views, topk, np.random.default_rng(seed))
 
 
 def megadepth_pair_samples(root: str | Path, long_side: int = 640, seed: int = 0) -> list[QuerySample]:
@@ -147,13 +147,13 @@ def synthetic_samples(cfg: TrainConfig, split: str) -> list[QuerySample]:
     """Generated scenes: train = seeds cfg.seed + [0, n_scenes) (queries and mapping views as
     queries), val = SYNTHETIC_VAL_SEED + [0, n_val_scenes) (queries only).
 
-    Each sample carries 2 x n_refs candidate references when cfg.random_topk (training picks
-    n_refs of them at random per step), n_refs otherwise.
+    Each sample carries 2 x topk candidate references when cfg.random_topk (training picks
+    topk of them at random per step), topk otherwise.
     """
     from deviloc_jax.datasets.synthetic import make_scene
 
     n_map, n_q = cfg.scene_views
-    n_cand = cfg.n_refs * (2 if cfg.random_topk and split == "train" else 1)
+    n_cand = cfg.topk * (2 if cfg.random_topk and split == "train" else 1)
     out = []
     seeds = (range(cfg.seed, cfg.seed + cfg.n_scenes) if split == "train"
              else range(SYNTHETIC_VAL_SEED, SYNTHETIC_VAL_SEED + cfg.n_val_scenes))
@@ -182,9 +182,9 @@ def megadepth_samples(cfg: TrainConfig, split: str):
     index = sorted((root / "preprocessed").glob("megadepth_2d3d_*.npy"))
     if not index:
         raise FileNotFoundError(f"no preprocessed/megadepth_2d3d_*.npy under {root}")
-    n_cand = cfg.n_refs * (2 if cfg.random_topk and split == "train" else 1)
+    n_cand = cfg.topk * (2 if cfg.random_topk and split == "train" else 1)
     ds = MegaDepth2D3D(root, index[0], root / "preprocessed" / "scene_points3d", topk=n_cand,
-                       n_pts=(cfg.min_obs, cfg.n_obs), n_queries_per_scene=200)
+                       n_pts=(cfg.min_obs, cfg.max_obs), n_queries_per_scene=200)
     scenes = sorted(ds.images)
     listed = cfg.train_scenes if split == "train" else cfg.val_scenes
     if listed:
@@ -198,7 +198,7 @@ def megadepth_samples(cfg: TrainConfig, split: str):
 def posed_samples(cfg: TrainConfig, split: str, cache_root: Path) -> list[QuerySample]:
     """The posed-image scenes of a split (cfg.train_scenes / cfg.val_scenes): names of
     train/public_data.py's scenes (fetched with `deviloc-jax fetch-data`) or folders of any
-    `datasets.posed` layout. Each is prepared at cfg.max_side, mapped with SIFT from its poses
+    `datasets.posed` layout. Each is prepared at cfg.image_size, mapped with SIFT from its poses
     and turned into one query per image (train/scenes.py)."""
     from deviloc_jax.datasets.posed import read_posed
 
@@ -215,9 +215,9 @@ def posed_samples(cfg: TrainConfig, split: str, cache_root: Path) -> list[QueryS
         else:
             path, every = Path(spec), 1
         name = spec if spec in SCENES else Path(spec).name
-        posed = prepare_scene(read_posed(path), Path(cache_root) / "prepared" / name, cfg.max_side, every)
+        posed = prepare_scene(read_posed(path), Path(cache_root) / "prepared" / name, cfg.image_size, every)
         smap = scene_map(posed, Path(cache_root))
-        n_cand = cfg.n_refs * (2 if cfg.random_topk and split == "train" else 1)
+        n_cand = cfg.topk * (2 if cfg.random_topk and split == "train" else 1)
         out += scene_samples(posed, smap, n_cand, prefix=name, min_obs=cfg.min_obs)
     return out
 
@@ -233,7 +233,7 @@ def build_samples(cfg: TrainConfig, split: str, datasets_root: Path | None,
         raise ValueError(f"build_samples handles sources 'synthetic' and 'posed'; got {cfg.source!r}")
     if datasets_root is not None:
         if split == "train" and "7scenes" in cfg.real_sources:
-            samples += sevenscenes_samples(datasets_root / "7scenes_stairs_sample", cfg.n_refs)
+            samples += sevenscenes_samples(datasets_root / "7scenes_stairs_sample", cfg.topk)
         if split == "val" and "megadepth_pair" in cfg.real_sources:
             samples += megadepth_pair_samples(datasets_root / "megadepth_sample", long_side=min(cfg.depth_hw))
     return samples

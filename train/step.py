@@ -5,7 +5,7 @@
     state, metrics = step(state, batch)
 
 A batch is the cached feature arrays (train/features.py) with a leading [B] axis and
-exactly n_refs views: kq [B, V, N, 2] ... q_depth [B, Hd, Wd]. With a mesh, the batch
+exactly topk views: kq [B, V, N, 2] ... q_depth [B, Hd, Wd]. With a mesh, the batch
 is sharded over its "data" axis and params/optimizer state are replicated; XLA turns
 the batch mean into a cross-device reduction, so the step is the single-device step.
 

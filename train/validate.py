@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from deviloc_jax.cpa import valid_cells
-from deviloc_jax.maps import Camera
+from deviloc_jax.cameras import Camera
 from deviloc_jax.metrics import direction_error_deg, pose_auc, pose_error, rotation_error_deg
 from deviloc_jax.lifting import infer_2d3d
 from deviloc_jax.pnp import PnPError, PnPOptions, estimate_pose
@@ -46,16 +46,16 @@ def _loss(params, batch, *, pin_cfg, qt_size):
 
 
 def validate(params, cfg: TrainConfig, files: list[Path]) -> dict:
-    """Loss and pose metrics over cached validation samples (first n_refs references each).
+    """Loss and pose metrics over cached validation samples (first topk references each).
 
     Returns {"loss", "auc@2", "auc@5", "auc@10", "median_R_deg", "median_t_deg",
     "median_center_err", "pnp_failures", "n_queries", "n_matches"}.
     """
     pin_cfg = pin_config(cfg)
-    options = PnPOptions(max_error=cfg.pnp_max_error)
+    options = PnPOptions(ransac=cfg.ransac)
     losses, errs, rot, trans, centre, n_matches, fails = [], [], [], [], [], [], 0
     for f in files:
-        s = select_refs(load_sample(f), cfg.n_refs, None)
+        s = select_refs(load_sample(f), cfg.topk, None)
         b = {k: jnp.asarray(v) for k, v in s.items()}
         losses.append(float(_loss(params, {k: v[None] for k, v in b.items()}, pin_cfg=pin_cfg, qt_size=cfg.qt_size)))
         p2, p3, _ = valid_cells(_infer(params, b, pin_cfg=pin_cfg, qt_size=cfg.qt_size, conf_thr=cfg.conf_thr))

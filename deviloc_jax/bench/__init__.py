@@ -17,8 +17,9 @@ import numpy as np
 
 # record name -> "module:function"
 BENCHES: dict[str, str] = {
-    "train_step_f32": "deviloc_jax.bench.train:train_step_f32",
-    "train_step_bf16": "deviloc_jax.bench.train:train_step_bf16",
+    # the training step's records live with the training app
+    "train_step_f32": "deviloc_jax.train.bench:train_step_f32",
+    "train_step_bf16": "deviloc_jax.train.bench:train_step_bf16",
     "topicfm_640x480": "deviloc_jax.bench.topicfm:topicfm_640x480",
     "topicfm_864x640": "deviloc_jax.bench.topicfm:topicfm_864x640",
     "pin_2048x1000": "deviloc_jax.bench.core:pin_2048x1000",

@@ -8,7 +8,7 @@ from . import Record, time_call
 
 
 def _synthetic_pnp(n: int, outlier_ratio: float, seed: int = 0):
-    from ..maps import Camera, qvec_to_rotmat
+    from ..cameras import Camera, qvec_to_rotmat
 
     rng = np.random.default_rng(seed)
     cam = Camera("SIMPLE_RADIAL", 1536, 1024, (1380.0, 768.0, 512.0, 0.0))
@@ -25,7 +25,7 @@ def pnp_2000(runs: int) -> Record:
     from ..pnp import PnPOptions, estimate_pose
 
     uv, X, cam = _synthetic_pnp(2000, 0.3)
-    opts = PnPOptions(max_error=12.0)
+    opts = PnPOptions(ransac=12.0)
     return time_call("pnp_2000", lambda: estimate_pose(uv, X, cam, opts).T, runs=runs,
                      note="pycolmap LO-RANSAC+refine, 2000 matches, 30% outliers, 12 px")
 

@@ -81,7 +81,7 @@ def import_upstream(upstream_dir: str | Path):
     return torch, Pts3DInfer, DevilocLoss
 
 
-def random_view(rng: np.random.Generator, n_obs: int, n_kpts: int, dim_feat: int, hw=(480, 640)):
+def random_view(rng: np.random.Generator, max_obs: int, n_kpts: int, dim_feat: int, hw=(480, 640)):
     """A random reference view: K, world-to-camera T, observed points in front of the camera,
     keypoints in the image, features. Returns a dict of float32 arrays."""
     H, W = hw
@@ -91,12 +91,12 @@ def random_view(rng: np.random.Generator, n_obs: int, n_kpts: int, dim_feat: int
     R = _rodrigues(angle)
     T = np.eye(4, dtype=np.float32)
     T[:3, :3], T[:3, 3] = R, rng.normal(0, 1, 3)
-    uv = rng.uniform([0, 0], [W, H], (n_obs, 2))
-    z = rng.uniform(2, 12, n_obs)
-    cam = np.concatenate([uv, np.ones((n_obs, 1))], 1) @ np.linalg.inv(K).T * z[:, None]
+    uv = rng.uniform([0, 0], [W, H], (max_obs, 2))
+    z = rng.uniform(2, 12, max_obs)
+    cam = np.concatenate([uv, np.ones((max_obs, 1))], 1) @ np.linalg.inv(K).T * z[:, None]
     obs = (cam - T[:3, 3]) @ R
     return {"K": K, "T": T, "obs_pts3d": obs.astype(np.float32),
-            "obs_feats": rng.standard_normal((n_obs, dim_feat)).astype(np.float32),
+            "obs_feats": rng.standard_normal((max_obs, dim_feat)).astype(np.float32),
             "kpts2d": rng.uniform([0, 0], [W, H], (n_kpts, 2)).astype(np.float32),
             "kpts_feats": rng.standard_normal((n_kpts, dim_feat)).astype(np.float32)}
 
@@ -108,7 +108,7 @@ def _rodrigues(r: np.ndarray) -> np.ndarray:
     return (np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx).astype(np.float32)
 
 
-def run_live(upstream_dir: str | Path, ckpt: str | Path, seed: int = 0, n_obs: int = 800,
+def run_live(upstream_dir: str | Path, ckpt: str | Path, seed: int = 0, max_obs: int = 800,
              n_kpts: int = 1500) -> list[Check]:
     """PIN (user's checkpoint) and loss, original vs port, on seeded random inputs."""
     import jax.numpy as jnp
@@ -129,12 +129,12 @@ def run_live(upstream_dir: str | Path, ckpt: str | Path, seed: int = 0, n_obs: i
     net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in sd.items()})
 
     rng = np.random.default_rng(seed)
-    v = random_view(rng, n_obs, n_kpts, cfg.dim_feat)
+    v = random_view(rng, max_obs, n_kpts, cfg.dim_feat)
     t = lambda x: torch.from_numpy(x)[None]  # noqa: E731
     with torch.inference_mode():
         k3_ref, c_ref = net(t(v["obs_pts3d"]), t(v["obs_feats"]), t(v["kpts2d"]), t(v["kpts_feats"]),
                             (t(v["K"]), t(v["T"]), None))
-    k3, c = PIN(cfg).apply({"params": params}, v["obs_pts3d"], v["obs_feats"], np.ones(n_obs, bool),
+    k3, c = PIN(cfg).apply({"params": params}, v["obs_pts3d"], v["obs_feats"], np.ones(max_obs, bool),
                            v["kpts2d"], v["kpts_feats"], np.ones(n_kpts, bool), v["K"], v["T"])
     checks = [compare("live", "pin kpts3d (user ckpt)", k3, k3_ref[0].numpy(), atol=1e-4, rtol=1e-4),
               compare("live", "pin conf (user ckpt)", c, c_ref[0, :, 0].numpy(), atol=1e-4, rtol=1e-4)]

@@ -12,7 +12,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..maps import MapError, SceneMap
+from ..errors import MapError
+from ..maps import SceneMap
+from .evalset import EvalDataset, Preset
 
 QUERY_LISTS = ("queries/day_time_queries_with_intrinsics.txt", "queries/night_time_queries_with_intrinsics.txt")
 
@@ -36,3 +38,14 @@ def load_eval(root, sfm_dir=None, pairs=None, query_lists=None):
     ranked = read_pairs(Path(pairs) if pairs else root / "pairs" / "pairs-query-netvlad50.txt")
     queries = queries_from_pairs(cams, ranked, image_dir)
     return EvalSet("aachen", root.name, smap, queries, {}, {n: Path(n).name for n in cams})
+
+
+def _load(scene, preset, cache_dir, sfm=None, pairs=None):
+    return load_eval(scene, sfm_dir=sfm, pairs=pairs)
+
+
+EVAL = EvalDataset(
+    "aachen", Preset(image_size=864, qt_size=4, topk=50, ransac=15.0, conf_thr=0.5, max_obs=8000), _load,
+    options={"sfm": "the 3D model (default ROOT/3D-models/aachen_v_1_0)",
+             "pairs": "hloc pairs file (default ROOT/pairs/pairs-query-netvlad50.txt)"},
+    about="Aachen Day-Night (no ground truth: submit the results file)")

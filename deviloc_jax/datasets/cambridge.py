@@ -9,7 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..maps import MapError, SceneMap, qvec_to_rotmat
+from ..cameras import qvec_to_rotmat
+from ..errors import MapError
+from ..maps import SceneMap
+from .evalset import EvalDataset, Preset
 
 
 def read_dataset_file(path) -> dict[str, np.ndarray]:
@@ -66,7 +69,7 @@ def load_eval(scene_dir, sfm_dir, pairs=None, topk: int = 20, query_model_dir=No
     pairs: hloc pairs file (NetVLAD top-20); None = pose-based from dataset_test.txt.
     Ground truth: the poses of dataset_test.txt.
     """
-    from ..localize import Query
+    from .evalset import Query
     from ..retrieval import pairs_from_poses, read_pairs
     from .evalset import EvalSet
 
@@ -87,3 +90,14 @@ def load_eval(scene_dir, sfm_dir, pairs=None, topk: int = 20, query_model_dir=No
     ranked = read_pairs(pairs) if pairs is not None else pairs_from_poses(test, smap.poses, topk)
     queries = [Query(n, scene / n, cams[n], ranked[n]) for n in test]
     return EvalSet("cambridge", scene.name, smap, queries, test)
+
+
+def _load(scene, preset, cache_dir, sfm=None, pairs=None, query_model=None):
+    return load_eval(scene, sfm, pairs=pairs, topk=preset.topk, query_model_dir=query_model)
+
+
+EVAL = EvalDataset(
+    "cambridge", Preset(image_size=864, qt_size=4, topk=20, ransac=20.0, max_obs=10000), _load,
+    options={"sfm": "the scene's model_train", "pairs": "hloc pairs file (default: pose-based)",
+             "query_model": "a model holding the test images (empty_all), for their intrinsics"},
+    required=("sfm",), about="one Cambridge Landmarks scene (hloc layout)")

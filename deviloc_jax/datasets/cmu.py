@@ -12,11 +12,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..maps import MapError, SceneMap
+from ..errors import MapError
+from ..maps import SceneMap
+from .evalset import EvalDataset, Preset
 
 
 def load_eval(root, slice_id: int, pair_type: str = "cosplace10"):
-    from ..localize import Query
+    from .evalset import Query
     from ..retrieval import read_pairs
     from .evalset import EvalSet, read_name_list, read_query_list
 
@@ -36,3 +38,12 @@ def load_eval(root, slice_id: int, pair_type: str = "cosplace10"):
             raise MapError(f"query {name} has no pairs in pairs-query-{pair_type}.txt")
         queries.append(Query(name, sdir / "query" / name, cams[parts[2]], ranked[name]))
     return EvalSet("cmu", sdir.name, smap, queries, {}, {q.name: Path(q.name).name for q in queries})
+
+
+def _load(scene, preset, cache_dir, slice=None):
+    return load_eval(scene, slice)
+
+
+EVAL = EvalDataset("cmu", Preset(image_size=864, qt_size=4, topk=10, ransac=20.0, max_obs=10000), _load,
+                   options={"slice": "the slice number"}, required=("slice",),
+                   about="Extended CMU-Seasons, one slice (no ground truth: submit the results file)")

@@ -1,14 +1,97 @@
-"""What every localization-dataset loader returns, and the hloc-layout text formats
-they share (query lists with intrinsics, image lists)."""
+"""Localization benchmarks: what every dataset loader returns (`EvalSet` of `Query`s), the
+evaluation preset of each dataset, the registry of datasets `deviloc-jax evaluate` knows,
+and the hloc-layout text formats they share (query lists with intrinsics, image lists).
+
+    ds = eval_dataset("strecha")                  # its module's EVAL: preset, loader, options
+    evset = ds.load(scene_dir, ds.preset, cache_dir)
+"""
 from __future__ import annotations
 
+import dataclasses
+import importlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
-from ..localize import Query
-from ..maps import Camera, MapError, SceneMap
+from ..cameras import Camera
+from ..errors import MapError
+from ..maps import SceneMap
+
+
+@dataclass
+class Query:
+    """name: result-file name; image_path; camera (COLMAP params); refs: ranked map names."""
+
+    name: str
+    image_path: Path
+    camera: Camera
+    refs: list[str]
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A dataset's evaluation protocol (the paper's supplementary and the upstream configs).
+
+    image_size: long side the matcher works at (None: the matcher's own default).
+    qt_size: observed-assignment radius / CPA cell (px). topk: references per query.
+    ransac: PnP-RANSAC inlier threshold (px). conf_thr: PIN confidence threshold.
+    max_obs / min_obs: observed points per reference (upstream n_pts = (min, max)).
+    n_matches: matches kept per pair; n_features: XFeat* features per image (None: 4000).
+    """
+
+    image_size: int | None
+    qt_size: float
+    topk: int
+    ransac: float
+    conf_thr: float = 0.1
+    max_obs: int = 8192
+    min_obs: int = 50
+    n_matches: int = 2048
+    n_features: int | None = None
+
+    def replace(self, **overrides) -> "Preset":
+        """The preset with the non-None overrides applied."""
+        return dataclasses.replace(self, **{k: v for k, v in overrides.items() if v is not None})
+
+    def localize_config(self, method: str, covis_clustering: bool = False):
+        """The `localize.LocalizeConfig` of this protocol for a lifting method."""
+        from ..localize import LocalizeConfig
+        from ..pnp import PnPOptions
+
+        return LocalizeConfig(method=method, topk=self.topk, qt_size=self.qt_size, conf_thr=self.conf_thr,
+                              max_obs=self.max_obs, min_obs=self.min_obs, covis_clustering=covis_clustering,
+                              pnp=PnPOptions(ransac=self.ransac))
+
+
+@dataclass(frozen=True)
+class EvalDataset:
+    """A benchmark `deviloc-jax evaluate` knows (each dataset module defines one as EVAL).
+
+    name; preset: its Preset; load(scene, preset, cache_dir, **options) -> EvalSet;
+    options: {option: help} of the command-line options it takes (sfm, pairs, query_model,
+    slice); required: the options it cannot do without; about: one line for --help.
+    """
+
+    name: str
+    preset: Preset
+    load: Callable[..., "EvalSet"]
+    options: dict[str, str] = field(default_factory=dict)
+    required: tuple[str, ...] = ()
+    about: str = ""
+
+
+# dataset name -> the module defining its EVAL (imported on use)
+EVAL_DATASETS = {"strecha": "strecha", "7scenes": "sevenscenes", "cambridge": "cambridge", "aachen": "aachen",
+                 "robotcar": "robotcar", "cmu": "cmu"}
+
+
+def eval_dataset(name: str) -> EvalDataset:
+    """The registered EvalDataset `name`."""
+    if name not in EVAL_DATASETS:
+        raise KeyError(f"unknown dataset {name!r}; known: {sorted(EVAL_DATASETS)}")
+    return importlib.import_module(f"{__package__}.{EVAL_DATASETS[name]}").EVAL
 
 
 @dataclass

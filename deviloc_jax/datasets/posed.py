@@ -25,7 +25,8 @@ from typing import Callable
 
 import numpy as np
 
-from ..maps import Camera, MapError, check_pose
+from ..cameras import Camera, check_pose
+from ..errors import MapError
 
 
 @dataclass

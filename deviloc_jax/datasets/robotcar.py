@@ -18,7 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..maps import Camera, MapError, SceneMap
+from ..cameras import Camera
+from ..errors import MapError
+from ..maps import SceneMap
+from .evalset import EvalDataset, Preset
 
 SIZE = (1024, 1024)
 
@@ -77,7 +80,7 @@ def load_eval(root, pairs=None, locations=None):
     smap = merge_maps(maps, image_dir)
     cams = {c: read_intrinsics(root / "intrinsics" / f"{c}_intrinsics.txt") for c in ("left", "rear", "right")}
     ranked = read_pairs(Path(pairs) if pairs else root / "pairs-query-cosplace20.txt")
-    from ..localize import Query
+    from .evalset import Query
 
     queries = []
     for d in model_dirs:
@@ -95,3 +98,12 @@ def load_eval(root, pairs=None, locations=None):
             queries.append(Query(name, image_dir / name, cams[cam], ranked[name]))
     return EvalSet("robotcar", root.name, smap, queries, {},
                    {q.name: "/".join(q.name.split("/")[-2:]) for q in queries})
+
+
+def _load(scene, preset, cache_dir, pairs=None):
+    return load_eval(scene, pairs=pairs)
+
+
+EVAL = EvalDataset(
+    "robotcar", Preset(image_size=864, qt_size=4, topk=20, ransac=15.0, conf_thr=0.5, max_obs=10000), _load,
+    options={"pairs": "hloc pairs file"}, about="RobotCar Seasons (no ground truth: submit the results file)")

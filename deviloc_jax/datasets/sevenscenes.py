@@ -11,8 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..maps import Camera, MapError
+from ..cameras import Camera
+from ..errors import MapError
 from .posed import PosedImages
+from .evalset import EvalDataset, Preset
 
 COLOR_CAMERA = Camera("SIMPLE_PINHOLE", 640, 480, (525.0, 320.0, 240.0))
 DEPTH_FOCAL = 585.0
@@ -79,8 +81,9 @@ def load_eval(scene_dir, sfm_dir=None, pairs=None, topk: int = 10, cache_dir=Non
       `seq-XX/frame-XXXXXX.color.png`); None builds a SIFT map from the training frames with
       their GT poses. pairs: hloc pairs file (e.g. DenseVLAD top-10); None = pose-based.
     """
-    from ..localize import Query
-    from ..maps import SceneMap, SiftMapOptions, build_sift_map
+    from .evalset import Query
+    from ..maps import SceneMap
+    from ..sfm import SiftMapOptions, build_sift_map
     from ..retrieval import pairs_from_poses, read_pairs
     from .evalset import EvalSet
 
@@ -97,3 +100,14 @@ def load_eval(scene_dir, sfm_dir=None, pairs=None, topk: int = 10, cache_dir=Non
         raise MapError(f"{len(missing)} test frames have no pairs, e.g. {missing[:3]}")
     queries = [Query(n, test.image_dir / n, test.cameras[n], ranked[n]) for n in test.names]
     return EvalSet("7scenes", Path(scene_dir).name, smap, queries, dict(test.poses))
+
+
+def _load(scene, preset, cache_dir, sfm=None, pairs=None):
+    return load_eval(scene, sfm_dir=sfm, pairs=pairs, topk=preset.topk, cache_dir=cache_dir)
+
+
+EVAL = EvalDataset(
+    "7scenes", Preset(image_size=640, qt_size=2, topk=10, ransac=20.0, max_obs=5000), _load,
+    options={"sfm": "hloc 7scenes_sfm_triangulated/SCENE/triangulated model (default: a SIFT map of the "
+                    "training frames)", "pairs": "hloc pairs file (default: pose-based)"},
+    about="one 7-Scenes scene: map from the training sequences, the test sequences are queries")

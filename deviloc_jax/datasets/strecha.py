@@ -13,8 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..maps import Camera, MapError, check_pose
+from ..cameras import Camera, check_pose
+from ..errors import MapError
 from .posed import PosedImages
+from .evalset import EvalDataset, Preset
 
 
 def read_camera_file(path: Path) -> tuple[Camera, np.ndarray]:
@@ -71,9 +73,9 @@ def load_eval(scene_dir, topk: int = 5, cache_dir=None, sift_options=None) -> "E
     """The Strecha localization protocol: SIFT map triangulated with ground-truth poses from
     the even-numbered images; odd-numbered images are queries, referenced to the `topk`
     mapping cameras closest to their ground-truth centre (optical axes within 60 deg)."""
-    from ..maps import SiftMapOptions, build_sift_map
+    from ..sfm import SiftMapOptions, build_sift_map
     from ..retrieval import pairs_from_poses
-    from ..localize import Query
+    from .evalset import Query
     from .evalset import EvalSet
 
     scene = load_scene(scene_dir)
@@ -84,3 +86,16 @@ def load_eval(scene_dir, topk: int = 5, cache_dir=None, sift_options=None) -> "E
     pairs = pairs_from_poses(gt, smap.poses, topk)
     queries = [Query(n, scene.image_dir / n, scene.cameras[n], pairs[n]) for n in query_names]
     return EvalSet("strecha", Path(scene_dir).name, smap, queries, gt)
+
+
+def _load(scene, preset, cache_dir):
+    return load_eval(scene, topk=preset.topk, cache_dir=cache_dir)
+
+
+# This project's protocol: full 1536x1024 images, 5 pose-closest references, a 4 px snap onto
+# the SIFT map, RANSAC 12 px; 8000 XFeat* features (4000 at this size doubles the baseline's
+# error, docs/results.md).
+EVAL = EvalDataset(
+    "strecha", Preset(image_size=1536, qt_size=4, topk=5, ransac=12.0, min_obs=10, n_matches=8192,
+                      n_features=8000), _load,
+    about="SIFT map from the even images (ground-truth poses), odd images are queries, 5 pose-closest references")

@@ -3,7 +3,7 @@
 Everything is generated from a seed (numpy + OpenCV, no downloads):
 
     scene = make_scene(seed=0)                 # geometry, mapping + query views, points
-    samples = scene.query_samples(n_refs=2)    # [QuerySample] for PIN training
+    samples = scene.query_samples(topk=2)    # [QuerySample] for PIN training
     scene.write(out_dir)                       # images + COLMAP text model + query ground truth
 
 Geometry is a set of textured rectangles ("quads": a ground plane, facades
@@ -37,7 +37,7 @@ import numpy as np
 
 from deviloc_jax.datasets import QuerySample, RefView
 from deviloc_jax.io import atomic_save_npy, atomic_write_bytes, atomic_write_text
-from deviloc_jax.maps import rotmat_to_qvec
+from deviloc_jax.cameras import rotmat_to_qvec
 
 _GLYPHS = "ABCDEFGHKLMNPRSTUVWXYZ0123456789#@&%"
 _FONTS = (cv2.FONT_HERSHEY_SIMPLEX, cv2.FONT_HERSHEY_DUPLEX, cv2.FONT_HERSHEY_COMPLEX,
@@ -303,21 +303,21 @@ class SyntheticScene:
         vis = visible_points(self.points_true, view)
         return np.array([int(np.count_nonzero(vis[ids])) for ids in self.obs_ids])
 
-    def query_samples(self, n_refs: int = 2, queries: list[View] | None = None) -> list[QuerySample]:
-        """One `QuerySample` per query, refs = the n_refs most co-visible mapping views."""
+    def query_samples(self, topk: int = 2, queries: list[View] | None = None) -> list[QuerySample]:
+        """One `QuerySample` per query, refs = the topk most co-visible mapping views."""
         out = []
         for q in self.queries if queries is None else queries:
-            order = np.argsort(-self.covisibility(q), kind="stable")[:n_refs]
+            order = np.argsort(-self.covisibility(q), kind="stable")[:topk]
             out.append(QuerySample(q.image, q.K, q.T, q.depth, [self.ref_view(int(i)) for i in order], q.name))
         return out
 
-    def mapping_samples(self, n_refs: int = 2) -> list[QuerySample]:
+    def mapping_samples(self, topk: int = 2) -> list[QuerySample]:
         """Mapping views used as queries against the other mapping views (more training data)."""
         out = []
         for i, m in enumerate(self.mapping):
             cov = self.covisibility(m)
             cov[i] = -1
-            order = np.argsort(-cov, kind="stable")[:n_refs]
+            order = np.argsort(-cov, kind="stable")[:topk]
             out.append(QuerySample(m.image, m.K, m.T, m.depth, [self.ref_view(int(j)) for j in order], m.name))
         return out
 

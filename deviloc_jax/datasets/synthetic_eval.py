@@ -14,12 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..maps import Camera, MapError, SceneMap
+from ..cameras import Camera
+from ..errors import MapError
+from ..maps import SceneMap
 
 
 def load_eval(scene_dir, topk: int = 3) -> "EvalSet":
     """EvalSet of a written synthetic scene (ground truth for every query)."""
-    from ..localize import Query
+    from .evalset import Query
     from ..retrieval import pairs_from_poses
     from .evalset import EvalSet
 

@@ -26,7 +26,6 @@ every attention and of the depth min/max.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -37,12 +36,12 @@ import numpy as np
 
 from deviloc_jax.checkpoint import (CheckpointError, KeyMap, ModelNotInCheckpoint, convert_state_dict, identity,
                                     linear_kernel, state_dict_from_checkpoint)
+from deviloc_jax.cameras import undistort_points
 from deviloc_jax.geometry import cam_to_world, world_to_cam
-from deviloc_jax.models import fused_attention
+from deviloc_jax.models.attention import multihead_attention
 from deviloc_jax.models.layers import gelu
 
 _LN_EPS = 1e-5  # torch.nn.LayerNorm default
-_NEG = -1e30    # attention logit of a masked key (finite: an all-masked row stays NaN-free)
 
 
 @dataclass(frozen=True)
@@ -95,150 +94,6 @@ class MLP(nn.Module):
         return nn.Dense(self.out_dim, name="fc2")(x)
 
 
-_SHIFT_MARGIN = 40.0                  # "bound": exp arguments stay <= 40, so they cannot overflow
-_MIN_ROW_SUM = float(np.exp(-40.0))   # a smaller row sum: the bound was > 80 above the row maximum
-_BOUND_MIN_BLOCK_BYTES = 1 << 23      # "auto": "bound" from logit blocks of 8 MiB (CPU break-even)
-_SHIFTS = ("auto", "bound", "max")
-
-
-def _block_max(qh, kh, vh1, bias):
-    """qh [..., n, D]; kh [..., Nk, D]; vh1 [..., Nk, D + 1] (values, then ones); bias [Nk].
-    Returns [..., n, D]: softmax(qh kh^T + bias) vh, shifted by each row's maximum (as torch);
-    the denominators come from the ones column."""
-    logits = jnp.einsum("...qd,...kd->...qk", qh, kh) + bias.reshape((1,) * (qh.ndim - 1) + (-1,))
-    e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
-    out = jnp.einsum("...qk,...kd->...qd", e, vh1)
-    return out[..., :-1] / out[..., -1:]
-
-
-def _block_bound(qh, kh, vh1, bias, shift):
-    """`_block_max` for 2D blocks with a given shift instead of a pass over the logits for the max.
-
-    qh [n, D]; kh [Nk, D]; vh1 [Nk, D + 1]; bias [Nk]; shift [n]: an upper bound of each row's
-    maximum logit minus _SHIFT_MARGIN. Each row sum is then >= exp(max - bound + margin); when one
-    is below _MIN_ROW_SUM (or anything is not finite) the block is recomputed by `_block_max`,
-    else terms the shift pushes below float32's range weigh < 1e-11 of the row. Returns [n, D].
-    """
-    out = jnp.exp(qh @ kh.T + (bias[None, :] - shift[:, None])) @ vh1
-    ok = jnp.all(jnp.isfinite(out)) & (jnp.min(out[:, -1]) >= _MIN_ROW_SUM)
-    return jax.lax.cond(ok, lambda: out[:, :-1] / out[:, -1:], lambda: _block_max(qh, kh, vh1, bias))
-
-
-def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 24, softmax_shift: str = "auto"):
-    """Softmax attention, one head and one block of queries at a time.
-
-    qh: [H, Nq, D] scaled queries; kh, vh: [H, Nk, D]; kv_valid: [Nk] bool (False = masked key).
-    block_bytes: target size of one block of logits [rows, Nk] (16 <= rows <= Nq, a power of two
-      unless all of Nq); None = all heads and queries at once, shifted by the row maximum
-      (XLA's cost analysis then counts every FLOP, see bench/core.py).
-    softmax_shift: what the logits are shifted by before exp (the result is the same to float32
-      rounding). "max": each row's maximum, as torch. "bound": the Cauchy-Schwarz bound
-      |q| max|k| over valid keys minus 40, which saves the max pass over the logits, with an
-      exact recompute of a block whose row sums show the bound was too loose (`_block_bound`).
-      "auto": "bound" for blocks of >= 8 MiB of logits, where it is faster on CPU (PIN 4096/2000
-      ~10%), else "max" (its extra checks cost more on small blocks). Under `vmap` the
-      recompute's `lax.cond` runs both branches: use "max" there.
-    Returns [H, Nq, D].
-    Each block is a pair of plain 2D matmuls (lax.map over head x query block), which XLA:CPU
-    runs faster than head-batched blocks; the row sums come from a ones column appended to the
-    values, so no separate reduction pass over the logits (docs/benchmarks.md).
-    """
-    if softmax_shift not in _SHIFTS:
-        raise ValueError(f"softmax_shift must be one of {_SHIFTS}, got {softmax_shift!r}")
-    h, nq, d = qh.shape
-    nk = kh.shape[1]
-    kv_valid = kv_valid.astype(bool)
-    bias = jnp.where(kv_valid, 0.0, _NEG).astype(qh.dtype)
-    vh1 = jnp.concatenate([vh, jnp.ones((h, nk, 1), vh.dtype)], axis=-1)   # [H, Nk, D + 1]
-    if block_bytes is None:
-        return _block_max(qh, kh, vh1, bias)
-    rows = min(nq, max(16, 1 << int(np.log2(max(1, block_bytes // (4 * nk))))))
-    nb = -(-nq // rows)
-    blocks = jnp.pad(qh, ((0, 0), (0, nb * rows - nq), (0, 0))).reshape(h * nb, rows, d)
-    head = jnp.arange(h * nb) // nb
-    if softmax_shift == "auto":
-        softmax_shift = "bound" if rows * nk * qh.dtype.itemsize >= _BOUND_MIN_BLOCK_BYTES else "max"
-    if softmax_shift == "max":
-        out = jax.lax.map(lambda x: _block_max(x[0], kh[x[1]], vh1[x[1]], bias), (blocks, head))
-    else:
-        k2max = jnp.max(jnp.where(kv_valid[None, :], jnp.sum(kh * kh, axis=-1), 0.0), axis=-1)   # [H]
-        shift = jax.lax.stop_gradient(
-            jnp.sqrt(jnp.sum(blocks * blocks, axis=-1) * k2max[head][:, None]) - _SHIFT_MARGIN)  # [H*nb, rows]
-        out = jax.lax.map(lambda x: _block_bound(x[0], kh[x[1]], vh1[x[1]], bias, x[2]), (blocks, head, shift))
-    return out.reshape(h, nb * rows, d)[:, :nq]
-
-
-_IMPLS = ("auto", "xla", "fused")
-
-
-def _xla_multihead(qv, kvv, kv_valid, nhead: int, block_bytes: int | None, softmax_shift: str):
-    """`multihead_attention` through `attention` (XLA's matmuls and softmax)."""
-    nq, c = qv.shape
-    d = c // nhead
-    qh = (qv.reshape(nq, nhead, d) * (d ** -0.5)).transpose(1, 0, 2)           # [H, Nq, d]
-    kh = kvv[:, :c].reshape(-1, nhead, d).transpose(1, 0, 2)                    # [H, Nk, d]
-    vh = kvv[:, c:].reshape(-1, nhead, d).transpose(1, 0, 2)
-    x = attention(qh, kh, vh, kv_valid, block_bytes, softmax_shift)              # [H, Nq, d]
-    return x.transpose(1, 0, 2).reshape(nq, c)
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5))
-def _fused_multihead(qv, kvv, kv_valid, nhead: int, block_bytes: int | None, softmax_shift: str):
-    """`multihead_attention` through the CPU kernel. Differentiated, it runs XLA's attention instead
-    (forward and backward: the kernel keeps no residuals), so training costs what it did."""
-    bias = jnp.where(kv_valid, 0.0, _NEG).astype(qv.dtype)
-    return fused_attention.attention(qv, kvv, bias, qv.shape[1] // nhead)
-
-
-def _fused_fwd(qv, kvv, kv_valid, nhead, block_bytes, softmax_shift):
-    return jax.vjp(lambda q, kv: _xla_multihead(q, kv, kv_valid, nhead, block_bytes, softmax_shift), qv, kvv)
-
-
-def _fused_bwd(nhead, block_bytes, softmax_shift, vjp, g):
-    return (*vjp(g), None)
-
-
-_fused_multihead.defvjp(_fused_fwd, _fused_bwd)
-
-
-def multihead_attention(qv, kvv, kv_valid, nhead: int, block_bytes: int | None = 1 << 24,
-                        softmax_shift: str = "auto", impl: str = "auto"):
-    """Multi-head softmax attention on projected inputs (the layout of upstream's q / kv layers).
-
-    qv: [Nq, C] queries before the 1/sqrt(C / nhead) scaling; head h in columns h*C/H:(h+1)*C/H.
-    kvv: [Nk, 2C] keys (first C columns), then values, same head order.
-    kv_valid: [Nk] bool (False = masked key).
-    impl: "xla": `attention` (blocked, with block_bytes and softmax_shift). "fused": the C++ CPU
-      kernel (`models.fused_attention`, row-max softmax); its derivatives come from XLA's attention
-      (under `jax.grad` the forward runs there too); raises where it cannot run. "auto": "fused"
-      on the CPU backend where the kernel is available for this head width and float32 inputs,
-      else "xla" (`fused_attention.unavailable_reason` says why, and warns when a build failed).
-    Returns [Nq, C].
-    """
-    if impl not in _IMPLS:
-        raise ValueError(f"attention impl must be one of {_IMPLS}, got {impl!r}")
-    d = qv.shape[1] // nhead
-    usable = fused_attention.supports(d, kvv.shape[0]) and qv.dtype == kvv.dtype == jnp.float32
-
-    def xla(qv, kvv, kv_valid):
-        return _xla_multihead(qv, kvv, kv_valid, nhead, block_bytes, softmax_shift)
-
-    def fused(qv, kvv, kv_valid):
-        return _fused_multihead(qv, kvv, kv_valid, nhead, block_bytes, softmax_shift)
-
-    if impl == "fused":
-        if not usable:
-            raise ValueError(f"fused attention needs head width in {fused_attention.HEAD_DIMS}, >= 1 key and "
-                             f"float32; got head width {d}, {kvv.shape[0]} keys, {qv.dtype}/{kvv.dtype}")
-        reason = fused_attention.unavailable_reason()
-        if reason is not None:
-            raise RuntimeError(f"fused attention unavailable: {reason}")
-        return fused(qv, kvv, kv_valid)
-    if impl == "auto" and usable and fused_attention.runs_by_default():
-        return jax.lax.platform_dependent(qv, kvv, kv_valid, cpu=fused, default=xla)
-    return xla(qv, kvv, kv_valid)
-
-
 class AttentionLayer(nn.Module):
     """Pre-norm multi-head attention block of upstream PIN (shared norm1 for q and kv).
 
@@ -281,61 +136,6 @@ class _Head(nn.Module):
         return MLP(self.dim, 1, name="mlp2")(x)[:, 0]
 
 
-def undistort_points(pts2d, K, dist, num_iters: int = 5):
-    """Removes OpenCV radial-tangential distortion from pixels (as kornia.undistort_points).
-
-    pts2d: [N, 2] distorted pixels; K: [3, 3]; dist: [8] OpenCV coefficients
-    (k1, k2, p1, p2, k3, k4, k5, k6; pad shorter vectors with zeros).
-    Fixed-point iteration (num_iters, kornia's default 5), like cv::undistortPoints.
-    Returns [N, 2] undistorted pixels (same K).
-    """
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    k1, k2, p1, p2, k3, k4, k5, k6 = (dist[i] for i in range(8))
-    x0 = (pts2d[:, 0] - cx) / fx
-    y0 = (pts2d[:, 1] - cy) / fy
-    x, y = x0, y0
-    for _ in range(num_iters):
-        r2 = x * x + y * y
-        inv_rad = (1 + k4 * r2 + k5 * r2 * r2 + k6 * r2 ** 3) / (1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 ** 3)
-        dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-        x = (x0 - dx) * inv_rad
-        y = (y0 - dy) * inv_rad
-    return jnp.stack([fx * x + cx, fy * y + cy], axis=-1)
-
-
-# pycolmap camera model -> (fx, fy, cx, cy) param indices and (OpenCV dist index, param index) pairs
-_COLMAP_MODELS = {
-    "SIMPLE_PINHOLE": ((0, 0, 1, 2), ()),
-    "PINHOLE": ((0, 1, 2, 3), ()),
-    "SIMPLE_RADIAL": ((0, 0, 1, 2), ((0, 3),)),
-    "RADIAL": ((0, 0, 1, 2), ((0, 3), (1, 4))),
-    "OPENCV": ((0, 1, 2, 3), ((0, 4), (1, 5), (2, 6), (3, 7))),
-}
-
-
-def camera_from_colmap(model: str, params) -> tuple[np.ndarray, np.ndarray]:
-    """K and OpenCV distortion for a COLMAP camera (model name as pycolmap spells it).
-
-    model: one of SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV.
-    params: the camera's parameter list (COLMAP order).
-    Returns (K [3, 3] float32, dist [8] float32) for `undistort_points` / PIN's `dist`.
-    Note: COLMAP pixels have their centre at +0.5; convert keypoints first if needed.
-    """
-    if model not in _COLMAP_MODELS:
-        raise ValueError(f"camera model {model!r} not supported; supported: {sorted(_COLMAP_MODELS)}")
-    (ifx, ify, icx, icy), dmap = _COLMAP_MODELS[model]
-    params = np.asarray(params, np.float64)
-    need = max([icy] + [j for _, j in dmap]) + 1
-    if params.shape != (need,):
-        raise ValueError(f"{model} camera needs {need} params, got shape {params.shape}")
-    K = np.array([[params[ifx], 0, params[icx]], [0, params[ify], params[icy]], [0, 0, 1]], np.float32)
-    dist = np.zeros(8, np.float32)
-    for i, j in dmap:
-        dist[i] = params[j]
-    return K, dist
-
-
 class PIN(nn.Module):
     """Point Inference Network of DeViLoc (upstream `Pts3DInfer`), one reference view.
 
@@ -347,8 +147,8 @@ class PIN(nn.Module):
       kpts_feats: [Nk, dim_feat] their visual features.
       kpts_valid: [Nk] bool, False on padding.
       K: [3, 3] intrinsics; T: [4, 4] world-to-camera pose of the reference view.
-      dist: optional [8] OpenCV distortion of the keypoints (see `undistort_points`,
-        `camera_from_colmap`); None = undistorted pixels (upstream dist_coeffs=None).
+      dist: optional [8] OpenCV distortion of the keypoints (`cameras.undistort_points`,
+        `Camera.opencv`); None = undistorted pixels (upstream dist_coeffs=None).
     Returns:
       kpts3d: [Nk, 3] predicted 3D points, world frame (0 where invalid).
       conf: [Nk] confidence in (0, 1) (0 where invalid or no valid observed point).

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from deviloc_jax.checkpoint import (CheckpointError, ModelNotInCheckpoint, conv_kernel, convert_state_dict, identity,
+from deviloc_jax.checkpoint import (ModelNotInCheckpoint, conv_kernel, convert_state_dict, identity,
                                     linear_kernel, state_dict_from_checkpoint)
 from deviloc_jax.matching import MatchSet, params_digest, row_block
 from deviloc_jax.models.layers import gelu

@@ -30,11 +30,11 @@ def _batch(B: int, V: int, N: int, No: int, C: int, seed: int = 0) -> dict:
 
 
 def _train_step(precision: str, runs: int) -> Record:
-    from train.config import load_config
-    from train.step import init_state, make_train_step, pin_config, put_batch
+    from .config import load_config
+    from .step import init_state, make_train_step, pin_config, put_batch
 
     cfg = dataclasses.replace(load_config("synthetic"), matmul_precision=precision)
-    batch = put_batch(_batch(cfg.batch_size, cfg.n_refs, cfg.n_matches, cfg.n_obs, pin_config(cfg).dim_feat), None)
+    batch = put_batch(_batch(cfg.batch_size, cfg.topk, cfg.n_matches, cfg.max_obs, pin_config(cfg).dim_feat), None)
     fn = make_train_step(cfg, 86)
     state = [init_state(cfg, 86)]
     flops = flops_of(fn, state[0], batch)
@@ -44,7 +44,7 @@ def _train_step(precision: str, runs: int) -> Record:
         return m["loss"]
 
     return time_call(f"train_step_{'bf16' if precision == 'bfloat16' else 'f32'}", call, runs=runs, flops=flops,
-                     note=f"PIN train step B={cfg.batch_size} V={cfg.n_refs} N={cfg.n_matches} No={cfg.n_obs}, "
+                     note=f"PIN train step B={cfg.batch_size} V={cfg.topk} N={cfg.n_matches} No={cfg.max_obs}, "
                           f"matmul precision {precision}")
 
 

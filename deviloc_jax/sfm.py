@@ -1,0 +1,140 @@
+"""Maps from images with known poses: SIFT features, matching with geometric verification
+and triangulation with the poses and intrinsics held fixed, all by pycolmap. The model is
+cached on disk (keyed by the images, cameras, poses and options) and reused.
+
+    smap = build_sift_map(image_dir, names, cameras, poses, SiftMapOptions(), cache_dir)
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .cameras import Camera
+from .errors import MapError
+from .io import default_cache_dir
+from .maps import SceneMap
+
+
+@dataclass(frozen=True)
+class SiftMapOptions:
+    """Options of `build_sift_map` (all of them key the cache)."""
+
+    max_image_size: int = 3200       # SIFT on images downscaled to this longest side (-1: full)
+    max_num_features: int = 8192
+    min_track_length: int = 2        # points seen by fewer images are dropped
+    num_threads: int = -1
+    pairs_per_image: int | None = None  # match each image with its k pose-nearest only (None: all pairs)
+
+
+def _cache_key(image_dir: Path, names, cameras, poses, options: SiftMapOptions) -> str:
+    h = hashlib.sha256()
+    # unset options are left out, so adding one keeps the keys of existing caches
+    h.update(json.dumps({k: v for k, v in options.__dict__.items() if v is not None}, sort_keys=True).encode())
+    for n in names:
+        st = (image_dir / n).stat()
+        h.update(f"{n}|{st.st_size}|{cameras[n].to_line(n)}|".encode())
+        h.update(np.round(np.asarray(poses[n], np.float64), 9).tobytes())
+    return h.hexdigest()[:20]
+
+
+def build_sift_map(image_dir: str | os.PathLike, names: list[str], cameras: dict[str, Camera],
+                   poses: dict[str, np.ndarray], options: SiftMapOptions = SiftMapOptions(),
+                   cache_dir: str | os.PathLike | None = None, verbose: bool = False) -> SceneMap:
+    """A SIFT point cloud triangulated from known cameras and world-to-camera poses.
+
+    image_dir: folder of the images (read only). names: image names relative to it.
+    cameras: name -> Camera; poses: name -> [4,4] world-to-camera. Exhaustive matching
+    with geometric verification (or of each image with its options.pairs_per_image
+    pose-nearest), then `pycolmap.triangulate_points` with poses and
+    intrinsics fixed. The result is cached in cache_dir/sift_maps/<key>.npz (key: image
+    names and sizes, cameras, poses, options) and loaded from there on later calls.
+    """
+    import pycolmap
+
+    image_dir = Path(image_dir)
+    missing = [n for n in names if not (image_dir / n).is_file()]
+    if missing:
+        raise MapError(f"{len(missing)} map images not found in {image_dir}, e.g. {missing[:3]}")
+    if len(names) < 2:
+        raise MapError(f"a SIFT map needs at least 2 images, got {len(names)}")
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    path = cache / "sift_maps" / f"{_cache_key(image_dir, names, cameras, poses, options)}.npz"
+    if path.exists():
+        smap = SceneMap.load(path)
+        smap.image_dir = image_dir
+        return smap
+
+    from .io import read_rgb
+
+    for n in names:        # a broken image fails here by name, not deep inside pycolmap
+        read_rgb(image_dir / n)
+    verbose_level = pycolmap.logging.minloglevel if hasattr(pycolmap, "logging") else None
+    if not verbose and verbose_level is not None:
+        pycolmap.logging.minloglevel = 2
+    work = Path(tempfile.mkdtemp(prefix="sift_map_"))
+    try:
+        db_path = work / "database.db"
+        ext = pycolmap.FeatureExtractionOptions()
+        ext.max_image_size = options.max_image_size
+        ext.num_threads = options.num_threads
+        ext.sift.max_num_features = options.max_num_features
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = "PINHOLE"
+        pycolmap.extract_features(db_path, image_dir, image_names=list(names),
+                                  camera_mode=pycolmap.CameraMode.PER_IMAGE, reader_options=reader,
+                                  extraction_options=ext, device=pycolmap.Device.cpu)
+        with pycolmap.Database.open(db_path) as db:
+            db_images = {img.name: img for img in db.read_all_images()}
+            lost = [n for n in names if n not in db_images]
+            if lost:
+                raise MapError(f"pycolmap extracted no features from {lost[:3]} in {image_dir}")
+            for n in names:
+                cam = cameras[n].to_pycolmap()
+                cam.camera_id = db_images[n].camera_id
+                cam.has_prior_focal_length = True
+                db.update_camera(cam)
+        match_opts = pycolmap.FeatureMatchingOptions()
+        match_opts.num_threads = options.num_threads
+        if options.pairs_per_image is None or options.pairs_per_image >= len(names) - 1:
+            pycolmap.match_exhaustive(db_path, matching_options=match_opts, device=pycolmap.Device.cpu)
+        else:
+            from .retrieval import pairs_from_poses, write_pairs
+
+            sel = {n: poses[n] for n in names}
+            write_pairs(work / "pairs.txt", pairs_from_poses(sel, sel, options.pairs_per_image, max_angle_deg=90.0))
+            pairing = pycolmap.ImportedPairingOptions()
+            pairing.match_list_path = str(work / "pairs.txt")
+            pycolmap.match_image_pairs(db_path, matching_options=match_opts, pairing_options=pairing,
+                                       device=pycolmap.Device.cpu)
+        rec = pycolmap.Reconstruction()            # the known cameras and poses, under the database's ids
+        for n in names:
+            img = db_images[n]
+            cam = cameras[n].to_pycolmap()
+            cam.camera_id = img.camera_id
+            rec.add_camera_with_trivial_rig(cam)
+            T = poses[n]
+            rec.add_image_with_trivial_frame(pycolmap.Image(name=n, camera_id=img.camera_id, image_id=img.image_id),
+                                             pycolmap.Rigid3d(pycolmap.Rotation3d(T[:3, :3]), T[:3, 3]))
+        out_dir = work / "triangulated"
+        out_dir.mkdir()
+        rec = pycolmap.triangulate_points(rec, db_path, image_dir, out_dir)
+        if options.min_track_length > 2:
+            for pid in [p for p, pt in rec.points3D.items() if pt.track.length() < options.min_track_length]:
+                rec.delete_point3D(pid)
+        smap = SceneMap.from_reconstruction(rec, image_dir, names)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+        if not verbose and verbose_level is not None:
+            pycolmap.logging.minloglevel = verbose_level
+    if len(smap.points3d) == 0:
+        raise MapError(f"triangulation produced no 3D points from {len(names)} images in {image_dir}: "
+                       "check the poses (world-to-camera) and intrinsics")
+    smap.save(path)
+    return smap
