@@ -28,11 +28,10 @@ def project(K, T, pts3d, eps: float = 1e-6):
     return uv[:, :2], depth, depth > 0
 
 
-def backproject(K, T, pts2d, depth):
-    """Pixels [N,2] with depth [N] -> world points [N,3] (inverse of `project`)."""
-    ones = jnp.ones_like(pts2d[:, :1])
-    rays = jnp.concatenate([pts2d, ones], axis=-1) @ jnp.linalg.inv(K).T
-    return cam_to_world(T, rays * depth[:, None])
+def pixel_rays(K, pts2d):
+    """Pixels [N, 2] -> camera-frame rays [N, 3] with z = 1 (K^-1 [x, y, 1]); times a depth
+    they are the back-projected points."""
+    return jnp.concatenate([pts2d, jnp.ones_like(pts2d[:, :1])], axis=-1) @ jnp.linalg.inv(K).T
 
 
 def bilinear_sample(fmap, xy):

@@ -144,6 +144,30 @@ def _read_array(path: Path, raw: bytes, key: str, objects: bool = False):
     return load_pickled_npy(io.BytesIO(raw), f"{path}:{key}")
 
 
+def long_side_size(h: int, w: int, size: int | None, enlarge: bool = False) -> tuple[int, int]:
+    """(h, w) scaled so that the long side is `size` (DeViLoc's rule: scale = size / max(h, w),
+    each side rounded); None or a smaller image (unless enlarge) keeps its size."""
+    if size is None or (max(h, w) <= size and not enlarge):
+        return h, w
+    s = size / max(h, w)
+    return max(1, int(round(h * s))), max(1, int(round(w * s)))
+
+
+def resize_long_side(image: np.ndarray, size: int, enlarge: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """`image` resized to `long_side_size` (cv2.INTER_AREA down, INTER_LINEAR up).
+
+    Returns (image, scale [2] float32 = original / resized, x then y).
+    """
+    import cv2
+
+    H, W = image.shape[:2]
+    h, w = long_side_size(H, W, size, enlarge)
+    if (h, w) == (H, W):
+        return image, np.ones(2, np.float32)
+    out = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if h < H else cv2.INTER_LINEAR)
+    return out, np.array([W / w, H / h], np.float32)
+
+
 class ImageReadError(DevilocError, OSError):
     """An image file is missing or cannot be decoded."""
 

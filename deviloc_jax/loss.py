@@ -17,7 +17,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from deviloc_jax.geometry import nearest_sample, project, world_to_cam
+from deviloc_jax.geometry import nearest_sample, pixel_rays, project, world_to_cam
 
 _LABEL_PX = 8.0
 _MIN_PTS = 50
@@ -38,8 +38,7 @@ def query_loss_terms(pts2d, pts3d, conf, valid, depth, K, T):
     """
     d = nearest_sample(depth[:, :, None], pts2d)[:, 0]
     mask = valid.astype(bool) & (d > 0) & (jax.lax.stop_gradient(conf) < 1 - 1e-3)
-    rays = jnp.concatenate([pts2d, jnp.ones_like(pts2d[:, :1])], axis=-1)
-    gt_cam = (rays * d[:, None]) @ jnp.linalg.inv(K).T
+    gt_cam = pixel_rays(K, pts2d) * d[:, None]
     m = mask.astype(jnp.float32)
     n = jnp.sum(m)
     z = gt_cam[:, 2]

@@ -19,7 +19,7 @@ from typing import Iterable, NamedTuple
 
 import numpy as np
 
-from .cameras import Camera
+from .cameras import Camera, camera_center
 from .errors import MapError
 from .io import atomic_savez
 
@@ -141,8 +141,7 @@ class SceneMap:
 
     def center(self, name: str) -> np.ndarray:
         """Camera centre [3] in world coordinates."""
-        T = self.poses[name]
-        return -T[:3, :3].T @ T[:3, 3]
+        return camera_center(self.poses[name])
 
     def image_path(self, name: str) -> Path:
         return self.image_dir / name

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .io import atomic_write_text
-from .cameras import qvec_to_rotmat, rotmat_to_qvec
+from .cameras import camera_center, qvec_to_rotmat, rotmat_to_qvec
 
 # (name, metres, degrees), in the order tables print them.
 THRESHOLDS = (("5cm_1deg", 0.05, 1.0), ("10cm_2deg", 0.10, 2.0), ("5cm_5deg", 0.05, 5.0),
@@ -66,12 +66,6 @@ def direction_error_deg(a, b) -> float:
     """Angle in degrees between vectors a and b ([3] each), atan2 form (exact near 0 and 180)."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), a @ b)))
-
-
-def camera_center(T) -> np.ndarray:
-    """Camera centre [3] in world coordinates of a [4,4] world-to-camera pose."""
-    T = np.asarray(T, np.float64)
-    return -T[:3, :3].T @ T[:3, 3]
 
 
 def pose_error(T_est, T_gt) -> tuple[float, float]:

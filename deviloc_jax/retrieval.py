@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .cameras import camera_center
+
 from .io import atomic_write_text
 
 
@@ -34,7 +36,7 @@ def write_pairs(path, pairs: dict[str, list[str]]) -> None:
 
 def _centre_and_axis(T):
     T = np.asarray(T, np.float64)
-    return -T[:3, :3].T @ T[:3, 3], T[2, :3]  # centre, optical axis in world (row 3 of R)
+    return camera_center(T), T[2, :3]  # centre, optical axis in world (row 3 of R)
 
 
 def pairs_from_poses(query_poses: dict[str, np.ndarray], ref_poses: dict[str, np.ndarray], k: int,

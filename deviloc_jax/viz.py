@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .cameras import camera_center
+
 
 def _figure():
     import matplotlib
@@ -62,22 +64,19 @@ def plot_camera_positions(gt: dict[str, np.ndarray], est: dict[str, np.ndarray],
 
     plt = _figure()
 
-    def centre(T):
-        return -T[:3, :3].T @ T[:3, 3]
-
     names = list(gt)
-    C = np.stack([centre(gt[n]) for n in names])
+    C = np.stack([camera_center(gt[n]) for n in names])
     axes = np.argsort(-C.std(0))[:2]
     # errors are often tiny next to the scene: draw them magnified so they can be seen
     extent = float(np.ptp(C[:, axes], axis=0).max()) or 1.0
-    errs = [np.linalg.norm(centre(est[n]) - centre(gt[n])) for n in names if n in est]
+    errs = [np.linalg.norm(camera_center(est[n]) - camera_center(gt[n])) for n in names if n in est]
     mag = 1.0 if not errs or np.median(errs) == 0 else max(1.0, 0.1 * extent / float(np.median(errs)))
     mag = float(10 ** np.round(np.log10(mag)))
     fig, ax = plt.subplots(figsize=(7, 7))
     ax.scatter(C[:, axes[0]], C[:, axes[1]], c="k", marker="o", label="ground truth")
     for n, c in zip(names, C):
         if n in est:
-            e = c + mag * (centre(est[n]) - c)
+            e = c + mag * (camera_center(est[n]) - c)
             t_err, r_err = pose_error(est[n], gt[n])
             ax.plot([c[axes[0]], e[axes[0]]], [c[axes[1]], e[axes[1]]], "b-", lw=1)
             ax.scatter([e[axes[0]]], [e[axes[1]]], c="b", marker="+")

@@ -18,8 +18,8 @@ import numpy as np
 
 from deviloc_jax.datasets import QuerySample, RefView
 from deviloc_jax.datasets.megadepth_train import read_depth_h5
-from deviloc_jax.io import load_npz, read_rgb
-from deviloc_jax.cameras import check_pose
+from deviloc_jax.io import load_npz, read_rgb, resize_long_side
+from deviloc_jax.cameras import camera_center, check_pose
 
 from .config import TrainConfig
 
@@ -60,16 +60,13 @@ def observations_from_depth(image: np.ndarray, depth: np.ndarray, K: np.ndarray,
 
 def _rank_by_pose(Ts: list[np.ndarray], i: int) -> list[int]:
     """Other views ordered by similarity to view i (centre distance + viewing-angle penalty)."""
-    def centre(T):
-        return -T[:3, :3].T @ T[:3, 3]
-
-    ci, zi = centre(Ts[i]), Ts[i][2, :3]
+    ci, zi = camera_center(Ts[i]), Ts[i][2, :3]
     scores = []
     for j, T in enumerate(Ts):
         if j == i:
             continue
         ang = np.arccos(np.clip(zi @ T[2, :3], -1, 1))
-        scores.append((np.linalg.norm(centre(T) - ci) + ang, j))
+        scores.append((np.linalg.norm(camera_center(T) - ci) + ang, j))
     return [j for _, j in sorted(scores)]
 
 
@@ -129,13 +126,10 @@ def megadepth_pair_samples(root: str | Path, long_side: int = 640, seed: int = 0
         image_path, depth_path = str(info["image_paths"][i]), str(info["depth_paths"][i])
         image = read_rgb(root / image_path)
         depth = read_depth_h5(root / depth_path)
-        H, W = image.shape[:2]
-        r = long_side / max(H, W)
-        w, h = round(W * r), round(H * r)
+        image, scale = resize_long_side(image, long_side)
+        h, w = image.shape[:2]
         K = np.asarray(info["intrinsics"][i], np.float64).copy()
-        K[0] *= w / W
-        K[1] *= h / H
-        image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+        K[:2] /= scale[:, None]
         depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
         views.append((f"megadepth/{image_path}", image, K.astype(np.float32),
                       check_pose(np.asarray(info["poses"][i], np.float64), f"{root / 'sample.npz'} poses[{i}]")

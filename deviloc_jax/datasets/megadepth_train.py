@@ -20,7 +20,7 @@ images that observe more than n_pts[0] points (repeated when fewer than topk rem
 a random topk of them when random_topk), and each reference keeps at most n_pts[1]
 observed points (a random subset when it has more). `observed_arrays` pads them to
 n_pts[1] with a mask. Images are returned at original size with original K; resize
-for the matcher with `resize_long_side` (upstream img_size 864) and scale keypoints back.
+for the matcher with `io.resize_long_side` (upstream img_size 864) and scale keypoints back.
 """
 from __future__ import annotations
 
@@ -57,18 +57,6 @@ def _field(info: Any, key: str, where: str):
     elif hasattr(info, key):
         return getattr(info, key)
     raise MegaDepthError(f"{where} has no field {key!r} (needs {list(_REQUIRED)})")
-
-
-def resize_long_side(image: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Resizes so that max(H, W) == size (cv2.INTER_AREA down, INTER_LINEAR up).
-
-    Returns (image, scale [2] = original / resized, x then y; upstream `scale`).
-    """
-    H, W = image.shape[:2]
-    r = size / max(H, W)
-    w, h = max(1, round(W * r)), max(1, round(H * r))
-    out = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if r < 1 else cv2.INTER_LINEAR)
-    return out, np.array([W / w, H / h], np.float32)
 
 
 def read_depth_h5(path: str | os.PathLike) -> np.ndarray:

@@ -37,7 +37,7 @@ import numpy as np
 from deviloc_jax.checkpoint import (CheckpointError, KeyMap, ModelNotInCheckpoint, convert_state_dict, identity,
                                     linear_kernel, state_dict_from_checkpoint)
 from deviloc_jax.cameras import undistort_points
-from deviloc_jax.geometry import cam_to_world, world_to_cam
+from deviloc_jax.geometry import cam_to_world, pixel_rays, world_to_cam
 from deviloc_jax.models.attention import multihead_attention
 from deviloc_jax.models.layers import gelu
 
@@ -185,7 +185,7 @@ class PIN(nn.Module):
 
         if dist is not None:
             kpts2d = undistort_points(kpts2d, K, dist)
-        rays = jnp.concatenate([kpts2d, jnp.ones_like(kpts2d[:, :1])], axis=-1) @ jnp.linalg.inv(K).T
+        rays = pixel_rays(K, kpts2d)
         kpts = pts2d_emb(rays[:, :2] * pts2d_scale[None, :])
 
         obs_xy = obs_cam[:, :2] / (z[:, None] + 1e-8) * pts2d_scale[None, :]

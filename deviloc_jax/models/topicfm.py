@@ -25,8 +25,9 @@ import numpy as np
 
 from deviloc_jax.checkpoint import (ModelNotInCheckpoint, conv_kernel, convert_state_dict, identity,
                                     linear_kernel, state_dict_from_checkpoint)
+from deviloc_jax.io import long_side_size
 from deviloc_jax.matching import MatchSet, params_digest, row_block
-from deviloc_jax.models.layers import gelu
+from deviloc_jax.models.layers import FrozenBatchNorm, gelu
 from deviloc_jax.xla_options import jit as xla_jit
 
 INF = 1e9  # the original's masking constant
@@ -118,23 +119,6 @@ class TopicFMConfig:
 
 # --------------------------------------------------------------------------- backbone
 
-class FrozenBatchNorm(nn.Module):
-    """BatchNorm in inference mode: running statistics are parameters (x [..., C])."""
-
-    eps: float = 1e-6
-
-    @nn.compact
-    def __call__(self, x):
-        c = x.shape[-1]
-        scale = self.param("scale", nn.initializers.ones, (c,))
-        bias = self.param("bias", nn.initializers.zeros, (c,))
-        mean = self.param("mean", nn.initializers.zeros, (c,))
-        var = self.param("var", nn.initializers.ones, (c,))
-        mul = scale * jax.lax.rsqrt(var + self.eps)
-        shape = (1,) * (x.ndim - 1) + (c,)
-        return x * mul.astype(x.dtype).reshape(shape) + (bias - mean * mul).astype(x.dtype).reshape(shape)
-
-
 def _conv(features, kernel, stride=1, name=None, dtype=None):
     p = kernel // 2
     return nn.Conv(features, (kernel, kernel), strides=(stride, stride), padding=((p, p), (p, p)),
@@ -152,7 +136,7 @@ class ConvBlock(nn.Module):
     @nn.compact
     def __call__(self, x):
         x = _conv(self.features, self.kernel, self.stride, name="conv", dtype=self.dtype)(x)
-        return gelu(FrozenBatchNorm(name="norm")(x))
+        return gelu(FrozenBatchNorm(eps=1e-6, name="norm")(x))
 
 
 def _upsample2x_axis(x, axis: int):
@@ -833,9 +817,7 @@ def params_from_checkpoint(obj: Any, cfg: TopicFMConfig | None = None) -> tuple[
 def resized_size(w: int, h: int, long_side: int | None, df: int = 16) -> tuple[int, int]:
     """DeViLoc's read_img_gray size rule: shrink so the long side is `long_side` (never enlarge),
     rounding each side, then floor both to multiples of df. Returns (w_new, h_new)."""
-    if long_side is not None and max(h, w) > long_side:
-        s = float(long_side / max(h, w))
-        w, h = int(round(w * s)), int(round(h * s))
+    h, w = long_side_size(h, w, long_side)
     return w // df * df, h // df * df
 
 

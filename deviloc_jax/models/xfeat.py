@@ -50,8 +50,9 @@ from deviloc_jax.checkpoint import (CheckpointError, ModelNotInCheckpoint, conv_
                                     linear_kernel, load_params, load_torch_checkpoint, save_params,
                                     state_dict_from_checkpoint)
 from deviloc_jax.geometry import bilinear_sample
-from deviloc_jax.io import default_cache_dir
+from deviloc_jax.io import default_cache_dir, long_side_size
 from deviloc_jax.matching import MatchSet, params_digest, row_block
+from deviloc_jax.models.layers import FrozenBatchNorm
 from deviloc_jax.weights import WheelWeights, extract_from_wheel, fetch_wheel
 from deviloc_jax.xla_options import jit as xla_jit
 
@@ -103,18 +104,6 @@ PRESETS = {
 # ----------------------------------------------------------------------------- network
 
 
-class FrozenBatchNorm(nn.Module):
-    """BatchNorm without affine terms in eval mode: (x - mean) / sqrt(var + eps) over the last axis."""
-
-    @nn.compact
-    def __call__(self, x):
-        c = x.shape[-1]
-        mean = self.param("mean", nn.initializers.zeros, (c,))
-        var = self.param("var", nn.initializers.ones, (c,))
-        shape = (1,) * (x.ndim - 1) + (c,)
-        return (x - mean.reshape(shape)) / jnp.sqrt(var.reshape(shape) + BN_EPS)
-
-
 class ShiftAddConv(nn.Module):
     """3x3 convolution, padding 1, no bias, as 9 x C_in shifted multiply-adds (NHWC).
 
@@ -156,7 +145,7 @@ class BasicLayer(nn.Module):
             p = self.kernel // 2
             x = nn.Conv(self.features, (self.kernel, self.kernel), strides=(self.stride, self.stride),
                         padding=((p, p), (p, p)), use_bias=False, name="conv")(x)
-        return nn.relu(FrozenBatchNorm(name="bn")(x))
+        return nn.relu(FrozenBatchNorm(BN_EPS, affine=False, name="bn")(x))
 
 
 # (name, [(out channels, kernel, stride), ...]) of the backbone and heads, in torch order
@@ -222,7 +211,7 @@ class XFeatModel(nn.Module):
         self.block_out = {name: nn.Conv(c, (1, 1), padding="VALID", name=f"{name}_out")
                           for name, c in _BLOCK_OUT.items()}
         self.fine_dense = [nn.Dense(w, name=f"fine_{i}") for i, w in enumerate(_FINE_WIDTHS + (64,))]
-        self.fine_bn = [FrozenBatchNorm(name=f"fine_bn_{i}") for i in range(len(_FINE_WIDTHS))]
+        self.fine_bn = [FrozenBatchNorm(BN_EPS, affine=False, name=f"fine_bn_{i}") for i in range(len(_FINE_WIDTHS))]
 
     def _run(self, name, x):
         for layer in self.blocks[name]:
@@ -670,11 +659,6 @@ def star_match(params, d0: DenseFeatures, d1: DenseFeatures, fine_conf: float = 
 # ----------------------------------------------------------------------------- matcher
 
 
-def _fit_size(h: int, w: int, max_side: int) -> tuple[int, int]:
-    r = max(h, w) / max_side
-    return (h, w) if r <= 1 else (max(32, round(h / r)), max(32, round(w / r)))
-
-
 class XFeatStarMatcher:
     """XFeat* behind the `deviloc_jax.matching.Matcher` protocol.
 
@@ -725,7 +709,8 @@ class XFeatStarMatcher:
             raise ValueError(f"XFeatStarMatcher.extract wants an [H, W, 3] uint8 RGB image, "
                              f"got {image.shape} {image.dtype}")
         H, W = image.shape[:2]
-        h, w = _fit_size(H, W, self.config.image_size)
+        h, w = long_side_size(H, W, self.config.image_size)
+        h, w = max(32, h), max(32, w)
         if (h, w) != (H, W):
             import cv2
 
