@@ -28,7 +28,6 @@ import os
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from deviloc_jax.datasets import QuerySample, RefView, pad_points
