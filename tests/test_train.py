@@ -263,9 +263,14 @@ def test_checkpoint_resume_equals_uninterrupted(cache, tmp_path):
 
 
 _SHARDED = textwrap.dedent("""
-    import sys
+    import os, sys
     import jax, numpy as np
     jax.config.update("jax_default_matmul_precision", "highest")
+    if "RANK" in os.environ:              # one of 2 processes with one CPU device each
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(f"localhost:{os.environ['PORT']}", num_processes=2,
+                                   process_id=int(os.environ["RANK"]))
+        assert jax.process_count() == 2 and jax.local_device_count() == 1
     from deviloc_jax.train import data, step
     from deviloc_jax.train.config import load_config
     assert jax.device_count() == 2, jax.devices()
@@ -276,7 +281,7 @@ _SHARDED = textwrap.dedent("""
     state = step.replicate(step.init_state(cfg, b.steps_per_epoch), mesh)
     fn = step.make_train_step(cfg, b.steps_per_epoch, mesh)
     batch = step.put_batch(b.batch(0, 0), mesh)
-    assert batch["kq"].sharding.spec[0] == "data" and len(batch["kq"].addressable_shards) == 2
+    assert batch["kq"].sharding.spec[0] == "data" and len(batch["kq"].addressable_shards) == jax.local_device_count()
     losses, norms = [], []
     for _ in range(2):
         state, m = fn(state, batch)
@@ -284,19 +289,39 @@ _SHARDED = textwrap.dedent("""
         norms.append(float(m["grad_norm"]))
     leaves = jax.tree_util.tree_leaves(state.params)
     assert leaves[0].sharding.is_fully_replicated
-    np.savez(out, losses=losses, norms=norms, *[np.asarray(x) for x in leaves])
+    if jax.process_index() == 0:
+        np.savez(out, losses=losses, norms=norms, *[np.asarray(x.addressable_data(0)) for x in leaves])
 """)
 
 
-def test_sharded_step_equals_single_device(cache, fixed_batch_run, tmp_path):
-    """Two steps with the batch sharded over 2 CPU devices == two single-device steps."""
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("processes", [1, 2])
+def test_sharded_step_equals_single_device(cache, fixed_batch_run, tmp_path, processes):
+    """Two steps with the batch sharded over 2 CPU devices == two single-device steps: in one
+    process with 2 devices, and in 2 processes (jax.distributed on localhost, gloo collectives)
+    with one device each, as on a cluster."""
     _, files = cache
     losses, (norms, after2), *_ = fixed_batch_run
-    env = os.environ | {"XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
     out = tmp_path / "sharded.npz"
-    proc = subprocess.run([sys.executable, "-c", _SHARDED, str(out), *map(str, files)], capture_output=True,
-                          text=True, env=env, cwd=ROOT, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    cmd = [sys.executable, "-c", _SHARDED, str(out), *map(str, files)]
+    env = os.environ | {"JAX_PLATFORMS": "cpu"}
+    if processes == 1:
+        procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                                  env=env | {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})]
+    else:
+        port = str(_free_port())
+        procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                                  env=env | {"RANK": str(r), "PORT": port}) for r in range(2)]
+    for p in procs:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err[-3000:]
     with np.load(out) as z:
         np.testing.assert_allclose(z["losses"], losses[:2], rtol=1e-5)
         np.testing.assert_allclose(z["norms"], norms[:2], rtol=1e-5)      # the gradients agree
