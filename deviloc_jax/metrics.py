@@ -74,6 +74,30 @@ def pose_error(T_est, T_gt) -> tuple[float, float]:
             rotation_error_deg(np.asarray(T_est)[:3, :3], np.asarray(T_gt)[:3, :3]))
 
 
+def similarity_from_centres(src, dst) -> tuple[float, np.ndarray, np.ndarray]:
+    """The similarity x -> s R x + t that best maps camera centres src [n, 3] onto dst [n, 3]
+    (least squares, Umeyama; n >= 3 not all on a line). Returns (s, R [3, 3], t [3])."""
+    src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)
+    if len(src) < 3 or src.shape != dst.shape:
+        raise ValueError(f"a similarity needs >= 3 matching centres, got {src.shape} and {dst.shape}")
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src - ms, dst - md
+    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    s = float(np.trace(np.diag(S) @ D) / np.mean(np.sum(a * a, axis=1)))
+    return s, R, md - s * R @ ms
+
+
+def transform_pose(T, s: float, R, t) -> np.ndarray:
+    """A world-to-camera pose [4, 4] expressed in the frame x' = s R x + t."""
+    T = np.asarray(T, np.float64)
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3] @ R.T
+    out[:3, 3] = -out[:3, :3] @ (s * R @ camera_center(T) + t)
+    return out
+
+
 def pose_auc(errors, thresholds) -> dict[str, float]:
     """Area under the recall curve of pose errors (deg, inf = failure) up to each threshold,
     normalised to [0, 1] (trapezoids, as LoFTR / upstream DeViLoc) -> {"auc@<t>": value}."""

@@ -1,8 +1,10 @@
-"""Maps from images with known poses: SIFT features, matching with geometric verification
-and triangulation with the poses and intrinsics held fixed, all by pycolmap. The model is
-cached on disk (keyed by the images, cameras, poses and options) and reused.
+"""Maps with pycolmap: SIFT features, matching with geometric verification, then either
+triangulation with known poses and intrinsics held fixed (`build_sift_map`, cached on disk,
+keyed by the images, cameras, poses and options) or incremental structure-from-motion from
+unposed photos (`build_sfm_map`).
 
     smap = build_sift_map(image_dir, names, cameras, poses, SiftMapOptions(), cache_dir)
+    rec, summary = build_sfm_map(image_dir, names, SfmOptions(), out_dir)   # unposed photos
 """
 from __future__ import annotations
 
@@ -44,6 +46,46 @@ def _cache_key(image_dir: Path, names, cameras, poses, options: SiftMapOptions) 
     return h.hexdigest()[:20]
 
 
+def _extract(db_path: Path, image_dir: Path, names: list[str], max_image_size: int, max_num_features: int,
+             num_threads: int, camera_model: str, single_camera: bool) -> dict:
+    """SIFT features of `names` into a new database; returns {name: database image}."""
+    import pycolmap
+
+    ext = pycolmap.FeatureExtractionOptions()
+    ext.max_image_size = max_image_size
+    ext.num_threads = num_threads
+    ext.sift.max_num_features = max_num_features
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = camera_model
+    mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.PER_IMAGE
+    pycolmap.extract_features(db_path, image_dir, image_names=list(names), camera_mode=mode, reader_options=reader,
+                              extraction_options=ext, device=pycolmap.Device.cpu)
+    with pycolmap.Database.open(db_path) as db:
+        db_images = {img.name: img for img in db.read_all_images()}
+    lost = [n for n in names if n not in db_images]
+    if lost:
+        raise MapError(f"pycolmap extracted no features from {lost[:3]} in {image_dir}")
+    return db_images
+
+
+def _match(db_path: Path, work: Path, num_threads: int, pairs: dict[str, list[str]] | None) -> None:
+    """Matches with geometric verification: every pair, or the given pairs."""
+    import pycolmap
+
+    match_opts = pycolmap.FeatureMatchingOptions()
+    match_opts.num_threads = num_threads
+    if pairs is None:
+        pycolmap.match_exhaustive(db_path, matching_options=match_opts, device=pycolmap.Device.cpu)
+        return
+    from .retrieval import write_pairs
+
+    write_pairs(work / "pairs.txt", pairs)
+    pairing = pycolmap.ImportedPairingOptions()
+    pairing.match_list_path = str(work / "pairs.txt")
+    pycolmap.match_image_pairs(db_path, matching_options=match_opts, pairing_options=pairing,
+                               device=pycolmap.Device.cpu)
+
+
 def build_sift_map(image_dir: str | os.PathLike, names: list[str], cameras: dict[str, Camera],
                    poses: dict[str, np.ndarray], options: SiftMapOptions = SiftMapOptions(),
                    cache_dir: str | os.PathLike | None = None, verbose: bool = False) -> SceneMap:
@@ -81,38 +123,21 @@ def build_sift_map(image_dir: str | os.PathLike, names: list[str], cameras: dict
     work = Path(tempfile.mkdtemp(prefix="sift_map_"))
     try:
         db_path = work / "database.db"
-        ext = pycolmap.FeatureExtractionOptions()
-        ext.max_image_size = options.max_image_size
-        ext.num_threads = options.num_threads
-        ext.sift.max_num_features = options.max_num_features
-        reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = "PINHOLE"
-        pycolmap.extract_features(db_path, image_dir, image_names=list(names),
-                                  camera_mode=pycolmap.CameraMode.PER_IMAGE, reader_options=reader,
-                                  extraction_options=ext, device=pycolmap.Device.cpu)
+        db_images = _extract(db_path, image_dir, names, options.max_image_size, options.max_num_features,
+                             options.num_threads, camera_model="PINHOLE", single_camera=False)
         with pycolmap.Database.open(db_path) as db:
-            db_images = {img.name: img for img in db.read_all_images()}
-            lost = [n for n in names if n not in db_images]
-            if lost:
-                raise MapError(f"pycolmap extracted no features from {lost[:3]} in {image_dir}")
             for n in names:
                 cam = cameras[n].to_pycolmap()
                 cam.camera_id = db_images[n].camera_id
                 cam.has_prior_focal_length = True
                 db.update_camera(cam)
-        match_opts = pycolmap.FeatureMatchingOptions()
-        match_opts.num_threads = options.num_threads
-        if options.pairs_per_image is None or options.pairs_per_image >= len(names) - 1:
-            pycolmap.match_exhaustive(db_path, matching_options=match_opts, device=pycolmap.Device.cpu)
-        else:
-            from .retrieval import pairs_from_poses, write_pairs
+        pairs = None
+        if options.pairs_per_image is not None and options.pairs_per_image < len(names) - 1:
+            from .retrieval import pairs_from_poses
 
             sel = {n: poses[n] for n in names}
-            write_pairs(work / "pairs.txt", pairs_from_poses(sel, sel, options.pairs_per_image, max_angle_deg=90.0))
-            pairing = pycolmap.ImportedPairingOptions()
-            pairing.match_list_path = str(work / "pairs.txt")
-            pycolmap.match_image_pairs(db_path, matching_options=match_opts, pairing_options=pairing,
-                                       device=pycolmap.Device.cpu)
+            pairs = pairs_from_poses(sel, sel, options.pairs_per_image, max_angle_deg=90.0)
+        _match(db_path, work, options.num_threads, pairs)
         rec = pycolmap.Reconstruction()            # the known cameras and poses, under the database's ids
         for n in names:
             img = db_images[n]
@@ -138,3 +163,96 @@ def build_sift_map(image_dir: str | os.PathLike, names: list[str], cameras: dict
                        "check the poses (world-to-camera) and intrinsics")
     smap.save(path)
     return smap
+
+
+@dataclass(frozen=True)
+class SfmOptions:
+    """Options of `build_sfm_map`.
+
+    matching: "exhaustive", "retrieval" (each image with its `neighbours` most similar by the
+      XFeat* global descriptor) or "auto" (exhaustive up to `exhaustive_max` images).
+    camera_model: COLMAP model estimated per camera; single_camera: one camera for all images
+      (photos from one device at one zoom).
+    """
+
+    matching: str = "auto"
+    neighbours: int = 20
+    exhaustive_max: int = 60
+    camera_model: str = "SIMPLE_RADIAL"
+    single_camera: bool = False
+    max_image_size: int = 3200
+    max_num_features: int = 8192
+    num_threads: int = -1
+    seed: int = 0
+
+
+def _retrieval_pairs(image_dir: Path, names: list[str], k: int) -> dict[str, list[str]]:
+    from .matching import make_matcher
+    from .retrieval import pairs_from_matcher
+
+    paths = {n: image_dir / n for n in names}
+    return pairs_from_matcher(make_matcher("xfeat", 768), paths, paths, k)
+
+
+def build_sfm_map(image_dir: str | os.PathLike, names: list[str], out_dir: str | os.PathLike,
+                  options: SfmOptions = SfmOptions(), progress: bool = True):
+    """Structure-from-motion of unposed photos with pycolmap (SIFT, matching, incremental
+    mapping); the largest model is written to out_dir (COLMAP binary) and returned.
+
+    Returns (pycolmap.Reconstruction, summary dict: images, registered, points,
+    mean_track_length, mean_reprojection_error_px, matching). Raises MapError for too few
+    images, images that share no verified matches, or a mapping that registers nothing.
+    """
+    import pycolmap
+
+    image_dir, out_dir = Path(image_dir), Path(out_dir)
+    if len(names) < 3:
+        raise MapError(f"structure-from-motion needs at least 3 images, got {len(names)} in {image_dir}")
+    from .io import read_rgb
+
+    for n in names:
+        read_rgb(image_dir / n)
+    matching = options.matching if options.matching != "auto" else \
+        ("exhaustive" if len(names) <= options.exhaustive_max else "retrieval")
+    if matching not in ("exhaustive", "retrieval"):
+        raise MapError(f"matching must be auto, exhaustive or retrieval, got {options.matching!r}")
+    steps = ["features", "matches", "mapping"]
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(steps), desc="map", disable=not progress)
+    work = Path(tempfile.mkdtemp(prefix="sfm_"))
+    try:
+        db_path = work / "database.db"
+        _extract(db_path, image_dir, names, options.max_image_size, options.max_num_features, options.num_threads,
+                 options.camera_model, options.single_camera)
+        bar.update(1)
+        pairs = _retrieval_pairs(image_dir, names, options.neighbours) if matching == "retrieval" else None
+        _match(db_path, work, options.num_threads, pairs)
+        with pycolmap.Database.open(db_path) as db:
+            _, geometries = db.read_two_view_geometries()
+            verified = sum(1 for g in geometries if len(g.inlier_matches) >= 15)
+        if verified == 0:
+            raise MapError(f"no two of the {len(names)} images in {image_dir} share enough verified matches: "
+                           "the photos must overlap (the same surfaces seen from nearby viewpoints)")
+        bar.update(1)
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.num_threads = options.num_threads
+        opts.random_seed = options.seed
+        models = pycolmap.incremental_mapping(db_path, image_dir, work / "sparse", opts)
+        bar.update(1)
+    finally:
+        bar.close()
+    try:
+        if not models:
+            raise MapError(f"structure-from-motion registered no images of {image_dir} ({len(names)} photos): "
+                           "too little overlap or texture")
+        rec = max(models.values(), key=lambda r: r.num_reg_images())
+        out_dir.mkdir(parents=True, exist_ok=True)
+        rec.write(str(out_dir))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    summary = {"images": len(names), "registered": rec.num_reg_images(), "points": rec.num_points3D(),
+               "mean_track_length": float(rec.compute_mean_track_length()),
+               "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()), "matching": matching,
+               "models": len(models)}
+    return rec, summary

@@ -95,3 +95,31 @@ def plot_camera_positions(gt: dict[str, np.ndarray], est: dict[str, np.ndarray],
     path = _save(fig, path)
     plt.close(fig)
     return path
+
+
+def plot_map_and_queries(map_poses: dict[str, np.ndarray], queries: dict[str, np.ndarray],
+                         points3d: np.ndarray | None = None, path="localized.png", title: str = "") -> Path:
+    """Top view (the two axes of largest camera spread) of the map's cameras, the localized
+    queries (labelled) and optionally a subsample of the map's points, for runs without
+    ground truth. map_poses, queries: name -> [4,4] world-to-camera. Returns the written path."""
+    plt = _figure()
+    C = np.stack([camera_center(T) for T in map_poses.values()])
+    Q = np.stack([camera_center(T) for T in queries.values()]) if queries else np.zeros((0, 3))
+    axes = np.argsort(-np.concatenate([C, Q]).std(0))[:2]
+    fig, ax = plt.subplots(figsize=(7, 7))
+    if points3d is not None and len(points3d):
+        pts = np.asarray(points3d)[np.random.default_rng(0).permutation(len(points3d))[:5000]]
+        ax.scatter(pts[:, axes[0]], pts[:, axes[1]], s=1, c="0.75", label="map points")
+    ax.scatter(C[:, axes[0]], C[:, axes[1]], c="k", marker="^", label="map cameras")
+    for n, q in zip(queries, Q):
+        ax.scatter([q[axes[0]]], [q[axes[1]]], c="b", marker="o")
+        ax.annotate(Path(n).stem, (q[axes[0]], q[axes[1]]), fontsize=7, xytext=(4, 4), textcoords="offset points")
+    ax.scatter([], [], c="b", marker="o", label="localized queries")
+    ax.set_xlabel("xyz"[axes[0]])
+    ax.set_ylabel("xyz"[axes[1]])
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title)
+    path = _save(fig, path)
+    plt.close(fig)
+    return path

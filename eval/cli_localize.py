@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from deviloc_jax.errors import fraction, positive_float, positive_int, shard, unit_interval
+from deviloc_jax.errors import fraction, nonnegative_int, positive_float, positive_int, shard, unit_interval
 
 from deviloc_jax.lifting import METHODS, METHODS_HELP, USES_PIN
 from deviloc_jax.matching import MATCHERS
@@ -29,7 +29,8 @@ def register(sub) -> None:
     p.add_argument("--matcher-weights", help="TopicFM checkpoint (for --matcher topicfm)")
     p.add_argument("--topk", type=positive_int, default=10)
     p.add_argument("--image-size", type=positive_int, default=1024, help="matcher long side (px)")
-    p.add_argument("--n-matches", type=positive_int, default=2048)
+    p.add_argument("--n-matches", type=positive_int, default=2048, help="matches kept per pair")
+    p.add_argument("--n-features", type=positive_int, help="XFeat* features per image (default 4000)")
     p.add_argument("--qt-size", type=positive_float, default=4.0)
     p.add_argument("--ransac", type=positive_float, default=12.0, help="PnP-RANSAC inlier threshold (px)")
     p.add_argument("--conf-thr", type=unit_interval, default=0.1)
@@ -43,6 +44,9 @@ def register(sub) -> None:
                    help="start over when OUT's log folder holds a run made with other settings (else refused)")
     p.add_argument("--shard", type=shard, default=(1, 1),
                    help="K/N; the results file is written when all shards are done")
+    p.add_argument("--pictures", type=nonnegative_int, default=2,
+                   help="draw the first N queries' 2D-3D matches, and the map cameras with the localized queries, "
+                        "into OUT's _pictures folder")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
@@ -75,8 +79,9 @@ def run(args) -> int:
         smap = smap.thinned(args.map_fraction, args.map_seed)
     qdir = Path(args.query_images or args.images)
     preset = Preset(image_size=args.image_size, qt_size=args.qt_size, topk=args.topk, ransac=args.ransac,
-                    conf_thr=args.conf_thr, max_obs=args.max_obs, min_obs=10, n_matches=args.n_matches)
-    matcher = make_matcher(args.matcher, preset.image_size, preset.n_matches, weights=args.matcher_weights)
+                    conf_thr=args.conf_thr, max_obs=args.max_obs, min_obs=10, n_matches=args.n_matches,
+                    n_features=args.n_features)
+    matcher = make_matcher(args.matcher, preset.image_size, preset.n_matches, preset.n_features, args.matcher_weights)
     if pairs is None:
         from deviloc_jax.retrieval import pairs_from_matcher
 
@@ -86,6 +91,28 @@ def run(args) -> int:
     cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
     loc = Localizer(smap, matcher, preset.localize_config(args.method, args.covis_clustering), *pin, cache_dir=cache)
     out = Path(args.out)
-    localize_and_merge(loc, queries, out.with_name(out.stem + "_logs"), out, shard=args.shard,
-                       progress=not args.no_progress, restart=args.overwrite)
+    pictures = out.with_name(out.stem + "_pictures")
+    drawn = []
+
+    def draw(res):
+        if len(drawn) < args.pictures and res.pts2d is not None:
+            from deviloc_jax.io import read_rgb
+            from deviloc_jax.viz import plot_query_matches
+
+            q = next(q for q in queries if q.name == res.name)
+            plot_query_matches(read_rgb(q.image_path), res.pts2d, res.conf, res.inliers,
+                               pictures / f"{Path(res.name).stem}_2d3d.png", title=res.name)
+            drawn.append(res.name)
+
+    records = localize_and_merge(loc, queries, out.with_name(out.stem + "_logs"), out, shard=args.shard,
+                                 progress=not args.no_progress, restart=args.overwrite, on_result=draw)
+    if records is not None and args.pictures:
+        import numpy as np
+
+        from deviloc_jax.viz import plot_map_and_queries
+
+        located = {n: np.array(r["T"]) for n, r in records.items() if r["T"] is not None}
+        plot_map_and_queries(smap.poses, located, smap.points3d, pictures / "camera_positions.png",
+                             title=f"{len(located)}/{len(records)} queries localized ({args.method})")
+        print(f"pictures in {pictures}")
     return 0

@@ -109,3 +109,22 @@ def test_summary_with_failures_and_report_keys(tmp_path):
     assert back["per_query"][3]["t_cm"] == np.inf and back["median_t_cm"] == pytest.approx(18.5)
     table = format_table([rep])
     assert "| strecha | s | baseline | xfeat | 5 | 4 | 1 | 18.50 |" in table
+
+
+def test_similarity_alignment_recovers_a_known_transform():
+    from deviloc_jax.metrics import similarity_from_centres, transform_pose
+
+    rng = np.random.default_rng(0)
+    R = _axis_angle([0.3, 1, -0.2], 35)
+    s, t = 2.5, np.array([1.0, -2, 0.5])
+    poses = [_pose(rng.normal(size=4), rng.normal(size=3) * 3) for _ in range(5)]
+    moved = [transform_pose(T, s, R, t) for T in poses]
+    from deviloc_jax.cameras import camera_center
+
+    s2, R2, t2 = similarity_from_centres([camera_center(T) for T in poses], [camera_center(T) for T in moved])
+    assert s2 == pytest.approx(s) and np.allclose(R2, R) and np.allclose(t2, t)
+    for T, M in zip(poses, moved):      # the moved camera sees the moved world as the original saw it
+        X = rng.normal(size=3)
+        np.testing.assert_allclose(M[:3, :3] @ (s * R @ X + t) + M[:3, 3], s * (T[:3, :3] @ X + T[:3, 3]), atol=1e-9)
+    with pytest.raises(ValueError, match=">= 3"):
+        similarity_from_centres(np.zeros((2, 3)), np.zeros((2, 3)))

@@ -1,0 +1,90 @@
+"""`deviloc-jax map --images DIR --out MODEL_DIR`: a map from photos, for `localize --map`.
+
+Unposed photos go through structure-from-motion (`sfm.build_sfm_map`); with `--poses` (and
+`--cameras`) the poses are known and the SIFT points are triangulated with them
+(`sfm.build_sift_map`). Either way MODEL_DIR holds a COLMAP model and summary.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from deviloc_jax.errors import positive_int
+
+IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("map", help="build a map (COLMAP model) from a folder of photos with pycolmap",
+                       description="Structure-from-motion of the photos in --images (SIFT, matching, incremental "
+                                   "mapping by pycolmap), or triangulation with known poses (--poses, --cameras). "
+                                   "Writes a COLMAP model that `deviloc-jax localize --map` reads, and a summary.",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--images", required=True, help="folder of the photos (searched recursively)")
+    p.add_argument("--out", required=True, help="output folder for the COLMAP model (must not hold one yet)")
+    p.add_argument("--poses", help="known poses: `name qw qx qy qz tx ty tz` per line (world-to-camera); "
+                                   "then the map is triangulated, not reconstructed")
+    p.add_argument("--cameras", help="with --poses: intrinsics, `name MODEL W H params...` per line")
+    p.add_argument("--matching", default="auto", choices=["auto", "exhaustive", "retrieval"],
+                   help="pairs to match: every pair, or each photo with its --neighbours most similar (XFeat* "
+                        "global descriptors); auto = exhaustive up to 60 photos")
+    p.add_argument("--neighbours", type=positive_int, default=20, help="retrieval: pairs per photo")
+    p.add_argument("--camera-model", default="SIMPLE_RADIAL", help="COLMAP camera model to estimate")
+    p.add_argument("--single-camera", action="store_true", help="one camera for all photos (same device and zoom)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from deviloc_jax.errors import UsageError
+
+    images = Path(args.images)
+    if not images.is_dir():
+        raise UsageError(f"--images {images}: not a folder")
+    out = Path(args.out)
+    if out.exists() and any(out.glob("images.*")):
+        raise UsageError(f"--out {out} already holds a COLMAP model; choose another folder")
+    if (args.poses is None) != (args.cameras is None):
+        raise UsageError("--poses and --cameras go together (known poses need their intrinsics)")
+    for flag in ("poses", "cameras"):
+        if getattr(args, flag) is not None and not Path(getattr(args, flag)).is_file():
+            raise UsageError(f"--{flag} {getattr(args, flag)}: not found")
+    names = sorted(str(p.relative_to(images)) for p in images.rglob("*") if p.suffix.lower() in IMAGE_EXTS)
+    if args.poses:
+        summary = _from_poses(images, names, Path(args.poses), Path(args.cameras), out)
+    else:
+        from deviloc_jax.sfm import SfmOptions, build_sfm_map
+
+        opts = SfmOptions(matching=args.matching, neighbours=args.neighbours, camera_model=args.camera_model,
+                          single_camera=args.single_camera)
+        _, summary = build_sfm_map(images, names, out, opts, progress=not args.no_progress)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    print(f"map of {images}: {summary['registered']}/{summary['images']} images registered, {summary['points']} "
+          f"points, mean track length {summary['mean_track_length']:.2f}, mean reprojection error "
+          f"{summary['mean_reprojection_error_px']:.2f} px -> {out}")
+    return 0
+
+
+def _from_poses(images: Path, names: list[str], poses_file: Path, cameras_file: Path, out: Path) -> dict:
+    from deviloc_jax.cameras import check_pose
+    from deviloc_jax.datasets.evalset import read_query_list
+    from deviloc_jax.errors import UsageError
+    from deviloc_jax.metrics import read_results
+    from deviloc_jax.sfm import build_sift_map
+
+    poses = read_results(poses_file)
+    cams = read_query_list(cameras_file)
+    names = [n for n in names if n in poses]
+    missing = [n for n in names if n not in cams]
+    if missing:
+        raise UsageError(f"--cameras {cameras_file} has no intrinsics for {missing[:3]}")
+    if len(names) < 2:
+        raise UsageError(f"--poses {poses_file} names fewer than 2 of the photos in {images}")
+    smap = build_sift_map(images, names, cams, {n: check_pose(poses[n], f"{poses_file}: {n}") for n in names})
+    smap.to_colmap(out)
+    rec = smap.to_reconstruction()
+    return {"images": len(names), "registered": len(names), "points": len(smap.points3d),
+            "mean_track_length": float(rec.compute_mean_track_length()),
+            "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()), "matching": "exhaustive",
+            "models": 1}
