@@ -52,6 +52,18 @@ def plot_query_matches(image: np.ndarray, pts2d, conf, inliers=None, path="match
     return path
 
 
+def _finish_top_view(plt, fig, ax, axes, title: str, path) -> Path:
+    """Axis labels, equal aspect, legend and title of a top view; saves and closes it."""
+    ax.set_xlabel("xyz"[axes[0]])
+    ax.set_ylabel("xyz"[axes[1]])
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title)
+    path = _save(fig, path)
+    plt.close(fig)
+    return path
+
+
 def plot_camera_positions(gt: dict[str, np.ndarray], est: dict[str, np.ndarray], path="cameras.png",
                           title: str = "") -> Path:
     """Top view (the two axes of largest spread) of ground-truth and estimated camera
@@ -87,14 +99,7 @@ def plot_camera_positions(gt: dict[str, np.ndarray], est: dict[str, np.ndarray],
             ax.annotate(f"{Path(n).stem}: failed", (c[axes[0]], c[axes[1]]), fontsize=7, color="r",
                         xytext=(4, 4), textcoords="offset points")
     ax.scatter([], [], c="b", marker="+", label="estimated" + (f" (error x{mag:g})" if mag > 1 else ""))
-    ax.set_xlabel("xyz"[axes[0]])
-    ax.set_ylabel("xyz"[axes[1]])
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.legend(loc="best", fontsize=8)
-    ax.set_title(title)
-    path = _save(fig, path)
-    plt.close(fig)
-    return path
+    return _finish_top_view(plt, fig, ax, axes, title, path)
 
 
 def plot_map_and_queries(map_poses: dict[str, np.ndarray], queries: dict[str, np.ndarray],
@@ -115,11 +120,4 @@ def plot_map_and_queries(map_poses: dict[str, np.ndarray], queries: dict[str, np
         ax.scatter([q[axes[0]]], [q[axes[1]]], c="b", marker="o")
         ax.annotate(Path(n).stem, (q[axes[0]], q[axes[1]]), fontsize=7, xytext=(4, 4), textcoords="offset points")
     ax.scatter([], [], c="b", marker="o", label="localized queries")
-    ax.set_xlabel("xyz"[axes[0]])
-    ax.set_ylabel("xyz"[axes[1]])
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.legend(loc="best", fontsize=8)
-    ax.set_title(title)
-    path = _save(fig, path)
-    plt.close(fig)
-    return path
+    return _finish_top_view(plt, fig, ax, axes, title, path)

@@ -7,9 +7,10 @@ import argparse
 from pathlib import Path
 
 from deviloc_jax.datasets.evalset import EVAL_DATASETS, eval_dataset
-from deviloc_jax.errors import UsageError, fraction, nonnegative_int, positive_float, positive_int, shard
-from deviloc_jax.lifting import METHODS, METHODS_HELP, USES_PIN
-from deviloc_jax.matching import MATCHERS
+from deviloc_jax.errors import UsageError, nonnegative_int, positive_float, positive_int
+from deviloc_jax.lifting import USES_PIN
+
+from .cli_localize import add_run_arguments
 
 # per-dataset options: flag -> (argparse type, metavar)
 OPTIONS = {"sfm": (str, "DIR"), "pairs": (str, "FILE"), "query_model": (str, "DIR"), "slice": (nonnegative_int, "N")}
@@ -26,35 +27,18 @@ def register(sub) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("dataset", choices=sorted(datasets))
     p.add_argument("--scene", required=True, help="scene folder (dataset root for aachen/robotcar/cmu)")
-    p.add_argument("--method", default="deviloc", choices=METHODS, help=METHODS_HELP)
-    p.add_argument("--matcher", default="xfeat", choices=MATCHERS)
-    p.add_argument("--weights", help="PIN weights: converted-params folder or DeViLoc .ckpt "
-                                     "(default deviloc_jax/weights/pin_<matcher>)")
-    p.add_argument("--matcher-weights", help="TopicFM checkpoint (required for --matcher topicfm)")
     p.add_argument("--topk", type=positive_int, help="references per query (default: preset)")
     p.add_argument("--image-size", type=positive_int, help="matcher long side in px (default: preset)")
     p.add_argument("--qt-size", type=positive_float, help="observed snap / CPA cell in px (default: preset)")
     p.add_argument("--ransac", type=positive_float, help="PnP-RANSAC inlier threshold in px (default: preset)")
     p.add_argument("--n-matches", type=positive_int, help="matches kept per pair (default: preset)")
     p.add_argument("--n-features", type=positive_int, help="XFeat* features per image (default: preset)")
-    p.add_argument("--map-fraction", type=fraction, default=1.0,
-                   help="keep this random fraction of the map's 3D points (a dropped point loses all its "
-                        "observations): localization against sparser maps")
-    p.add_argument("--map-seed", type=int, default=0, help="seed of --map-fraction's choice")
     for opt, (kind, metavar) in OPTIONS.items():
         helps = "; ".join(f"{n}: {d.options[opt]}" for n, d in datasets.items() if opt in d.options)
         p.add_argument("--" + opt.replace("_", "-"), type=kind, metavar=metavar, help=helps)
-    p.add_argument("--covis-clustering", action="store_true", help="localize per covisible reference cluster")
     p.add_argument("--json", help="metrics JSON path (default OUT_DIR/metrics.json)")
     p.add_argument("--out-dir", help="run folder (default outputs/DATASET-SCENE-METHOD-MATCHER[-mapF])")
-    p.add_argument("--cache-dir", help="maps/matches cache (default $DEVILOC_CACHE or ~/.cache/deviloc_jax)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="start over in --out-dir when it holds a run made with other settings (else refused)")
-    p.add_argument("--shard", type=shard, default=(1, 1),
-                   help="K/N: run every N-th query from the K-th; merged when all are done")
-    p.add_argument("--pictures", type=nonnegative_int, default=2,
-                   help="queries to draw (2D-3D matches), plus camera plot")
-    p.add_argument("--no-progress", action="store_true")
+    add_run_arguments(p)
     p.set_defaults(func=run)
 
 

@@ -3,10 +3,33 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from deviloc_jax.errors import fraction, nonnegative_int, positive_float, positive_int, shard, unit_interval
 
+from deviloc_jax.errors import fraction, nonnegative_int, positive_float, positive_int, shard, unit_interval
 from deviloc_jax.lifting import METHODS, METHODS_HELP, USES_PIN
 from deviloc_jax.matching import MATCHERS
+
+
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """The options `localize` and `evaluate` share: method and weights, map thinning, caches,
+    run folders, shards, pictures."""
+    p.add_argument("--method", default="deviloc", choices=METHODS, help=METHODS_HELP)
+    p.add_argument("--matcher", default="xfeat", choices=MATCHERS)
+    p.add_argument("--weights", help="PIN weights: converted-params folder or DeViLoc .ckpt "
+                                     "(default deviloc_jax/weights/pin_<matcher>)")
+    p.add_argument("--matcher-weights", help="TopicFM checkpoint (required for --matcher topicfm)")
+    p.add_argument("--map-fraction", type=fraction, default=1.0,
+                   help="keep this random fraction of the map's 3D points (a dropped point loses all its "
+                        "observations): localization against sparser maps")
+    p.add_argument("--map-seed", type=int, default=0, help="seed of --map-fraction's choice")
+    p.add_argument("--covis-clustering", action="store_true", help="localize per covisible reference cluster")
+    p.add_argument("--cache-dir", help="maps/matches cache (default $DEVILOC_CACHE or ~/.cache/deviloc_jax)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start over in the run folder when it holds a run made with other settings (else refused)")
+    p.add_argument("--shard", type=shard, default=(1, 1),
+                   help="K/N: run every N-th query from the K-th; results are written when every shard is done")
+    p.add_argument("--pictures", type=nonnegative_int, default=2,
+                   help="draw the first N queries' 2D-3D matches, and the camera positions")
+    p.add_argument("--no-progress", action="store_true")
 
 
 def register(sub) -> None:
@@ -23,10 +46,6 @@ def register(sub) -> None:
     p.add_argument("--pairs", help="hloc pairs file: `query reference` per line, best first (default: "
                                    "global-descriptor retrieval from the matcher's dense features)")
     p.add_argument("--out", required=True, help="results file")
-    p.add_argument("--method", default="deviloc", choices=METHODS, help=METHODS_HELP)
-    p.add_argument("--matcher", default="xfeat", choices=MATCHERS)
-    p.add_argument("--weights", help="PIN weights (converted folder or .ckpt)")
-    p.add_argument("--matcher-weights", help="TopicFM checkpoint (for --matcher topicfm)")
     p.add_argument("--topk", type=positive_int, default=10)
     p.add_argument("--image-size", type=positive_int, default=1024, help="matcher long side (px)")
     p.add_argument("--n-matches", type=positive_int, default=2048, help="matches kept per pair")
@@ -35,19 +54,7 @@ def register(sub) -> None:
     p.add_argument("--ransac", type=positive_float, default=12.0, help="PnP-RANSAC inlier threshold (px)")
     p.add_argument("--conf-thr", type=unit_interval, default=0.1)
     p.add_argument("--max-obs", type=positive_int, default=8192)
-    p.add_argument("--map-fraction", type=fraction, default=1.0,
-                   help="keep this random fraction of the map's 3D points (their observations go with them)")
-    p.add_argument("--map-seed", type=int, default=0, help="seed of --map-fraction's choice")
-    p.add_argument("--covis-clustering", action="store_true")
-    p.add_argument("--cache-dir", help="matches cache (default $DEVILOC_CACHE or ~/.cache/deviloc_jax)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="start over when OUT's log folder holds a run made with other settings (else refused)")
-    p.add_argument("--shard", type=shard, default=(1, 1),
-                   help="K/N; the results file is written when all shards are done")
-    p.add_argument("--pictures", type=nonnegative_int, default=2,
-                   help="draw the first N queries' 2D-3D matches, and the map cameras with the localized queries, "
-                        "into OUT's _pictures folder")
-    p.add_argument("--no-progress", action="store_true")
+    add_run_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -91,7 +98,7 @@ def run(args) -> int:
     cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
     loc = Localizer(smap, matcher, preset.localize_config(args.method, args.covis_clustering), *pin, cache_dir=cache)
     out = Path(args.out)
-    pictures = out.with_name(out.stem + "_pictures")
+    pictures = out.with_name(out.stem + "_pictures")   # --pictures draws here
     drawn = []
 
     def draw(res):
