@@ -17,6 +17,7 @@ COMMANDS = [
     ("map", "deviloc_jax.cli_map"),
     ("localize", "deviloc_jax.eval.cli_localize"),
     ("evaluate", "deviloc_jax.eval.cli_evaluate"),
+    ("map-density", "deviloc_jax.eval.map_density"),
     ("relpose", "deviloc_jax.eval.relpose"),
     ("train", "deviloc_jax.train.cli"),
     ("fetch-data", "deviloc_jax.train.public_data"),

@@ -9,7 +9,8 @@ import numpy as np
 from .cameras import camera_center
 
 
-def _figure():
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (no screen needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -18,7 +19,8 @@ def _figure():
     return plt
 
 
-def _save(fig, path) -> Path:
+def save_figure(fig, path) -> Path:
+    """Saves `fig` to `path` atomically (parent folders created); returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
@@ -34,7 +36,7 @@ def plot_query_matches(image: np.ndarray, pts2d, conf, inliers=None, path="match
     image: [H, W, 3] uint8; pts2d: [M, 2] (integer = pixel centre); conf: [M];
     inliers: [M] bool or None. Returns the written path.
     """
-    plt = _figure()
+    plt = pyplot()
     pts2d, conf = np.asarray(pts2d).reshape(-1, 2), np.asarray(conf).reshape(-1)
     inl = np.ones(len(pts2d), bool) if inliers is None else np.asarray(inliers, bool)
     h, w = image.shape[:2]
@@ -47,7 +49,7 @@ def plot_query_matches(image: np.ndarray, pts2d, conf, inliers=None, path="match
     fig.colorbar(sc, ax=ax, fraction=0.03, label="confidence")
     ax.set_title(f"{title}  {len(pts2d)} 2D-3D matches, {int(inl.sum())} inliers")
     ax.set_axis_off()
-    path = _save(fig, path)
+    path = save_figure(fig, path)
     plt.close(fig)
     return path
 
@@ -59,7 +61,7 @@ def _finish_top_view(plt, fig, ax, axes, title: str, path) -> Path:
     ax.set_aspect("equal", adjustable="datalim")
     ax.legend(loc="best", fontsize=8)
     ax.set_title(title)
-    path = _save(fig, path)
+    path = save_figure(fig, path)
     plt.close(fig)
     return path
 
@@ -74,7 +76,7 @@ def plot_camera_positions(gt: dict[str, np.ndarray], est: dict[str, np.ndarray],
     """
     from .metrics import pose_error
 
-    plt = _figure()
+    plt = pyplot()
 
     names = list(gt)
     C = np.stack([camera_center(gt[n]) for n in names])
@@ -107,7 +109,7 @@ def plot_map_and_queries(map_poses: dict[str, np.ndarray], queries: dict[str, np
     """Top view (the two axes of largest camera spread) of the map's cameras, the localized
     queries (labelled) and optionally a subsample of the map's points, for runs without
     ground truth. map_poses, queries: name -> [4,4] world-to-camera. Returns the written path."""
-    plt = _figure()
+    plt = pyplot()
     C = np.stack([camera_center(T) for T in map_poses.values()])
     Q = np.stack([camera_center(T) for T in queries.values()]) if queries else np.zeros((0, 3))
     axes = np.argsort(-np.concatenate([C, Q]).std(0))[:2]
