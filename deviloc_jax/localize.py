@@ -43,6 +43,9 @@ class LocalizeConfig:
       smallest power of two (>= 256) holding the largest reference of the query, capped at
       max_obs: few distinct shapes (compiles), little padding for PIN's attention.
     min_obs: references observing fewer points are skipped (upstream n_pts[0]).
+    pin_obs: observed points PIN attends to per reference (a seeded subsample beyond it; the
+      observed assignment always sees max_obs). PIN's cost grows with keypoints x observed
+      points, and the shipped PIN was trained with 1024.
     covis_clustering: localize against each covisible cluster of references, keep the
       pose with most inliers (upstream --covis_clustering).
     pnp: PnP-RANSAC options (the inlier threshold per dataset).
@@ -55,6 +58,7 @@ class LocalizeConfig:
     conf_thr: float = 0.1
     max_obs: int = 8192
     min_obs: int = 10
+    pin_obs: int = 1024
     covis_clustering: bool = False
     pnp: PnPOptions = field(default_factory=PnPOptions)
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
@@ -266,12 +270,20 @@ class Localizer:
         _add(timings, "sample", t0)
         return kr_feats, o_feats, K, T, (dist if np.any(dist) else None)
 
-    def _pin(self, refs, kr, mask, o2d, o3d, ovalid, timings: dict):
+    def _pin(self, refs, kr, mask, timings: dict):
         """PIN's points for the keypoints in `mask` [V, N] only, compacted to a power-of-two
-        bucket first (few shapes, no work on the rest). Returns (pts3d [V, N, 3], conf [V, N])."""
+        bucket first (few shapes, no work on the rest), from at most cfg.pin_obs observed points
+        per reference. Returns (pts3d [V, N, 3], conf [V, N])."""
         import jax
 
         V, N = mask.shape
+        Q = min(self.cfg.pin_obs, self.obs_size(refs))
+        o2d = np.zeros((V, Q, 2), np.float32)
+        o3d = np.zeros((V, Q, 3), np.float32)
+        ovalid = np.zeros((V, Q), bool)
+        for v, r in enumerate(refs):
+            obs = self.observed(r, Q)
+            o2d[v], o3d[v], ovalid[v] = obs.xy, obs.xyz, obs.valid
         n = min(N, max(256, 1 << (max(int(mask.sum(1).max()), 1) - 1).bit_length()))
         order = np.argsort(~mask, axis=1, kind="stable")[:, :n]        # masked entries first
         sub_valid = np.take_along_axis(mask, order, 1)
@@ -298,7 +310,7 @@ class Localizer:
         kq, kr, valid, _, o2d, o3d, ovalid = self._views(query, refs, timings)
         lifted = lift_query(self.cfg.method, kq, kr, valid, o2d, o3d, ovalid, [self.smap.cameras[r] for r in refs],
                             np.stack([self.smap.poses[r] for r in refs]),
-                            pin=lambda mask: self._pin(refs, kr, mask, o2d, o3d, ovalid, timings),
+                            pin=lambda mask: self._pin(refs, kr, mask, timings),
                             qt_size=self.cfg.qt_size, conf_thr=self.cfg.conf_thr,
                             triangulation=self.cfg.triangulation, timings=timings)
         return lifted, int(valid.sum())
