@@ -74,7 +74,8 @@ class LocalizeConfig:
 class QueryResult:
     """Outcome of one query. T is None when localization failed (error says why).
 
-    timings: seconds per stage (read, extract, match, observed, triangulate, sample, pin, cpa, pnp).
+    timings: seconds per stage: read (image files), extract, match (the matcher), observed,
+      triangulate, sample (PIN's features), pin, cpa, pnp.
     counts: matches lifted by each kind before CPA (observed, triangulated, inferred).
     pts2d/pts3d/conf/inliers: the final 2D-3D matches given to PnP (for pictures; not logged).
     lifted: lifting.LiftedMatches before CPA (for diagnostics; not logged).
@@ -168,11 +169,21 @@ class Localizer:
         self._lift = _lift_fn(pin_cfg, cfg.qt_size) if uses_pin else None
 
     # ------------------------------------------------------------ features, matches
-    def features(self, key: str, path: Path):
-        """Matcher features of one image (key: its resolved path), extracted once and kept (LRU)."""
+    def features(self, path: Path, timings: dict):
+        """Matcher features of one image, extracted once and kept (LRU, keyed by the resolved path);
+        the seconds of reading and extracting go to timings["read"] and timings["extract"]."""
         import jax
 
-        return self._feats.get_or(key, lambda: jax.block_until_ready(self.matcher.extract(self.read_image(path))))
+        def make():
+            t0 = time.perf_counter()
+            image = self.read_image(path)
+            _add(timings, "read", t0)
+            t0 = time.perf_counter()
+            out = jax.block_until_ready(self.matcher.extract(image))
+            _add(timings, "extract", t0)
+            return out
+
+        return self._feats.get_or(str(Path(path).resolve()), make)
 
     def digest(self, path: Path) -> str:
         """Content hash of an image file, computed once per Localizer (names repeat across
@@ -200,14 +211,12 @@ class Localizer:
             with np.load(path) as f:
                 if str(f["pair"]) == key:
                     return MatchSet(f["kq"], f["kr"], f["conf"], f["valid"])
-        t0 = time.perf_counter()
-        fq = self.features(str(Path(query.image_path).resolve()), query.image_path)
-        fr = self.features(str(self.smap.image_path(rname).resolve()), self.smap.image_path(rname))
-        timings["extract"] = timings.get("extract", 0.0) + time.perf_counter() - t0
+        fq = self.features(query.image_path, timings)
+        fr = self.features(self.smap.image_path(rname), timings)
         t0 = time.perf_counter()
         m = self.matcher.match(fq, fr)
         m = MatchSet(*(np.asarray(x) for x in m))
-        timings["match"] = timings.get("match", 0.0) + time.perf_counter() - t0
+        _add(timings, "match", t0)
         if path is not None:
             atomic_savez(path, kq=m.kq, kr=m.kr, conf=m.conf, valid=m.valid, pair=np.array(key))
         return m
@@ -259,15 +268,15 @@ class Localizer:
         K = np.tile(np.eye(3, dtype=np.float32), (V, 1, 1))
         T = np.tile(np.eye(4, dtype=np.float32), (V, 1, 1))
         dist = np.zeros((V, 8), np.float32)
-        t0 = time.perf_counter()
         for v, r in enumerate(refs):
-            fr = self.features(str(self.smap.image_path(r).resolve()), self.smap.image_path(r))
+            fr = self.features(self.smap.image_path(r), timings)
+            t0 = time.perf_counter()
             kr_feats[v] = np.asarray(self.matcher.sample(fr, kr[v]))
             o_feats[v] = np.asarray(self.matcher.sample(fr, o2d[v]))
+            _add(timings, "sample", t0)
             cam = self.smap.cameras[r]
             _, dist[v] = cam.opencv()
             K[v], T[v] = cam.K_center(), self.smap.poses[r]
-        _add(timings, "sample", t0)
         return kr_feats, o_feats, K, T, (dist if np.any(dist) else None)
 
     def _pin(self, refs, kr, mask, timings: dict):

@@ -121,3 +121,10 @@ def test_confidence_exactly_at_the_threshold_is_dropped():
     p2, _, c = valid_cells(res)
     np.testing.assert_array_equal(p2[:, 0] > 5, [True])        # only the row at 10 px
     assert c.tolist() == [conf[1]]
+
+
+def test_aggregate_applies_the_threshold():
+    pts2d, pts3d, conf = _toy()
+    kept = aggregate(pts2d, pts3d, conf, np.ones(5, bool), qt_size=2.0, conf_thr=0.1, max_cells=8)
+    every = aggregate(pts2d, pts3d, conf, np.ones(5, bool), qt_size=2.0, conf_thr=None, max_cells=8)
+    assert int(kept.n_cells) == 3 and int(every.n_cells) == 4

@@ -114,6 +114,7 @@ def test_infer_2d3d_is_views_then_cpa_and_batched_equals_loop(params, view_batch
 def test_infer_2d3d_padding_and_no_retrace(params):
     rng = np.random.default_rng(4)
     x = _views(rng)
+    infer_2d3d.clear_cache()                      # counts below do not depend on what ran before
     out = infer_2d3d(params, CFG, *(x[k] for k in ORDER), **KW)
     size = infer_2d3d._cache_size()
     pm, po = 16, 8
