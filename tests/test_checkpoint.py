@@ -262,3 +262,14 @@ def test_save_and_load_params_roundtrip_bit_identical(tmp_path):
     np.testing.assert_array_equal(got["b"], params["b"])
     with pytest.raises(CheckpointError, match="not a converted-params directory"):
         load_params(tmp_path)
+
+
+def test_one_element_tensors_and_the_byte_cap(tmp_path):
+    raw = np.array([7.5, 1.0], np.float32).tobytes()
+    np.testing.assert_array_equal(_load_w(tmp_path, _tensor_pickle((1,), (1,), numel=2), raw), [7.5])
+    np.testing.assert_array_equal(_load_w(tmp_path, _tensor_pickle((1, 1), (1, 1), offset=1, numel=2), raw), [[1.0]])
+    # a zero-stride view a little larger than the archive is refused; its element count alone is not
+    n = 300_000                                   # 1.2 MB of float32 from an archive of ~1 kB (+1 MiB slack)
+    with pytest.raises(CheckpointError, match="larger than the archive"):
+        _load_w(tmp_path, _tensor_pickle((n,), (0,), numel=2), raw)
+    assert n < (1 << 20) < 4 * n

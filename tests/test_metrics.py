@@ -128,3 +128,37 @@ def test_similarity_alignment_recovers_a_known_transform():
         np.testing.assert_allclose(M[:3, :3] @ (s * R @ X + t) + M[:3, 3], s * (T[:3, :3] @ X + T[:3, 3]), atol=1e-9)
     with pytest.raises(ValueError, match=">= 3"):
         similarity_from_centres(np.zeros((2, 3)), np.zeros((2, 3)))
+
+
+def test_lifting_report_and_reprojection_errors():
+    from deviloc_jax.cameras import Camera
+    from deviloc_jax.lifting import INFERRED, OBSERVED, TRIANGULATED
+    from deviloc_jax.metrics import format_lifting, lifting_report, reprojection_errors
+
+    cam = Camera("SIMPLE_RADIAL", 200, 100, (100.0, 100.0, 50.0, 0.1))
+    T = _pose([1, 0, 0, 0], [0, 0, -2])                           # camera 2 m behind the origin
+    X = np.array([[0.0, 0, 0], [0.2, -0.1, 1.0], [0, 0, -5.0]])   # the last one behind the camera
+    uv = np.asarray(cam.to_pycolmap().img_from_cam((X + [0, 0, 2])[:2])) - 0.5
+    err = reprojection_errors(np.r_[uv + [[3.0, 4.0], [0.0, 0.0]], [[0.0, 0.0]]], X, cam, T)
+    np.testing.assert_allclose(err[:2], [5.0, 0.0], atol=1e-9)
+    assert np.isinf(err[2])
+    kind = np.array([OBSERVED] * 2 + [TRIANGULATED] * 3 + [INFERRED] * 5)
+    conf = np.array([1, 1, 1, 1, 1, 0.05, 0.2, 0.2, 0.95, 1.0])
+    e = np.array([1.0, 3.0, 0.5, 1.5, 9.0, 30.0, 10.0, 20.0, 2.5, 1.0])
+    rep = lifting_report(kind, conf, e)
+    assert rep["observed"] == {"n": 2, "median_px": 2.0, "within_2px": 0.5, "within_8px": 1.0}
+    assert rep["triangulated"] == {"n": 3, "median_px": 1.5, "within_2px": 2 / 3, "within_8px": 2 / 3}
+    assert rep["inferred"]["n"] == 5 and rep["inferred"]["median_px"] == 10.0
+    bins = {b["conf"]: (b["n"], b["median_px"]) for b in rep["inferred_by_conf"]}
+    assert bins["0.0-0.1"] == (1, 30.0) and bins["0.1-0.3"] == (2, 15.0) and bins["0.9-1.0"] == (2, 1.75)
+    assert bins["0.5-0.7"] == (0, None)
+    text = format_lifting(rep)
+    assert "  observed           2  median    2.00  <2 px  50.0%  <8 px 100.0%" in text
+    assert "0.1-0.3: 15.0 px (n 2)" in text and "0.5-0.7" not in text
+
+
+def test_stage_seconds_and_report_timings():
+    from deviloc_jax.metrics import stage_seconds
+
+    recs = [{"timings": {"match": 1.0, "pnp": 0.5}}, {"timings": {"match": 3.0, "pin": 2.0}}]
+    assert stage_seconds(recs) == {"match": 2.0, "pnp": 0.25, "pin": 1.0, "total": 3.25}
