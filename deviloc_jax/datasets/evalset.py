@@ -83,7 +83,7 @@ class EvalDataset:
 
 
 # dataset name -> the module defining its EVAL (imported on use)
-EVAL_DATASETS = {"strecha": "strecha", "7scenes": "sevenscenes", "cambridge": "cambridge", "aachen": "aachen",
+EVAL_DATASETS = {"strecha": "strecha", "posed": "posed", "7scenes": "sevenscenes", "cambridge": "cambridge", "aachen": "aachen",
                  "robotcar": "robotcar", "cmu": "cmu"}
 
 

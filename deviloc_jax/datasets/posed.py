@@ -27,6 +27,7 @@ import numpy as np
 
 from ..cameras import Camera, check_pose
 from ..errors import MapError
+from .evalset import EvalDataset, Preset
 
 
 @dataclass
@@ -186,3 +187,15 @@ def read_posed(path, layout: str | None = None, image_dir=None) -> PosedImages:
     if layout not in readers:
         raise MapError(f"unknown layout {layout!r}; known: {sorted(readers) + ['colmap']}")
     return readers[layout](path)
+
+
+def _load(scene, preset, cache_dir):
+    from .strecha import posed_eval
+
+    return posed_eval(read_posed(scene), "posed", Path(scene).name, preset.topk, cache_dir)
+
+
+EVAL = EvalDataset(
+    "posed", Preset(image_size=1536, qt_size=4, topk=5, ransac=12.0, min_obs=10, n_matches=8192, n_features=8000),
+    _load, about="any posed image set (the layouts of datasets/posed.py) under the Strecha protocol and preset: "
+                 "even-numbered images map, odd-numbered ones query")

@@ -69,23 +69,27 @@ def split_even_odd(scene: PosedImages) -> tuple[list[str], list[str]]:
     return ([n for n in scene.names if number(n) % 2 == 0], [n for n in scene.names if number(n) % 2 == 1])
 
 
-def load_eval(scene_dir, topk: int = 5, cache_dir=None, sift_options=None) -> "EvalSet":
-    """The Strecha localization protocol: SIFT map triangulated with ground-truth poses from
-    the even-numbered images; odd-numbered images are queries, referenced to the `topk`
-    mapping cameras closest to their ground-truth centre (optical axes within 60 deg)."""
-    from ..sfm import SiftMapOptions, build_sift_map
+def posed_eval(scene: PosedImages, dataset: str, name: str, topk: int = 5, cache_dir=None,
+               sift_options=None) -> "EvalSet":
+    """The Strecha localization protocol on any posed image set: a SIFT map triangulated with
+    the known poses of the even-numbered images; odd-numbered images are queries, referenced
+    to the `topk` mapping cameras closest to their known centre (optical axes within 60 deg)."""
     from ..retrieval import pairs_from_poses
-    from .evalset import Query
-    from .evalset import EvalSet
+    from ..sfm import SiftMapOptions, build_sift_map
+    from .evalset import EvalSet, Query
 
-    scene = load_scene(scene_dir)
     map_names, query_names = split_even_odd(scene)
     smap = build_sift_map(scene.image_dir, map_names, scene.cameras, scene.poses,
                           sift_options or SiftMapOptions(), cache_dir=cache_dir)
     gt = {n: scene.poses[n] for n in query_names}
     pairs = pairs_from_poses(gt, smap.poses, topk)
     queries = [Query(n, scene.image_dir / n, scene.cameras[n], pairs[n]) for n in query_names]
-    return EvalSet("strecha", Path(scene_dir).name, smap, queries, gt)
+    return EvalSet(dataset, name, smap, queries, gt)
+
+
+def load_eval(scene_dir, topk: int = 5, cache_dir=None, sift_options=None) -> "EvalSet":
+    """The Strecha localization protocol (`posed_eval`) on a Strecha scene."""
+    return posed_eval(load_scene(scene_dir), "strecha", Path(scene_dir).name, topk, cache_dir, sift_options)
 
 
 def _load(scene, preset, cache_dir):
