@@ -220,3 +220,23 @@ def test_io_errors(tmp_path):
         with pytest.raises(ImageReadError, match="truncated"):
             read_rgb(tmp_path / f"cut{ext}")
     shutil.rmtree(tmp_path)
+
+
+def test_posed_dataset_splits_any_layout_like_strecha(datasets, monkeypatch):
+    """`evaluate posed` on a Strecha folder gives Strecha's protocol: even images map, odd ones
+    query, pose-nearest references (the SIFT map builder stubbed: only the wiring is tested)."""
+    import deviloc_jax.sfm as sfm
+    from deviloc_jax.datasets.evalset import EVAL_DATASETS, eval_dataset
+
+    def stub(image_dir, names, cameras, poses, options, cache_dir=None):
+        return SceneMap(list(names), {n: cameras[n] for n in names}, {n: poses[n] for n in names}, np.zeros((0, 3)),
+                        {n: np.zeros((0, 2)) for n in names}, {n: np.zeros(0, np.int64) for n in names}, image_dir)
+
+    monkeypatch.setattr(sfm, "build_sift_map", stub)
+    assert "posed" in EVAL_DATASETS
+    ds = eval_dataset("posed")
+    ev = ds.load(datasets / "strecha" / "fountain-P11", ds.preset, None)
+    assert ev.dataset == "posed" and ev.smap.names == [f"{i:04d}.jpg" for i in range(0, 11, 2)]
+    assert [q.name for q in ev.queries] == [f"{i:04d}.jpg" for i in range(1, 11, 2)]
+    q3 = next(q for q in ev.queries if q.name == "0003.jpg")
+    assert set(q3.refs[:2]) == {"0002.jpg", "0004.jpg"} and len(q3.refs) == ds.preset.topk
