@@ -2,8 +2,8 @@
 
 Generates a street-corner scene from a fixed seed (mapping views with a noisy sparse
 point cloud, query views with ground truth), then localizes every query with DeViLoc
-(XFeat* + the shipped PIN + CPA + pycolmap PnP) and with the hloc-style baseline on the
-same matches, and prints a side-by-side table. Writes results files, metrics JSON and
+(XFeat*, then map points, multi-view triangulation and the shipped PIN, CPA, pycolmap PnP)
+and with the hloc-style baseline on the same matches, and prints a side-by-side table. Writes results files, metrics JSON and
 pictures into an output folder. Each failure on the way is reported in one line and the
 demo goes on where it can.
 """
@@ -52,9 +52,17 @@ def summary(reports: dict[str, dict]) -> str:
                      f"{r['mean_inliers']:.0f} of them PnP inliers, {r['seconds_per_query']:.1f} s per query")
     text = "; ".join(parts) + "."
     if "deviloc" in reports and "baseline" in reports:
-        ratio = reports["deviloc"]["mean_2d3d_matches"] / max(reports["baseline"]["mean_2d3d_matches"], 1.0)
-        text += (f" On the same XFeat* matches, PIN+CPA turned {ratio:.1f}x as many of them into 2D-3D "
-                 "correspondences as lifting onto the sparse map does.")
+        d, b = reports["deviloc"], reports["baseline"]
+        ratio = d["mean_2d3d_matches"] / max(b["mean_2d3d_matches"], 1.0)
+        kinds = {k: np.mean([q["counts"].get(k, 0) for q in d["per_query"]]) for k in ("observed", "triangulated",
+                                                                                      "inferred")}
+        err_d, err_b = d["median_t_cm"], b["median_t_cm"]
+        verdict = (f"DeViLoc was {err_b / max(err_d, 1e-9):.1f}x more accurate than the baseline" if err_d < err_b
+                   else f"DeViLoc was not more accurate than the baseline ({err_d:.2f} vs {err_b:.2f} cm)")
+        text += (f" On the same XFeat* matches DeViLoc turned {ratio:.1f}x as many of them into 2D-3D "
+                 f"correspondences as lifting onto the sparse map does (per query {kinds['observed']:.0f} on map "
+                 f"points, {kinds['triangulated']:.0f} triangulated from the references, {kinds['inferred']:.0f} "
+                 f"from PIN, before CPA); {verdict}.")
     return "Summary: " + text
 
 
@@ -140,8 +148,8 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, *, seed: int = 0, n_mapping: int
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the whole pipeline on an embedded synthetic scene",
                        description="Generate a synthetic scene (fixed seed), localize its queries with "
-                                   "DeViLoc (XFeat* + shipped PIN + CPA + PnP) and with the baseline, print "
-                                   "a side-by-side table and write results and pictures.",
+                                   "DeViLoc (XFeat*; map points, triangulation and the shipped PIN; CPA; PnP) and "
+                                   "with the baseline, print a side-by-side table and write results and pictures.",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", default=DEFAULT_OUT, help="output folder")
     p.add_argument("--seed", type=int, default=0, help="scene seed")

@@ -22,9 +22,10 @@ def test_demo_small(tmp_path, capsys):
         assert math.isfinite(rep["median_t_cm"]) and rep["median_t_cm"] < 50, rep  # scene spans ~20 m
         assert math.isfinite(rep["median_R_deg"]) and rep["median_R_deg"] < 2, rep
         assert rep["mean_2d3d_matches"] >= 30 and rep["mean_inliers"] >= 12
-    # PIN + CPA yield more 2D-3D matches than lifting onto the sparse map
+    # map points + triangulation + PIN yield more 2D-3D matches than lifting onto the sparse map
     assert reports["deviloc"]["mean_2d3d_matches"] > reports["baseline"]["mean_2d3d_matches"]
     assert "Summary:" in out and "deviloc-jax evaluate strecha" in out
+    assert "triangulated from the references" in out and "than the baseline" in out
 
 
 def test_demo_reports_a_missing_output_folder_in_one_line(tmp_path, capsys):
