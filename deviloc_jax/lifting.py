@@ -3,9 +3,9 @@
 The steps, each usable alone (shapes: V views, N matches per view, No observed points per
 view, C feature width; all padded with validity masks):
 
-  1. observed assignment  `assign_observed` (jit) / `lift_observed` (host, the hloc-style
-     baseline): a reference keypoint strictly within qt_size px of an observed map point
-     takes that point (confidence 1).
+  1. observed assignment  `assign_observed` (jit) / `observed_points` (host; alone, the
+     hloc-style baseline): a reference keypoint strictly within qt_size px of an observed map
+     point takes that point (confidence 1).
   2. multi-view triangulation  `triangulate_matches` (host numpy): a query keypoint matched
      into two or more references links reference keypoints whose cameras are known; their
      rays are triangulated and checked (reprojection, ray angle). No query pose, no map points.
@@ -181,15 +181,6 @@ def observed_points(kr, valid, o2d, o3d, ovalid, qt_size: float):
         pts3d[v, kv[hit]] = np.asarray(o3d[v])[ov[idx[hit]]]
         is_obs[v, kv[hit]] = True
     return pts3d, is_obs
-
-
-def lift_observed(kq, kr, valid, o2d, o3d, ovalid, qt_size: float):
-    """hloc-style lifting (Model-A): the observed matches of `observed_points`, views concatenated.
-
-    Returns (pts2d [M, 2] query keypoints, pts3d [M, 3], conf [M] ones), float32.
-    """
-    pts3d, is_obs = observed_points(kr, valid, o2d, o3d, ovalid, qt_size)
-    return np.asarray(kq, np.float32)[is_obs], pts3d[is_obs], np.ones(int(is_obs.sum()), np.float32)
 
 
 # Kinds of lifted matches (`combine`), in the order they take precedence.

@@ -56,3 +56,15 @@ def test_expected_errors_print_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("deviloc-jax: error: ") and "is not a Strecha scene" in err and len(err.splitlines()) == 1
     assert issubclass(__import__("deviloc_jax.maps", fromlist=["MapError"]).MapError, DevilocError)
+
+
+def test_every_benchmark_resolves_and_the_small_ones_run():
+    import importlib
+
+    from deviloc_jax.bench import BENCHES
+
+    fns = {n: getattr(importlib.import_module(t.split(":")[0]), t.split(":")[1]) for n, t in BENCHES.items()}
+    assert all(callable(f) for f in fns.values())
+    for name in ("pnp_2000", "lift_observed_5x8192", "cpa_3x2048"):
+        rec = fns[name](runs=1)
+        assert rec.name == name and rec.median_ms > 0

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deviloc_jax.lifting import lift_observed
+from deviloc_jax.lifting import observed_points
 from deviloc_jax.datasets.evalset import Query
 from deviloc_jax.localize import (LocalizeConfig, Localizer, merge_shards,
                                   poses_of, run_queries)
@@ -129,7 +129,7 @@ def test_baseline_exact_pose_and_view_padding(world):
         assert res.counts == {"observed": res.n_2d3d, "triangulated": 0, "inferred": 0}
 
 
-def test_lift_observed_rule():
+def test_observed_assignment_rule():
     kr = np.array([[[10.0, 10.0], [20.0, 20.0], [30.0, 30.0], [40.0, 40.0], [50.0, 50.0]]])
     kq = kr + 100
     # nearest valid observed points: 1 px (lifted), 2.5 px (not), exactly 2 px (not: strictly closer),
@@ -137,15 +137,15 @@ def test_lift_observed_rule():
     o2d = np.array([[[11.0, 10.0], [20.0, 22.5], [32.0, 30.0], [40.1, 40.0], [41.9, 40.0], [0.0, 0.0]]])
     o3d = np.array([[[1.0, 1, 1], [2, 2, 2], [3, 3, 3], [8, 8, 8], [4, 4, 4], [9, 9, 9]]])
     ovalid = np.array([[True, True, True, False, True, False]])
-    p2, p3, c = lift_observed(kq, kr, np.ones((1, 5), bool), o2d, o3d, ovalid, 2.0)
-    np.testing.assert_array_equal(p2, [[110, 110], [140, 140]])
-    np.testing.assert_array_equal(p3, [[1, 1, 1], [4, 4, 4]])
-    assert c.tolist() == [1.0, 1.0]
+    p3, hit = observed_points(kr, np.ones((1, 5), bool), o2d, o3d, ovalid, 2.0)
+    np.testing.assert_array_equal(kq[hit], [[110, 110], [140, 140]])
+    np.testing.assert_array_equal(p3[hit], [[1, 1, 1], [4, 4, 4]])
+    assert not p3[~hit].any()
     # every observed point invalid (a padded view): nothing is lifted, even on top of the padding
     kr0 = np.zeros((1, 2, 2))
-    none = lift_observed(kr0, kr0, np.ones((1, 2), bool), np.zeros((1, 3, 2)), np.ones((1, 3, 3)),
-                         np.zeros((1, 3), bool), 2.0)
-    assert len(none[0]) == 0
+    _, none = observed_points(kr0, np.ones((1, 2), bool), np.zeros((1, 3, 2)), np.ones((1, 3, 3)),
+                              np.zeros((1, 3), bool), 2.0)
+    assert not none.any()
 
 
 @pytest.mark.parametrize("method", ["pin-cpa", "pin-only"])

@@ -31,14 +31,14 @@ def pnp_2000(runs: int) -> Record:
 
 
 def lift_observed_5x8192(runs: int) -> Record:
-    from ..localize import lift_observed
+    from ..lifting import observed_points
 
     rng = np.random.default_rng(0)
     kr = rng.uniform(0, 1500, (5, 8192, 2)).astype(np.float32)
     o2d = rng.uniform(0, 1500, (5, 2048, 2)).astype(np.float32)
     o3d = rng.normal(size=(5, 2048, 3)).astype(np.float32)
-    args = (kr, kr, np.ones((5, 8192), bool), o2d, o3d, np.ones((5, 2048), bool), 4.0)
-    return time_call("lift_observed_5x8192", lambda: lift_observed(*args)[0], runs=runs,
+    args = (kr, np.ones((5, 8192), bool), o2d, o3d, np.ones((5, 2048), bool), 4.0)
+    return time_call("lift_observed_5x8192", lambda: observed_points(*args)[0], runs=runs,
                      note="baseline snap, 5 views x 8192 matches, 2048 observed points, KD-tree")
 
 
