@@ -1,4 +1,6 @@
 """PIN: golden outputs of the PyTorch original, padding invariance, vmap, retracing, distortion."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,6 +11,7 @@ from deviloc_jax.models.attention import attention
 from deviloc_jax.models.pin import PIN, PINConfig, init_params, pin_key_map
 
 SMALL = PINConfig(dim_point=16, dim_model=32, nhead=2, n_propa_layers=1, n_infer_layers=1, dim_feat=8)
+SMALL_PRIOR = dataclasses.replace(SMALL, depth_prior=3)
 K = np.array([[400.0, 0, 160], [0, 420, 120], [0, 0, 1]], np.float32)
 
 
@@ -34,13 +37,41 @@ def _view(rng, no=24, nk=40, c=8):
 ORDER = ("obs_pts3d", "obs_feats", "obs_valid", "kpts2d", "kpts_feats", "kpts_valid", "K", "T")
 
 
-@pytest.fixture(scope="module")
-def small():
-    params = init_params(SMALL, jax.random.PRNGKey(1))
-    # non-trivial scales and gammas, so wrong handling of them shows
-    params = jax.tree_util.tree_map(lambda x: x * 1.3 if x.ndim == 1 else x, params)
-    fn = jax.jit(lambda p, *a: PIN(SMALL).apply({"params": p}, *a))
-    return params, fn
+def _perturbed(cfg, seed=1):
+    params = init_params(cfg, jax.random.PRNGKey(seed))
+    # non-trivial scales and gammas (and a non-zero depth residual), so wrong handling of them shows
+    noise = np.random.default_rng(seed)
+    return jax.tree_util.tree_map(lambda x: x * 1.3 if x.ndim == 1 else x + noise.normal(0, 0.02, x.shape), params)
+
+
+@pytest.fixture(scope="module", params=[SMALL, SMALL_PRIOR], ids=["upstream", "depth_prior"])
+def small(request):
+    cfg = request.param
+    fn = jax.jit(lambda p, *a: PIN(cfg).apply({"params": p}, *a))
+    return _perturbed(cfg), fn, cfg
+
+
+def test_untrained_depth_prior_is_the_nearest_observed_point_rule():
+    """depth_prior PIN at initialisation: each keypoint gets the camera depth of the valid observed
+    point nearest to it in the image (numpy, by projection), whatever the features."""
+    rng = np.random.default_rng(5)
+    v = _view(rng)
+    v["obs_valid"] = np.arange(len(v["obs_valid"])) % 4 != 1
+    T = v["T"]
+    cam = v["obs_pts3d"] @ T[:3, :3].T + T[:3, 3]
+    uv = cam[:, :2] / cam[:, 2:] @ np.diag([K[0, 0], K[1, 1]]) + K[:2, 2]
+    # keypoints next to observed points, masked ones included (their neighbour must not be taken)
+    v["kpts2d"] = (uv[np.arange(40) % len(uv)] + rng.normal(0, 2, (40, 2))).astype(np.float32)
+    params = init_params(SMALL_PRIOR, jax.random.PRNGKey(3))
+    k3, conf = PIN(SMALL_PRIOR).apply({"params": params}, *(v[k] for k in ORDER))
+    focal = np.sqrt(K[0, 0] * K[1, 1])
+    rays = np.c_[(v["kpts2d"] - K[:2, 2]) / [K[0, 0], K[1, 1]], np.ones(40)]
+    d = np.linalg.norm((rays[:, None, :2] - cam[None, :, :2] / cam[None, :, 2:]) * focal, axis=-1)
+    nearest = np.where(v["obs_valid"][None], d, np.inf).argmin(1)
+    z = (np.asarray(k3) @ T[:3, :3].T + T[:3, 3])[:, 2]
+    np.testing.assert_allclose(z, cam[nearest, 2], rtol=1e-5)
+    assert np.any(~v["obs_valid"][np.where(v["obs_valid"][None], np.inf, d).argmin(1)])  # some masked were nearer
+    assert np.all((np.asarray(conf) > 0) & (np.asarray(conf) < 1))
 
 
 def test_matches_pytorch_reference(reference):
@@ -61,7 +92,7 @@ def test_key_map_covers_every_param():
 
 
 def test_padding_does_not_change_valid_outputs(small):
-    params, fn = small
+    params, fn, cfg = small
     rng = np.random.default_rng(0)
     v = _view(rng)
     k3, c = fn(params, *(v[k] for k in ORDER))
@@ -85,7 +116,7 @@ def test_padding_does_not_change_valid_outputs(small):
 
 def test_masked_observed_points_are_ignored(small):
     """Invalidating observed points = removing them (attention keys and depth range)."""
-    params, fn = small
+    params, fn, cfg = small
     v = _view(np.random.default_rng(1))
     keep = np.arange(len(v["obs_valid"])) % 3 != 0
     masked = dict(v, obs_valid=keep)
@@ -99,7 +130,7 @@ def test_masked_observed_points_are_ignored(small):
 
 
 def test_no_valid_observed_point_gives_zero_confidence(small):
-    params, fn = small
+    params, fn, cfg = small
     v = _view(np.random.default_rng(2))
     v["obs_valid"] = np.zeros_like(v["obs_valid"])
     k3, c = fn(params, *(v[k] for k in ORDER))
@@ -107,7 +138,7 @@ def test_no_valid_observed_point_gives_zero_confidence(small):
 
 
 def test_vmap_over_views_equals_loop_and_no_retrace(small):
-    params, fn = small
+    params, fn, cfg = small
     rng = np.random.default_rng(3)
     views = [_view(rng) for _ in range(3)]
     stacked = [np.stack([v[k] for v in views]) for k in ORDER]
@@ -115,7 +146,7 @@ def test_vmap_over_views_equals_loop_and_no_retrace(small):
 
     def f(p, *a):
         traces.append(1)
-        return jax.vmap(lambda *x: PIN(SMALL).apply({"params": p}, *x))(*a)
+        return jax.vmap(lambda *x: PIN(cfg).apply({"params": p}, *x))(*a)
 
     jf = jax.jit(f)
     k3, c = jf(params, *stacked)
@@ -129,11 +160,11 @@ def test_vmap_over_views_equals_loop_and_no_retrace(small):
 
 
 def test_pin_with_zero_distortion_equals_plain(small):
-    params, fn = small
+    params, fn, cfg = small
     v = _view(np.random.default_rng(5))
     args = [v[k] for k in ORDER]
     a = fn(params, *args)
-    b = jax.jit(lambda p, *x: PIN(SMALL).apply({"params": p}, *x))(params, *args, np.zeros(8, np.float32))
+    b = jax.jit(lambda p, *x: PIN(cfg).apply({"params": p}, *x))(params, *args, np.zeros(8, np.float32))
     np.testing.assert_allclose(a[0], b[0], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(a[1], b[1], atol=1e-5)
 
@@ -182,9 +213,9 @@ def test_bound_shift_falls_back_to_the_row_max_where_the_bound_is_loose():
 
 def test_pin_softmax_shifts_agree(small):
     """PIN with the bound shift and with the row max give the same outputs."""
-    params, _ = small
+    params, _, cfg = small
     v = [_view(np.random.default_rng(8))[k] for k in ORDER]
-    out = {sh: jax.jit(lambda p, *a, sh=sh: PIN(SMALL, softmax_shift=sh).apply({"params": p}, *a))(params, *v)
+    out = {sh: jax.jit(lambda p, *a, sh=sh: PIN(cfg, softmax_shift=sh).apply({"params": p}, *a))(params, *v)
            for sh in ("bound", "max")}
     for a, b in zip(out["bound"], out["max"]):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)

@@ -398,3 +398,17 @@ def test_fit_on_megadepth_layout(tmp_path, datasets):
     out = fit(cfg, tmp_path / "run", None, progress=False)
     assert out["step"] == 2 and out["n_queries"] == 2 and np.isfinite(out["loss"])
     assert (tmp_path / "run" / "pin_final" / "config.json").exists()
+
+
+def test_observed_dropout_fixed_and_per_view_rates():
+    batch = {"obs_valid": np.ones((4, 8, 4096), bool)}
+    key = jax.random.PRNGKey(7)
+    fixed = np.asarray(step.drop_observed(batch, key, 0.3)["obs_valid"])
+    # a fixed rate keeps the key stream of earlier runs: one uniform draw against the rate
+    np.testing.assert_array_equal(fixed, np.asarray(jax.random.uniform(key, (4, 8, 4096)) >= 0.3))
+    kept = np.asarray(step.drop_observed(batch, key, 0.1, 0.9)["obs_valid"]).mean(-1)      # [B, V]
+    assert kept.min() < 0.35 and kept.max() > 0.65 and np.all((kept > 0.07) & (kept < 0.93))
+    assert step.drop_observed(batch, key, 0.0) is batch
+    with pytest.raises(ValueError, match="obs_dropout_max"):
+        TrainConfig(obs_dropout_max=1.0)
+    assert load_config("real-prior").pin == "xfeat-prior" and step.pin_config(load_config("real-prior")).depth_prior

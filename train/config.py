@@ -63,6 +63,8 @@ class TrainConfig:
         "bfloat16" = bf16 inputs with f32 accumulation: the mixed-precision option;
         params, optimizer and geometry stay float32).
       obs_dropout: augmentation, each observed point is dropped with this probability.
+      obs_dropout_max: if above obs_dropout, each reference view draws its drop probability
+        uniformly from [obs_dropout, obs_dropout_max] (maps of every density, `--map-fraction`).
     Bookkeeping
       val_every / ckpt_every / log_every (steps), keep_checkpoints, ransac (PnP inlier px).
     """
@@ -99,6 +101,7 @@ class TrainConfig:
     conf_thr: float = 0.1
     matmul_precision: str = "highest"
     obs_dropout: float = 0.1
+    obs_dropout_max: float = 0.0
     val_every: int = 200
     ckpt_every: int = 100
     log_every: int = 10
@@ -120,9 +123,9 @@ class TrainConfig:
         positive = ("topk", "n_matches", "max_obs", "image_size", "batch_size", "epochs", "val_every",
                     "ckpt_every", "log_every", "keep_checkpoints", "lr", "qt_size", "ransac")
         bad = [k for k in positive if not getattr(self, k) > 0]
-        if bad or not 0 <= self.obs_dropout < 1 or (self.max_steps is not None and self.max_steps < 0):
+        if bad or not (0 <= self.obs_dropout < 1 and 0 <= self.obs_dropout_max < 1) or (self.max_steps is not None and self.max_steps < 0):
             raise ValueError(f"training config: {bad or ['obs_dropout or max_steps']} out of range "
-                             f"(positive numbers; obs_dropout in [0, 1); max_steps >= 0)")
+                             f"(positive numbers; obs_dropout, obs_dropout_max in [0, 1); max_steps >= 0)")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -161,6 +164,12 @@ PRESETS: dict[str, TrainConfig] = {
         min_obs=50, image_size=640, depth_hw=(640, 640), batch_size=2, epochs=12, lr=5e-4,
         lr_milestones=(6, 9), qt_size=2.0, val_every=200, ckpt_every=100, log_every=10, ransac=8.0,
         obs_dropout=0.1),
+    "real-prior": TrainConfig(
+        source="posed", train_scenes=("hololens-000", "dtu-scan65"), val_scenes=("fox",),
+        real_sources=("7scenes", "megadepth_pair"), topk=2, random_topk=True, n_matches=1024, max_obs=1024,
+        min_obs=50, image_size=640, depth_hw=(640, 640), batch_size=2, epochs=8, lr=5e-4,
+        lr_milestones=(5, 7), qt_size=2.0, val_every=200, ckpt_every=100, log_every=10, ransac=8.0,
+        obs_dropout=0.1, obs_dropout_max=0.95, pin="xfeat-prior"),
     "tiny": TrainConfig(
         matcher="oracle", n_scenes=2, n_val_scenes=1, scene_views=(5, 3), image_hw=(96, 128),
         depth_hw=(96, 128), real_sources=(), n_matches=96, max_obs=64, min_obs=8, batch_size=2, epochs=2,

@@ -98,17 +98,22 @@ def batch_loss(params, batch: dict, pin_cfg: PINConfig, qt_size: float, weight_l
                   "n_cells": jnp.mean(cells.astype(jnp.float32))}
 
 
-def drop_observed(batch: dict, key, rate: float) -> dict:
-    """Augmentation: drops each observed point with probability `rate` (mask only)."""
-    if rate <= 0:
+def drop_observed(batch: dict, key, rate: float, rate_max: float = 0.0) -> dict:
+    """Augmentation: drops each observed point with probability `rate` (mask only); with
+    rate_max > rate, each view's probability is drawn uniformly from [rate, rate_max]."""
+    if max(rate, rate_max) <= 0:
         return batch
-    keep = jax.random.uniform(key, batch["obs_valid"].shape) >= rate
+    shape = batch["obs_valid"].shape                                   # [B, V, No]
+    if rate_max > rate:                # (a fixed rate keeps the key stream of earlier runs)
+        k_rate, key = jax.random.split(key)
+        rate = jax.random.uniform(k_rate, shape[:-1] + (1,), minval=rate, maxval=rate_max)
+    keep = jax.random.uniform(key, shape) >= rate
     return batch | {"obs_valid": batch["obs_valid"].astype(bool) & keep}
 
 
 def _step(state: TrainState, batch: dict, *, cfg: TrainConfig, pin_cfg: PINConfig, steps_per_epoch: int):
     key, sub = jax.random.split(jax.random.wrap_key_data(state.rng))
-    batch = drop_observed(batch, sub, cfg.obs_dropout)
+    batch = drop_observed(batch, sub, cfg.obs_dropout, cfg.obs_dropout_max)
     with jax.default_matmul_precision(cfg.matmul_precision):
         (loss, aux), grads = jax.value_and_grad(batch_loss, has_aux=True)(state.params, batch, pin_cfg, cfg.qt_size)
     tx = make_optimizer(cfg, steps_per_epoch)
@@ -126,7 +131,7 @@ def data_mesh(devices=None) -> Mesh:
 
 
 _STEP_FIELDS = ("pin", "pin_overrides", "lr", "weight_decay", "lr_milestones", "lr_gamma", "grad_clip", "qt_size",
-                "matmul_precision", "obs_dropout")
+                "matmul_precision", "obs_dropout", "obs_dropout_max")
 
 
 def make_train_step(cfg: TrainConfig, steps_per_epoch: int, mesh: Mesh | None = None):

@@ -54,6 +54,11 @@ class PINConfig:
     n_propa_layers: keypoint -> observed-point propagation layers.
     n_infer_layers: pairs of (observed self-attention, keypoint cross-attention).
     dim_feat: width of the matcher's visual features (TopicFM fine: 128, XFeat: 64).
+    depth_prior: 0 = upstream PIN (the released weights). k > 0 = this project's variant: the
+      depth head regresses a residual on the depth of the observed point nearest to the
+      keypoint in the image, and both heads also see that depth, its pixel distance and the
+      depth spread of the k nearest observed points (zero residual at initialisation, so an
+      untrained PIN starts as the nearest-point rule).
     """
 
     dim_point: int = 128
@@ -62,6 +67,7 @@ class PINConfig:
     n_propa_layers: int = 1
     n_infer_layers: int = 3
     dim_feat: int = 128
+    depth_prior: int = 0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -78,6 +84,7 @@ class PINConfig:
 PRESETS: dict[str, PINConfig] = {
     "topicfm": PINConfig(dim_feat=128),   # released DeViLoc weights (TopicFM fine features)
     "xfeat": PINConfig(dim_feat=64),      # XFeat* descriptors
+    "xfeat-prior": PINConfig(dim_feat=64, depth_prior=4),   # XFeat*, residual on the nearest observed depth
 }
 
 
@@ -205,9 +212,16 @@ class PIN(nn.Module):
             ofeat = layer(c.dim_model, f"infer_{2 * i}")(ofeat, ofeat, obs_valid)        # observed self
             kfeat = layer(c.dim_model, f"infer_{2 * i + 1}")(kfeat, ofeat, obs_valid)    # keypoints cross
 
-        depth = _Head(c.dim_model, c.dim_model, name="out_coords")(kfeat) * range_z + min_z
+        if c.depth_prior:
+            z0, prior = _nearest_depth_prior(rays, obs_cam, obs_valid, K, min_z, range_z, c.depth_prior)
+            depth = z0 + _Head(c.dim_model, c.dim_model, name="out_coords")(
+                jnp.concatenate([kfeat, prior], axis=-1)) * range_z
+            extra = [prior]
+        else:
+            depth = _Head(c.dim_model, c.dim_model, name="out_coords")(kfeat) * range_z + min_z
+            extra = []
         kpts3d = cam_to_world(T, rays * depth[:, None])
-        conf_in = jnp.concatenate([kfeat, (jax.lax.stop_gradient(depth) / range_z)[:, None]], axis=-1)
+        conf_in = jnp.concatenate([kfeat, (jax.lax.stop_gradient(depth) / range_z)[:, None]] + extra, axis=-1)
         conf = jax.nn.sigmoid(_Head(2 * c.dim_model, c.dim_model, name="out_conf")(conf_in))
 
         kpts3d = jnp.where(kpts_valid[:, None], kpts3d, 0.0)
@@ -215,11 +229,38 @@ class PIN(nn.Module):
         return kpts3d, conf
 
 
+def _nearest_depth_prior(rays, obs_cam, obs_valid, K, min_z, range_z, k: int):
+    """Depth of the nearest observed point in the image, and what says how far to trust it.
+
+    rays: [Nk, 3] keypoint rays (z = 1); obs_cam: [No, 3] observed points, camera frame;
+    obs_valid: [No]; K: [3, 3]; min_z, range_z: the view's depth normalisation; k: neighbours.
+    Returns z0 [Nk] (the nearest valid point's depth; min_z where none) and prior [Nk, 3]:
+    (z0 - min_z) / range_z, log1p(its distance in px) / 8, the depth range of the k nearest
+    over range_z (all 0 where no observed point is valid).
+    """
+    k = min(k, obs_cam.shape[0])
+    z = obs_cam[:, 2]
+    ok = obs_valid & (z > 0)
+    xy = obs_cam[:, :2] / jnp.where(ok, z, 1.0)[:, None]
+    focal = jnp.sqrt(jnp.abs(K[0, 0] * K[1, 1]))
+    d2 = jnp.sum((rays[:, None, :2] - xy[None]) ** 2, axis=-1) * focal ** 2          # [Nk, No] px^2
+    neg, idx = jax.lax.top_k(jnp.where(ok[None], -d2, -jnp.inf), k)
+    hit = jnp.isfinite(neg)                                                           # [Nk, k]
+    zk = z[idx]
+    z0 = jnp.where(hit[:, 0], zk[:, 0], min_z)
+    spread = (jnp.max(jnp.where(hit, zk, -jnp.inf), axis=1) - jnp.min(jnp.where(hit, zk, jnp.inf), axis=1))
+    dist = jnp.sqrt(jnp.maximum(-jnp.where(hit[:, 0], neg[:, 0], 0.0), 0.0))
+    prior = jnp.stack([(z0 - min_z) / range_z, jnp.log1p(dist) / 8.0,
+                       jnp.where(hit[:, 0], spread, 0.0) / range_z], axis=-1)
+    return z0, jax.lax.stop_gradient(prior)
+
+
 def init_params(cfg: PINConfig, key=None) -> dict:
     """Random PIN params with PyTorch's default init, as upstream trains from (no compilation).
 
     Linear weights and biases ~ U(-1/sqrt(fan_in), 1/sqrt(fan_in)); LayerNorm scale 1, bias 0;
-    gamma1/gamma2 1; pts2d_scale and depth_scale 10. key: a jax PRNG key (default PRNGKey(0)).
+    gamma1/gamma2 1; pts2d_scale and depth_scale 10; with cfg.depth_prior the depth head's last
+    layer is 0 (the prior's depth at initialisation). key: a jax PRNG key (default PRNGKey(0)).
     Returns the nested params dict (float32 numpy arrays).
     """
     key = jax.random.PRNGKey(0) if key is None else key
@@ -244,6 +285,8 @@ def init_params(cfg: PINConfig, key=None) -> dict:
         elif last in ("gamma1", "gamma2") or (last == "scale"):
             v = np.ones(x.shape)
         elif last == "bias" and parent not in fan_in:      # LayerNorm bias
+            v = np.zeros(x.shape)
+        elif cfg.depth_prior and parent == ("out_coords", "mlp2", "fc2"):
             v = np.zeros(x.shape)
         else:                                              # Dense kernel or bias
             bound = 1.0 / np.sqrt(fan_in[parent])
