@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo install clean
+.PHONY: test demo install clean gpu-check
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,6 +19,11 @@ test: $(STAMP)
 
 demo: $(STAMP)
 	$(VENV)/bin/deviloc-jax demo
+
+# On a machine with an accelerator: the port and the PyTorch original, one JSON (docs/benchmarks.md).
+# No install step: the venv (jax with CUDA, torch) and $$DEVILOC_CACHE/wheels come with the machine.
+gpu-check:
+	$(VENV)/bin/deviloc-jax gpu-check --out $(or $(GPU_CHECK_OUT),gpu_check.json)
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -14,6 +14,7 @@ COMMANDS = [
     ("convert", "deviloc_jax.convert"),
     ("crosscheck", "deviloc_jax.crosscheck"),
     ("bench", "deviloc_jax.bench"),
+    ("gpu-check", "deviloc_jax.bench.gpu_check"),
     ("map", "deviloc_jax.cli_map"),
     ("localize", "deviloc_jax.eval.cli_localize"),
     ("evaluate", "deviloc_jax.eval.cli_evaluate"),

@@ -46,6 +46,20 @@ class Record:
     note: str = ""
 
 
+def pin_inputs(nk: int, no: int, dim_feat: int, seed: int = 0) -> tuple:
+    """Seeded inputs of one PIN view in PIN's argument order (numpy float32; the PyTorch side
+    of `gpu-check` takes the same): obs_pts3d [no, 3], obs_feats [no, C], obs_valid [no],
+    kpts2d [nk, 2], kpts_feats [nk, C], kpts_valid [nk], K [3, 3], T [4, 4]."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[520.0, 0, 320], [0, 520, 240], [0, 0, 1]], np.float32)
+    T = np.eye(4, dtype=np.float32)
+    T[:3, 3] = (0.1, -0.2, 0.3)
+    cam = rng.uniform([-2, -2, 2], [2, 2, 8], (no, 3))
+    return ((cam - T[:3, 3]).astype(np.float32), rng.normal(size=(no, dim_feat)).astype(np.float32),
+            np.ones(no, bool), rng.uniform(0, 640, (nk, 2)).astype(np.float32),
+            rng.normal(size=(nk, dim_feat)).astype(np.float32), np.ones(nk, bool), K, T)
+
+
 def _block(x):
     import jax
 

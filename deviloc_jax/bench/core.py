@@ -5,21 +5,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from deviloc_jax.bench import Record, flops_of, time_call
+from deviloc_jax.bench import Record, flops_of, pin_inputs, time_call
 from deviloc_jax.xla_options import jit as xla_jit
-
-
-def _pin_inputs(nk: int, no: int, dim_feat: int, seed: int = 0):
-    rng = np.random.default_rng(seed)
-    K = np.array([[520.0, 0, 320], [0, 520, 240], [0, 0, 1]], np.float32)
-    T = np.eye(4, dtype=np.float32)
-    T[:3, 3] = (0.1, -0.2, 0.3)
-    cam = rng.uniform([-2, -2, 2], [2, 2, 8], (no, 3))
-    return (jnp.asarray((cam - T[:3, 3]).astype(np.float32)),
-            jnp.asarray(rng.normal(size=(no, dim_feat)).astype(np.float32)), jnp.ones(no, bool),
-            jnp.asarray(rng.uniform(0, 640, (nk, 2)).astype(np.float32)),
-            jnp.asarray(rng.normal(size=(nk, dim_feat)).astype(np.float32)), jnp.ones(nk, bool),
-            jnp.asarray(K), jnp.asarray(T))
 
 
 def _pin(nk: int, no: int, runs: int) -> Record:
@@ -28,7 +15,7 @@ def _pin(nk: int, no: int, runs: int) -> Record:
 
     cfg = PRESETS["topicfm"]
     params = init_params(cfg)
-    args = _pin_inputs(nk, no, cfg.dim_feat)
+    args = tuple(jnp.asarray(a) for a in pin_inputs(nk, no, cfg.dim_feat))
     fn = xla_jit(lambda p, *a: PIN(cfg).apply({"params": p}, *a), preset="attention")
     # XLA counts a while loop's body once and a custom call not at all: take the FLOPs of the same
     # graph with XLA's attention and no query blocks

@@ -1,0 +1,46 @@
+"""`deviloc-jax gpu-check` runs on the CPU (the dry run of the GPU check) and writes one JSON."""
+import json
+import sys
+
+import numpy as np
+import pytest
+
+from deviloc_jax.bench import gpu_check, torch_original
+from deviloc_jax.cli import main
+
+
+def test_dry_run_writes_one_json_with_port_records_and_reasons(tmp_path):
+    out = tmp_path / "gc" / "gpu_check.json"
+    assert main(["gpu-check", "--out", str(out), "--only", "cpa_3x2048", "--runs", "1"]) == 0
+    d = json.loads(out.read_text())
+    port = {(r["name"], r["precision"]) for r in d["records"] if r["side"] == "port"}
+    assert port == {("sgemm_peak", "fp32"), ("cpa_3x2048", "fp32")}      # CPA is not in REDUCED
+    assert all(r["median_ms"] > 0 and r["runs"] == 1 for r in d["records"])
+    # no original of CPA exists to time, and whatever else could not run says why
+    assert d["skipped"] and all(isinstance(v, str) and v for v in d["skipped"].values())
+    assert all(r["side"] == "original" and r["name"] == "cpa_3x2048" for r in d["records"] if r["side"] != "port")
+    assert d["device"].startswith("cpu") and d["seconds"] > 0 and list(out.parent.iterdir()) == [out]
+
+
+def test_unknown_record_is_refused():
+    with pytest.raises(SystemExit, match="unknown gpu-check record"):
+        main(["gpu-check", "--only", "nope"])
+
+
+def test_reduced_precision_errors_of_pin():
+    res = gpu_check.pin_precision_errors(64, 32)
+    assert set(res) == {"tf32", "bf16"}
+    for r in res.values():
+        assert np.isfinite(r["pts_rel"]) and r["pts_rel"] >= 0 and r["conf_abs"] >= 0
+        assert r["keeps_accuracy"] == (r["pts_rel"] <= gpu_check.KEEP_REL and r["conf_abs"] <= gpu_check.KEEP_CONF)
+
+
+def test_originals_say_why_they_did_not_run(monkeypatch, tmp_path):
+    monkeypatch.setitem(sys.modules, "torch", None)          # import torch raises ImportError
+    assert torch_original.run(None, None, 1) == {"device": None, "records": [],
+                                                  "skipped": {"all": "torch is not installed"}}
+    bad = tmp_path / "python"
+    bad.write_text("#!/bin/sh\necho 'no torch here' >&2\nexit 3\n")
+    bad.chmod(0o755)
+    res = gpu_check.original_records(str(bad), None, 1, ["pin_2048x1000"])
+    assert res["records"] == [] and "failed: no torch here" in res["skipped"]["all"]
