@@ -180,6 +180,12 @@ def run(args) -> int:
         print(f"no known fixture in {ref} (known: {', '.join(FIXTURES)})", file=sys.stderr)
         return 2
     print(format_table(results))
+    if args.live and args.seeds:
+        from .live import seed_summary
+
+        print("\nper quantity over the seeds (error relative to the tensor's scale; margin = tolerance / error):")
+        for q, n, err, margin in seed_summary(results["live"]):
+            print(f"  {q:24s} {n:3d} seeds  largest error {err:.2e}  smallest margin {margin:.2f}x")
     passed = all(c.passed for checks in results.values() for c in checks)
     if args.json:
         doc = {"fixtures": {n: {"pass": all(c.passed for c in cs), "checks": [asdict(c) for c in cs]}

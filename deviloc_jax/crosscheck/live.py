@@ -331,3 +331,14 @@ def run_seeds(upstream_dir, ckpt, seeds: int, datasets, xfeat_wheel=None) -> lis
         if xf:
             checks += xfeat_seed(torch, xf[0], xf[1], seed, images)
     return checks
+
+
+def seed_summary(checks: list[Check]) -> list[tuple[str, int, float, float]]:
+    """Per quantity over the seeds of `run_seeds`: (quantity, seeds, largest port error relative
+    to the tensor's scale, smallest margin = tolerance / error)."""
+    rows: dict[str, list[Check]] = {}
+    for c in checks:
+        rows.setdefault(c.quantity, []).append(c)
+    return [(q, len(cs), max(c.max_rel_err for c in cs),
+             min(c.atol / c.max_abs_err if c.max_abs_err > 0 else float("inf") for c in cs))
+            for q, cs in rows.items()]
