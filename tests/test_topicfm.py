@@ -379,3 +379,51 @@ def test_dual_softmax_maxima_equals_the_materialised_softmax(n0, block, masked):
     want_mutual = (conf.argmax(0)[conf.argmax(1)] == np.arange(n0)) & real0 & real1[conf.argmax(1)]
     np.testing.assert_array_equal(mutual, want_mutual)
     assert 10 < int(np.sum(want_mutual & (conf.max(1) > 1e-3))) < n0   # mutual matches and non-matches
+
+
+def _layer_norm64(x, scale, bias, eps):
+    mu = x.mean(-1, keepdims=True)
+    return (x - mu) / np.sqrt(((x - mu) ** 2).mean(-1, keepdims=True) + eps) * scale + bias
+
+
+def test_encoder_and_mixer_layer_norms_use_torchs_eps():
+    """The LoFTR encoder and MLP-mixer LayerNorms are torch.nn.LayerNorm(d) (eps 1e-5); with
+    inputs of variance ~1e-5 a wrong eps (flax's 1e-6) moves the output by tens of percent."""
+    rng = np.random.default_rng(0)
+    c, h = 8, 2
+    layer = tf.EncoderLayer(c, h, "linear")
+    x = rng.normal(size=(1, 5, c)).astype(np.float32)
+    src = rng.normal(size=(1, 7, c)).astype(np.float32)
+    p = jax.tree_util.tree_map(np.asarray, layer.init(jax.random.PRNGKey(0), x, src)["params"])
+    p["merge"]["kernel"] = p["merge"]["kernel"] * 3e-3         # message variance ~1e-5: eps matters
+    p["mlp_2"]["kernel"] = p["mlp_2"]["kernel"] * 3e-3
+    got = np.asarray(layer.apply({"params": p}, x, src), np.float64)
+
+    f64 = lambda a: np.asarray(a, np.float64)  # noqa: E731
+    q = (x @ f64(p["q_proj"]["kernel"])).reshape(1, 5, h, c // h)
+    k = (src @ f64(p["k_proj"]["kernel"])).reshape(1, 7, h, c // h)
+    v = (src @ f64(p["v_proj"]["kernel"])).reshape(1, 7, h, c // h)
+    q, k = (np.where(a > 0, a + 1, np.exp(a)) for a in (q, k))              # elu + 1
+    msg = np.einsum("blhd,bhdv,blh->blhv", q, np.einsum("bshd,bshv->bhdv", k, v),
+                    1 / (np.einsum("blhd,bhd->blh", q, k.sum(1)) + 1e-6)).reshape(1, 5, c)
+    ln = lambda a, n: _layer_norm64(a, f64(p[n]["scale"]), f64(p[n]["bias"]), 1e-5)  # noqa: E731
+    msg = ln(msg @ f64(p["merge"]["kernel"]), "norm1")
+    hid = np.concatenate([x, msg], -1) @ f64(p["mlp_0"]["kernel"])
+    hid = 0.5 * hid * (1 + np.vectorize(__import__("math").erf)(hid / np.sqrt(2)))
+    want = x + ln(hid @ f64(p["mlp_2"]["kernel"]), "norm2")
+    np.testing.assert_allclose(got, want, rtol=2e-4, atol=2e-4)
+
+    erf = np.vectorize(__import__("math").erf)
+    gelu = lambda a: 0.5 * a * (1 + erf(a / np.sqrt(2)))  # noqa: E731
+    mixer = tf.MixerLayer(n_tokens=6, dim=c)
+    t = rng.normal(size=(2, 6, c)).astype(np.float32)
+    pm = jax.tree_util.tree_map(np.asarray, mixer.init(jax.random.PRNGKey(1), t)["params"])
+    for n in ("mlp1_2", "mlp2_2"):
+        pm[n]["kernel"] = pm[n]["kernel"] * 3e-3
+        pm[n]["bias"] = pm[n]["bias"] * 3e-3
+    got = np.asarray(mixer.apply({"params": pm}, t), np.float64)
+    dense = lambda a, n: a @ f64(pm[n]["kernel"]) + f64(pm[n]["bias"])  # noqa: E731
+    lnm = lambda a, n: _layer_norm64(a, f64(pm[n]["scale"]), f64(pm[n]["bias"]), 1e-5)  # noqa: E731
+    y = t + lnm(np.swapaxes(dense(gelu(dense(np.swapaxes(f64(t), 1, 2), "mlp1_0")), "mlp1_2"), 1, 2), "norm1")
+    want = y + lnm(dense(gelu(dense(y, "mlp2_0")), "mlp2_2"), "norm2")
+    np.testing.assert_allclose(got, want, rtol=2e-4, atol=2e-4)

@@ -37,8 +37,11 @@ def _stand_in_optional_modules() -> None:
             def __init__(self, *args, **kwargs):
                 super().__init__()
 
+        import torch.nn.init
+
         layers = types.ModuleType("timm.models.layers")
         layers.DropPath = DropPath
+        layers.trunc_normal_ = torch.nn.init.trunc_normal_      # only used to initialise (TopicFM)
         for name, mod in (("timm", types.ModuleType("timm")), ("timm.models", types.ModuleType("timm.models")),
                           ("timm.models.layers", layers)):
             sys.modules.setdefault(name, mod)
@@ -310,9 +313,127 @@ def xfeat_seed(torch, xfeat_module, sd: dict, seed: int, images: list[Path], hw=
             zip(("net_feats", "net_keypoint_logits", "net_heatmap"), port, o32, o64)]
 
 
-def run_seeds(upstream_dir, ckpt, seeds: int, datasets, xfeat_wheel=None) -> list[Check]:
-    """`crosscheck --live ... --seeds N`: PIN + loss (`pin_seed`) and XFeat (`xfeat_seed`, when the
-    wheel is given) for seeds 0..N-1, every check against float64."""
+def import_topicfm(topicfm_dir: str | Path):
+    """The original TopicFM class from a TruongKhang/TopicFM checkout (its `src` package entered
+    without running `src/__init__`, which needs yacs). Needs kornia (fine matching)."""
+    import importlib
+
+    root = Path(topicfm_dir).resolve()
+    if not (root / "src" / "models" / "topic_fm.py").is_file():
+        raise LiveUnavailable(f"{root} is not a TopicFM checkout (no src/models/topic_fm.py)")
+    try:
+        import kornia.geometry.subpix  # noqa: F401
+        import kornia.utils.grid  # noqa: F401
+    except ImportError as e:
+        raise LiveUnavailable(f"the TopicFM original needs kornia with kornia.utils.grid (<= 0.7): {e}") from e
+    _stand_in_optional_modules()
+    pkg = sys.modules.get("src")
+    if pkg is None or list(getattr(pkg, "__path__", [])) != [str(root / "src")]:
+        pkg = types.ModuleType("src")
+        pkg.__path__ = [str(root / "src")]
+        sys.modules["src"] = pkg
+    return importlib.import_module("src.models.topic_fm").TopicFM
+
+
+def _grey(path: Path, hw=(480, 640)) -> np.ndarray:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise LiveUnavailable(f"cannot read {path}")
+    return cv2.resize(img, hw[::-1]).astype(np.float32) / 255.0   # bilinear, as the fixture
+
+
+def topicfm_seed(torch, TopicFM, cfg: dict, sd: dict, seed: int, images: list[Path]) -> list[Check]:
+    """TopicFM on a pair of dataset images drawn by `seed` (odd seeds: an image and itself shifted
+    by 2-6 px, so that many matches sit on the border and their fine windows reach past it), weights
+    perturbed by `seed`, thr 1e-4 and border_rm 0 as the topicfm_pair fixture: port float32 against
+    the original in float32 and float64. Continuous maps with `compare_f64`; coarse matches as a
+    set (the port may differ from float64 in at most 4x as many cells as the float32 original,
+    plus one: cells at the threshold or with tied row maxima flip under rounding); fine keypoints
+    and mconf with `compare_f64` on the coarse matches all three share, and again on those whose
+    fine window reaches past the image."""
+    import copy
+
+    import cv2
+    import jax
+
+    from deviloc_jax.crosscheck import compare_f64
+    from deviloc_jax.models.topicfm import TopicFM as PortTopicFM
+    from deviloc_jax.models.topicfm import TopicFMConfig, TopicFMMatcher, params_from_checkpoint
+
+    rng = np.random.default_rng(seed)
+    sd = _perturbed(sd, rng, rel=0.05)
+    a = images[rng.integers(len(images))]
+    g0 = _grey(a)
+    if seed % 2:
+        dx, dy = rng.integers(2, 7, 2) * rng.choice([-1, 1], 2)
+        g1 = cv2.warpAffine(g0, np.float32([[1, 0, dx], [0, 1, dy]]), g0.shape[::-1], borderMode=cv2.BORDER_REFLECT)
+        what = f"{a.parent.name}/{a.name} shifted ({dx}, {dy})"
+    else:
+        b = images[rng.integers(len(images))]
+        g1 = _grey(b)
+        what = f"{a.parent.name}/{a.name} - {b.parent.name}/{b.name}"
+    fx = f"live seed {seed} topicfm {what}"
+    cfg = copy.deepcopy(cfg)
+    cfg["match_coarse"].update(thr=1e-4, border_rm=0)
+
+    def original(dtype):
+        net = TopicFM(cfg).eval()
+        net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in sd.items()})
+        net = net.double() if dtype == np.float64 else net
+        caught = {}
+        net.backbone.register_forward_hook(lambda m, i, o: caught.setdefault("backbone", o))
+        net.coarse_net.register_forward_hook(lambda m, i, o: caught.setdefault("coarse", o))
+        data = {f"image{k}": torch.from_numpy(g.astype(dtype))[None, None] for k, g in ((0, g0), (1, g1))}
+        with torch.inference_mode():
+            net(data)
+        (fc, ff), (t0, t1, _) = caught["backbone"], caught["coarse"]
+        out = {"coarse0": fc[0].permute(1, 2, 0), "coarse1": fc[1].permute(1, 2, 0),
+               "fine0": ff[0].permute(1, 2, 0), "fine1": ff[1].permute(1, 2, 0), "feat_c0": t0[0], "feat_c1": t1[0]}
+        out = {k: v.numpy() for k, v in out.items()}
+        cells = {(int(i), int(j)): n for n, (i, j) in enumerate(zip(data["i_ids"], data["j_ids"]))}
+        return out, cells, {k: data[k].numpy() for k in ("mkpts0_c", "mkpts0_f", "mkpts1_f", "mconf")}
+
+    (o32, c32, m32), (o64, c64, m64) = original(np.float32), original(np.float64)
+    pcfg = TopicFMConfig.fast(match_thr=1e-4, border_rm=0)
+    model = PortTopicFM(pcfg)
+    matcher = TopicFMMatcher(params_from_checkpoint(sd, pcfg)[0], pcfg)
+    f0, f1 = (matcher.extract_grey(g[..., None], np.ones(2, np.float32)) for g in (g0, g1))
+    match = jax.jit(lambda p, *x: model.apply({"params": p}, *x, method=PortTopicFM.match))
+    out = jax.device_get(match(matcher.params, f0["coarse"][None], f1["coarse"][None], f0["fine"][None],
+                               f1["fine"][None], f0["scale"][None], f1["scale"][None]))
+    port = {"coarse0": f0["coarse"], "coarse1": f1["coarse"], "fine0": f0["fine"], "fine1": f1["fine"],
+            "feat_c0": out["feat_c0"][0], "feat_c1": out["feat_c1"][0]}
+    checks = [compare_f64(fx, f"backbone/transformer {k}", np.asarray(port[k]), o32[k], o64[k]) for k in port]
+
+    valid = np.asarray(out["valid"][0])
+    cp = {(int(i), int(out["j_ids"][0][i])): int(i) for i in np.flatnonzero(valid)}
+    d_orig, d_port = len(set(c32) ^ set(c64)), len(set(cp) ^ set(c64))
+    checks.append(Check(fx, "coarse match set", float(d_port), float(d_port), 4.0 * d_orig + 1, 0.0,
+                        d_port <= 4 * d_orig + 1, f"{len(c64)} cells in float64; float32 original differs in "
+                        f"{d_orig}, port in {d_port}"))
+    common = sorted(set(c32) & set(c64) & set(cp))
+    r32, r64 = [c32[c] for c in common], [c64[c] for c in common]
+    rp = [cp[c] for c in common]
+    # a fine window (5x5 at stride 2, 2 px resolution) reaches past the image within 4 px of its border
+    xy = m64["mkpts0_c"][r64]
+    h, w = g0.shape
+    border = np.flatnonzero((xy.min(1) < 4) | (xy[:, 0] > w - 1 - 4) | (xy[:, 1] > h - 1 - 4))
+    for k in ("mkpts0_f", "mkpts1_f", "mconf"):
+        got = np.asarray(out[k][0])[rp]
+        checks.append(compare_f64(fx, f"{k} ({len(common)} shared cells)", got, m32[k][r32], m64[k][r64]))
+        if len(border):
+            checks.append(compare_f64(fx, f"{k} (border cells)", got[border], m32[k][r32][border],
+                                      m64[k][r64][border]))
+    return checks
+
+
+def run_seeds(upstream_dir, ckpt, seeds: int, datasets, xfeat_wheel=None, topicfm_dir=None) -> list[Check]:
+    """`crosscheck --live ... --seeds N`: PIN + loss (`pin_seed`), XFeat (`xfeat_seed`, when the
+    wheel is given) and TopicFM (`topicfm_seed`, when its checkout is given; matcher weights from
+    the checkpoint, its config from `configs.json` beside it) for seeds 0..N-1, every check
+    against float64."""
     from deviloc_jax.checkpoint import load_torch_checkpoint, state_dict_from_checkpoint
 
     torch, Pts3DInfer, DevilocLoss = import_upstream(upstream_dir)
@@ -323,13 +444,24 @@ def run_seeds(upstream_dir, ckpt, seeds: int, datasets, xfeat_wheel=None) -> lis
     if xfeat_wheel:
         xfeat_module, pt = import_xfeat_wheel(xfeat_wheel)
         xf = (xfeat_module, state_dict_from_checkpoint(load_torch_checkpoint(pt), ("net.", "")))
-        images = dataset_images(datasets)
-        if not images:
-            raise LiveUnavailable(f"no images under {datasets}")
+    images = dataset_images(datasets)
+    if (xfeat_wheel or topicfm_dir) and not images:
+        raise LiveUnavailable(f"no images under {datasets}")
+    tf = None
+    if topicfm_dir:
+        import json
+
+        cfg_file = Path(ckpt).with_name("configs.json")
+        if not cfg_file.is_file():
+            raise LiveUnavailable(f"TopicFM's config is read from {cfg_file} (the reference folder's configs.json)")
+        tf = (import_topicfm(topicfm_dir), json.loads(cfg_file.read_text())["topicfm_config"],
+              state_dict_from_checkpoint(load_torch_checkpoint(ckpt), ("model.matcher.", "matcher.")))
     for seed in range(seeds):
         checks += pin_seed(torch, Pts3DInfer, DevilocLoss, pin_sd, seed)
         if xf:
             checks += xfeat_seed(torch, xf[0], xf[1], seed, images)
+        if tf:
+            checks += topicfm_seed(torch, tf[0], tf[1], tf[2], seed, images)
     return checks
 
 

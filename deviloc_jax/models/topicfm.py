@@ -257,6 +257,10 @@ def few_query_attention(q, source, wk, wv, kv_mask=None):
     return jnp.einsum("bhlc,chd->blhd", a_src, wv.reshape(c, h, d))
 
 
+# torch.nn.LayerNorm's default eps (the encoder and mixer layers use it; flax's default is 1e-6)
+_TORCH_LN = dict(epsilon=1e-5, use_fast_variance=False)
+
+
 class EncoderLayer(nn.Module):
     """LoFTR encoder layer: attention message, LayerNorm, MLP on [x, message], LayerNorm, residual.
 
@@ -281,10 +285,10 @@ class EncoderLayer(nn.Module):
             v = dense(c, "v_proj")(source).reshape(b, -1, h, c // h)
             attn = full_attention if self.attention == "full" else linear_attention
             msg = attn(q, k, v, x_mask, source_mask)
-        msg = nn.LayerNorm(name="norm1", use_fast_variance=False)(dense(c, "merge")(msg.reshape(b, -1, c)))
+        msg = nn.LayerNorm(name="norm1", **_TORCH_LN)(dense(c, "merge")(msg.reshape(b, -1, c)))
         msg = dense(2 * c, "mlp_0")(jnp.concatenate([x, msg], axis=-1))
         msg = dense(c, "mlp_2")(gelu(msg))
-        return x + nn.LayerNorm(name="norm2", use_fast_variance=False)(msg)
+        return x + nn.LayerNorm(name="norm2", **_TORCH_LN)(msg)
 
 
 class TopicFormer(nn.Module):
@@ -381,9 +385,9 @@ class MixerLayer(nn.Module):
     def __call__(self, x):
         t = jnp.swapaxes(x, 1, 2)                                  # [M, C, T]
         t = nn.Dense(self.n_tokens, name="mlp1_2")(gelu(nn.Dense(self.n_tokens, name="mlp1_0")(t)))
-        x = x + nn.LayerNorm(name="norm1", use_fast_variance=False)(jnp.swapaxes(t, 1, 2))
+        x = x + nn.LayerNorm(name="norm1", **_TORCH_LN)(jnp.swapaxes(t, 1, 2))
         m = nn.Dense(self.dim, name="mlp2_2")(gelu(nn.Dense(self.dim, name="mlp2_0")(x)))
-        return x + nn.LayerNorm(name="norm2", use_fast_variance=False)(m)
+        return x + nn.LayerNorm(name="norm2", **_TORCH_LN)(m)
 
 
 class FineNetwork(nn.Module):
