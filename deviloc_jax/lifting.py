@@ -16,7 +16,9 @@ view, C feature width; all padded with validity masks):
 Methods built from them (`METHODS`; `lift_query` runs one on a query's stacked views):
 
   "deviloc"        observed assignment, then triangulation, then PIN for the rest (keypoints
-                   seen in one reference or failing the checks), pooled by CPA (default);
+                   seen in one reference or failing the checks) when those two give fewer than
+                   `pin_below` matches, pooled by CPA; PIN's points only fill the CPA cells no
+                   observed or triangulated point falls in (default);
   "pin-cpa"        the paper's DeViLoc: observed assignment + PIN + CPA (`infer_2d3d`);
   "pin-only"       observed assignment + PIN, views concatenated, no CPA (paper Model-B);
   "triangulation"  triangulated points only, pooled by CPA;
@@ -185,6 +187,15 @@ def observed_points(kr, valid, o2d, o3d, ovalid, qt_size: float):
 
 # Kinds of lifted matches (`combine`), in the order they take precedence.
 OBSERVED, TRIANGULATED, INFERRED = 1, 2, 3
+
+
+def cells_without_geometry(kq, kind, qt_size: float):
+    """[...] bool: the INFERRED matches whose CPA query cell (`cpa`'s round(k / s)) holds no
+    OBSERVED or TRIANGULATED match; kq [..., 2], kind [...] (`combine`)."""
+    cell = np.round(np.asarray(kq, np.float64) / qt_size).astype(np.int64)
+    key = cell[..., 0] * (1 << 32) + cell[..., 1]
+    geometric = (kind == OBSERVED) | (kind == TRIANGULATED)
+    return (kind == INFERRED) & ~np.isin(key, key[geometric])
 
 
 def combine(valid, obs_pts3d, is_obs, tri: "Triangulated", pin_pts3d, pin_conf):
@@ -401,7 +412,8 @@ def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: Triangulat
 
 METHODS = ("deviloc", "pin-cpa", "pin-only", "triangulation", "baseline")
 USES_PIN = ("deviloc", "pin-cpa", "pin-only")
-METHODS_HELP = ("deviloc: observed map points, multi-view triangulation, PIN for the rest, CPA (default); "
+METHODS_HELP = ("deviloc: observed map points, multi-view triangulation, PIN for the rest (cells without "
+                "either), CPA (default); "
                 "pin-cpa: the paper's observed + PIN + CPA; pin-only: observed + PIN without CPA; "
                 "triangulation: triangulated points only, CPA; baseline: hloc-style snap onto map points")
 
@@ -438,7 +450,8 @@ class Lifted(NamedTuple):
 
 def lift_query(method: str, kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, cameras: Sequence, poses, *,
                pin: Callable | None, qt_size: float, conf_thr: float,
-               triangulation: TriangulationConfig = TriangulationConfig(), timings: dict | None = None) -> Lifted:
+               triangulation: TriangulationConfig = TriangulationConfig(), pin_below: int = 0,
+               timings: dict | None = None) -> Lifted:
     """Runs lifting method `method` (one of METHODS, module docstring) on one query.
 
     kq, kr: [V, N, 2]; valid: [V, N]; obs_pts2d: [V, No, 2]; obs_pts3d: [V, No, 3]; obs_valid:
@@ -447,6 +460,7 @@ def lift_query(method: str, kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, came
     pin: mask [V, N] bool -> (pts3d [V, N, 3], conf [V, N]), PIN's points for the masked
       keypoints (only called by the methods in USES_PIN).
     qt_size: observed radius and CPA cell (px); conf_thr: PIN points with conf <= it are dropped.
+    pin_below: "deviloc" calls PIN only when observed + triangulated matches number fewer (0: always).
     timings: optional dict that gets the seconds of each step added (observed, triangulate, cpa;
       PIN's own are the callable's business).
     Returns Lifted.
@@ -485,10 +499,20 @@ def lift_query(method: str, kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, came
     if method == "triangulation":
         return pooled(tri.pts3d.astype(np.float32), tri.ok.astype(np.float32), tri.ok,
                       np.full(valid.shape, TRIANGULATED, np.int8))
-    pin3d, pin_conf = pin(valid & ~is_obs & ~tri.ok)
+    rest = valid & ~is_obs & ~tri.ok
+    if method == "deviloc" and pin_below and int((valid & ~rest).sum()) >= pin_below:
+        rest = np.zeros_like(rest)          # geometry suffices: no PIN points
+    if rest.any():
+        pin3d, pin_conf = pin(rest)
+    else:
+        pin3d, pin_conf = np.zeros(valid.shape + (3,), np.float32), np.zeros(valid.shape, np.float32)
     pts3d, conf, kind = combine(valid, obs3d, is_obs, tri, pin3d, pin_conf)
+    if method == "deviloc":
+        valid = valid & ((kind != INFERRED) | rest)
     if method == "pin-only":
         keep = valid & (conf > conf_thr)
         raw = LiftedMatches(kq[keep], pts3d[keep], conf[keep], kind[keep])
         return Lifted(raw.kq, raw.pts3d, raw.conf, raw)
+    if method == "deviloc":   # a cell with a map or triangulated point takes no PIN point
+        return pooled(pts3d, conf, valid & ((kind != INFERRED) | cells_without_geometry(kq, kind, qt_size)), kind)
     return pooled(pts3d, conf, valid, kind)

@@ -50,6 +50,9 @@ class LocalizeConfig:
       pose with most inliers (upstream --covis_clustering).
     pnp: PnP-RANSAC options (the inlier threshold per dataset).
     triangulation: multi-view triangulation settings ("deviloc", "triangulation").
+    pin_below: "deviloc" runs PIN only when the observed and triangulated matches of a query
+      are fewer than this (0: always): where geometry alone gives that many, PIN's points,
+      a few pixels off, cost accuracy (docs/results.md) and time.
     """
 
     method: str = "deviloc"
@@ -62,6 +65,7 @@ class LocalizeConfig:
     covis_clustering: bool = False
     pnp: PnPOptions = field(default_factory=PnPOptions)
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
+    pin_below: int = 500
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -321,7 +325,8 @@ class Localizer:
                             np.stack([self.smap.poses[r] for r in refs]),
                             pin=lambda mask: self._pin(refs, kr, mask, timings),
                             qt_size=self.cfg.qt_size, conf_thr=self.cfg.conf_thr,
-                            triangulation=self.cfg.triangulation, timings=timings)
+                            triangulation=self.cfg.triangulation, pin_below=self.cfg.pin_below,
+                            timings=timings)
         return lifted, int(valid.sum())
 
     # ------------------------------------------------------------------- one query

@@ -182,9 +182,9 @@ def test_deviloc_triangulates_what_the_map_lacks(world, pin):
     X = np.concatenate([world.sfm, world.extra])
     in_q = _project(world.poses[q.name], X)[1]
     n_refs = np.sum([_project(world.poses[r], X)[1] for r in world.smap.names], axis=0)
-    strict = Localizer(world.smap, ExactMatcher(world), _cfg("deviloc", conf_thr=0.9), *pin,
+    strict = Localizer(world.smap, ExactMatcher(world), _cfg("deviloc", conf_thr=0.9, pin_below=0), *pin,
                        read_image=world.read_image).localize(q)
-    assert {"observed", "triangulate", "pin", "cpa"} <= set(strict.timings)
+    assert {"observed", "triangulate", "cpa"} <= set(strict.timings)
     from scipy.spatial import cKDTree
 
     d, idx = cKDTree(X).query(strict.pts3d.astype(np.float64))
@@ -195,6 +195,36 @@ def test_deviloc_triangulates_what_the_map_lacks(world, pin):
     assert strict.counts["observed"] > 0 and strict.counts["triangulated"] > 0
     t, r = pose_error(strict.T, world.poses[q.name])
     assert t < 1e-3 and r < 1e-2, (t, r)
+
+
+def test_deviloc_runs_pin_only_where_geometry_is_short(world, pin):
+    from deviloc_jax.lifting import TriangulationConfig
+
+    q = world.queries()[0]
+    no_tri = TriangulationConfig(min_angle_deg=89.0)      # no point triangulates: the rest is PIN's
+    run = lambda below: Localizer(world.smap, ExactMatcher(world),  # noqa: E731
+                                  _cfg("deviloc", pin_below=below, triangulation=no_tri), *pin,
+                                  read_image=world.read_image).localize(q)
+    rich = run(10)
+    geometric = rich.counts["observed"] + rich.counts["triangulated"]
+    assert geometric >= 10 and rich.counts["inferred"] == 0 and "pin" not in rich.timings
+    assert np.all(rich.conf == 1.0)
+    short = run(geometric + 1)
+    assert "pin" in short.timings and short.counts["inferred"] > 0
+    assert short.counts["observed"] + short.counts["triangulated"] == geometric
+    # PIN's points fill only query cells without an observed or triangulated point: every cell is
+    # pure (conf 1) or PIN's (conf < 1), and the geometric cells are those of the rich run
+    assert np.sum(short.conf == 1.0) == len(rich.conf)
+    np.testing.assert_array_equal(short.pts2d[short.conf == 1.0], rich.pts2d)
+
+
+def test_cells_without_geometry():
+    from deviloc_jax.lifting import INFERRED, OBSERVED, TRIANGULATED, cells_without_geometry
+
+    # qt 4: cells are round(k / 4); 5.9 and 6.1 round to cells 1 and 2 (6 / 4 = 1.5 rounds to even 2)
+    kq = np.array([[[4.0, 4.0], [5.9, 4.0], [6.1, 4.0], [40.0, 40.0], [8.0, 4.0], [0.0, 0.0]]])
+    kind = np.array([[OBSERVED, INFERRED, INFERRED, INFERRED, TRIANGULATED, 0]], np.int8)
+    np.testing.assert_array_equal(cells_without_geometry(kq, kind, 4.0), [[False, False, False, True, False, False]])
 
 
 def test_pin_dim_mismatch_is_an_error(world, pin):

@@ -353,12 +353,12 @@ def test_config_files_and_presets(tmp_path):
         TrainConfig(batch_size=0)
 
 
-def test_shipped_pin_loads_and_fits_the_xfeat_preset():
+def test_shipped_pin_loads_and_fits_its_preset():
     from deviloc_jax.models.pin import PRESETS, param_shapes
     from deviloc_jax.weights import WEIGHTS_DIR, load_pin
 
     params, cfg = load_pin(matcher="xfeat")
-    assert cfg == PRESETS["xfeat"]
+    assert cfg == PRESETS["xfeat-prior"]
     want = param_shapes(cfg)
     assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(want)
     for g, w in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(want)):
