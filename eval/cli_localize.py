@@ -13,6 +13,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     """The options `localize` and `evaluate` share: method and weights, map thinning, caches,
     run folders, shards, pictures."""
     p.add_argument("--method", default="deviloc", choices=METHODS, help=METHODS_HELP)
+    p.add_argument("--pin-below", type=nonnegative_int, default=500,
+                   help="deviloc: run PIN only when observed + triangulated matches are fewer (0: always)")
     p.add_argument("--matcher", default="xfeat", choices=MATCHERS)
     p.add_argument("--weights", help="PIN weights: converted-params folder or DeViLoc .ckpt "
                                      "(default deviloc_jax/weights/pin_<matcher>)")
@@ -87,7 +89,7 @@ def run(args) -> int:
     qdir = Path(args.query_images or args.images)
     preset = Preset(image_size=args.image_size, qt_size=args.qt_size, topk=args.topk, ransac=args.ransac,
                     conf_thr=args.conf_thr, max_obs=args.max_obs, min_obs=10, n_matches=args.n_matches,
-                    n_features=args.n_features)
+                    n_features=args.n_features, pin_below=args.pin_below)
     matcher = make_matcher(args.matcher, preset.image_size, preset.n_matches, preset.n_features, args.matcher_weights)
     if pairs is None:
         from deviloc_jax.retrieval import pairs_from_matcher

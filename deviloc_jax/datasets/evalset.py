@@ -39,6 +39,7 @@ class Preset:
     ransac: PnP-RANSAC inlier threshold (px). conf_thr: PIN confidence threshold.
     max_obs / min_obs: observed points per reference (upstream n_pts = (min, max)).
     n_matches: matches kept per pair; n_features: XFeat* features per image (None: 4000).
+    pin_below: "deviloc" runs PIN only below this many observed + triangulated matches.
     """
 
     image_size: int | None
@@ -50,6 +51,7 @@ class Preset:
     min_obs: int = 50
     n_matches: int = 2048
     n_features: int | None = None
+    pin_below: int = 500
 
     def replace(self, **overrides) -> "Preset":
         """The preset with the non-None overrides applied."""
@@ -62,7 +64,7 @@ class Preset:
 
         return LocalizeConfig(method=method, topk=self.topk, qt_size=self.qt_size, conf_thr=self.conf_thr,
                               max_obs=self.max_obs, min_obs=self.min_obs, covis_clustering=covis_clustering,
-                              pnp=PnPOptions(ransac=self.ransac))
+                              pnp=PnPOptions(ransac=self.ransac), pin_below=self.pin_below)
 
 
 @dataclass(frozen=True)
