@@ -125,7 +125,8 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, *, seed: int = 0, n_mapping: int
             rep = run_evaluation(evset, method=method, matcher=matcher, matcher_name="xfeat", preset=preset,
                                  out_dir=out / method, pin=pin if method != "baseline" else None,
                                  cache_dir=out / method / "cache",  # own matches: fair timings
-                                 pictures=pictures, progress=progress)
+                                 pictures=pictures, progress=progress,
+                                 restart=True)  # the demo's own folder: other settings start it over
         except Exception as e:
             _fail(f"localization with {method}", e)
             traceback.print_exc(limit=2)
