@@ -422,7 +422,7 @@ def topicfm_seed(torch, TopicFM, cfg: dict, sd: dict, seed: int, images: list[Pa
     border = np.flatnonzero((xy.min(1) < 4) | (xy[:, 0] > w - 1 - 4) | (xy[:, 1] > h - 1 - 4))
     for k in ("mkpts0_f", "mkpts1_f", "mconf"):
         got = np.asarray(out[k][0])[rp]
-        checks.append(compare_f64(fx, f"{k} ({len(common)} shared cells)", got, m32[k][r32], m64[k][r64]))
+        checks.append(compare_f64(fx, f"{k} (shared cells)", got, m32[k][r32], m64[k][r64]))
         if len(border):
             checks.append(compare_f64(fx, f"{k} (border cells)", got[border], m32[k][r32][border],
                                       m64[k][r64][border]))
