@@ -163,3 +163,20 @@ def test_confidence_label_is_strictly_under_8px():
         assert int(sup[0]) == 1
         want = -np.log(1 - 0.3) if i % 2 == 0 else -np.log(0.3)      # 8 px: wrong; under: right
         np.testing.assert_allclose(float(bce[0]), want, rtol=1e-6)
+
+
+def test_bce_clamps_its_logs_at_minus_100_as_torch():
+    from deviloc_jax.loss import _bce
+
+    p = jnp.array([0.0, 1.0, 0.0, 1.0])
+    y = jnp.array([1.0, 0.0, 0.0, 1.0])
+    # log(0) is clamped to -100 on either side; the other side's weight is 0
+    np.testing.assert_array_equal(np.asarray(_bce(p, y)), [100.0, 100.0, 0.0, 0.0])
+
+
+def test_depths_below_one_are_supervised():
+    """Any positive depth counts (a scene in metres, or normalised depths), only 0 is missing."""
+    q = list(_query(60, seed=3))
+    q[4] = np.where(q[4] > 0, 0.5, 0.0).astype(np.float32)          # every measured depth 0.5
+    _, _, m = _terms(*(np.asarray(a, np.float32)[None] for a in q))
+    assert int(m[0]) == 60
