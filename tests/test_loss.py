@@ -180,3 +180,15 @@ def test_depths_below_one_are_supervised():
     q[4] = np.where(q[4] > 0, 0.5, 0.0).astype(np.float32)          # every measured depth 0.5
     _, _, m = _terms(*(np.asarray(a, np.float32)[None] for a in q))
     assert int(m[0]) == 60
+
+
+def test_confidence_exactly_at_the_observed_threshold_is_not_supervised():
+    """Observed points carry conf 1; the mask keeps conf < 1 - 1e-3 strictly (float32 rounding of
+    the threshold included), so a match at exactly that value is not supervised, one ulp under is."""
+    q = list(_query(60, seed=4))
+    thr = np.float32(1 - 1e-3)
+    q[2] = np.full(60, 0.5, np.float32)
+    q[2][:3] = thr
+    q[2][3:5] = np.nextafter(thr, np.float32(0))
+    _, _, m = _terms(*(np.asarray(a, np.float32)[None] for a in q))
+    assert int(m[0]) == 57
