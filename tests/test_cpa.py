@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from deviloc_jax.cpa import CPAOverflowError, aggregate, cpa, valid_cells
+from deviloc_jax.cpa import CPAOverflowError, aggregate, check_dropped, cpa, valid_cells
 from deviloc_jax.crosscheck.core import check_cpa
 
 
@@ -59,6 +59,13 @@ def test_overflow_is_reported_never_silent():
         aggregate(pts2d, pts3d, conf, np.ones(5, bool), qt_size=2.0, conf_thr=None, max_cells=2, on_overflow="warn")
     with pytest.raises(CPAOverflowError, match="4 cells but max_cells=2"):
         valid_cells(res)
+    with pytest.warns(RuntimeWarning, match="2 cells dropped"):                  # valid_cells passes it on
+        rows = valid_cells(res, on_overflow="warn")
+    assert len(rows[0]) == 2
+    with pytest.raises(CPAOverflowError):
+        check_dropped(res)                                                        # raising is the default
+    with pytest.raises(ValueError, match="on_overflow"):
+        check_dropped(res, "ignore")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         aggregate(pts2d, pts3d, conf, np.ones(5, bool), qt_size=2.0, conf_thr=None, max_cells=4)

@@ -132,7 +132,7 @@ def test_loss_terms_equal_an_independent_numpy_reference():
         q = _query(n, seed=n)
         want = _numpy_terms(*q)
         point, bce, m = _terms(*(np.asarray(a, np.float32)[None] for a in q))
-        assert int(m[0]) == want[2] == n
+        assert int(m[0]) == want[2] == n and m.dtype == jnp.int32
         np.testing.assert_allclose([float(point[0]), float(bce[0])], want[:2], rtol=2e-5, atol=1e-7)
         assert (float(point[0]) > 0) == (n > 50)
 
