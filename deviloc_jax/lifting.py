@@ -412,8 +412,8 @@ def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: Triangulat
 
 METHODS = ("deviloc", "pin-cpa", "pin-only", "triangulation", "baseline")
 USES_PIN = ("deviloc", "pin-cpa", "pin-only")
-METHODS_HELP = ("deviloc: observed map points, multi-view triangulation, PIN for the rest (cells without "
-                "either), CPA (default); "
+METHODS_HELP = ("deviloc: observed map points, multi-view triangulation, PIN for the rest when those are fewer "
+                "than --pin-below (cells without either), CPA (default); "
                 "pin-cpa: the paper's observed + PIN + CPA; pin-only: observed + PIN without CPA; "
                 "triangulation: triangulated points only, CPA; baseline: hloc-style snap onto map points")
 
