@@ -63,7 +63,7 @@ def test_untrained_depth_prior_is_the_nearest_observed_point_rule():
     # keypoints next to observed points, masked ones included (their neighbour must not be taken)
     v["kpts2d"] = (uv[np.arange(40) % len(uv)] + rng.normal(0, 2, (40, 2))).astype(np.float32)
     params = init_params(SMALL_PRIOR, jax.random.PRNGKey(3))
-    k3, conf = PIN(SMALL_PRIOR).apply({"params": params}, *(v[k] for k in ORDER))
+    k3, conf = jax.jit(PIN(SMALL_PRIOR).apply)({"params": params}, *(v[k] for k in ORDER))
     focal = np.sqrt(K[0, 0] * K[1, 1])
     rays = np.c_[(v["kpts2d"] - K[:2, 2]) / [K[0, 0], K[1, 1]], np.ones(40)]
     d = np.linalg.norm((rays[:, None, :2] - cam[None, :, :2] / cam[None, :, 2:]) * focal, axis=-1)
