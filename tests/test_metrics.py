@@ -162,3 +162,25 @@ def test_stage_seconds_and_report_timings():
 
     recs = [{"timings": {"match": 1.0, "pnp": 0.5}}, {"timings": {"match": 3.0, "pin": 2.0}}]
     assert stage_seconds(recs) == {"match": 2.0, "pnp": 0.25, "pin": 1.0, "total": 3.25}
+
+
+def test_alignment_from_three_float32_centres_is_computed_in_float64():
+    """Three centres are enough; float32 inputs (poses read from files) are promoted, so the
+    results agree with the float64 computation on the same values to float64 precision."""
+    from deviloc_jax.cameras import camera_center
+    from deviloc_jax.metrics import direction_error_deg, similarity_from_centres, transform_pose
+
+    rng = np.random.default_rng(3)
+    R = _axis_angle([0.1, -0.4, 1.0], 20)
+    src = rng.normal(size=(3, 3)).astype(np.float32) * 3
+    dst = (1.7 * src.astype(np.float64) @ R.T + [0.5, 1.0, -2.0]).astype(np.float32)
+    s, R2, t = similarity_from_centres(src, dst)
+    s64, R64, t64 = similarity_from_centres(src.astype(np.float64), dst.astype(np.float64))
+    assert s == s64 and np.array_equal(R2, R64) and np.array_equal(t, t64)
+    assert s == pytest.approx(1.7, rel=1e-6)
+    T = _pose(rng.normal(size=4), rng.normal(size=3)).astype(np.float32)
+    M = transform_pose(T, s, R2, t)
+    assert M.shape == (4, 4) and M.dtype == np.float64 and np.array_equal(M[3], [0, 0, 0, 1])
+    np.testing.assert_array_equal(M, transform_pose(T.astype(np.float64), s, R2, t))
+    a, b = np.float32([1, 2, 3]), np.float32([1, 2, 3.001])
+    assert direction_error_deg(a, b) == direction_error_deg(a.astype(np.float64), b.astype(np.float64))
