@@ -64,10 +64,12 @@ def _precisions(torch, device):
 
 
 def _pin_net(torch, Pts3DInfer, dim_feat: int):
-    cfg = {"dim_point": 128, "dim_model": 256, "nhead": 4, "n_pts2d_layers": 1, "n_pts3d_layers": 1,
-           "n_propa_layers": 1, "n_infer_layers": 3}
+    """Upstream Pts3DInfer at the TopicFM preset's sizes, torch's default init (seed 0)."""
+    from deviloc_jax.crosscheck.live import upstream_pin_config
+
     torch.manual_seed(0)
-    return Pts3DInfer(cfg, dim_feat)
+    return Pts3DInfer(upstream_pin_config({"dim_point": 128, "dim_model": 256, "nhead": 4, "n_propa_layers": 1,
+                                           "n_infer_layers": 3}), dim_feat)
 
 
 def pin_records(upstream: str, runs: int, device) -> list[dict]:

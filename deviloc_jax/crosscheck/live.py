@@ -14,6 +14,7 @@ inputs do not have; the stand-in raises if called).
 """
 from __future__ import annotations
 
+import copy
 import sys
 import types
 from pathlib import Path
@@ -111,60 +112,111 @@ def _rodrigues(r: np.ndarray) -> np.ndarray:
     return (np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx).astype(np.float32)
 
 
+def upstream_pin_config(sizes) -> dict:
+    """Upstream `Pts3DInfer`'s config dict for PIN sizes (a PINConfig's `to_dict()` or the like)."""
+    return {"dim_point": sizes["dim_point"], "dim_model": sizes["dim_model"], "nhead": sizes["nhead"],
+            "n_pts2d_layers": 1, "n_pts3d_layers": 1, "n_propa_layers": sizes["n_propa_layers"],
+            "n_infer_layers": sizes["n_infer_layers"]}
+
+
+def _original_pin(torch, Pts3DInfer, cfg, sd: dict):
+    """The original PIN (eval) of PINConfig `cfg` with the weights `sd`."""
+    net = Pts3DInfer(upstream_pin_config(cfg.to_dict()), cfg.dim_feat).eval()
+    net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in sd.items()})
+    return net
+
+
+def _run_original_pin(torch, net, v: dict, dtype=np.float32):
+    """The original PIN on view `v` (`random_view`) in `dtype`. Returns (kpts3d [N, 3], conf [N])."""
+    t = lambda x: torch.from_numpy(x.astype(dtype))[None]  # noqa: E731
+    with torch.inference_mode():
+        k3, c = net(t(v["obs_pts3d"]), t(v["obs_feats"]), t(v["kpts2d"]), t(v["kpts_feats"]),
+                    (t(v["K"]), t(v["T"]), None))
+    return k3[0].numpy(), c[0, :, 0].numpy()
+
+
+def _run_port_pin(cfg, params, v: dict):
+    from deviloc_jax.models.pin import PIN
+
+    n_obs, n_kpts = len(v["obs_pts3d"]), len(v["kpts2d"])
+    return PIN(cfg).apply({"params": params}, v["obs_pts3d"], v["obs_feats"], np.ones(n_obs, bool),
+                          v["kpts2d"], v["kpts_feats"], np.ones(n_kpts, bool), v["K"], v["T"])
+
+
+def _loss_case(rng: np.random.Generator, pts3d, conf, T) -> dict:
+    """Loss inputs (float64) around PIN's output pts3d [N, 3] / conf [N]: a random query depth
+    map with missing columns, keypoints in it, 20 matches with conf 1 (observed, unsupervised)."""
+    B, H, W = 1, 120, 160
+    depth = rng.uniform(2, 12, (B, 1, H, W))
+    depth[:, :, ::7] = 0
+    pts2d = rng.uniform([0, 0], [W - 1, H - 1], (B, len(pts3d), 2))
+    conf = np.clip(np.asarray(conf, np.float64), 1e-3, 1 - 2e-3)[None, :, None]
+    conf[:, :20] = 1.0
+    return {"depth": depth, "K": np.array([[[100, 0, W / 2], [0, 100, H / 2], [0, 0, 1]]]), "pts2d": pts2d,
+            "pts3d": np.asarray(pts3d, np.float64)[None], "conf": conf, "T": np.asarray(T, np.float64)[None]}
+
+
+def _run_original_loss(torch, DevilocLoss, case: dict, dtype=np.float32):
+    """Upstream DevilocLoss on `case` in `dtype`. Returns (loss, d/d pts3d [1, N, 3], d/d conf [1, N])."""
+    import torch.nn.functional as F
+
+    c = {k: v.astype(dtype) for k, v in case.items()}
+    tp = torch.tensor(c["pts3d"], requires_grad=True)
+    tc = torch.tensor(c["conf"], requires_grad=True)
+    bce = F.binary_cross_entropy
+    # upstream makes its BCE labels with .float(): in float64 only their dtype is adapted
+    F.binary_cross_entropy = lambda p, y, *a, **k: bce(p, y.to(p.dtype), *a, **k)
+    try:
+        loss = DevilocLoss({"weight_loss": 1.0})(
+            ([torch.from_numpy(c["pts2d"][0])], [tp[0]], [tc[0]]),
+            {"query_depth": torch.from_numpy(c["depth"]), "query_K": torch.from_numpy(c["K"]),
+             "query_T": torch.from_numpy(c["T"])})
+        loss.backward()
+    finally:
+        F.binary_cross_entropy = bce
+    return loss.item(), tp.grad.numpy(), tc.grad.numpy()[..., 0]
+
+
+def _run_port_loss(case: dict):
+    """deviloc_loss (float32) on `case`. Returns (loss, d/d pts3d, d/d conf) as _run_original_loss."""
+    import jax
+    import jax.numpy as jnp
+
+    from deviloc_jax.loss import deviloc_loss
+
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    n = case["pts3d"].shape[1]
+    return jax.value_and_grad(deviloc_loss, argnums=(1, 2))(
+        f32(case["pts2d"]), f32(case["pts3d"]), f32(case["conf"][..., 0]), jnp.ones((1, n), bool),
+        f32(case["depth"][:, 0]), f32(case["K"]), f32(case["T"]))
+
+
 def run_live(upstream_dir: str | Path, ckpt: str | Path, seed: int = 0, max_obs: int = 800,
              n_kpts: int = 1500) -> list[Check]:
     """PIN (user's checkpoint) and loss, original vs port, on seeded random inputs."""
-    import jax.numpy as jnp
-
     from deviloc_jax.checkpoint import load_torch_checkpoint, state_dict_from_checkpoint
-    from deviloc_jax.loss import deviloc_loss
-    from deviloc_jax.models.pin import PIN, PINConfig, params_from_checkpoint
+    from deviloc_jax.models.pin import PINConfig, params_from_checkpoint
 
     torch, Pts3DInfer, DevilocLoss = import_upstream(upstream_dir)
     obj = load_torch_checkpoint(ckpt)
     params, cfg_dict = params_from_checkpoint(obj)
     cfg = PINConfig.from_dict(cfg_dict)
-    sd = state_dict_from_checkpoint(obj, ("model.pts3d_infer.", "pts3d_infer.", ""))
-    upstream_cfg = {"dim_point": cfg.dim_point, "dim_model": cfg.dim_model, "nhead": cfg.nhead,
-                    "n_pts2d_layers": 1, "n_pts3d_layers": 1, "n_propa_layers": cfg.n_propa_layers,
-                    "n_infer_layers": cfg.n_infer_layers}
-    net = Pts3DInfer(upstream_cfg, cfg.dim_feat).eval()
-    net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in sd.items()})
-
+    net = _original_pin(torch, Pts3DInfer, cfg, state_dict_from_checkpoint(obj, ("model.pts3d_infer.",
+                                                                                 "pts3d_infer.", "")))
     rng = np.random.default_rng(seed)
     v = random_view(rng, max_obs, n_kpts, cfg.dim_feat)
-    t = lambda x: torch.from_numpy(x)[None]  # noqa: E731
-    with torch.inference_mode():
-        k3_ref, c_ref = net(t(v["obs_pts3d"]), t(v["obs_feats"]), t(v["kpts2d"]), t(v["kpts_feats"]),
-                            (t(v["K"]), t(v["T"]), None))
-    k3, c = PIN(cfg).apply({"params": params}, v["obs_pts3d"], v["obs_feats"], np.ones(max_obs, bool),
-                           v["kpts2d"], v["kpts_feats"], np.ones(n_kpts, bool), v["K"], v["T"])
-    checks = [compare("live", "pin kpts3d (user ckpt)", k3, k3_ref[0].numpy(), atol=1e-4, rtol=1e-4),
-              compare("live", "pin conf (user ckpt)", c, c_ref[0, :, 0].numpy(), atol=1e-4, rtol=1e-4)]
+    k3_ref, c_ref = _run_original_pin(torch, net, v)
+    k3, c = _run_port_pin(cfg, params, v)
+    checks = [compare("live", "pin kpts3d (user ckpt)", k3, k3_ref, atol=1e-4, rtol=1e-4),
+              compare("live", "pin conf (user ckpt)", c, c_ref, atol=1e-4, rtol=1e-4)]
 
-    # loss on the PIN output, with a depth map rendered from the observed points' depth range
-    B, H, W = 1, 120, 160
-    depth = rng.uniform(2, 12, (B, 1, H, W)).astype(np.float32)
-    depth[:, :, ::7] = 0
-    Kq = np.array([[[100, 0, W / 2], [0, 100, H / 2], [0, 0, 1]]], np.float32)
-    pts2d = rng.uniform([0, 0], [W - 1, H - 1], (B, n_kpts, 2)).astype(np.float32)
-    pts3d = np.asarray(k3)[None]
-    conf = np.clip(np.asarray(c), 1e-3, 1 - 2e-3)[None, :, None].astype(np.float32)
-    conf[:, :20] = 1.0
-    tp, tc = torch.tensor(pts3d, requires_grad=True), torch.tensor(conf, requires_grad=True)
-    loss_ref = DevilocLoss({"weight_loss": 1.0})(
-        ([torch.from_numpy(pts2d[0])], [tp[0]], [tc[0]]),
-        {"query_depth": torch.from_numpy(depth), "query_K": torch.from_numpy(Kq),
-         "query_T": torch.from_numpy(v["T"][None])})
-    loss_ref.backward()
-    import jax
-
-    loss, (g3, gc) = jax.value_and_grad(deviloc_loss, argnums=(1, 2))(
-        jnp.asarray(pts2d), jnp.asarray(pts3d), jnp.asarray(conf[..., 0]), jnp.ones((B, n_kpts), bool),
-        jnp.asarray(depth[:, 0]), jnp.asarray(Kq), jnp.asarray(v["T"][None]))
-    checks += [compare("live", "loss", loss, loss_ref.item(), atol=1e-5, rtol=1e-4),
-               compare("live", "d loss / d pts3d", g3, tp.grad.numpy(), atol=1e-6, rtol=1e-3),
-               compare("live", "d loss / d conf", gc, tc.grad.numpy()[..., 0], atol=1e-6, rtol=1e-3)]
+    # loss on the port's PIN output (float32, as both sides take it)
+    case = {k: a.astype(np.float32) for k, a in _loss_case(rng, np.asarray(k3), np.asarray(c), v["T"]).items()}
+    loss_ref, g3_ref, gc_ref = _run_original_loss(torch, DevilocLoss, case)
+    loss, (g3, gc) = _run_port_loss(case)
+    checks += [compare("live", "loss", loss, loss_ref, atol=1e-5, rtol=1e-4),
+               compare("live", "d loss / d pts3d", g3, g3_ref, atol=1e-6, rtol=1e-3),
+               compare("live", "d loss / d conf", gc, gc_ref, atol=1e-6, rtol=1e-3)]
     return checks
 
 
@@ -185,73 +237,25 @@ def _perturbed(sd: dict, rng: np.random.Generator, rel: float = 0.1) -> dict:
 def pin_seed(torch, Pts3DInfer, DevilocLoss, sd: dict, seed: int, max_obs: int = 800, n_kpts: int = 1500):
     """PIN (weights `sd` perturbed by `seed`) and the loss with its gradients: port float32 against
     the original in float32 and float64 on seeded inputs (`compare_f64`)."""
-    import copy
-
-    import jax
-    import jax.numpy as jnp
-
     from deviloc_jax.crosscheck import compare_f64
-    from deviloc_jax.loss import deviloc_loss
-    from deviloc_jax.models.pin import PIN, PINConfig, params_from_checkpoint
+    from deviloc_jax.models.pin import PINConfig, params_from_checkpoint
 
     rng = np.random.default_rng(seed)
     sd = _perturbed(sd, rng)
     params, cfg_dict = params_from_checkpoint(sd)
     cfg = PINConfig.from_dict(cfg_dict)
-    upstream_cfg = {"dim_point": cfg.dim_point, "dim_model": cfg.dim_model, "nhead": cfg.nhead,
-                    "n_pts2d_layers": 1, "n_pts3d_layers": 1, "n_propa_layers": cfg.n_propa_layers,
-                    "n_infer_layers": cfg.n_infer_layers}
-    net32 = Pts3DInfer(upstream_cfg, cfg.dim_feat).eval()
-    net32.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in sd.items()})
+    net32 = _original_pin(torch, Pts3DInfer, cfg, sd)
     net64 = copy.deepcopy(net32).double()
     v = random_view(rng, max_obs, n_kpts, cfg.dim_feat)
     fx = f"live seed {seed}"
-
-    def original(net, dtype):
-        t = lambda x: torch.from_numpy(x.astype(dtype))[None]  # noqa: E731
-        with torch.inference_mode():
-            k3, c = net(t(v["obs_pts3d"]), t(v["obs_feats"]), t(v["kpts2d"]), t(v["kpts_feats"]),
-                        (t(v["K"]), t(v["T"]), None))
-        return k3[0].numpy(), c[0, :, 0].numpy()
-
-    (k32, c32), (k64, c64) = original(net32, np.float32), original(net64, np.float64)
-    k3, c = PIN(cfg).apply({"params": params}, v["obs_pts3d"], v["obs_feats"], np.ones(max_obs, bool),
-                           v["kpts2d"], v["kpts_feats"], np.ones(n_kpts, bool), v["K"], v["T"])
+    (k32, c32), (k64, c64) = _run_original_pin(torch, net32, v), _run_original_pin(torch, net64, v, np.float64)
+    k3, c = _run_port_pin(cfg, params, v)
     checks = [compare_f64(fx, "pin kpts3d", k3, k32, k64), compare_f64(fx, "pin conf", c, c32, c64)]
 
-    B, H, W = 1, 120, 160
-    depth = rng.uniform(2, 12, (B, 1, H, W))
-    depth[:, :, ::7] = 0
-    Kq = np.array([[[100, 0, W / 2], [0, 100, H / 2], [0, 0, 1]]])
-    pts2d = rng.uniform([0, 0], [W - 1, H - 1], (B, n_kpts, 2))
-    pts3d = np.asarray(k64, np.float64)[None]
-    conf = np.clip(c64, 1e-3, 1 - 2e-3)[None, :, None]
-    conf[:, :20] = 1.0
-
-    def original_loss(dtype):
-        import torch.nn.functional as F
-
-        tp = torch.tensor(pts3d.astype(dtype), requires_grad=True)
-        tc = torch.tensor(conf.astype(dtype), requires_grad=True)
-        bce = F.binary_cross_entropy
-        # upstream makes its BCE labels with .float(): in float64 only their dtype is adapted
-        F.binary_cross_entropy = lambda p, y, *a, **k: bce(p, y.to(p.dtype), *a, **k)
-        try:
-            loss = DevilocLoss({"weight_loss": 1.0})(
-                ([torch.from_numpy(pts2d[0].astype(dtype))], [tp[0]], [tc[0]]),
-                {"query_depth": torch.from_numpy(depth.astype(dtype)), "query_K": torch.from_numpy(Kq.astype(dtype)),
-                 "query_T": torch.from_numpy(v["T"][None].astype(dtype))})
-            loss.backward()
-        finally:
-            F.binary_cross_entropy = bce
-        return loss.item(), tp.grad.numpy(), tc.grad.numpy()[..., 0]
-
-    l32, g32, gc32 = original_loss(np.float32)
-    l64, g64, gc64 = original_loss(np.float64)
-    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-    loss, (g3, gc) = jax.value_and_grad(deviloc_loss, argnums=(1, 2))(
-        f32(pts2d), f32(pts3d), f32(conf[..., 0]), jnp.ones((B, n_kpts), bool), f32(depth[:, 0]), f32(Kq),
-        f32(v["T"][None]))
+    case = _loss_case(rng, k64, c64, v["T"])          # on the exact PIN output
+    (l32, g32, gc32), (l64, g64, gc64) = (_run_original_loss(torch, DevilocLoss, case, d)
+                                          for d in (np.float32, np.float64))
+    loss, (g3, gc) = _run_port_loss(case)
     checks += [compare_f64(fx, "loss", loss, l32, l64), compare_f64(fx, "d loss / d pts3d", g3, g32, g64),
                compare_f64(fx, "d loss / d conf", gc, gc32, gc64)]
     return checks
@@ -284,8 +288,6 @@ def dataset_images(datasets: str | Path) -> list[Path]:
 def xfeat_seed(torch, xfeat_module, sd: dict, seed: int, images: list[Path], hw=(512, 768)):
     """XFeat's raw network maps (feats, keypoint logits, heatmap) for one dataset image drawn by
     `seed`, weights perturbed by `seed`: port float32 against the original in float32 and float64."""
-    import copy
-
     import cv2
 
     from deviloc_jax.crosscheck import compare_f64
@@ -353,8 +355,6 @@ def topicfm_seed(torch, TopicFM, cfg: dict, sd: dict, seed: int, images: list[Pa
     plus one: cells at the threshold or with tied row maxima flip under rounding); fine keypoints
     and mconf with `compare_f64` on the coarse matches all three share, and again on those whose
     fine window reaches past the image."""
-    import copy
-
     import cv2
     import jax
 
