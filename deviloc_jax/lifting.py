@@ -411,6 +411,9 @@ def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: Triangulat
 
 
 METHODS = ("deviloc", "pin-cpa", "pin-only", "triangulation", "baseline")
+# "deviloc" runs PIN below this many observed + triangulated matches per query (the default of
+# LocalizeConfig.pin_below and --pin-below; docs/results.md)
+PIN_BELOW = 500
 USES_PIN = ("deviloc", "pin-cpa", "pin-only")
 METHODS_HELP = ("deviloc: observed map points, multi-view triangulation, PIN for the rest when those are fewer "
                 "than --pin-below (cells without either), CPA (default); "

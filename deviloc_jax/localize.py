@@ -26,7 +26,7 @@ import numpy as np
 from .datasets.evalset import Query
 from .errors import DevilocError, MapError
 from .io import ImageReadError, atomic_savez, atomic_write_text, read_rgb
-from .lifting import METHODS, USES_PIN, TriangulationConfig
+from .lifting import METHODS, PIN_BELOW, USES_PIN, TriangulationConfig
 from .maps import SceneMap
 from .matching import MatchSet
 from .pnp import PnPError, PnPOptions, estimate_pose
@@ -65,7 +65,7 @@ class LocalizeConfig:
     covis_clustering: bool = False
     pnp: PnPOptions = field(default_factory=PnPOptions)
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
-    pin_below: int = 500
+    pin_below: int = PIN_BELOW
 
     def __post_init__(self):
         if self.method not in METHODS:

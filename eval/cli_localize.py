@@ -5,7 +5,7 @@ import argparse
 from pathlib import Path
 
 from deviloc_jax.errors import fraction, nonnegative_int, positive_float, positive_int, shard, unit_interval
-from deviloc_jax.lifting import METHODS, METHODS_HELP, USES_PIN
+from deviloc_jax.lifting import METHODS, METHODS_HELP, PIN_BELOW, USES_PIN
 from deviloc_jax.matching import MATCHERS
 
 
@@ -13,7 +13,7 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     """The options `localize` and `evaluate` share: method and weights, map thinning, caches,
     run folders, shards, pictures."""
     p.add_argument("--method", default="deviloc", choices=METHODS, help=METHODS_HELP)
-    p.add_argument("--pin-below", type=nonnegative_int, default=500,
+    p.add_argument("--pin-below", type=nonnegative_int, default=PIN_BELOW,
                    help="deviloc: run PIN only when observed + triangulated matches are fewer (0: always)")
     p.add_argument("--matcher", default="xfeat", choices=MATCHERS)
     p.add_argument("--weights", help="PIN weights: converted-params folder or DeViLoc .ckpt "

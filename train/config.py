@@ -150,6 +150,13 @@ class TrainConfig:
         return dataclasses.replace(self, max_steps=None) == dataclasses.replace(other, max_steps=None)
 
 
+_REAL = TrainConfig(
+    source="posed", train_scenes=("hololens-000", "dtu-scan65"), val_scenes=("fox",),
+    real_sources=("7scenes", "megadepth_pair"), topk=2, random_topk=True, n_matches=1024, max_obs=1024,
+    min_obs=50, image_size=640, depth_hw=(640, 640), batch_size=2, epochs=12, lr=5e-4,
+    lr_milestones=(6, 9), qt_size=2.0, val_every=200, ckpt_every=100, log_every=10, ransac=8.0,
+    obs_dropout=0.1)
+
 PRESETS: dict[str, TrainConfig] = {
     "megadepth": TrainConfig(
         source="megadepth", data="data/megadepth", matcher="topicfm", pin="topicfm", topk=2,
@@ -158,18 +165,9 @@ PRESETS: dict[str, TrainConfig] = {
         log_every=50, ransac=5.0, obs_dropout=0.0),
     "synthetic": TrainConfig(n_scenes=16, n_val_scenes=3, scene_views=(7, 3), epochs=5, lr_milestones=(3, 4),
                              val_every=100, ckpt_every=50, log_every=10),
-    "real": TrainConfig(
-        source="posed", train_scenes=("hololens-000", "dtu-scan65"), val_scenes=("fox",),
-        real_sources=("7scenes", "megadepth_pair"), topk=2, random_topk=True, n_matches=1024, max_obs=1024,
-        min_obs=50, image_size=640, depth_hw=(640, 640), batch_size=2, epochs=12, lr=5e-4,
-        lr_milestones=(6, 9), qt_size=2.0, val_every=200, ckpt_every=100, log_every=10, ransac=8.0,
-        obs_dropout=0.1),
-    "real-prior": TrainConfig(
-        source="posed", train_scenes=("hololens-000", "dtu-scan65"), val_scenes=("fox",),
-        real_sources=("7scenes", "megadepth_pair"), topk=2, random_topk=True, n_matches=1024, max_obs=1024,
-        min_obs=50, image_size=640, depth_hw=(640, 640), batch_size=2, epochs=8, lr=5e-4,
-        lr_milestones=(5, 7), qt_size=2.0, val_every=200, ckpt_every=100, log_every=10, ransac=8.0,
-        obs_dropout=0.1, obs_dropout_max=0.95, pin="xfeat-prior"),
+    "real": _REAL,
+    # real with the depth-prior PIN and maps of every density; fewer epochs: the prior starts close
+    "real-prior": dataclasses.replace(_REAL, epochs=8, lr_milestones=(5, 7), obs_dropout_max=0.95, pin="xfeat-prior"),
     "tiny": TrainConfig(
         matcher="oracle", n_scenes=2, n_val_scenes=1, scene_views=(5, 3), image_hw=(96, 128),
         depth_hw=(96, 128), real_sources=(), n_matches=96, max_obs=64, min_obs=8, batch_size=2, epochs=2,

@@ -39,7 +39,8 @@ class Preset:
     ransac: PnP-RANSAC inlier threshold (px). conf_thr: PIN confidence threshold.
     max_obs / min_obs: observed points per reference (upstream n_pts = (min, max)).
     n_matches: matches kept per pair; n_features: XFeat* features per image (None: 4000).
-    pin_below: "deviloc" runs PIN only below this many observed + triangulated matches.
+    pin_below: "deviloc" runs PIN only below this many observed + triangulated matches (None:
+      LocalizeConfig's default).
     """
 
     image_size: int | None
@@ -51,7 +52,7 @@ class Preset:
     min_obs: int = 50
     n_matches: int = 2048
     n_features: int | None = None
-    pin_below: int = 500
+    pin_below: int | None = None
 
     def replace(self, **overrides) -> "Preset":
         """The preset with the non-None overrides applied."""
@@ -64,7 +65,8 @@ class Preset:
 
         return LocalizeConfig(method=method, topk=self.topk, qt_size=self.qt_size, conf_thr=self.conf_thr,
                               max_obs=self.max_obs, min_obs=self.min_obs, covis_clustering=covis_clustering,
-                              pnp=PnPOptions(ransac=self.ransac), pin_below=self.pin_below)
+                              pnp=PnPOptions(ransac=self.ransac),
+                              pin_below=LocalizeConfig.pin_below if self.pin_below is None else self.pin_below)
 
 
 @dataclass(frozen=True)
