@@ -510,12 +510,11 @@ def lift_query(method: str, kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, came
     else:
         pin3d, pin_conf = np.zeros(valid.shape + (3,), np.float32), np.zeros(valid.shape, np.float32)
     pts3d, conf, kind = combine(valid, obs3d, is_obs, tri, pin3d, pin_conf)
-    if method == "deviloc":
-        valid = valid & ((kind != INFERRED) | rest)
     if method == "pin-only":
         keep = valid & (conf > conf_thr)
         raw = LiftedMatches(kq[keep], pts3d[keep], conf[keep], kind[keep])
         return Lifted(raw.kq, raw.pts3d, raw.conf, raw)
-    if method == "deviloc":   # a cell with a map or triangulated point takes no PIN point
-        return pooled(pts3d, conf, valid & ((kind != INFERRED) | cells_without_geometry(kq, kind, qt_size)), kind)
+    if method == "deviloc":   # PIN's points (where it ran) only fill cells no map or triangulated point takes
+        return pooled(pts3d, conf, valid & ((kind != INFERRED) | (rest & cells_without_geometry(kq, kind, qt_size))),
+                      kind)
     return pooled(pts3d, conf, valid, kind)
