@@ -31,6 +31,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from deviloc_jax.errors import positive_int
+from deviloc_jax.io import atomic_write_text
 
 GPU_RECORDS = ("pin_2048x1000", "pin_4096x2000", "cpa_3x2048", "cpa_10x2048", "topicfm_640x480",
                "xfeat_star_1024x683", "infer_2d3d_5x2048x1024", "train_step_f32", "train_step_bf16")
@@ -145,10 +146,7 @@ def run(args) -> int:
     result = {"device": device, "jax": jax.__version__, "original_device": orig["device"], "records": records,
               "accuracy": accuracy, "skipped": orig["skipped"], "seconds": time.perf_counter() - t0}
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(out.suffix + ".tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    os.replace(tmp, out)
+    atomic_write_text(out, json.dumps(result, indent=1))      # makes the parent folders
     print(f"wrote {out} ({result['seconds']:.0f} s); skipped: {sorted(orig['skipped'])}")
     return 0
 
