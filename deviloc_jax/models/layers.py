@@ -6,6 +6,8 @@ import math
 import flax.linen as nn
 import jax
 
+TORCH_LN_EPS = 1e-5  # torch.nn.LayerNorm's default eps (flax's is 1e-6)
+
 
 def gelu(x):
     """Exact (erf) GELU as torch.nn.GELU() computes it: 0.5 x (1 + erf(x / sqrt 2)). x [...] -> [...].

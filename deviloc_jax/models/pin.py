@@ -39,9 +39,8 @@ from deviloc_jax.checkpoint import (CheckpointError, KeyMap, ModelNotInCheckpoin
 from deviloc_jax.cameras import undistort_points
 from deviloc_jax.geometry import cam_to_world, pixel_rays, world_to_cam
 from deviloc_jax.models.attention import multihead_attention
-from deviloc_jax.models.layers import gelu
+from deviloc_jax.models.layers import TORCH_LN_EPS, gelu
 
-_LN_EPS = 1e-5  # torch.nn.LayerNorm default
 
 
 @dataclass(frozen=True)
@@ -117,7 +116,7 @@ class AttentionLayer(nn.Module):
 
     @nn.compact
     def __call__(self, q, kv, kv_valid):
-        norm1 = nn.LayerNorm(epsilon=_LN_EPS, name="norm1")
+        norm1 = nn.LayerNorm(epsilon=TORCH_LN_EPS, name="norm1")
         qv = nn.Dense(self.dim, use_bias=False, name="q")(norm1(q))                 # [Nq, dim]
         kvv = nn.Dense(2 * self.dim, use_bias=False, name="kv")(norm1(kv))          # [Nkv, 2 dim]
         x = multihead_attention(qv, kvv, kv_valid.astype(bool), self.nhead, self.block_bytes,
@@ -126,7 +125,7 @@ class AttentionLayer(nn.Module):
         gamma1 = self.param("gamma1", nn.initializers.ones, (self.dim,))
         gamma2 = self.param("gamma2", nn.initializers.ones, (self.dim,))
         x = q + gamma1[None, :] * x
-        y = MLP(2 * self.dim, self.dim, name="mlp")(nn.LayerNorm(epsilon=_LN_EPS, name="norm2")(x))
+        y = MLP(2 * self.dim, self.dim, name="mlp")(nn.LayerNorm(epsilon=TORCH_LN_EPS, name="norm2")(x))
         return x + gamma2[None, :] * y
 
 
@@ -139,7 +138,7 @@ class _Head(nn.Module):
     @nn.compact
     def __call__(self, x):
         x = MLP(self.hidden, self.dim, name="mlp1")(x)
-        x = nn.LayerNorm(epsilon=_LN_EPS, name="norm")(x)
+        x = nn.LayerNorm(epsilon=TORCH_LN_EPS, name="norm")(x)
         return MLP(self.dim, 1, name="mlp2")(x)[:, 0]
 
 

@@ -27,7 +27,7 @@ from deviloc_jax.checkpoint import (ModelNotInCheckpoint, conv_kernel, convert_s
                                     linear_kernel, state_dict_from_checkpoint)
 from deviloc_jax.io import long_side_size
 from deviloc_jax.matching import MatchSet, params_digest, row_block
-from deviloc_jax.models.layers import FrozenBatchNorm, gelu
+from deviloc_jax.models.layers import TORCH_LN_EPS, FrozenBatchNorm, gelu
 from deviloc_jax.xla_options import jit as xla_jit
 
 INF = 1e9  # the original's masking constant
@@ -257,8 +257,8 @@ def few_query_attention(q, source, wk, wv, kv_mask=None):
     return jnp.einsum("bhlc,chd->blhd", a_src, wv.reshape(c, h, d))
 
 
-# torch.nn.LayerNorm's default eps (the encoder and mixer layers use it; flax's default is 1e-6)
-_TORCH_LN = dict(epsilon=1e-5, use_fast_variance=False)
+# the encoder and mixer layers are torch.nn.LayerNorm(d): torch's eps, two-pass variance
+_TORCH_LN = dict(epsilon=TORCH_LN_EPS, use_fast_variance=False)
 
 
 class EncoderLayer(nn.Module):
