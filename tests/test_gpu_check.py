@@ -44,3 +44,12 @@ def test_originals_say_why_they_did_not_run(monkeypatch, tmp_path):
     bad.chmod(0o755)
     res = gpu_check.original_records(str(bad), None, 1, ["pin_2048x1000"])
     assert res["records"] == [] and "failed: no torch here" in res["skipped"]["all"]
+
+
+def test_the_original_train_step_takes_the_ports_sizes():
+    from deviloc_jax.train.config import load_config
+    from deviloc_jax.train.step import pin_config
+
+    cfg = load_config("synthetic")          # what train/bench.py's train_step records run
+    assert torch_original.TRAIN_STEP_SIZES == (cfg.batch_size, cfg.topk, cfg.n_matches, cfg.max_obs,
+                                               pin_config(cfg).dim_feat)

@@ -11,22 +11,7 @@ import dataclasses
 
 import numpy as np
 
-from deviloc_jax.bench import Record, flops_of, time_call
-
-
-def _batch(B: int, V: int, N: int, No: int, C: int, seed: int = 0) -> dict:
-    rng = np.random.default_rng(seed)
-    K = np.array([[520.0, 0, 319.5], [0, 520, 239.5], [0, 0, 1]], np.float32)
-    T = np.eye(4, dtype=np.float32)
-    f = np.float32
-    return {"kq": rng.uniform(0, 479, (B, V, N, 2)).astype(f), "kr": rng.uniform(0, 479, (B, V, N, 2)).astype(f),
-            "kr_feats": rng.normal(size=(B, V, N, C)).astype(np.float16), "valid": np.ones((B, V, N), bool),
-            "obs_pts2d": rng.uniform(0, 479, (B, V, No, 2)).astype(f),
-            "obs_pts3d": rng.uniform([-3, -3, 4], [3, 3, 12], (B, V, No, 3)).astype(f),
-            "obs_feats": rng.normal(size=(B, V, No, C)).astype(np.float16), "obs_valid": np.ones((B, V, No), bool),
-            "K": np.broadcast_to(K, (B, V, 3, 3)).copy(), "T": np.broadcast_to(T, (B, V, 4, 4)).copy(),
-            "q_K": np.broadcast_to(K, (B, 3, 3)).copy(), "q_T": np.broadcast_to(T, (B, 4, 4)).copy(),
-            "q_depth": np.full((B, 480, 640), 8.0, np.float16)}
+from deviloc_jax.bench import Record, flops_of, time_call, train_batch
 
 
 def _train_step(precision: str, runs: int) -> Record:
@@ -34,7 +19,7 @@ def _train_step(precision: str, runs: int) -> Record:
     from .step import init_state, make_train_step, pin_config, put_batch
 
     cfg = dataclasses.replace(load_config("synthetic"), matmul_precision=precision)
-    batch = put_batch(_batch(cfg.batch_size, cfg.topk, cfg.n_matches, cfg.max_obs, pin_config(cfg).dim_feat), None)
+    batch = put_batch(train_batch(cfg.batch_size, cfg.topk, cfg.n_matches, cfg.max_obs, pin_config(cfg).dim_feat), None)
     fn = make_train_step(cfg, 86)
     state = [init_state(cfg, 86)]
     flops = flops_of(fn, state[0], batch)

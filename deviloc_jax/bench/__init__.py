@@ -60,6 +60,24 @@ def pin_inputs(nk: int, no: int, dim_feat: int, seed: int = 0) -> tuple:
             rng.normal(size=(nk, dim_feat)).astype(np.float32), np.ones(nk, bool), K, T)
 
 
+def train_batch(B: int, V: int, N: int, No: int, C: int, seed: int = 0) -> dict:
+    """Seeded numpy training batch (the train step's keys; the PyTorch side of `gpu-check` takes
+    the same): B queries x V views, N matches, No observed points, C feature width; features
+    and the query depth (constant 8, 480x640) in float16 as the feature cache stores them."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[520.0, 0, 319.5], [0, 520, 239.5], [0, 0, 1]], np.float32)
+    T = np.eye(4, dtype=np.float32)
+    f = np.float32
+    return {"kq": rng.uniform(0, 479, (B, V, N, 2)).astype(f), "kr": rng.uniform(0, 479, (B, V, N, 2)).astype(f),
+            "kr_feats": rng.normal(size=(B, V, N, C)).astype(np.float16), "valid": np.ones((B, V, N), bool),
+            "obs_pts2d": rng.uniform(0, 479, (B, V, No, 2)).astype(f),
+            "obs_pts3d": rng.uniform([-3, -3, 4], [3, 3, 12], (B, V, No, 3)).astype(f),
+            "obs_feats": rng.normal(size=(B, V, No, C)).astype(np.float16), "obs_valid": np.ones((B, V, No), bool),
+            "K": np.broadcast_to(K, (B, V, 3, 3)).copy(), "T": np.broadcast_to(T, (B, V, 4, 4)).copy(),
+            "q_K": np.broadcast_to(K, (B, 3, 3)).copy(), "q_T": np.broadcast_to(T, (B, 4, 4)).copy(),
+            "q_depth": np.full((B, 480, 640), 8.0, np.float16)}
+
+
 def _block(x):
     import jax
 
