@@ -70,7 +70,8 @@ def test_untrained_depth_prior_is_the_nearest_observed_point_rule():
     nearest = np.where(v["obs_valid"][None], d, np.inf).argmin(1)
     z = (np.asarray(k3) @ T[:3, :3].T + T[:3, 3])[:, 2]
     np.testing.assert_allclose(z, cam[nearest, 2], rtol=1e-5)
-    assert np.any(~v["obs_valid"][np.where(v["obs_valid"][None], np.inf, d).argmin(1)])  # some masked were nearer
+    nearest_masked = np.where(v["obs_valid"][None], np.inf, d).min(1)
+    assert np.any(nearest_masked < d[np.arange(40), nearest])      # a masked point was nearer for some
     assert np.all((np.asarray(conf) > 0) & (np.asarray(conf) < 1))
 
 
