@@ -24,6 +24,11 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("DEVILOC_CACHE") or Path.home() / ".cache" / "deviloc_jax")
 
 
+def default_datasets_dir() -> Path:
+    """The small shared real datasets: $DEVILOC_DATASETS, else ../shared/datasets beside the checkout."""
+    return Path(os.environ.get("DEVILOC_DATASETS") or Path(__file__).resolve().parents[2] / "shared" / "datasets")
+
+
 class UnsafeFileError(DevilocError, ValueError):
     """A data file holds something this package refuses to load, or cannot be read safely."""
 

@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import os
 import sys
 from pathlib import Path
 from deviloc_jax.errors import positive_int
@@ -292,8 +291,9 @@ def run(args) -> int:
     from deviloc_jax.models.xfeat import PRESETS, XFeatStarMatcher
     import dataclasses
 
-    root = Path(args.strecha or Path(os.environ.get("DEVILOC_DATASETS", Path(__file__).resolve().parents[2]
-                                                    / "shared" / "datasets")) / "strecha")
+    from deviloc_jax.io import default_datasets_dir
+
+    root = Path(args.strecha) if args.strecha else default_datasets_dir() / "strecha"
     if not root.is_dir():
         print(f"Strecha folder not found: {root}", file=sys.stderr)
         return 2

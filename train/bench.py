@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
-
 from deviloc_jax.bench import Record, flops_of, time_call, train_batch
 
 

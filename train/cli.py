@@ -37,11 +37,12 @@ def register(subparsers) -> None:
 
 
 def _datasets_root(arg: str | None) -> Path | None:
-    import os
+    from deviloc_jax.io import default_datasets_dir
 
     if arg == "none":
         return None
-    root = Path(arg or os.environ.get("DEVILOC_DATASETS") or Path(__file__).resolve().parents[2] / "shared" / "datasets")
+
+    root = Path(arg) if arg else default_datasets_dir()
     return root if root.is_dir() else None
 
 

@@ -172,7 +172,9 @@ def run(args) -> int:
     if args.live:
         from .live import LiveUnavailable, run_live, run_seeds
 
-        datasets = args.datasets or os.environ.get("DEVILOC_DATASETS") or DEFAULT_REFERENCE.parent / "datasets"
+        from deviloc_jax.io import default_datasets_dir
+
+        datasets = args.datasets or default_datasets_dir()
         try:
             results["live"] = (run_seeds(args.live, args.ckpt, args.seeds, datasets, args.xfeat_wheel, args.topicfm)
                                if args.seeds else run_live(args.live, args.ckpt))
