@@ -184,12 +184,38 @@ def reprojection_errors(pts2d, pts3d, camera, T) -> np.ndarray:
     return err
 
 
+def rank_correlation(a, b) -> float | None:
+    """Spearman's rank correlation of a [M] and b [M] (tied values share their mean rank;
+    infinite values rank last). None when M < 2 or either is constant."""
+    a, b = np.asarray(a, np.float64).ravel(), np.asarray(b, np.float64).ravel()
+    if len(a) != len(b):
+        raise ValueError(f"rank_correlation: {len(a)} values against {len(b)}")
+
+    def ranks(x):
+        _, inv, counts = np.unique(x, return_inverse=True, return_counts=True)
+        ends = np.cumsum(counts)
+        return ((ends - counts + ends - 1) / 2)[inv]
+
+    if len(a) < 2:
+        return None
+    ra, rb = ranks(a), ranks(b)
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    den = np.sqrt(np.sum(ra * ra) * np.sum(rb * rb))
+    return float(np.sum(ra * rb) / den) if den > 0 else None
+
+
+CONF_QUANTILES = 5
+
+
 def lifting_report(kind, conf, err) -> dict:
     """How far each kind of lifted match lands from its query keypoint under the true pose.
 
     kind: [M] int (lifting.OBSERVED / TRIANGULATED / INFERRED); conf: [M]; err: [M] px.
     Returns {kind name: {n, median_px, within_2px, within_8px}, "inferred_by_conf": [{conf,
-    n, median_px}, ...] over CONF_BINS}: does PIN's confidence rank its errors?
+    n, median_px}, ...] over CONF_BINS, "inferred_by_quantile": the same over CONF_QUANTILES
+    equal-count confidence bins (lowest first), "inferred_rank_corr": Spearman's correlation of
+    PIN's confidence with its error}: does PIN's confidence rank its errors (then the medians
+    fall from bin to bin and the correlation is negative)?
     """
     from .lifting import INFERRED, KIND_NAMES
 
@@ -207,6 +233,12 @@ def lifting_report(kind, conf, err) -> dict:
                                 stats(inf & (conf >= lo) & ((conf < hi) | (hi == 1.0) & (conf <= hi))).items()
                                 if k in ("n", "median_px")}}
                                for lo, hi in zip(CONF_BINS[:-1], CONF_BINS[1:])]
+    order = np.argsort(conf[inf], kind="stable")
+    c, e = conf[inf][order], err[inf][order]
+    out["inferred_by_quantile"] = [
+        {"conf": f"{cq[0]:.3f}-{cq[-1]:.3f}", "n": len(cq), "median_px": float(np.median(eq))}
+        for cq, eq in zip(np.array_split(c, CONF_QUANTILES), np.array_split(e, CONF_QUANTILES)) if len(cq)]
+    out["inferred_rank_corr"] = rank_correlation(c, e)
     return out
 
 
@@ -222,6 +254,11 @@ def format_lifting(rep: dict) -> str:
     if bins:
         lines.append("  inferred by confidence: " + ", ".join(f"{b['conf']}: {b['median_px']:.1f} px (n {b['n']})"
                                                              for b in bins))
+    if rep.get("inferred_by_quantile"):
+        corr = rep["inferred_rank_corr"]
+        lines.append(f"  inferred by confidence {CONF_QUANTILES}-quantile (lowest first): "
+                     + ", ".join(f"{b['median_px']:.1f}" for b in rep["inferred_by_quantile"])
+                     + f" px; rank correlation {'n/a' if corr is None else f'{corr:+.3f}'}")
     return "\n".join(lines)
 
 

@@ -152,9 +152,27 @@ def test_lifting_report_and_reprojection_errors():
     bins = {b["conf"]: (b["n"], b["median_px"]) for b in rep["inferred_by_conf"]}
     assert bins["0.0-0.1"] == (1, 30.0) and bins["0.1-0.3"] == (2, 15.0) and bins["0.9-1.0"] == (2, 1.75)
     assert bins["0.5-0.7"] == (0, None)
+    # five equal-count bins of one point each, lowest confidence first (ties keep input order)
+    assert [(b["conf"], b["n"], b["median_px"]) for b in rep["inferred_by_quantile"]] == [
+        ("0.050-0.050", 1, 30.0), ("0.200-0.200", 1, 10.0), ("0.200-0.200", 1, 20.0), ("0.950-0.950", 1, 2.5),
+        ("1.000-1.000", 1, 1.0)]
+    assert rep["inferred_rank_corr"] == pytest.approx(-9.5 / np.sqrt(95.0), abs=1e-12)   # by hand, ties averaged
     text = format_lifting(rep)
     assert "  observed           2  median    2.00  <2 px  50.0%  <8 px 100.0%" in text
     assert "0.1-0.3: 15.0 px (n 2)" in text and "0.5-0.7" not in text
+    assert "5-quantile (lowest first): 30.0, 10.0, 20.0, 2.5, 1.0 px; rank correlation -0.975" in text
+
+
+def test_rank_correlation():
+    from deviloc_jax.metrics import rank_correlation
+
+    a = np.array([0.3, 0.1, 0.2, 0.9])
+    assert rank_correlation(a, a ** 3) == pytest.approx(1.0) and rank_correlation(a, -a) == pytest.approx(-1.0)
+    # ranks [1.5, 0, 1.5, 3] and [1, 0, 2, 3] (an infinite error ranks last): 4.5 / sqrt(4.5 * 5) by hand
+    assert rank_correlation([2, 1, 2, 5], [1.0, 0.0, 2.0, np.inf]) == pytest.approx(4.5 / np.sqrt(4.5 * 5.0))
+    assert rank_correlation([1, 1, 1], [1, 2, 3]) is None and rank_correlation([1], [2]) is None
+    with pytest.raises(ValueError, match="3 values against 2"):
+        rank_correlation([1, 2, 3], [1, 2])
 
 
 def test_stage_seconds_and_report_timings():
