@@ -2,6 +2,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from deviloc_jax.crosscheck.core import check_loss
 from deviloc_jax.loss import deviloc_loss, query_loss_terms
@@ -192,3 +193,21 @@ def test_confidence_exactly_at_the_observed_threshold_is_not_supervised():
     q[2][3:5] = np.nextafter(thr, np.float32(0))
     _, _, m = _terms(*(np.asarray(a, np.float32)[None] for a in q))
     assert int(m[0]) == 57
+
+
+def test_confidence_label_radius():
+    """Points projecting 3 px from their keypoints: label 1 for radii 8 (upstream) and 3.5 px, 0 for
+    2.5 and 2 px; the BCE term is then -log(c) or -log(1 - c)."""
+    K = np.array([[100.0, 0, 32], [0, 100, 32], [0, 0, 1]], np.float32)
+    uv = np.stack(np.meshgrid(np.arange(8, 56, 6.0), np.arange(8, 56, 6.0)), -1).reshape(-1, 2).astype(np.float32)
+    z = 2.0
+    pts3d = np.concatenate([(uv + [3.0, 0.0] - 32) / 100 * z, np.full((len(uv), 1), z)], 1).astype(np.float32)
+    conf = np.full(len(uv), 0.3, np.float32)
+    args = (uv, pts3d, conf, np.ones(len(uv), bool), np.full((64, 64), z, np.float32), K, np.eye(4, dtype=np.float32))
+    terms = jax.jit(query_loss_terms, static_argnames="label_px")
+    bce = {r: float(terms(*args, label_px=r)[1]) for r in (8.0, 3.5, 2.5, 2.0)}
+    assert bce[8.0] == pytest.approx(-np.log(0.3), rel=1e-5) and bce[3.5] == pytest.approx(-np.log(0.3), rel=1e-5)
+    assert bce[2.5] == pytest.approx(-np.log(0.7), rel=1e-5) and bce[2.0] == pytest.approx(-np.log(0.7), rel=1e-5)
+    assert float(jax.jit(query_loss_terms)(*args)[1]) == pytest.approx(bce[8.0])        # default: upstream's 8 px
+    batched = [a[None] for a in args]
+    assert float(_loss(*batched, 1.0, 2.0)) == pytest.approx(0.5 * bce[2.0] + float(query_loss_terms(*args)[0]), rel=1e-5)

@@ -384,8 +384,9 @@ def test_padding_values_never_change_the_loss(cache, fixed_batch_run):
         pad = ~noisy[mask]
         noisy[key][pad] = rng.uniform(-500, 500, noisy[key][pad].shape).astype(noisy[key].dtype)
     pin_cfg = step.pin_config(TINY)
-    clean = float(_loss(state.params, step.put_batch(b, None), pin_cfg=pin_cfg, qt_size=TINY.qt_size))
-    dirty = float(_loss(state.params, step.put_batch(noisy, None), pin_cfg=pin_cfg, qt_size=TINY.qt_size))
+    kw = dict(pin_cfg=pin_cfg, qt_size=TINY.qt_size, label_px=TINY.conf_label_px)
+    clean = float(_loss(state.params, step.put_batch(b, None), **kw))
+    dirty = float(_loss(state.params, step.put_batch(noisy, None), **kw))
     assert np.isfinite(clean) and clean == dirty
 
 
@@ -398,6 +399,26 @@ def test_fit_on_megadepth_layout(tmp_path, datasets):
     out = fit(cfg, tmp_path / "run", None, progress=False)
     assert out["step"] == 2 and out["n_queries"] == 2 and np.isfinite(out["loss"])
     assert (tmp_path / "run" / "pin_final" / "config.json").exists()
+
+
+def test_training_only_the_confidence_head(cache, fixed_batch_run):
+    """train_params="conf": two steps move the confidence head and leave every other parameter
+    bit-identical; the label radius reaches the loss (another radius, another loss)."""
+    _, files = cache
+    cfg = dataclasses.replace(TINY, train_params="conf", conf_label_px=2.0)
+    b = data.Batches(files, cfg.batch_size, cfg.topk, True, cfg.seed)
+    fn = step.make_train_step(cfg, b.steps_per_epoch)
+    state = step.init_state(cfg, b.steps_per_epoch)
+    before = jax.tree_util.tree_map(lambda x: np.array(x, copy=True), state.params)
+    batch = step.put_batch(b.batch(0, 0), None)
+    for _ in range(2):
+        state, m = fn(state, batch)
+    assert float(m["loss"]) != fixed_batch_run[0][1]          # TINY's 2nd loss: 8 px labels, all params
+    moved = {k for k, v in before.items() if any(not np.array_equal(x, y) for x, y in zip(
+        jax.tree_util.tree_leaves(v), jax.tree_util.tree_leaves(state.params[k])))}
+    assert moved == {step.CONF_HEAD}
+    with pytest.raises(ValueError, match="train_params must be one of"):
+        TrainConfig(train_params="depth")
 
 
 def test_observed_dropout_fixed_and_per_view_rates():

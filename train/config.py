@@ -17,6 +17,9 @@ Presets:
              poses, plus the 7-Scenes frames; validation on instant-ngp's fox and the
              MegaDepth pair (scenes never trained on). XFeat* features, SIFT maps from the
              poses as observed points, images at 640 px.
+  real-prior the depth-prior PIN (`xfeat-prior`) on the real data, observed points dropped at
+             per-view rates up to 95 %; real-prior-conf then retrains only its confidence
+             head (`--init` the real-prior weights) with 2 px labels.
   tiny       a smoke run for tests: 2 small synthetic scenes, oracle matches, a few steps.
 """
 from __future__ import annotations
@@ -25,6 +28,9 @@ import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
+
+
+TRAIN_PARAMS = ("all", "conf")
 
 
 @dataclass(frozen=True)
@@ -65,6 +71,10 @@ class TrainConfig:
       obs_dropout: augmentation, each observed point is dropped with this probability.
       obs_dropout_max: if above obs_dropout, each reference view draws its drop probability
         uniformly from [obs_dropout, obs_dropout_max] (maps of every density, `--map-fraction`).
+      conf_label_px: a lifted point's confidence label is 1 when it projects within this many
+        pixels of its query keypoint (upstream 8).
+      train_params: "all", or "conf" to train only PIN's confidence head (`--init` weights'
+        points stay exactly as they are).
     Bookkeeping
       val_every / ckpt_every / log_every (steps), keep_checkpoints, ransac (PnP inlier px).
     """
@@ -108,6 +118,8 @@ class TrainConfig:
     keep_checkpoints: int = 3
     ransac: float = 8.0
     pin_overrides: tuple[tuple[str, int], ...] = ()
+    conf_label_px: float = 8.0
+    train_params: str = "all"
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -121,11 +133,14 @@ class TrainConfig:
             if not ok:
                 raise ValueError(f"training config {f.name!r} must be {want.__name__}, got {value!r}")
         positive = ("topk", "n_matches", "max_obs", "image_size", "batch_size", "epochs", "val_every",
-                    "ckpt_every", "log_every", "keep_checkpoints", "lr", "qt_size", "ransac")
+                    "ckpt_every", "log_every", "keep_checkpoints", "lr", "qt_size", "ransac", "conf_label_px")
         bad = [k for k in positive if not getattr(self, k) > 0]
         if bad or not (0 <= self.obs_dropout < 1 and 0 <= self.obs_dropout_max < 1) or (self.max_steps is not None and self.max_steps < 0):
             raise ValueError(f"training config: {bad or ['obs_dropout or max_steps']} out of range "
                              f"(positive numbers; obs_dropout, obs_dropout_max in [0, 1); max_steps >= 0)")
+
+        if self.train_params not in TRAIN_PARAMS:
+            raise ValueError(f"training config train_params must be one of {TRAIN_PARAMS}, got {self.train_params!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -168,6 +183,11 @@ PRESETS: dict[str, TrainConfig] = {
     "real": _REAL,
     # real with the depth-prior PIN and maps of every density; fewer epochs: the prior starts close
     "real-prior": dataclasses.replace(_REAL, epochs=8, lr_milestones=(5, 7), obs_dropout_max=0.95, pin="xfeat-prior"),
+    # real-prior's confidence head retrained from its weights (`--init`) with labels at 2 px,
+    # the median error of real-prior's points on its own training queries (8 px labels all but
+    # every point 1: a confidence that does not rank)
+    "real-prior-conf": dataclasses.replace(_REAL, epochs=4, lr=1e-3, lr_milestones=(3,), obs_dropout_max=0.95,
+                                           pin="xfeat-prior", train_params="conf", conf_label_px=2.0),
     "tiny": TrainConfig(
         matcher="oracle", n_scenes=2, n_val_scenes=1, scene_views=(5, 3), image_hw=(96, 128),
         depth_hw=(96, 128), real_sources=(), n_matches=96, max_obs=64, min_obs=8, batch_size=2, epochs=2,

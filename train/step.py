@@ -25,12 +25,13 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from deviloc_jax.loss import query_loss_terms
+from deviloc_jax.loss import LABEL_PX, query_loss_terms
 from deviloc_jax.lifting import infer_2d3d
 from deviloc_jax.models.pin import PRESETS as PIN_PRESETS, PINConfig, init_params
 
 from .config import TrainConfig
 
+CONF_HEAD = "out_conf"        # the PIN module train_params="conf" trains
 BATCH_KEYS = ("kq", "kr", "kr_feats", "valid", "obs_pts2d", "obs_pts3d", "obs_feats", "obs_valid", "K", "T",
               "q_K", "q_T", "q_depth")
 
@@ -58,10 +59,18 @@ def lr_schedule(cfg: TrainConfig, steps_per_epoch: int) -> optax.Schedule:
 
 
 def make_optimizer(cfg: TrainConfig, steps_per_epoch: int) -> optax.GradientTransformation:
-    """Clip to global norm, then AdamW with the epoch-milestone step decay."""
-    return optax.chain(optax.clip_by_global_norm(cfg.grad_clip),
-                       optax.adamw(lr_schedule(cfg, steps_per_epoch), b1=0.9, b2=0.999, eps=1e-8,
-                                   weight_decay=cfg.weight_decay))
+    """Clip to global norm, then AdamW with the epoch-milestone step decay; with
+    train_params "conf" every parameter outside the confidence head gets a zero update."""
+    tx = optax.chain(optax.clip_by_global_norm(cfg.grad_clip),
+                     optax.adamw(lr_schedule(cfg, steps_per_epoch), b1=0.9, b2=0.999, eps=1e-8,
+                                 weight_decay=cfg.weight_decay))
+    if cfg.train_params == "all":
+        return tx
+
+    def labels(params):
+        return {k: jax.tree_util.tree_map(lambda _: "train" if k == CONF_HEAD else "frozen", v)
+                for k, v in params.items()}
+    return optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
 
 
 def init_state(cfg: TrainConfig, steps_per_epoch: int, key=None) -> TrainState:
@@ -74,8 +83,9 @@ def init_state(cfg: TrainConfig, steps_per_epoch: int, key=None) -> TrainState:
     return TrainState(params, opt_state, jnp.zeros((), jnp.int32), jax.random.key_data(k_run))
 
 
-def query_terms(params, pin_cfg: PINConfig, b: dict, qt_size: float):
-    """Loss terms of one query (no batch axis): CPA over all V*N matches, training mode.
+def query_terms(params, pin_cfg: PINConfig, b: dict, qt_size: float, label_px: float = LABEL_PX):
+    """Loss terms of one query (no batch axis): CPA over all V*N matches, training mode;
+    label_px: the confidence label radius (loss.query_loss_terms).
 
     Returns (point [], bce [], n_supervised [], n_cells []).
     """
@@ -86,13 +96,14 @@ def query_terms(params, pin_cfg: PINConfig, b: dict, qt_size: float):
                      view_batching="vmap")   # lax.map measured slower under grad, CPU included (docs/benchmarks.md)
     m = out.merged
     point, bce, n = query_loss_terms(m.pts2d, m.pts3d, m.conf, m.valid, b["q_depth"].astype(jnp.float32),
-                                     b["q_K"], b["q_T"])
+                                     b["q_K"], b["q_T"], label_px)
     return point, bce, n, m.n_cells
 
 
-def batch_loss(params, batch: dict, pin_cfg: PINConfig, qt_size: float, weight_loss: float = 1.0):
+def batch_loss(params, batch: dict, pin_cfg: PINConfig, qt_size: float, weight_loss: float = 1.0,
+               label_px: float = LABEL_PX):
     """Upstream DevilocLoss of a batch: weight * mean_b(point + 0.5 * bce). Returns (loss, aux)."""
-    point, bce, n, cells = jax.vmap(lambda b: query_terms(params, pin_cfg, b, qt_size))(batch)
+    point, bce, n, cells = jax.vmap(lambda b: query_terms(params, pin_cfg, b, qt_size, label_px))(batch)
     loss = weight_loss * jnp.mean(point + 0.5 * bce)
     return loss, {"point": jnp.mean(point), "bce": jnp.mean(bce), "n_supervised": jnp.mean(n.astype(jnp.float32)),
                   "n_cells": jnp.mean(cells.astype(jnp.float32))}
@@ -114,8 +125,15 @@ def drop_observed(batch: dict, key, rate: float, rate_max: float = 0.0) -> dict:
 def _step(state: TrainState, batch: dict, *, cfg: TrainConfig, pin_cfg: PINConfig, steps_per_epoch: int):
     key, sub = jax.random.split(jax.random.wrap_key_data(state.rng))
     batch = drop_observed(batch, sub, cfg.obs_dropout, cfg.obs_dropout_max)
+    def loss_fn(trained):
+        params = state.params | trained
+        return batch_loss(params, batch, pin_cfg, cfg.qt_size, label_px=cfg.conf_label_px)
+
+    # differentiating only what is trained lets XLA drop the frozen trunk's backward pass
+    trained = {CONF_HEAD: state.params[CONF_HEAD]} if cfg.train_params == "conf" else state.params
     with jax.default_matmul_precision(cfg.matmul_precision):
-        (loss, aux), grads = jax.value_and_grad(batch_loss, has_aux=True)(state.params, batch, pin_cfg, cfg.qt_size)
+        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(trained)
+    grads = jax.tree_util.tree_map(jnp.zeros_like, state.params) | grads
     tx = make_optimizer(cfg, steps_per_epoch)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
@@ -131,7 +149,7 @@ def data_mesh(devices=None) -> Mesh:
 
 
 _STEP_FIELDS = ("pin", "pin_overrides", "lr", "weight_decay", "lr_milestones", "lr_gamma", "grad_clip", "qt_size",
-                "matmul_precision", "obs_dropout", "obs_dropout_max")
+                "matmul_precision", "obs_dropout", "obs_dropout_max", "conf_label_px", "train_params")
 
 
 def make_train_step(cfg: TrainConfig, steps_per_epoch: int, mesh: Mesh | None = None):

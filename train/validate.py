@@ -14,7 +14,7 @@ import numpy as np
 
 from deviloc_jax.cpa import valid_cells
 from deviloc_jax.cameras import Camera
-from deviloc_jax.metrics import direction_error_deg, pose_auc, pose_error, rotation_error_deg
+from deviloc_jax.metrics import direction_error_deg, pose_auc, pose_error, rank_correlation, rotation_error_deg
 from deviloc_jax.lifting import infer_2d3d
 from deviloc_jax.pnp import PnPError, PnPOptions, estimate_pose
 from deviloc_jax.xla_options import jit as xla_jit
@@ -40,30 +40,37 @@ def _infer(params, b, *, pin_cfg, qt_size, conf_thr):
                       b["T"], qt_size=qt_size, conf_thr=conf_thr, max_cells=V * N).merged
 
 
-@xla_jit(preset="attention", static_argnames=("pin_cfg", "qt_size"))
-def _loss(params, batch, *, pin_cfg, qt_size):
-    return batch_loss(params, batch, pin_cfg, qt_size)[0]
+@xla_jit(preset="attention", static_argnames=("pin_cfg", "qt_size", "label_px"))
+def _loss(params, batch, *, pin_cfg, qt_size, label_px):
+    return batch_loss(params, batch, pin_cfg, qt_size, label_px=label_px)[0]
 
 
 def validate(params, cfg: TrainConfig, files: list[Path]) -> dict:
     """Loss and pose metrics over cached validation samples (first topk references each).
 
     Returns {"loss", "auc@2", "auc@5", "auc@10", "median_R_deg", "median_t_deg",
-    "median_center_err", "pnp_failures", "n_queries", "n_matches"}.
+    "median_center_err", "pnp_failures", "n_queries", "n_matches", "conf_rank_corr"}; the last
+    is Spearman's correlation of CPA's confidence with the reprojection error (px, true pose) of
+    its inferred points (negative: the confidence ranks the errors).
     """
     pin_cfg = pin_config(cfg)
     options = PnPOptions(ransac=cfg.ransac)
     losses, errs, rot, trans, centre, n_matches, fails = [], [], [], [], [], [], 0
+    inf_conf, inf_err = [], []
     for f in files:
         s = select_refs(load_sample(f), cfg.topk, None)
         b = {k: jnp.asarray(v) for k, v in s.items()}
-        losses.append(float(_loss(params, {k: v[None] for k, v in b.items()}, pin_cfg=pin_cfg, qt_size=cfg.qt_size)))
-        p2, p3, _ = valid_cells(_infer(params, b, pin_cfg=pin_cfg, qt_size=cfg.qt_size, conf_thr=cfg.conf_thr))
+        losses.append(float(_loss(params, {k: v[None] for k, v in b.items()}, pin_cfg=pin_cfg, qt_size=cfg.qt_size,
+                                  label_px=cfg.conf_label_px)))
+        p2, p3, conf = valid_cells(_infer(params, b, pin_cfg=pin_cfg, qt_size=cfg.qt_size, conf_thr=cfg.conf_thr))
         n_matches.append(len(p2))
         K = s["q_K"].astype(np.float64).copy()
+        T_gt = s["q_T"].astype(np.float64)
+        inferred = conf < 1 - 1e-3                        # observed points carry confidence 1
+        inf_conf.append(conf[inferred])
+        inf_err.append(_pixel_errors(p2[inferred], p3[inferred], K, T_gt))
         K[:2, 2] += 0.5                                   # matcher pixels -> COLMAP convention
         H, W = s["q_depth"].shape
-        T_gt = s["q_T"].astype(np.float64)
         try:
             T = estimate_pose(p2, p3, Camera.pinhole(K, W, H), options).T
         except PnPError:
@@ -75,4 +82,13 @@ def validate(params, cfg: TrainConfig, files: list[Path]) -> dict:
         centre.append(pose_error(T, T_gt)[0])
     return {"loss": float(np.mean(losses)), **pose_auc(errs, AUC_THRESHOLDS), "median_R_deg": float(np.median(rot)),
             "median_t_deg": float(np.median(trans)), "median_center_err": float(np.median(centre)),
-            "pnp_failures": fails, "n_queries": len(files), "n_matches": float(np.mean(n_matches))}
+            "pnp_failures": fails, "n_queries": len(files), "n_matches": float(np.mean(n_matches)),
+            "conf_rank_corr": rank_correlation(np.concatenate(inf_conf), np.concatenate(inf_err))}
+
+
+def _pixel_errors(pts2d, pts3d, K, T) -> np.ndarray:
+    """[M] px between pts2d [M, 2] and pts3d [M, 3] projected with K, world-to-camera T (inf behind)."""
+    cam = pts3d.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    z = cam[:, 2]
+    uv = cam[:, :2] / np.where(z > 1e-9, z, 1.0)[:, None] * K[[0, 1], [0, 1]] + K[:2, 2]
+    return np.where(z > 1e-9, np.linalg.norm(uv - pts2d, axis=1), np.inf)
