@@ -75,6 +75,15 @@ def test_compare_f64_bounds_the_port_by_the_originals_own_float32_error():
     assert not compare_f64("f", "q", exact[:5], orig32, exact).passed
     assert not compare_f64("f", "q", np.full(101, np.nan), orig32, exact).passed
     assert compare_f64("f", "q", np.zeros(3), np.zeros(3), np.zeros(3)).passed
+    # "rms": one element far off among 100 exact ones counts as its share of the mean square
+    spike = exact.copy()
+    spike[50] += 3e-4                                     # rms 3e-5: within 4x the original's 1e-5 rms
+    assert not compare_f64("f", "q", spike, orig32, exact).passed
+    rms = compare_f64("f", "q", spike, orig32, exact, statistic="rms")
+    assert rms.passed and np.isclose(rms.max_abs_err, 3e-4 / np.sqrt(101)) and ", rms" in rms.note
+    assert np.isclose(rms.atol, 4 * 1e-5 * np.sqrt(100 / 101))       # exact[50] = 0: sign 0, no error there
+    with pytest.raises(ValueError, match="statistic"):
+        compare_f64("f", "q", exact, orig32, exact, statistic="mean")
 
 
 def test_seed_summary_takes_the_worst_seed():

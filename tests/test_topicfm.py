@@ -1,6 +1,8 @@
 """TopicFM port: weights, golden fixtures, static-shape selection, padding masks, no retracing."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -87,6 +89,25 @@ def test_crosscheck_fixture(reference, checker):
     failed = [c for c in checks if not c.passed]
     assert not failed, failed
     assert len(checks) >= 7
+
+
+BORDER_FIXTURE = Path(__file__).parent / "data" / "topicfm_border.npz"
+
+
+def test_border_fixture(reference):
+    """tests/data/topicfm_border.npz, written by the original (`deviloc-jax crosscheck --topicfm DIR
+    --ckpt deviloc_random.ckpt --write-border-fixture FILE`): a texture and itself shifted, so that
+    matches sit in the first row or column of cells, whose fine windows (5x5 at stride 2, padded)
+    reach past the image in both images. The port matches it like topicfm_pair.npz."""
+    from deviloc_jax.crosscheck import topicfm as cc
+
+    d = np.load(BORDER_FIXTURE)
+    past = [int(np.sum(d[k].min(1) == 0)) for k in ("mkpts0_c", "mkpts1_c")]
+    assert min(past) >= 10, past
+    checks = cc.check_pair(reference, BORDER_FIXTURE)
+    failed = [c for c in checks if not c.passed]
+    assert not failed, failed
+    assert {"mkpts0_f", "mkpts1_f", "mconf"} <= {c.quantity for c in checks}
 
 
 # --------------------------------------------------------------------------- static shapes

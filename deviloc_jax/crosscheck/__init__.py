@@ -66,15 +66,20 @@ F64_FACTOR = 4.0      # the port may be this many times as far from float64 as t
 F32_FLOOR = 2.0 ** -24  # relative error floor of one float32 rounding (an original exact by luck)
 
 
-def compare_f64(fixture: str, quantity: str, got, want32, want64, factor: float = F64_FACTOR) -> Check:
+def compare_f64(fixture: str, quantity: str, got, want32, want64, factor: float = F64_FACTOR,
+                statistic: str = "max") -> Check:
     """Port float32 output against the original run in float32 and in float64 on the same inputs.
 
     With scale = max |want64|, e_orig = max |want32 - want64| / scale (the original's own float32
     error) and e_port = max |got - want64| / scale, the check passes when
     e_port <= factor * max(e_orig, F32_FLOOR): the port is as close to the exact result as the
-    original is. Check.atol is that bound in absolute units; the note gives both errors and the
-    margin (bound / e_port).
+    original is. statistic "rms" takes both errors as root mean squares over the elements
+    instead of maxima (for quantities whose float32 error is chaotic element by element, where
+    the maximum over a few elements is one draw of a heavy tail). Check.atol is the bound in
+    absolute units; the note gives both errors and the margin (bound / e_port).
     """
+    if statistic not in ("max", "rms"):
+        raise ValueError(f"statistic must be 'max' or 'rms', got {statistic!r}")
     got, w32, w64 = (np.asarray(a, np.float64) for a in (got, want32, want64))
     if not (got.shape == w32.shape == w64.shape):
         return Check(fixture, quantity, float("inf"), float("inf"), 0.0, 0.0, False,
@@ -83,13 +88,17 @@ def compare_f64(fixture: str, quantity: str, got, want32, want64, factor: float 
     if scale == 0.0:
         ok = bool(np.all(got == 0))
         return Check(fixture, quantity, float(np.abs(got).max(initial=0)), 0.0, 0.0, 0.0, ok, "all-zero reference")
-    e_orig = float(np.abs(w32 - w64).max()) / scale
-    e_port = float(np.abs(got - w64).max()) / scale
+
+    def err(a):
+        d = np.abs(a - w64)
+        return float(d.max() if statistic == "max" else np.sqrt(np.mean(d * d))) / scale
+
+    e_orig, e_port = err(w32), err(got)
     bound = factor * max(e_orig, F32_FLOOR)
     ok = bool(np.isfinite(got).all() and e_port <= bound)
     return Check(fixture, quantity, e_port * scale, e_port, bound * scale, 0.0, ok,
-                 f"vs float64 (scale {scale:.3g}): original f32 {e_orig:.2e}, port {e_port:.2e}, "
-                 f"margin {bound / max(e_port, 1e-300):.2f}x")
+                 f"vs float64 (scale {scale:.3g}{', rms' if statistic == 'rms' else ''}): original f32 "
+                 f"{e_orig:.2e}, port {e_port:.2e}, margin {bound / max(e_port, 1e-300):.2f}x")
 
 
 def compare_exact(fixture: str, quantity: str, got, want, note: str = "") -> Check:
@@ -155,6 +164,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--topicfm", default=None, metavar="TOPICFM_DIR",
                    help="with --seeds: a TruongKhang/TopicFM checkout (TopicFM's original; needs kornia<=0.7, "
                         "einops, loguru; weights from --ckpt, config from configs.json beside it)")
+    p.add_argument("--topicfm-fixture", action="append", default=None, metavar="FILE",
+                   help="with --topicfm: also compare on the inputs of this topicfm_pair-format fixture "
+                        "(repeatable; default: the reference folder's topicfm_pair.npz)")
+    p.add_argument("--write-border-fixture", default=None, metavar="FILE",
+                   help="with --topicfm and --ckpt: write the TopicFM border fixture (topicfm_pair format: the "
+                        "original on a seeded texture and itself shifted, matches on the image border) and exit")
     p.add_argument("--datasets", default=None,
                    help="with --seeds: images to draw from (default $DEVILOC_DATASETS or ../shared/datasets)")
     p.set_defaults(func=run)
@@ -162,6 +177,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args) -> int:
     ref = reference_dir(args.reference)
+    if args.write_border_fixture:
+        return _write_border_fixture(args)
     if args.live and not args.ckpt:
         print("--live needs --ckpt FILE (the weights to run both implementations with)", file=sys.stderr)
         return 2
@@ -176,8 +193,9 @@ def run(args) -> int:
 
         datasets = args.datasets or default_datasets_dir()
         try:
-            results["live"] = (run_seeds(args.live, args.ckpt, args.seeds, datasets, args.xfeat_wheel, args.topicfm)
-                               if args.seeds else run_live(args.live, args.ckpt))
+            fixtures = args.topicfm_fixture or [f for f in [ref / "topicfm_pair.npz"] if f.is_file()]
+            results["live"] = (run_seeds(args.live, args.ckpt, args.seeds, datasets, args.xfeat_wheel, args.topicfm,
+                                         fixtures) if args.seeds else run_live(args.live, args.ckpt))
         except LiveUnavailable as e:
             print(f"--live: {e}", file=sys.stderr)
             return 2
@@ -198,3 +216,29 @@ def run(args) -> int:
         Path(args.json).write_text(json.dumps(doc, indent=1))
     print("all checks passed" if passed else "SOME CHECKS FAILED")
     return 0 if passed else 1
+
+
+def _write_border_fixture(args) -> int:
+    from deviloc_jax.checkpoint import load_torch_checkpoint, state_dict_from_checkpoint
+    from deviloc_jax.io import atomic_savez
+
+    from .live import LiveUnavailable, border_fixture, import_topicfm
+
+    if not (args.topicfm and args.ckpt):
+        print("--write-border-fixture needs --topicfm DIR and --ckpt FILE (configs.json beside it)", file=sys.stderr)
+        return 2
+    cfg_file = Path(args.ckpt).with_name("configs.json")
+    try:
+        import torch
+
+        TopicFM = import_topicfm(args.topicfm)
+        if not cfg_file.is_file():
+            raise LiveUnavailable(f"TopicFM's config is read from {cfg_file}")
+    except (ImportError, LiveUnavailable) as e:
+        print(f"--write-border-fixture: {e}", file=sys.stderr)
+        return 2
+    sd = state_dict_from_checkpoint(load_torch_checkpoint(args.ckpt), ("model.matcher.", "matcher."))
+    d = border_fixture(torch, TopicFM, json.loads(cfg_file.read_text())["topicfm_config"], sd)
+    atomic_savez(Path(args.write_border_fixture), **d)
+    print(f"wrote {args.write_border_fixture}: {len(d['mconf'])} matches")
+    return 0

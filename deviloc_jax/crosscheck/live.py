@@ -349,18 +349,8 @@ def _grey(path: Path, hw=(480, 640)) -> np.ndarray:
 def topicfm_seed(torch, TopicFM, cfg: dict, sd: dict, seed: int, images: list[Path]) -> list[Check]:
     """TopicFM on a pair of dataset images drawn by `seed` (odd seeds: an image and itself shifted
     by 2-6 px, so that many matches sit on the border and their fine windows reach past it), weights
-    perturbed by `seed`, thr 1e-4 and border_rm 0 as the topicfm_pair fixture: port float32 against
-    the original in float32 and float64. Continuous maps with `compare_f64`; coarse matches as a
-    set (the port may differ from float64 in at most 4x as many cells as the float32 original,
-    plus one: cells at the threshold or with tied row maxima flip under rounding); fine keypoints
-    and mconf with `compare_f64` on the coarse matches all three share, and again on those whose
-    fine window reaches past the image."""
+    perturbed by `seed`: `topicfm_pair_checks`."""
     import cv2
-    import jax
-
-    from deviloc_jax.crosscheck import compare_f64
-    from deviloc_jax.models.topicfm import TopicFM as PortTopicFM
-    from deviloc_jax.models.topicfm import TopicFMConfig, TopicFMMatcher, params_from_checkpoint
 
     rng = np.random.default_rng(seed)
     sd = _perturbed(sd, rng, rel=0.05)
@@ -374,7 +364,25 @@ def topicfm_seed(torch, TopicFM, cfg: dict, sd: dict, seed: int, images: list[Pa
         b = images[rng.integers(len(images))]
         g1 = _grey(b)
         what = f"{a.parent.name}/{a.name} - {b.parent.name}/{b.name}"
-    fx = f"live seed {seed} topicfm {what}"
+    return topicfm_pair_checks(torch, TopicFM, cfg, sd, g0, g1, f"live seed {seed} topicfm {what}")
+
+
+def topicfm_pair_checks(torch, TopicFM, cfg: dict, sd: dict, g0: np.ndarray, g1: np.ndarray, fx: str,
+                        scale=(1.0, 1.0)) -> list[Check]:
+    """TopicFM on the grey pair g0, g1 [H, W] with the weights sd, thr 1e-4 and border_rm 0 as the
+    topicfm_pair fixture, scale (x, y) = original / given size: port float32 against the original
+    in float32 and float64. Continuous maps (backbone, TopicFormer, dual-softmax row and column
+    maxima) with `compare_f64`; coarse matches as a set (the port may differ from float64 in at
+    most 4x as many cells as the float32 original, plus one: cells at the threshold or with tied
+    row maxima flip under rounding); the fine stage on its own (`_fine_stage_checks`); fine
+    keypoints (root mean square) and mconf (maximum) with `compare_f64` on the coarse matches all
+    three share, and again on those whose fine window reaches past the image."""
+    import jax
+
+    from deviloc_jax.crosscheck import compare_f64
+    from deviloc_jax.models.topicfm import TopicFM as PortTopicFM
+    from deviloc_jax.models.topicfm import TopicFMConfig, TopicFMMatcher, params_from_checkpoint
+
     cfg = copy.deepcopy(cfg)
     cfg["match_coarse"].update(thr=1e-4, border_rm=0)
 
@@ -385,13 +393,19 @@ def topicfm_seed(torch, TopicFM, cfg: dict, sd: dict, seed: int, images: list[Pa
         caught = {}
         net.backbone.register_forward_hook(lambda m, i, o: caught.setdefault("backbone", o))
         net.coarse_net.register_forward_hook(lambda m, i, o: caught.setdefault("coarse", o))
+        net.fine_net.register_forward_hook(lambda m, i, o: caught.setdefault("fine", o))
         data = {f"image{k}": torch.from_numpy(g.astype(dtype))[None, None] for k, g in ((0, g0), (1, g1))}
+        data |= {f"scale{k}": torch.tensor([scale], dtype=torch.float64 if dtype == np.float64 else torch.float32)
+                 for k in (0, 1)}
         with torch.inference_mode():
             net(data)
         (fc, ff), (t0, t1, _) = caught["backbone"], caught["coarse"]
         out = {"coarse0": fc[0].permute(1, 2, 0), "coarse1": fc[1].permute(1, 2, 0),
                "fine0": ff[0].permute(1, 2, 0), "fine1": ff[1].permute(1, 2, 0), "feat_c0": t0[0], "feat_c1": t1[0]}
+        conf = data["conf_matrix"][0]
+        out |= {"row_max": conf.max(1).values, "col_max": conf.max(0).values}
         out = {k: v.numpy() for k, v in out.items()}
+        out |= {k: v.numpy() for k, v in zip(("fine_feat0", "fine_feat1", "fine_score0"), caught["fine"])}
         cells = {(int(i), int(j)): n for n, (i, j) in enumerate(zip(data["i_ids"], data["j_ids"]))}
         return out, cells, {k: data[k].numpy() for k in ("mkpts0_c", "mkpts0_f", "mkpts1_f", "mconf")}
 
@@ -399,13 +413,15 @@ def topicfm_seed(torch, TopicFM, cfg: dict, sd: dict, seed: int, images: list[Pa
     pcfg = TopicFMConfig.fast(match_thr=1e-4, border_rm=0)
     model = PortTopicFM(pcfg)
     matcher = TopicFMMatcher(params_from_checkpoint(sd, pcfg)[0], pcfg)
-    f0, f1 = (matcher.extract_grey(g[..., None], np.ones(2, np.float32)) for g in (g0, g1))
+    f0, f1 = (matcher.extract_grey(g[..., None], np.asarray(scale, np.float32)) for g in (g0, g1))
     match = jax.jit(lambda p, *x: model.apply({"params": p}, *x, method=PortTopicFM.match))
     out = jax.device_get(match(matcher.params, f0["coarse"][None], f1["coarse"][None], f0["fine"][None],
                                f1["fine"][None], f0["scale"][None], f1["scale"][None]))
     port = {"coarse0": f0["coarse"], "coarse1": f1["coarse"], "fine0": f0["fine"], "fine1": f1["fine"],
-            "feat_c0": out["feat_c0"][0], "feat_c1": out["feat_c1"][0]}
-    checks = [compare_f64(fx, f"backbone/transformer {k}", np.asarray(port[k]), o32[k], o64[k]) for k in port]
+            "feat_c0": out["feat_c0"][0], "feat_c1": out["feat_c1"][0], "row_max": out["row_max"][0],
+            "col_max": out["col_max"][0]}
+    checks = [compare_f64(fx, f"{'dual-softmax' if k.endswith('_max') else 'backbone/transformer'} {k}",
+                          np.asarray(port[k]), o32[k], o64[k]) for k in port]
 
     valid = np.asarray(out["valid"][0])
     cp = {(int(i), int(out["j_ids"][0][i])): int(i) for i in np.flatnonzero(valid)}
@@ -417,23 +433,150 @@ def topicfm_seed(torch, TopicFM, cfg: dict, sd: dict, seed: int, images: list[Pa
     r32, r64 = [c32[c] for c in common], [c64[c] for c in common]
     rp = [cp[c] for c in common]
     # a fine window (5x5 at stride 2, 2 px resolution) reaches past the image within 4 px of its border
-    xy = m64["mkpts0_c"][r64]
+    xy = m64["mkpts0_c"][r64] / np.asarray(scale)
     h, w = g0.shape
     border = np.flatnonzero((xy.min(1) < 4) | (xy[:, 0] > w - 1 - 4) | (xy[:, 1] > h - 1 - 4))
+    checks += _fine_stage_checks(torch, fx, matcher, pcfg, (f0["fine"], f1["fine"]), g0.shape, common, o32, o64,
+                                 r32, r64)
     for k in ("mkpts0_f", "mkpts1_f", "mconf"):
         got = np.asarray(out[k][0])[rp]
-        checks.append(compare_f64(fx, f"{k} (shared cells)", got, m32[k][r32], m64[k][r64]))
+        # end to end, a sub-pixel position is a soft-argmax (temperature 0.1 for keypoint 0) of
+        # heatmaps carrying every earlier stage's rounding: per match its float32 error is chaotic,
+        # so fine keypoints compare root mean squares; each stage alone is held to the maximum
+        stat = "max" if k == "mconf" else "rms"
+        checks.append(compare_f64(fx, f"{k} (shared cells)", got, m32[k][r32], m64[k][r64], statistic=stat))
         if len(border):
             checks.append(compare_f64(fx, f"{k} (border cells)", got[border], m32[k][r32][border],
-                                      m64[k][r64][border]))
+                                      m64[k][r64][border], statistic=stat))
     return checks
 
 
-def run_seeds(upstream_dir, ckpt, seeds: int, datasets, xfeat_wheel=None, topicfm_dir=None) -> list[Check]:
+def _fine_stage_checks(torch, fx, matcher, pcfg, fine, hw, common, o32, o64, r32, r64) -> list[Check]:
+    """The fine stage on its own, on the coarse matches the port and both originals share: the
+    fine network on the port's own fine maps, then DynamicFineMatching (the original's code) on
+    the float64 original's fine-network outputs, rounded to float32 for both float32 runs: the
+    sub-pixel offsets (px) of the port against the original's float32 and float64."""
+    import importlib
+
+    import jax
+
+    from deviloc_jax.crosscheck import compare_f64
+    from deviloc_jax.models.topicfm import FineNetwork, dynamic_fine_matching, gather_windows
+
+    if not common:
+        return []
+    w, res_f = pcfg.fine_window_size, pcfg.resolution[1]
+    hc = (hw[0] // pcfg.resolution[0], hw[1] // pcfg.resolution[0])
+    cells = np.asarray(common, np.int32).T[:, None]                              # [2, 1, K]
+    win0, win1 = (gather_windows(f[None], c, hc, w)[0] for f, c in zip(fine, cells))
+    net = FineNetwork(pcfg.fine_d_model, w * w, pcfg.n_mlp_mixer_blocks)
+    port = jax.device_get(jax.jit(net.apply)({"params": matcher.params["fine_net"]}, win0, win1))
+    checks = [compare_f64(fx, f"fine network {k}", p, o32[k][r32], o64[k][r64])
+              for k, p in zip(("fine_feat0", "fine_feat1", "fine_score0"), port)]
+
+    fine_matching = importlib.import_module("src.models.utils.fine_matching").DynamicFineMatching().eval()
+
+    def original(dtype, f0, f1, score):
+        m = len(score)
+        data = {"hw0_i": hw, "hw0_f": (hw[0] // res_f, hw[1] // res_f), "score_map0": torch.from_numpy(score),
+                "b_ids": torch.zeros(m, dtype=torch.long), "gt_mask": torch.zeros(m, dtype=torch.bool),
+                "all_mkpts0_c": torch.zeros(m, 2, dtype=dtype), "all_mkpts1_c": torch.zeros(m, 2, dtype=dtype),
+                "mconf": torch.ones(m, dtype=dtype)}
+        with torch.inference_mode():
+            fine_matching(torch.from_numpy(f0), torch.from_numpy(f1), data)
+        return {k: data[k].numpy() for k in ("mkpts0_f", "mkpts1_f", "mconf")}      # offsets: coarse at 0
+
+    x64 = [o64[k][r64] for k in ("fine_feat0", "fine_feat1", "fine_score0")]
+    x32 = [x.astype(np.float32) for x in x64]
+    want64, want32 = original(torch.float64, *x64), original(torch.float32, *x32)
+    off0, off1, conf = jax.device_get(jax.jit(dynamic_fine_matching, static_argnums=(3, 4))(
+        *x32, w, pcfg.fine_temperature))
+    half = w // 2 * res_f
+    got = {"mkpts0_f": off0 * half, "mkpts1_f": off1 * half, "mconf": conf}
+    return checks + [compare_f64(fx, f"fine matching {k} offsets on float64 inputs" if k != "mconf" else
+                                 "fine matching mconf on float64 inputs", got[k], want32[k], want64[k])
+                     for k in got]
+
+
+def synthetic_texture(hw: tuple[int, int], seed: int) -> np.ndarray:
+    """A seeded grey texture [H, W] in [0, 1] (blurred noise at three scales plus a few bright and
+    dark rectangles), so that a fixture needs no dataset image."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    h, w = hw
+    img = sum(cv2.GaussianBlur(rng.normal(size=(h, w)).astype(np.float32), (0, 0), s) * s for s in (1.0, 3.0, 8.0))
+    for _ in range(12):
+        y, x = rng.integers(0, h - 8), rng.integers(0, w - 8)
+        img[y:y + rng.integers(4, 24), x:x + rng.integers(4, 24)] += rng.choice([-1.0, 1.0]) * 4 * img.std()
+    return ((img - img.min()) / (img.max() - img.min())).astype(np.float32)
+
+
+def topicfm_pair_fixture(torch, TopicFM, cfg: dict, sd: dict, g0: np.ndarray, g1: np.ndarray,
+                         n_samples: int = 100, seed: int = 0) -> dict:
+    """The arrays of a `topicfm_pair.npz` (shared/reference README) made by the original TopicFM in
+    float32 on the grey images g0, g1 [H, W] (scale 1, thr 1e-4, border_rm 0); sample_xy: n_samples
+    points drawn by `seed`."""
+    import torch.nn.functional as F
+
+    cfg = copy.deepcopy(cfg)
+    cfg["match_coarse"].update(thr=1e-4, border_rm=0)
+    net = TopicFM(cfg).eval()
+    net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in sd.items()})
+    caught = {}
+    net.backbone.register_forward_hook(lambda m, i, o: caught.setdefault("backbone", o))
+    net.coarse_net.register_forward_hook(lambda m, i, o: caught.setdefault("coarse", o))
+    data = {f"image{k}": torch.from_numpy(g.astype(np.float32))[None, None] for k, g in ((0, g0), (1, g1))}
+    with torch.inference_mode():
+        net(data)
+        (fc, ff), (t0, t1, _) = caught["backbone"], caught["coarse"]
+        conf = data["conf_matrix"][0]
+        h, w = g1.shape
+        xy = np.random.default_rng(seed).uniform([0, 0], [w - 1, h - 1], (n_samples, 2)).astype(np.float32)
+        fmap = data["feat_map1"]
+        grid = torch.from_numpy(xy / 2 / np.array([fmap.shape[3] - 1, fmap.shape[2] - 1], np.float32) * 2 - 1)
+        sampled = F.grid_sample(fmap, grid[None, None], align_corners=True)[0, :, 0].T
+    out = {"image0": g0[None], "image1": g1[None], "scale0": np.ones(2, np.float32), "scale1": np.ones(2, np.float32),
+           "match_thr": np.float64(1e-4), "border_rm": np.int64(0), "backbone_coarse0": fc[0],
+           "backbone_fine0_corner": ff[0][:, :16, :16], "backbone_fine1_corner": ff[1][:, -16:, -16:],
+           "transformer_coarse0": t0[0], "transformer_coarse1": t1[0], "coarse_row_max": conf.max(1).values,
+           "coarse_row_argmax": conf.argmax(1), "coarse_col_max": conf.max(0).values, "sample_xy": xy,
+           "sampled_feat_map1": sampled}
+    out |= {k: data[k] for k in ("b_ids", "i_ids", "j_ids", "mkpts0_c", "mkpts1_c", "mkpts0_f", "mkpts1_f", "mconf")}
+    return {k: v.numpy() if hasattr(v, "numpy") else np.asarray(v) for k, v in out.items()}
+
+
+BORDER_FIXTURE_HW = (128, 160)
+BORDER_FIXTURE_SHIFT = (3, -5)      # px (x, y): image1 is image0 moved right and up
+
+
+def border_fixture(torch, TopicFM, cfg: dict, sd: dict) -> dict:
+    """`topicfm_pair_fixture` on a seeded texture and itself shifted by BORDER_FIXTURE_SHIFT (edge
+    pixels repeated): at this size a fifth of the coarse cells lie on the border, where the fine
+    windows (5x5 at stride 2 around each cell) reach past the image."""
+    import cv2
+
+    g0 = synthetic_texture(BORDER_FIXTURE_HW, seed=0)
+    dx, dy = BORDER_FIXTURE_SHIFT
+    g1 = cv2.warpAffine(g0, np.float32([[1, 0, dx], [0, 1, dy]]), g0.shape[::-1], borderMode=cv2.BORDER_REPLICATE)
+    return topicfm_pair_fixture(torch, TopicFM, cfg, sd, g0, g1)
+
+
+def topicfm_fixture_checks(torch, TopicFM, cfg: dict, sd: dict, fixture: Path) -> list[Check]:
+    """`topicfm_pair_checks` on the images and scale of a topicfm_pair-format fixture file, with
+    the unperturbed weights."""
+    d = np.load(fixture)
+    return topicfm_pair_checks(torch, TopicFM, cfg, sd, d["image0"][0], d["image1"][0],
+                               f"live {Path(fixture).name} inputs", tuple(float(v) for v in d["scale0"]))
+
+
+def run_seeds(upstream_dir, ckpt, seeds: int, datasets, xfeat_wheel=None, topicfm_dir=None,
+              topicfm_fixtures=()) -> list[Check]:
     """`crosscheck --live ... --seeds N`: PIN + loss (`pin_seed`), XFeat (`xfeat_seed`, when the
     wheel is given) and TopicFM (`topicfm_seed`, when its checkout is given; matcher weights from
-    the checkpoint, its config from `configs.json` beside it) for seeds 0..N-1, every check
-    against float64."""
+    the checkpoint, its config from `configs.json` beside it) for seeds 0..N-1, then TopicFM on the
+    inputs of each of `topicfm_fixtures` (topicfm_pair-format files), every check against
+    float64."""
     from deviloc_jax.checkpoint import load_torch_checkpoint, state_dict_from_checkpoint
 
     torch, Pts3DInfer, DevilocLoss = import_upstream(upstream_dir)
@@ -462,6 +605,8 @@ def run_seeds(upstream_dir, ckpt, seeds: int, datasets, xfeat_wheel=None, topicf
             checks += xfeat_seed(torch, xf[0], xf[1], seed, images)
         if tf:
             checks += topicfm_seed(torch, tf[0], tf[1], tf[2], seed, images)
+    for f in topicfm_fixtures if tf else ():
+        checks += topicfm_fixture_checks(torch, *tf, Path(f))
     return checks
 
 

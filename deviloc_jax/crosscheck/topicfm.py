@@ -77,14 +77,16 @@ def _match_list_checks(fx: str, out: dict, d, i_ref, j_ref, conf_ref) -> list[Ch
     return checks
 
 
-def check_pair(ref: Path) -> list[Check]:
-    """topicfm_pair.npz: the whole TopicFM forward on a real ScanNet pair."""
+def check_pair(ref: Path, fixture: str | Path = "topicfm_pair.npz") -> list[Check]:
+    """topicfm_pair.npz: the whole TopicFM forward on a real ScanNet pair. fixture: another file in
+    that format (relative to ref, or a path; e.g. tests/data/topicfm_border.npz), with the weights
+    of ref's deviloc_random.ckpt."""
     import jax.numpy as jnp
 
     from deviloc_jax.models.topicfm import sample_fine, select_matches
 
-    fx = "topicfm_pair.npz"
-    d = np.load(ref / fx)
+    fx = Path(fixture).name
+    d = np.load(Path(ref) / fixture)
     # README: thr 1e-4, border_rm 0 (the file's border_rm field holds the config default)
     cfg, params, matcher, match, _ = converted(str(ref), float(d["match_thr"]), 0)
     feats = [matcher.extract_grey(d[k][0][..., None], d[s]) for k, s in (("image0", "scale0"), ("image1", "scale1"))]
