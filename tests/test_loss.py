@@ -210,4 +210,5 @@ def test_confidence_label_radius():
     assert bce[2.5] == pytest.approx(-np.log(0.7), rel=1e-5) and bce[2.0] == pytest.approx(-np.log(0.7), rel=1e-5)
     assert float(jax.jit(query_loss_terms)(*args)[1]) == pytest.approx(bce[8.0])        # default: upstream's 8 px
     batched = [a[None] for a in args]
-    assert float(_loss(*batched, 1.0, 2.0)) == pytest.approx(0.5 * bce[2.0] + float(query_loss_terms(*args)[0]), rel=1e-5)
+    point = float(query_loss_terms(*args)[0])
+    assert float(_loss(*batched, 1.0, 2.0)) == pytest.approx(0.5 * bce[2.0] + point, rel=1e-5)

@@ -75,6 +75,38 @@ def test_untrained_depth_prior_is_the_nearest_observed_point_rule():
     assert np.all((np.asarray(conf) > 0) & (np.asarray(conf) < 1))
 
 
+def test_confidence_trust_term():
+    """conf_prior: zero at initialisation (the confidence of the same params without the term); a
+    negative weight on log1p(distance) lowers the confidence of keypoints far from any observed
+    point, exactly by that logit; without a depth prior the config is refused."""
+    rng = np.random.default_rng(2)
+    v = _view(rng)
+    cfg = dataclasses.replace(SMALL_PRIOR, conf_prior=1)
+    params = _perturbed(SMALL_PRIOR)
+    with_term = init_params(cfg, jax.random.PRNGKey(1))
+    assert set(with_term) - set(params) == {"conf_prior"} and not np.any(with_term["conf_prior"]["kernel"])
+    with_term = params | {"conf_prior": with_term["conf_prior"]}
+    run = jax.jit(lambda c, p, *a: PIN(c).apply({"params": p}, *a), static_argnums=0)
+    k_plain, c_plain = run(SMALL_PRIOR, params, *(v[k] for k in ORDER))
+    k_term, c_term = run(cfg, with_term, *(v[k] for k in ORDER))
+    np.testing.assert_array_equal(k_term, k_plain)
+    np.testing.assert_array_equal(c_term, c_plain)
+    w = -0.5
+    with_term["conf_prior"] = {"kernel": np.array([[w], [0.0]], np.float32), "bias": np.zeros(1, np.float32)}
+    _, c_neg = run(cfg, with_term, *(v[k] for k in ORDER))
+    # the distance in px from each keypoint to the nearest valid observed point, by projection
+    T = v["T"]
+    cam = v["obs_pts3d"] @ T[:3, :3].T + T[:3, 3]
+    rays = np.c_[(v["kpts2d"] - K[:2, 2]) / [K[0, 0], K[1, 1]], np.ones(len(v["kpts2d"]))]
+    focal = np.sqrt(K[0, 0] * K[1, 1])
+    dist = np.linalg.norm((rays[:, None, :2] - cam[None, :, :2] / cam[None, :, 2:]) * focal, axis=-1).min(1)
+    logit = lambda c: np.log(c) - np.log1p(-c)  # noqa: E731
+    np.testing.assert_allclose(logit(np.asarray(c_neg, np.float64)) - logit(np.asarray(c_plain, np.float64)),
+                               w * np.log1p(dist), rtol=2e-3, atol=2e-3)
+    with pytest.raises(ValueError, match="conf_prior needs depth_prior"):
+        PIN(dataclasses.replace(SMALL, conf_prior=1)).init(jax.random.PRNGKey(0), *(v[k] for k in ORDER))
+
+
 def test_matches_pytorch_reference(reference):
     checks = check_pin(reference)
     assert len(checks) == 6

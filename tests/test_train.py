@@ -416,9 +416,31 @@ def test_training_only_the_confidence_head(cache, fixed_batch_run):
     assert float(m["loss"]) != fixed_batch_run[0][1]          # TINY's 2nd loss: 8 px labels, all params
     moved = {k for k, v in before.items() if any(not np.array_equal(x, y) for x, y in zip(
         jax.tree_util.tree_leaves(v), jax.tree_util.tree_leaves(state.params[k])))}
-    assert moved == {step.CONF_HEAD}
+    assert moved == {"out_conf"}                              # TINY's PIN has no conf_prior term
     with pytest.raises(ValueError, match="train_params must be one of"):
         TrainConfig(train_params="depth")
+
+
+def test_init_from_other_params_keeps_what_they_lack(capsys):
+    from deviloc_jax.models.pin import PINConfig, init_params
+
+    from deviloc_jax.train.loop import _init_from
+
+    small = PINConfig(dim_point=16, dim_model=32, nhead=2, n_propa_layers=1, n_infer_layers=1, dim_feat=8,
+                      depth_prior=2)
+    given = init_params(small, jax.random.PRNGKey(1))
+    fresh = init_params(dataclasses.replace(small, conf_prior=1), jax.random.PRNGKey(2))
+    got = _init_from(fresh, given, "X")
+    assert "['conf_prior'] not in it" in capsys.readouterr().out
+    for k in given:
+        for a, b in zip(jax.tree_util.tree_leaves(got[k]), jax.tree_util.tree_leaves(given[k])):
+            np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(got["conf_prior"]["kernel"], fresh["conf_prior"]["kernel"])
+    with pytest.raises(ValueError, match="does not have"):
+        _init_from(given, fresh, "X")                             # a module the run lacks
+    other = init_params(dataclasses.replace(small, dim_feat=16), jax.random.PRNGKey(1))
+    with pytest.raises(ValueError, match="other shapes"):
+        _init_from(fresh, other, "X")
 
 
 def test_observed_dropout_fixed_and_per_view_rates():

@@ -19,7 +19,7 @@ Presets:
              poses as observed points, images at 640 px.
   real-prior the depth-prior PIN (`xfeat-prior`) on the real data, observed points dropped at
              per-view rates up to 95 %; real-prior-conf then retrains only its confidence
-             head (`--init` the real-prior weights) with 2 px labels.
+             (`--init` the real-prior weights), with a trust term, on 2 px labels.
   tiny       a smoke run for tests: 2 small synthetic scenes, oracle matches, a few steps.
 """
 from __future__ import annotations
@@ -183,11 +183,11 @@ PRESETS: dict[str, TrainConfig] = {
     "real": _REAL,
     # real with the depth-prior PIN and maps of every density; fewer epochs: the prior starts close
     "real-prior": dataclasses.replace(_REAL, epochs=8, lr_milestones=(5, 7), obs_dropout_max=0.95, pin="xfeat-prior"),
-    # real-prior's confidence head retrained from its weights (`--init`) with labels at 2 px,
-    # the median error of real-prior's points on its own training queries (8 px labels all but
-    # every point 1: a confidence that does not rank)
-    "real-prior-conf": dataclasses.replace(_REAL, epochs=4, lr=1e-3, lr_milestones=(3,), obs_dropout_max=0.95,
-                                           pin="xfeat-prior", train_params="conf", conf_label_px=2.0),
+    # real-prior's confidence retrained from its weights (`--init`), with the trust term
+    # (PINConfig.conf_prior) and labels at 2 px, the median error of real-prior's points on its
+    # own training queries (with 8 px, 91 % of the labels are 1)
+    "real-prior-conf": dataclasses.replace(_REAL, epochs=4, lr=2e-3, lr_milestones=(3,), obs_dropout_max=0.95,
+                                           pin="xfeat-prior-conf", train_params="conf", conf_label_px=2.0),
     "tiny": TrainConfig(
         matcher="oracle", n_scenes=2, n_val_scenes=1, scene_views=(5, 3), image_hw=(96, 128),
         depth_hw=(96, 128), real_sources=(), n_matches=96, max_obs=64, min_obs=8, batch_size=2, epochs=2,

@@ -53,6 +53,24 @@ def _host(tree):
     return jax.tree_util.tree_map(lambda x: np.asarray(jax.device_get(x)), tree)
 
 
+def _init_from(fresh: dict, given: dict, source) -> dict:
+    """`fresh` params with every parameter of `given` put in (same path and shape required); the
+    ones `given` lacks (a module the run's PIN adds, e.g. conf_prior) keep their initialisation."""
+    flat_fresh = dict(jax.tree_util.tree_flatten_with_path(fresh)[0])
+    flat_given = dict(jax.tree_util.tree_flatten_with_path(given)[0])
+    name = jax.tree_util.keystr
+    bad = [f"{name(k)} {np.shape(v)}" for k, v in flat_given.items()
+           if k not in flat_fresh or np.shape(flat_fresh[k]) != np.shape(v)]
+    if bad:
+        raise ValueError(f"--init {source}: parameters the run's PIN does not have (or of other shapes): {bad[:5]}")
+    kept = sorted({name(k[:1]) for k in flat_fresh if k not in flat_given})
+    if kept:
+        print(f"--init {source}: {', '.join(kept)} not in it, initialised afresh")
+    treedef = jax.tree_util.tree_structure(fresh)
+    leaves = [jax.numpy.asarray(flat_given.get(k, v)) for k, v in flat_fresh.items()]
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
 def fit(cfg: TrainConfig, workdir: str | Path, datasets_root: Path | None, resume: bool = False,
         cache_root: Path | None = None, progress: bool = True, init: Path | None = None) -> dict:
     """Trains PIN as configured. Returns the last validation metrics with "step" and "wall_s".
@@ -61,7 +79,8 @@ def fit(cfg: TrainConfig, workdir: str | Path, datasets_root: Path | None, resum
     checkpoint (refused if the saved config differs). cache_root: where feature caches
     live (default workdir/cache). datasets_root: the shared small real datasets (or None).
     init: start a new run from these PIN params (a save_params directory, e.g. another
-    run's pin_final) instead of a random init; optimizer state and step start fresh.
+    run's pin_final) instead of a random init; optimizer state and step start fresh; modules
+    the init lacks keep their initialisation (`_init_from`).
     """
     from tqdm import tqdm
 
@@ -92,10 +111,8 @@ def fit(cfg: TrainConfig, workdir: str | Path, datasets_root: Path | None, resum
     if init is not None and not (resume and ckpt.latest_step() is not None):
         from deviloc_jax.weights import load_pin
 
-        params, init_cfg = load_pin(init)
-        if init_cfg != pin_config(cfg):
-            raise ValueError(f"--init {init}: PIN config {init_cfg} differs from the run's {pin_config(cfg)}")
-        state = state._replace(params=jax.tree_util.tree_map(jax.numpy.asarray, params))
+        params, _ = load_pin(init)
+        state = state._replace(params=_init_from(state.params, params, init))
     if resume and ckpt.latest_step() is not None:
         state, meta, step, skipped = ckpt.restore_intact(state)
         for bad, reason in skipped:

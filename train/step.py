@@ -31,7 +31,7 @@ from deviloc_jax.models.pin import PRESETS as PIN_PRESETS, PINConfig, init_param
 
 from .config import TrainConfig
 
-CONF_HEAD = "out_conf"        # the PIN module train_params="conf" trains
+CONF_PARAMS = ("out_conf", "conf_prior")   # the PIN modules train_params="conf" trains
 BATCH_KEYS = ("kq", "kr", "kr_feats", "valid", "obs_pts2d", "obs_pts3d", "obs_feats", "obs_valid", "K", "T",
               "q_K", "q_T", "q_depth")
 
@@ -68,7 +68,7 @@ def make_optimizer(cfg: TrainConfig, steps_per_epoch: int) -> optax.GradientTran
         return tx
 
     def labels(params):
-        return {k: jax.tree_util.tree_map(lambda _: "train" if k == CONF_HEAD else "frozen", v)
+        return {k: jax.tree_util.tree_map(lambda _: "train" if k in CONF_PARAMS else "frozen", v)
                 for k, v in params.items()}
     return optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
 
@@ -130,7 +130,8 @@ def _step(state: TrainState, batch: dict, *, cfg: TrainConfig, pin_cfg: PINConfi
         return batch_loss(params, batch, pin_cfg, cfg.qt_size, label_px=cfg.conf_label_px)
 
     # differentiating only what is trained lets XLA drop the frozen trunk's backward pass
-    trained = {CONF_HEAD: state.params[CONF_HEAD]} if cfg.train_params == "conf" else state.params
+    trained = ({k: v for k, v in state.params.items() if k in CONF_PARAMS} if cfg.train_params == "conf"
+               else state.params)
     with jax.default_matmul_precision(cfg.matmul_precision):
         (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(trained)
     grads = jax.tree_util.tree_map(jnp.zeros_like, state.params) | grads

@@ -58,6 +58,10 @@ class PINConfig:
       keypoint in the image, and both heads also see that depth, its pixel distance and the
       depth spread of the k nearest observed points (zero residual at initialisation, so an
       untrained PIN starts as the nearest-point rule).
+    conf_prior: 1 (with depth_prior) = the confidence logit also has a linear term in the prior's
+      trust features (that distance and spread), zero at initialisation: inside the confidence
+      head they are 2 of its 260 inputs, and trained there with upstream's loss the confidence
+      did not learn them, though a logistic fit on the two alone ranks PIN's errors.
     """
 
     dim_point: int = 128
@@ -67,6 +71,7 @@ class PINConfig:
     n_infer_layers: int = 3
     dim_feat: int = 128
     depth_prior: int = 0
+    conf_prior: int = 0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -84,7 +89,10 @@ PRESETS: dict[str, PINConfig] = {
     "topicfm": PINConfig(dim_feat=128),   # released DeViLoc weights (TopicFM fine features)
     "xfeat": PINConfig(dim_feat=64),      # XFeat* descriptors
     "xfeat-prior": PINConfig(dim_feat=64, depth_prior=4),   # XFeat*, residual on the nearest observed depth
+    "xfeat-prior-conf": PINConfig(dim_feat=64, depth_prior=4, conf_prior=1),   # + the confidence's trust term
 }
+
+_TRUST_SCALE = 8.0   # undoes the prior's /8 on log1p(distance): O(1) inputs for the trust term
 
 
 class MLP(nn.Module):
@@ -221,7 +229,12 @@ class PIN(nn.Module):
             extra = []
         kpts3d = cam_to_world(T, rays * depth[:, None])
         conf_in = jnp.concatenate([kfeat, (jax.lax.stop_gradient(depth) / range_z)[:, None]] + extra, axis=-1)
-        conf = jax.nn.sigmoid(_Head(2 * c.dim_model, c.dim_model, name="out_conf")(conf_in))
+        logit = _Head(2 * c.dim_model, c.dim_model, name="out_conf")(conf_in)
+        if c.conf_prior:
+            if not c.depth_prior:
+                raise ValueError("PINConfig.conf_prior needs depth_prior > 0 (its inputs are the prior's)")
+            logit = logit + nn.Dense(1, name="conf_prior")(prior[:, 1:] * jnp.array([[_TRUST_SCALE, 1.0]]))[:, 0]
+        conf = jax.nn.sigmoid(logit)
 
         kpts3d = jnp.where(kpts_valid[:, None], kpts3d, 0.0)
         conf = jnp.where(kpts_valid & any_obs, conf, 0.0)
@@ -259,7 +272,8 @@ def init_params(cfg: PINConfig, key=None) -> dict:
 
     Linear weights and biases ~ U(-1/sqrt(fan_in), 1/sqrt(fan_in)); LayerNorm scale 1, bias 0;
     gamma1/gamma2 1; pts2d_scale and depth_scale 10; with cfg.depth_prior the depth head's last
-    layer is 0 (the prior's depth at initialisation). key: a jax PRNG key (default PRNGKey(0)).
+    layer is 0 (the prior's depth at initialisation), and the confidence's trust term is 0.
+    key: a jax PRNG key (default PRNGKey(0)).
     Returns the nested params dict (float32 numpy arrays).
     """
     key = jax.random.PRNGKey(0) if key is None else key
@@ -285,7 +299,7 @@ def init_params(cfg: PINConfig, key=None) -> dict:
             v = np.ones(x.shape)
         elif last == "bias" and parent not in fan_in:      # LayerNorm bias
             v = np.zeros(x.shape)
-        elif cfg.depth_prior and parent == ("out_coords", "mlp2", "fc2"):
+        elif cfg.depth_prior and parent == ("out_coords", "mlp2", "fc2") or parent == ("conf_prior",):
             v = np.zeros(x.shape)
         else:                                              # Dense kernel or bias
             bound = 1.0 / np.sqrt(fan_in[parent])
