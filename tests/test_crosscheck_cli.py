@@ -86,6 +86,25 @@ def test_compare_f64_bounds_the_port_by_the_originals_own_float32_error():
         compare_f64("f", "q", exact, orig32, exact, statistic="mean")
 
 
+def test_match_set_check_excuses_only_cells_that_rounding_decides():
+    import numpy as np
+
+    from deviloc_jax.crosscheck.live import _match_set_check
+
+    conf = np.full((3, 3), 1e-6)
+    conf[0, 0], conf[1, 1], conf[1, 2], conf[2, 2] = 0.5, 0.3, 0.3 * (1 - 1e-7), 0.2
+    exact = {(0, 0): 0, (1, 1): 1, (2, 2): 2}
+    r64 = conf.max(1)
+    r32 = r64 * (1 + 1e-6)                               # the original's relative error: 1e-6
+    same = _match_set_check("f", dict(exact), exact, exact, conf, r32, r64)
+    assert same.passed and same.max_abs_err == 0 and np.isclose(same.atol, 4e-6)
+    # row 1's two best cells differ by 1e-7 relative: a flip there is rounding
+    tie = _match_set_check("f", {(0, 0): 0, (1, 2): 1, (2, 2): 2}, exact, exact, conf, r32, r64)
+    assert tie.passed and tie.max_abs_err == 2
+    # dropping (0, 0), far above the threshold and alone in its row and column, is not
+    assert not _match_set_check("f", {(1, 1): 1, (2, 2): 2}, exact, exact, conf, r32, r64).passed
+
+
 def test_seed_summary_takes_the_worst_seed():
     from deviloc_jax.crosscheck import Check
     from deviloc_jax.crosscheck.live import seed_summary

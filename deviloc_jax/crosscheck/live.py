@@ -372,9 +372,8 @@ def topicfm_pair_checks(torch, TopicFM, cfg: dict, sd: dict, g0: np.ndarray, g1:
     """TopicFM on the grey pair g0, g1 [H, W] with the weights sd, thr 1e-4 and border_rm 0 as the
     topicfm_pair fixture, scale (x, y) = original / given size: port float32 against the original
     in float32 and float64. Continuous maps (backbone, TopicFormer, dual-softmax row and column
-    maxima) with `compare_f64`; coarse matches as a set (the port may differ from float64 in at
-    most 4x as many cells as the float32 original, plus one: cells at the threshold or with tied
-    row maxima flip under rounding); the fine stage on its own (`_fine_stage_checks`); fine
+    maxima) with `compare_f64`; coarse matches as a set (`_match_set_check`: cells may flip only
+    where rounding decides them); the fine stage on its own (`_fine_stage_checks`); fine
     keypoints (root mean square) and mconf (maximum) with `compare_f64` on the coarse matches all
     three share, and again on those whose fine window reaches past the image."""
     import jax
@@ -407,7 +406,8 @@ def topicfm_pair_checks(torch, TopicFM, cfg: dict, sd: dict, g0: np.ndarray, g1:
         out = {k: v.numpy() for k, v in out.items()}
         out |= {k: v.numpy() for k, v in zip(("fine_feat0", "fine_feat1", "fine_score0"), caught["fine"])}
         cells = {(int(i), int(j)): n for n, (i, j) in enumerate(zip(data["i_ids"], data["j_ids"]))}
-        return out, cells, {k: data[k].numpy() for k in ("mkpts0_c", "mkpts0_f", "mkpts1_f", "mconf")}
+        m = {k: data[k].numpy() for k in ("mkpts0_c", "mkpts0_f", "mkpts1_f", "mconf")}
+        return out, cells, m | {"conf_matrix": conf.numpy()} if dtype == np.float64 else m
 
     (o32, c32, m32), (o64, c64, m64) = original(np.float32), original(np.float64)
     pcfg = TopicFMConfig.fast(match_thr=1e-4, border_rm=0)
@@ -425,10 +425,7 @@ def topicfm_pair_checks(torch, TopicFM, cfg: dict, sd: dict, g0: np.ndarray, g1:
 
     valid = np.asarray(out["valid"][0])
     cp = {(int(i), int(out["j_ids"][0][i])): int(i) for i in np.flatnonzero(valid)}
-    d_orig, d_port = len(set(c32) ^ set(c64)), len(set(cp) ^ set(c64))
-    checks.append(Check(fx, "coarse match set", float(d_port), float(d_port), 4.0 * d_orig + 1, 0.0,
-                        d_port <= 4 * d_orig + 1, f"{len(c64)} cells in float64; float32 original differs in "
-                        f"{d_orig}, port in {d_port}"))
+    checks.append(_match_set_check(fx, cp, c32, c64, m64.pop("conf_matrix"), o32["row_max"], o64["row_max"]))
     common = sorted(set(c32) & set(c64) & set(cp))
     r32, r64 = [c32[c] for c in common], [c64[c] for c in common]
     rp = [cp[c] for c in common]
@@ -449,6 +446,30 @@ def topicfm_pair_checks(torch, TopicFM, cfg: dict, sd: dict, g0: np.ndarray, g1:
             checks.append(compare_f64(fx, f"{k} (border cells)", got[border], m32[k][r32][border],
                                       m64[k][r64][border], statistic=stat))
     return checks
+
+
+def _match_set_check(fx, cp, c32, c64, conf64, row_max32, row_max64, thr: float = 1e-4) -> Check:
+    """The coarse match set (mutual maxima of the dual-softmax above thr) of the port against
+    float64. A cell may be in one set and not the other only where its membership is decided by a
+    relative difference of dual-softmax values (its float64 value c against thr, or against the
+    best other cell of its row or column: |c - other| / c) no larger than the tolerance the port's
+    values are held to: 4x the float32 original's largest relative error on the row maxima above
+    thr (floor one float32 rounding)."""
+    from deviloc_jax.crosscheck import F32_FLOOR, F64_FACTOR
+
+    above = row_max64 > thr
+    rel = float(np.max(np.abs(row_max32 - row_max64)[above] / row_max64[above], initial=0.0))
+    tol = F64_FACTOR * max(rel, F32_FLOOR)
+    gaps = []
+    for i, j in set(cp) ^ set(c64):
+        c = conf64[i, j]
+        row, col = conf64[i].copy(), conf64[:, j].copy()
+        row[j] = col[i] = -np.inf
+        gaps.append(min(abs(c - thr), abs(c - row.max()), abs(c - col.max())) / c)
+    worst = max(gaps, default=0.0)
+    return Check(fx, "coarse match set", float(len(gaps)), worst, tol, 0.0, worst <= tol,
+                 f"{len(c64)} cells in float64; float32 original differs in {len(set(c32) ^ set(c64))}, port in "
+                 f"{len(gaps)}, decided by relative differences up to {worst:.2g} (tolerance {tol:.2g})")
 
 
 def _fine_stage_checks(torch, fx, matcher, pcfg, fine, hw, common, o32, o64, r32, r64) -> list[Check]:

@@ -5,15 +5,22 @@ coarse and fine matches, static top-k MatchSet, sampled fine features).
 topicfm_matching.npz: coarse + fine stages on given features.
 deviloc_forward.npz: the whole DeViLoc forward (TopicFM + observed assignment + PIN + CPA).
 
-Tolerances beyond the default, and why:
-- coarse confidences: near-1 dual-softmax values carry ~1e-5 float32 summation error
-  in the original (a float64 evaluation differs from the reference by as much as this
-  port does), so they use atol 3e-5, and the order of matches is checked up to
-  confidence ties within that tolerance; the *set* of matches must be identical.
-- fine keypoints / mconf: the detector softmax at temperature 0.1 amplifies float32
-  rounding; a float64 run of the same fine stage deviates from the reference by the
-  same ~0.005-0.02 px, so fine keypoints use atol 0.05 px and mconf atol 2e-3; the 3D
-  points PIN infers at those keypoints use atol 1e-3.
+Tolerances, and why. A fixture holds the float32 original only, so the port may differ from it
+by its own error against float64 plus the fixture's: up to 5x the float32 original's largest
+error against float64, measured with `crosscheck --live ... --seeds 20 --topicfm DIR` (20
+seeded pairs and weight perturbations plus the inputs of topicfm_pair.npz and
+tests/data/topicfm_border.npz; docs/crosscheck.md), in absolute units:
+- backbone maps and sampled fine features: the original's error reached 2.3e-5 -> 1.2e-4;
+- TopicFormer outputs: 1.6e-5 -> 8e-5;
+- dual-softmax row / column maxima: 1.7e-4 (near-1 values carry float32 summation error;
+  topicfm_pair.npz itself is 7.2e-5 from float64) -> 8.5e-4;
+- fine keypoints: the detector softmax at temperature 0.1 amplifies every earlier stage's
+  rounding; the original's largest per-match error on the fixtures' inputs was 1.2e-3 px (on the
+  seeds, compared there by root mean square: 2.8e-4 px) -> 6e-3 px; mconf: 1.7e-4 -> 9e-4;
+- coarse confidences of topicfm_matching.npz (given features, not in the float64 study):
+  near-1 dual-softmax values, atol 3e-5, and the order of matches is checked up to confidence
+  ties within that tolerance; the *set* of matches must be identical;
+- deviloc_forward.npz mpts3d: PIN at the fine keypoints, atol 1e-3 (not re-derived);
 - row argmax: rows whose two best dual-softmax values are within 1e-4 (random weights
   give near-uniform rows) are ties; the others must agree exactly.
 """
@@ -27,8 +34,11 @@ import numpy as np
 from deviloc_jax.crosscheck import Check, compare, compare_exact
 
 CONF_ATOL = 3e-5
-FINE_PX_ATOL = 5e-2
-MCONF_ATOL = 2e-3
+BACKBONE_ATOL = 1.2e-4
+TRANSFORMER_ATOL = 8e-5
+DUAL_SOFTMAX_ATOL = 8.5e-4
+FINE_PX_ATOL = 6e-3
+MCONF_ATOL = 9e-4
 
 
 @functools.lru_cache(maxsize=4)
@@ -93,13 +103,15 @@ def check_pair(ref: Path, fixture: str | Path = "topicfm_pair.npz") -> list[Chec
     (c0, f0, s0), (c1, f1, s1) = ((x["coarse"][None], x["fine"][None], x["scale"][None]) for x in feats)
     out = match(params, c0, c1, f0, f1, s0, s1)
     checks = [
-        compare(fx, "backbone_coarse0", c0[0], d["backbone_coarse0"].transpose(1, 2, 0)),
-        compare(fx, "backbone_fine0_corner", f0[0, :16, :16], d["backbone_fine0_corner"].transpose(1, 2, 0)),
-        compare(fx, "backbone_fine1_corner", f1[0, -16:, -16:], d["backbone_fine1_corner"].transpose(1, 2, 0)),
-        compare(fx, "transformer_coarse0", out["feat_c0"][0], d["transformer_coarse0"], atol=1e-4),
-        compare(fx, "transformer_coarse1", out["feat_c1"][0], d["transformer_coarse1"], atol=1e-4),
-        compare(fx, "coarse_row_max", out["row_max"][0], d["coarse_row_max"], atol=1e-4),
-        compare(fx, "coarse_col_max", out["col_max"][0], d["coarse_col_max"], atol=1e-4),
+        compare(fx, "backbone_coarse0", c0[0], d["backbone_coarse0"].transpose(1, 2, 0), atol=BACKBONE_ATOL, rtol=0),
+        compare(fx, "backbone_fine0_corner", f0[0, :16, :16], d["backbone_fine0_corner"].transpose(1, 2, 0),
+                atol=BACKBONE_ATOL, rtol=0),
+        compare(fx, "backbone_fine1_corner", f1[0, -16:, -16:], d["backbone_fine1_corner"].transpose(1, 2, 0),
+                atol=BACKBONE_ATOL, rtol=0),
+        compare(fx, "transformer_coarse0", out["feat_c0"][0], d["transformer_coarse0"], atol=TRANSFORMER_ATOL, rtol=0),
+        compare(fx, "transformer_coarse1", out["feat_c1"][0], d["transformer_coarse1"], atol=TRANSFORMER_ATOL, rtol=0),
+        compare(fx, "coarse_row_max", out["row_max"][0], d["coarse_row_max"], atol=DUAL_SOFTMAX_ATOL, rtol=0),
+        compare(fx, "coarse_col_max", out["col_max"][0], d["coarse_col_max"], atol=DUAL_SOFTMAX_ATOL, rtol=0),
     ]
     checks.append(_argmax_check(fx, out, d["coarse_row_argmax"]))
     i_ref = d["i_ids"]
@@ -109,7 +121,7 @@ def check_pair(ref: Path, fixture: str | Path = "topicfm_pair.npz") -> list[Chec
         checks.append(compare(fx, k, np.asarray(out[k][0])[i_ref], d[k], atol=1e-4))
     for k in ("mkpts0_f", "mkpts1_f"):
         checks.append(compare(fx, k, np.asarray(out[k][0])[i_ref], d[k], atol=FINE_PX_ATOL, rtol=0))
-    checks.append(compare(fx, "mconf", np.asarray(out["mconf"][0])[i_ref], d["mconf"], atol=MCONF_ATOL))
+    checks.append(compare(fx, "mconf", np.asarray(out["mconf"][0])[i_ref], d["mconf"], atol=MCONF_ATOL, rtol=0))
 
     # static-shape selection == the variable list re-sorted by mconf, cut to n_matches
     ms = select_matches(out, cfg.n_matches)
@@ -120,11 +132,12 @@ def check_pair(ref: Path, fixture: str | Path = "topicfm_pair.npz") -> list[Chec
                           atol=FINE_PX_ATOL, rtol=0))
     checks.append(compare(fx, "MatchSet kr (top-n by mconf)", ms.kr[0, :n], d["mkpts1_f"][order],
                           atol=FINE_PX_ATOL, rtol=0))
-    checks.append(compare(fx, "MatchSet conf", ms.conf[0, :n], d["mconf"][order], atol=MCONF_ATOL))
+    checks.append(compare(fx, "MatchSet conf", ms.conf[0, :n], d["mconf"][order], atol=MCONF_ATOL, rtol=0))
     # The reference sampled at sample_xy / (scale1 * 2), i.e. as DeViLoc's get_features_from_coords
     # with rscale_f for sample_xy in original pixels (its README says "/ 2"; the numbers say this).
     xy = jnp.asarray(d["sample_xy"])
-    checks.append(compare(fx, "sampled_feat_map1", sample_fine(f1[0], s1[0], xy), d["sampled_feat_map1"]))
+    checks.append(compare(fx, "sampled_feat_map1", sample_fine(f1[0], s1[0], xy), d["sampled_feat_map1"],
+                          atol=BACKBONE_ATOL, rtol=0))
     return checks
 
 
@@ -173,7 +186,7 @@ def check_matching(ref: Path) -> list[Check]:
         checks.append(compare(fx, k, np.asarray(out[k][0])[i_ref], d[k], atol=1e-4))
     for k in ("mkpts0_f", "mkpts1_f"):
         checks.append(compare(fx, k, np.asarray(out[k][0])[i_ref], d[k], atol=FINE_PX_ATOL, rtol=0))
-    checks.append(compare(fx, "mconf", np.asarray(out["mconf"][0])[i_ref], d["mconf"], atol=MCONF_ATOL))
+    checks.append(compare(fx, "mconf", np.asarray(out["mconf"][0])[i_ref], d["mconf"], atol=MCONF_ATOL, rtol=0))
     return checks
 
 
