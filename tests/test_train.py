@@ -358,7 +358,7 @@ def test_shipped_pin_loads_and_fits_its_preset():
     from deviloc_jax.weights import WEIGHTS_DIR, load_pin
 
     params, cfg = load_pin(matcher="xfeat")
-    assert cfg == PRESETS["xfeat-prior"]
+    assert cfg == PRESETS["xfeat-prior-conf"]
     want = param_shapes(cfg)
     assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(want)
     for g, w in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(want)):
