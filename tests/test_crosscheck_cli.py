@@ -86,6 +86,18 @@ def test_compare_f64_bounds_the_port_by_the_originals_own_float32_error():
         compare_f64("f", "q", exact, orig32, exact, statistic="mean")
 
 
+def test_compare_scaled_holds_every_element_to_the_tensors_scale():
+    import numpy as np
+
+    from deviloc_jax.crosscheck import compare_scaled
+
+    want = np.array([8.0, -4.0, 1e-6])
+    ok = compare_scaled("f", "q", want + [0, 0, 7.9e-5], want, 1e-5)       # 1e-5 x 8
+    assert ok.passed and np.isclose(ok.atol, 8e-5) and ok.rtol == 0
+    assert not compare_scaled("f", "q", want + [8.1e-5, 0, 0], want, 1e-5).passed
+    assert compare_scaled("f", "q", np.zeros(2), np.zeros(2), 1e-5).passed
+
+
 def test_match_set_check_excuses_only_cells_that_rounding_decides():
     import numpy as np
 

@@ -62,6 +62,13 @@ def compare(fixture: str, quantity: str, got, want, atol: float = 1e-5, rtol: fl
     return Check(fixture, quantity, float(err.max()), float(rel.max()), atol, rtol, ok, note)
 
 
+def compare_scaled(fixture: str, quantity: str, got, want, rel: float, note: str = "") -> Check:
+    """`compare` within rel x max |want|: a tolerance relative to the tensor's scale, so that
+    near-zero elements of a large tensor are held to its rounding, not to their own."""
+    scale = float(np.abs(np.asarray(want, np.float64)).max(initial=0.0))
+    return compare(fixture, quantity, got, want, atol=rel * scale, rtol=0.0, note=note)
+
+
 F64_FACTOR = 4.0      # the port may be this many times as far from float64 as the float32 original
 F32_FLOOR = 2.0 ** -24  # relative error floor of one float32 rounding (an original exact by luck)
 

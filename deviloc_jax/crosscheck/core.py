@@ -1,7 +1,9 @@
 """Checkers for the DeViLoc core: PIN (pin_forward.npz), CPA (cpa_merge.npz), loss (loss.npz).
 
-Tolerances follow the reference README: errors measured against the value's
-scale (atol = 1e-4 x max |reference| for the attention chain and gradients).
+Tolerances are relative to each tensor's scale (`compare_scaled`): 5x the float32 original's
+largest error against float64 over 20 seeded inputs and weight perturbations on two CPUs
+(`crosscheck --live --seeds 20`, docs/crosscheck.md: the port stays within 4x it, the fixture
+is off by up to 1x). CPA is averaging only and was not in that study: default tolerances.
 """
 from __future__ import annotations
 
@@ -12,8 +14,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from deviloc_jax.crosscheck import Check, compare, compare_exact
+from deviloc_jax.crosscheck import Check, compare, compare_exact, compare_scaled
 from deviloc_jax.xla_options import jit as xla_jit
+
+
+# x max |reference|; the original's largest float32 error against float64 was 1.04e-6 (kpts3d),
+# 4.2e-7 (conf), 1.2e-7 (loss), 1.9e-7 (d loss / d conf) on the seeds; d loss / d pts3d 3.2e-6
+# there but 3.6e-5 on loss.npz's own inputs (a float64 rerun of the original on them)
+REL_TOL = {"kpts3d": 5.5e-6, "conf": 2.1e-6, "loss": 6e-7, "grad_pts3d": 1.8e-4, "grad_conf": 9.4e-7}
 
 
 @lru_cache(maxsize=4)
@@ -46,15 +54,14 @@ def check_pin(ref: Path) -> list[Check]:
     fn = xla_jit(lambda p, *a: PIN(cfg).apply({"params": p}, *a), preset="attention")
     no, nk = len(d["obs_pts3d"]), len(d["kpts2d"])
     want3d, wantc = d["kpts3d"], d["conf"][:, 0]
-    tol3d = 1e-4  # attention-chain atol of the README (values up to ~7)
     kpts3d, conf = fn(params, d["obs_pts3d"], d["obs_feats"], np.ones(no, bool), d["kpts2d"],
                       d["kpts2d_feats"], np.ones(nk, bool), d["K"], d["T"])
-    checks.append(compare(fx, "kpts3d", kpts3d, want3d, atol=tol3d))
-    checks.append(compare(fx, "conf", conf, wantc, atol=1e-5))
+    checks.append(compare_scaled(fx, "kpts3d", kpts3d, want3d, REL_TOL["kpts3d"]))
+    checks.append(compare_scaled(fx, "conf", conf, wantc, REL_TOL["conf"]))
     # camera-frame depth of the prediction (what the depth head regresses)
     T = d["T"]
     depth = lambda p: np.asarray(p) @ T[:3, :3].T[:, 2] + T[2, 3]  # noqa: E731
-    checks.append(compare(fx, "kpts depth (camera frame)", depth(kpts3d), depth(want3d), atol=tol3d))
+    checks.append(compare_scaled(fx, "kpts depth (camera frame)", depth(kpts3d), depth(want3d), REL_TOL["kpts3d"]))
 
     # the same inputs with padding rows (far-away junk, marked invalid) must give the same values
     rng = np.random.default_rng(0)
@@ -62,9 +69,10 @@ def check_pin(ref: Path) -> list[Check]:
     kp3d, kpc = fn(params, _pad_rows(d["obs_pts3d"], po, rng), _pad_rows(d["obs_feats"], po, rng),
                    np.arange(no + po) < no, _pad_rows(d["kpts2d"], pk, rng),
                    _pad_rows(d["kpts2d_feats"], pk, rng), np.arange(nk + pk) < nk, d["K"], d["T"])
-    checks.append(compare(fx, f"kpts3d, padded (+{po} obs, +{pk} kpts)", np.asarray(kp3d)[:nk], want3d,
-                          atol=tol3d))
-    checks.append(compare(fx, f"conf, padded (+{po} obs, +{pk} kpts)", np.asarray(kpc)[:nk], wantc, atol=1e-5))
+    checks.append(compare_scaled(fx, f"kpts3d, padded (+{po} obs, +{pk} kpts)", np.asarray(kp3d)[:nk], want3d,
+                                 REL_TOL["kpts3d"]))
+    checks.append(compare_scaled(fx, f"conf, padded (+{po} obs, +{pk} kpts)", np.asarray(kpc)[:nk], wantc,
+                                 REL_TOL["conf"]))
     return checks
 
 
@@ -107,7 +115,6 @@ def check_loss(ref: Path) -> list[Check]:
     loss, (g3d, gconf) = fn(jnp.asarray(d["pts2d"]), jnp.asarray(d["pts3d"]), jnp.asarray(d["conf"][..., 0]),
                             jnp.ones((b, n), bool), jnp.asarray(d["depth"][:, 0]), jnp.asarray(d["K"]),
                             jnp.asarray(d["T"]))
-    return [compare(fx, "loss", loss, d["loss"]),
-            compare(fx, "grad_pts3d", g3d, d["grad_pts3d"], atol=1e-4 * float(np.abs(d["grad_pts3d"]).max())),
-            compare(fx, "grad_conf", gconf, d["grad_conf"][..., 0],
-                    atol=1e-4 * float(np.abs(d["grad_conf"]).max()))]
+    return [compare_scaled(fx, "loss", loss, d["loss"], REL_TOL["loss"]),
+            compare_scaled(fx, "grad_pts3d", g3d, d["grad_pts3d"], REL_TOL["grad_pts3d"]),
+            compare_scaled(fx, "grad_conf", gconf, d["grad_conf"][..., 0], REL_TOL["grad_conf"])]

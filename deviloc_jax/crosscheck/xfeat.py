@@ -2,9 +2,9 @@
 
 Raw network maps (feats, keypoint logits, heatmap of image0) are compared elementwise
 within NET_MAP_TOL x the tensor's largest magnitude: against float64 the original's own
-float32 error reached 4.8e-6 / 1.7e-6 / 5.3e-6 of that scale over 20 seeded images and weight
-perturbations (`crosscheck --live --seeds 20`, docs/crosscheck.md) and the port stays within
-4x it, so port and original may differ by up to 5x it.
+float32 error reached 6.7e-6 / 1.7e-6 / 7.6e-6 of that scale over 20 seeded images and weight
+perturbations on two CPUs (`crosscheck --live --seeds 20`, docs/crosscheck.md) and the port
+stays within 4x it, so port and original may differ by up to 5x it.
 
 Keypoint and match sets are compared as SETS, because the original returns them in an
 order that depends on ties and on its padding: a reference entry is "found" when the
@@ -21,13 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from deviloc_jax.crosscheck import Check, compare
+from deviloc_jax.crosscheck import Check, compare, compare_scaled
 
 FIXTURE = "xfeat_pair.npz"
 SET_TOL_PX = 0.05
 SET_MIN_FOUND = 0.99
-# relative to max |reference|: 5 x the float32 original's largest error against float64
-NET_MAP_TOL = {"net_feats": 2.5e-5, "net_keypoint_logits": 1e-5, "net_heatmap": 3e-5}
+# relative to max |reference|: 5 x the float32 original's largest error against float64 (two CPUs)
+NET_MAP_TOL = {"net_feats": 3.4e-5, "net_keypoint_logits": 1e-5, "net_heatmap": 3.9e-5}
 
 
 def compare_sets(quantity: str, got: np.ndarray, want: np.ndarray, tol: float = SET_TOL_PX) -> tuple[Check, np.ndarray, np.ndarray]:
@@ -68,8 +68,8 @@ def check_xfeat_pair(reference_dir: Path) -> list[Check]:
     x = jnp.asarray(ref["net_input"]).transpose(0, 2, 3, 1)
     feats, logits, heat = xla_jit(X._model_apply, preset="conv")(params, x)  # as XFeatStarMatcher runs it
     for name, got in (("net_feats", feats), ("net_keypoint_logits", logits), ("net_heatmap", heat)):
-        atol = NET_MAP_TOL[name] * float(np.abs(ref[name]).max())
-        checks.append(compare(FIXTURE, name, np.asarray(got).transpose(0, 3, 1, 2), ref[name], atol=atol, rtol=0.0))
+        got = np.asarray(got).transpose(0, 3, 1, 2)
+        checks.append(compare_scaled(FIXTURE, name, got, ref[name], NET_MAP_TOL[name]))
 
     # sparse: the fixture ran detectAndCompute(top_k=1024) on 0..255 images
     detect = xla_jit(functools.partial(X.detect_and_compute, top_k=1024), preset="conv")
