@@ -185,7 +185,6 @@ def test_stage_seconds_and_report_timings():
 def test_alignment_from_three_float32_centres_is_computed_in_float64():
     """Three centres are enough; float32 inputs (poses read from files) are promoted, so the
     results agree with the float64 computation on the same values to float64 precision."""
-    from deviloc_jax.cameras import camera_center
     from deviloc_jax.metrics import direction_error_deg, similarity_from_centres, transform_pose
 
     rng = np.random.default_rng(3)
