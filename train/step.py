@@ -60,7 +60,8 @@ def lr_schedule(cfg: TrainConfig, steps_per_epoch: int) -> optax.Schedule:
 
 def make_optimizer(cfg: TrainConfig, steps_per_epoch: int) -> optax.GradientTransformation:
     """Clip to global norm, then AdamW with the epoch-milestone step decay; with
-    train_params "conf" every parameter outside the confidence head gets a zero update."""
+    train_params "conf" every parameter outside CONF_PARAMS (the confidence head and its trust
+    term) gets a zero update."""
     tx = optax.chain(optax.clip_by_global_norm(cfg.grad_clip),
                      optax.adamw(lr_schedule(cfg, steps_per_epoch), b1=0.9, b2=0.999, eps=1e-8,
                                  weight_decay=cfg.weight_decay))
@@ -125,6 +126,7 @@ def drop_observed(batch: dict, key, rate: float, rate_max: float = 0.0) -> dict:
 def _step(state: TrainState, batch: dict, *, cfg: TrainConfig, pin_cfg: PINConfig, steps_per_epoch: int):
     key, sub = jax.random.split(jax.random.wrap_key_data(state.rng))
     batch = drop_observed(batch, sub, cfg.obs_dropout, cfg.obs_dropout_max)
+
     def loss_fn(trained):
         params = state.params | trained
         return batch_loss(params, batch, pin_cfg, cfg.qt_size, label_px=cfg.conf_label_px)
