@@ -112,7 +112,8 @@ def test_match_set_check_excuses_only_cells_that_rounding_decides():
     assert same.passed and same.max_abs_err == 0 and np.isclose(same.atol, 4e-6)
     # row 1's two best cells differ by 1e-7 relative: a flip there is rounding
     tie = _match_set_check("f", {(0, 0): 0, (1, 2): 1, (2, 2): 2}, exact, exact, conf, r32, r64)
-    assert tie.passed and tie.max_abs_err == 2
+    assert tie.passed and np.isclose(tie.max_abs_err, 1e-7) and "port in 2" in tie.note
+    assert type(tie.passed) is bool and type(tie.max_abs_err) is float     # JSON-writable (--json)
     # dropping (0, 0), far above the threshold and alone in its row and column, is not
     assert not _match_set_check("f", {(1, 1): 1, (2, 2): 2}, exact, exact, conf, r32, r64).passed
 

@@ -466,8 +466,8 @@ def _match_set_check(fx, cp, c32, c64, conf64, row_max32, row_max64, thr: float 
         row, col = conf64[i].copy(), conf64[:, j].copy()
         row[j] = col[i] = -np.inf
         gaps.append(min(abs(c - thr), abs(c - row.max()), abs(c - col.max())) / c)
-    worst = max(gaps, default=0.0)
-    return Check(fx, "coarse match set", float(len(gaps)), worst, tol, 0.0, worst <= tol,
+    worst = float(max(gaps, default=0.0))
+    return Check(fx, "coarse match set", worst, worst, tol, 0.0, worst <= tol,
                  f"{len(c64)} cells in float64; float32 original differs in {len(set(c32) ^ set(c64))}, port in "
                  f"{len(gaps)}, decided by relative differences up to {worst:.2g} (tolerance {tol:.2g})")
 
