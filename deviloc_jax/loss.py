@@ -21,6 +21,7 @@ from deviloc_jax.geometry import nearest_sample, pixel_rays, project, world_to_c
 
 LABEL_PX = 8.0   # upstream's confidence label radius
 _MIN_PTS = 50
+UNSUPERVISED_CONF = 1 - 1e-3   # matches this confident are observed points (conf 1): not supervised
 
 
 def _bce(p, y):
@@ -38,7 +39,7 @@ def query_loss_terms(pts2d, pts3d, conf, valid, depth, K, T, label_px: float = L
     Returns (point_term [], bce_term [], n_supervised [] int32).
     """
     d = nearest_sample(depth[:, :, None], pts2d)[:, 0]
-    mask = valid.astype(bool) & (d > 0) & (jax.lax.stop_gradient(conf) < 1 - 1e-3)
+    mask = valid.astype(bool) & (d > 0) & (jax.lax.stop_gradient(conf) < UNSUPERVISED_CONF)
     gt_cam = pixel_rays(K, pts2d) * d[:, None]
     m = mask.astype(jnp.float32)
     n = jnp.sum(m)

@@ -14,7 +14,9 @@ import numpy as np
 
 from deviloc_jax.cpa import valid_cells
 from deviloc_jax.cameras import Camera
-from deviloc_jax.metrics import direction_error_deg, pose_auc, pose_error, rank_correlation, rotation_error_deg
+from deviloc_jax.loss import UNSUPERVISED_CONF
+from deviloc_jax.metrics import (direction_error_deg, pose_auc, pose_error, rank_correlation, reprojection_errors,
+                                 rotation_error_deg)
 from deviloc_jax.lifting import infer_2d3d
 from deviloc_jax.pnp import PnPError, PnPOptions, estimate_pose
 from deviloc_jax.xla_options import jit as xla_jit
@@ -65,14 +67,15 @@ def validate(params, cfg: TrainConfig, files: list[Path]) -> dict:
         p2, p3, conf = valid_cells(_infer(params, b, pin_cfg=pin_cfg, qt_size=cfg.qt_size, conf_thr=cfg.conf_thr))
         n_matches.append(len(p2))
         K = s["q_K"].astype(np.float64).copy()
-        T_gt = s["q_T"].astype(np.float64)
-        inferred = conf < 1 - 1e-3                        # observed points carry confidence 1
-        inf_conf.append(conf[inferred])
-        inf_err.append(_pixel_errors(p2[inferred], p3[inferred], K, T_gt))
         K[:2, 2] += 0.5                                   # matcher pixels -> COLMAP convention
         H, W = s["q_depth"].shape
+        camera = Camera.pinhole(K, W, H)
+        T_gt = s["q_T"].astype(np.float64)
+        inferred = conf < UNSUPERVISED_CONF               # observed points carry confidence 1
+        inf_conf.append(conf[inferred])
+        inf_err.append(reprojection_errors(p2[inferred], p3[inferred], camera, T_gt))
         try:
-            T = estimate_pose(p2, p3, Camera.pinhole(K, W, H), options).T
+            T = estimate_pose(p2, p3, camera, options).T
         except PnPError:
             fails += 1
             errs.append(np.inf), rot.append(np.inf), trans.append(np.inf), centre.append(np.inf)
@@ -84,11 +87,3 @@ def validate(params, cfg: TrainConfig, files: list[Path]) -> dict:
             "median_t_deg": float(np.median(trans)), "median_center_err": float(np.median(centre)),
             "pnp_failures": fails, "n_queries": len(files), "n_matches": float(np.mean(n_matches)),
             "conf_rank_corr": rank_correlation(np.concatenate(inf_conf), np.concatenate(inf_err))}
-
-
-def _pixel_errors(pts2d, pts3d, K, T) -> np.ndarray:
-    """[M] px between pts2d [M, 2] and pts3d [M, 3] projected with K, world-to-camera T (inf behind)."""
-    cam = pts3d.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
-    z = cam[:, 2]
-    uv = cam[:, :2] / np.where(z > 1e-9, z, 1.0)[:, None] * K[[0, 1], [0, 1]] + K[:2, 2]
-    return np.where(z > 1e-9, np.linalg.norm(uv - pts2d, axis=1), np.inf)
