@@ -227,26 +227,21 @@ def run(args) -> int:
 
 
 def _write_border_fixture(args) -> int:
-    from deviloc_jax.checkpoint import load_torch_checkpoint, state_dict_from_checkpoint
     from deviloc_jax.io import atomic_savez
 
-    from .live import LiveUnavailable, border_fixture, import_topicfm
+    from .live import LiveUnavailable, border_fixture, load_topicfm_original
 
     if not (args.topicfm and args.ckpt):
         print("--write-border-fixture needs --topicfm DIR and --ckpt FILE (configs.json beside it)", file=sys.stderr)
         return 2
-    cfg_file = Path(args.ckpt).with_name("configs.json")
     try:
         import torch
 
-        TopicFM = import_topicfm(args.topicfm)
-        if not cfg_file.is_file():
-            raise LiveUnavailable(f"TopicFM's config is read from {cfg_file}")
+        TopicFM, cfg, sd = load_topicfm_original(args.topicfm, args.ckpt)
     except (ImportError, LiveUnavailable) as e:
         print(f"--write-border-fixture: {e}", file=sys.stderr)
         return 2
-    sd = state_dict_from_checkpoint(load_torch_checkpoint(args.ckpt), ("model.matcher.", "matcher."))
-    d = border_fixture(torch, TopicFM, json.loads(cfg_file.read_text())["topicfm_config"], sd)
+    d = border_fixture(torch, TopicFM, cfg, sd)
     atomic_savez(Path(args.write_border_fixture), **d)
     print(f"wrote {args.write_border_fixture}: {len(d['mconf'])} matches")
     return 0

@@ -337,6 +337,41 @@ def import_topicfm(topicfm_dir: str | Path):
     return importlib.import_module("src.models.topic_fm").TopicFM
 
 
+def load_topicfm_original(topicfm_dir, ckpt) -> tuple:
+    """(the original TopicFM class, its config from `configs.json` beside ckpt, the matcher
+    weights of ckpt as a state dict)."""
+    import json
+
+    from deviloc_jax.checkpoint import load_torch_checkpoint, state_dict_from_checkpoint
+
+    TopicFM = import_topicfm(topicfm_dir)
+    cfg_file = Path(ckpt).with_name("configs.json")
+    if not cfg_file.is_file():
+        raise LiveUnavailable(f"TopicFM's config is read from {cfg_file} (the reference folder's configs.json)")
+    return (TopicFM, json.loads(cfg_file.read_text())["topicfm_config"],
+            state_dict_from_checkpoint(load_torch_checkpoint(ckpt), ("model.matcher.", "matcher.")))
+
+
+def _run_original_topicfm(torch, TopicFM, cfg: dict, sd: dict, g0, g1, dtype=np.float32, scale=(1.0, 1.0)):
+    """The original TopicFM (thr 1e-4, border_rm 0 as the topicfm_pair fixture) in `dtype` on the
+    grey pair g0, g1 [H, W] with scale (x, y). Returns (data: the forward's dict, caught: the
+    outputs of its backbone, coarse_net and fine_net)."""
+    cfg = copy.deepcopy(cfg)
+    cfg["match_coarse"].update(thr=1e-4, border_rm=0)
+    net = TopicFM(cfg).eval()
+    net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in sd.items()})
+    net = net.double() if dtype == np.float64 else net
+    caught = {}
+    for name in ("backbone", "coarse_net", "fine_net"):
+        getattr(net, name).register_forward_hook(lambda m, i, o, name=name: caught.setdefault(name, o))
+    tdtype = torch.float64 if dtype == np.float64 else torch.float32
+    data = {f"image{k}": torch.from_numpy(g.astype(dtype))[None, None] for k, g in ((0, g0), (1, g1))}
+    data |= {f"scale{k}": torch.tensor([scale], dtype=tdtype) for k in (0, 1)}
+    with torch.inference_mode():
+        net(data)
+    return data, caught
+
+
 def _grey(path: Path, hw=(480, 640)) -> np.ndarray:
     import cv2
 
@@ -382,29 +417,15 @@ def topicfm_pair_checks(torch, TopicFM, cfg: dict, sd: dict, g0: np.ndarray, g1:
     from deviloc_jax.models.topicfm import TopicFM as PortTopicFM
     from deviloc_jax.models.topicfm import TopicFMConfig, TopicFMMatcher, params_from_checkpoint
 
-    cfg = copy.deepcopy(cfg)
-    cfg["match_coarse"].update(thr=1e-4, border_rm=0)
-
     def original(dtype):
-        net = TopicFM(cfg).eval()
-        net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in sd.items()})
-        net = net.double() if dtype == np.float64 else net
-        caught = {}
-        net.backbone.register_forward_hook(lambda m, i, o: caught.setdefault("backbone", o))
-        net.coarse_net.register_forward_hook(lambda m, i, o: caught.setdefault("coarse", o))
-        net.fine_net.register_forward_hook(lambda m, i, o: caught.setdefault("fine", o))
-        data = {f"image{k}": torch.from_numpy(g.astype(dtype))[None, None] for k, g in ((0, g0), (1, g1))}
-        data |= {f"scale{k}": torch.tensor([scale], dtype=torch.float64 if dtype == np.float64 else torch.float32)
-                 for k in (0, 1)}
-        with torch.inference_mode():
-            net(data)
-        (fc, ff), (t0, t1, _) = caught["backbone"], caught["coarse"]
+        data, caught = _run_original_topicfm(torch, TopicFM, cfg, sd, g0, g1, dtype, scale)
+        (fc, ff), (t0, t1, _) = caught["backbone"], caught["coarse_net"]
         out = {"coarse0": fc[0].permute(1, 2, 0), "coarse1": fc[1].permute(1, 2, 0),
                "fine0": ff[0].permute(1, 2, 0), "fine1": ff[1].permute(1, 2, 0), "feat_c0": t0[0], "feat_c1": t1[0]}
         conf = data["conf_matrix"][0]
         out |= {"row_max": conf.max(1).values, "col_max": conf.max(0).values}
         out = {k: v.numpy() for k, v in out.items()}
-        out |= {k: v.numpy() for k, v in zip(("fine_feat0", "fine_feat1", "fine_score0"), caught["fine"])}
+        out |= {k: v.numpy() for k, v in zip(("fine_feat0", "fine_feat1", "fine_score0"), caught["fine_net"])}
         cells = {(int(i), int(j)): n for n, (i, j) in enumerate(zip(data["i_ids"], data["j_ids"]))}
         m = {k: data[k].numpy() for k in ("mkpts0_c", "mkpts0_f", "mkpts1_f", "mconf")}
         return out, cells, m | {"conf_matrix": conf.numpy()} if dtype == np.float64 else m
@@ -540,17 +561,9 @@ def topicfm_pair_fixture(torch, TopicFM, cfg: dict, sd: dict, g0: np.ndarray, g1
     points drawn by `seed`."""
     import torch.nn.functional as F
 
-    cfg = copy.deepcopy(cfg)
-    cfg["match_coarse"].update(thr=1e-4, border_rm=0)
-    net = TopicFM(cfg).eval()
-    net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in sd.items()})
-    caught = {}
-    net.backbone.register_forward_hook(lambda m, i, o: caught.setdefault("backbone", o))
-    net.coarse_net.register_forward_hook(lambda m, i, o: caught.setdefault("coarse", o))
-    data = {f"image{k}": torch.from_numpy(g.astype(np.float32))[None, None] for k, g in ((0, g0), (1, g1))}
+    data, caught = _run_original_topicfm(torch, TopicFM, cfg, sd, g0, g1)
     with torch.inference_mode():
-        net(data)
-        (fc, ff), (t0, t1, _) = caught["backbone"], caught["coarse"]
+        (fc, ff), (t0, t1, _) = caught["backbone"], caught["coarse_net"]
         conf = data["conf_matrix"][0]
         h, w = g1.shape
         xy = np.random.default_rng(seed).uniform([0, 0], [w - 1, h - 1], (n_samples, 2)).astype(np.float32)
@@ -611,15 +624,7 @@ def run_seeds(upstream_dir, ckpt, seeds: int, datasets, xfeat_wheel=None, topicf
     images = dataset_images(datasets)
     if (xfeat_wheel or topicfm_dir) and not images:
         raise LiveUnavailable(f"no images under {datasets}")
-    tf = None
-    if topicfm_dir:
-        import json
-
-        cfg_file = Path(ckpt).with_name("configs.json")
-        if not cfg_file.is_file():
-            raise LiveUnavailable(f"TopicFM's config is read from {cfg_file} (the reference folder's configs.json)")
-        tf = (import_topicfm(topicfm_dir), json.loads(cfg_file.read_text())["topicfm_config"],
-              state_dict_from_checkpoint(load_torch_checkpoint(ckpt), ("model.matcher.", "matcher.")))
+    tf = load_topicfm_original(topicfm_dir, ckpt) if topicfm_dir else None
     for seed in range(seeds):
         checks += pin_seed(torch, Pts3DInfer, DevilocLoss, pin_sd, seed)
         if xf:
