@@ -14,6 +14,7 @@ from __future__ import annotations
 import collections
 import functools
 import io
+import math
 import os
 import pickle
 import zipfile
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
 from zlib import error as zlib_error
 
+import ml_dtypes  # shipped with jax
 import numpy as np
 
 from .errors import DevilocError
@@ -34,32 +36,19 @@ class ModelNotInCheckpoint(CheckpointError):
     """The checkpoint holds no tensors of the requested model (no key has its prefix)."""
 
 
+_BF16 = np.dtype(ml_dtypes.bfloat16)
+# torch's legacy storage classes and its dtypes (torch >= 2 pickles UntypedStorage with a dtype).
 _STORAGE_DTYPES = {
-    "DoubleStorage": np.float64,
-    "FloatStorage": np.float32,
-    "HalfStorage": np.float16,
-    "BFloat16Storage": "bfloat16",
-    "LongStorage": np.int64,
-    "IntStorage": np.int32,
-    "ShortStorage": np.int16,
-    "CharStorage": np.int8,
-    "ByteStorage": np.uint8,
-    "BoolStorage": np.bool_,
+    "DoubleStorage": np.float64, "FloatStorage": np.float32, "HalfStorage": np.float16,
+    "BFloat16Storage": _BF16, "LongStorage": np.int64, "IntStorage": np.int32, "ShortStorage": np.int16,
+    "CharStorage": np.int8, "ByteStorage": np.uint8, "BoolStorage": np.bool_,
 }
 _TORCH_DTYPES = {
     "float64": np.float64, "double": np.float64, "float32": np.float32, "float": np.float32,
-    "float16": np.float16, "half": np.float16, "bfloat16": "bfloat16", "int64": np.int64,
+    "float16": np.float16, "half": np.float16, "bfloat16": _BF16, "int64": np.int64,
     "long": np.int64, "int32": np.int32, "int": np.int32, "int16": np.int16, "int8": np.int8,
     "uint8": np.uint8, "bool": np.bool_,
 }
-
-
-def _np_dtype(d):
-    if isinstance(d, str) and d == "bfloat16":
-        import ml_dtypes  # shipped with jax
-
-        return np.dtype(ml_dtypes.bfloat16)
-    return np.dtype(d)
 
 
 class Placeholder:
@@ -84,9 +73,6 @@ class Placeholder:
     def __setstate__(self, state):
         self.state = state
 
-    def append(self, item):
-        self.items.append(item)
-
     def extend(self, items):
         self.items.extend(items)
 
@@ -98,17 +84,13 @@ class Placeholder:
 
 
 def _placeholder(module: str, name: str) -> type[Placeholder]:
-    return type(name, (Placeholder,), {"module": module, "name": name, "__module__": __name__})
+    return type(name, (Placeholder,), {"module": module, "name": name})
 
 
 @dataclass(frozen=True)
-class _StorageType:
-    dtype: Any
-
-
-@dataclass(frozen=True)
-class _DType:
-    dtype: Any
+class _TorchDtype:
+    """A torch storage class or dtype global, resolved to its numpy dtype."""
+    dtype: np.dtype
 
 
 def _ints(x, what: str) -> tuple[int, ...]:
@@ -130,7 +112,7 @@ def _rebuild_tensor(storage, offset, size, stride, *_unused, max_bytes: int):
         raise CheckpointError(f"tensor size {size} and stride {stride} differ in length")
     if any(s < 0 for s in size) or any(st < 0 for st in stride):
         raise CheckpointError(f"tensor of size {size} with stride {stride}: negative sizes or strides are refused")
-    numel = int(np.prod(size, dtype=np.int64)) if size else 1
+    numel = math.prod(size)   # exact: an int64 product can wrap to 0 and pass the cap
     if numel * storage.dtype.itemsize > max_bytes:
         raise CheckpointError(f"tensor of size {size} ({numel * storage.dtype.itemsize} bytes) is larger than the "
                               f"archive ({max_bytes} bytes with slack): refused")
@@ -140,12 +122,9 @@ def _rebuild_tensor(storage, offset, size, stride, *_unused, max_bytes: int):
     if needed > storage.size:
         raise CheckpointError(f"tensor of size {size}, stride {stride} at offset {offset} runs past its storage "
                               f"of {storage.size} elements")
-    if not size:
-        return np.array(storage[offset])
     itemsize = storage.dtype.itemsize
-    view = np.lib.stride_tricks.as_strided(
-        storage[offset:], shape=size, strides=tuple(st * itemsize for st in stride), writeable=False)
-    return np.ascontiguousarray(view)
+    view = np.lib.stride_tricks.as_strided(storage[offset:], shape=size, strides=tuple(st * itemsize for st in stride))
+    return np.array(view)   # a copy: tensors sharing a storage do not alias
 
 
 def _rebuild_parameter(data, *_unused):
@@ -178,7 +157,7 @@ _SAFE_GLOBALS: dict[tuple[str, str], Any] = {
 
 
 class _RestrictedUnpickler(pickle.Unpickler):
-    def __init__(self, file, load_storage: Callable[[Any, str, int], np.ndarray], max_tensor_bytes: int):
+    def __init__(self, file, load_storage: Callable[[np.dtype, str, int], np.ndarray], max_tensor_bytes: int):
         super().__init__(file)
         self._load_storage = load_storage
         self._max_tensor_bytes = max_tensor_bytes
@@ -188,25 +167,22 @@ class _RestrictedUnpickler(pickle.Unpickler):
             return functools.partial(_rebuild_tensor, max_bytes=self._max_tensor_bytes)
         if (module, name) in _SAFE_GLOBALS:
             return _SAFE_GLOBALS[(module, name)]
-        if module == "torch" and name in _STORAGE_DTYPES:
-            return _StorageType(_STORAGE_DTYPES[name])
-        if module == "torch" and name in _TORCH_DTYPES:
-            return _DType(_TORCH_DTYPES[name])
-        if module == "torch" and name == "Size":
-            return tuple
+        if module == "torch":
+            if name in _STORAGE_DTYPES:
+                return _TorchDtype(np.dtype(_STORAGE_DTYPES[name]))
+            if name in _TORCH_DTYPES:
+                return _TorchDtype(np.dtype(_TORCH_DTYPES[name]))
+            if name == "Size":
+                return tuple
         return _placeholder(module, name)
 
     def persistent_load(self, pid):
         if not (isinstance(pid, tuple) and len(pid) >= 5 and pid[0] == "storage"):
             raise CheckpointError(f"unsupported persistent id in checkpoint: {pid!r}")
-        storage_type, key, _location, numel = pid[1], pid[2], pid[3], pid[4]
-        if isinstance(storage_type, _StorageType):
-            dtype = storage_type.dtype
-        elif isinstance(storage_type, _DType):  # torch >= 2: UntypedStorage + dtype
-            dtype = storage_type.dtype
-        else:
+        storage_type, key, numel = pid[1], pid[2], pid[4]   # pid[3] is the device
+        if not isinstance(storage_type, _TorchDtype):
             raise CheckpointError(f"unsupported storage type {storage_type!r} for storage {key}")
-        return self._load_storage(_np_dtype(dtype), str(key), int(numel))
+        return self._load_storage(storage_type.dtype, str(key), int(numel))
 
 
 # torch.save stores its entries uncompressed, so no entry (and no tensor, which views one
@@ -276,7 +252,7 @@ def load_torch_checkpoint(path: str | os.PathLike) -> Any:
                                       f"{infos[entry].file_size} bytes")
             raw = read(entry)
             arr = np.frombuffer(raw, dtype=dtype.newbyteorder("<" if byteorder == "little" else ">"), count=numel)
-            cache[key] = arr.astype(dtype, copy=False)
+            cache[key] = arr.astype(dtype)
         return cache[key]
 
     try:
@@ -353,7 +329,7 @@ def convert_state_dict(state_dict: Mapping[str, np.ndarray], key_map: KeyMap,
     missing = sorted(k for k in key_map if k not in sd)
     unexpected = sorted(k for k in sd if k not in key_map)
     mismatched, params = [], {}
-    nonfinite = sorted(k for k in key_map if k in sd and not np.all(np.isfinite(np.asarray(sd[k], np.float64))))
+    nonfinite = sorted(k for k in key_map if k in sd and not np.isfinite(sd[k]).all())
     flat_template = _flatten(template) if template is not None else None
     for key, (path, transform) in key_map.items():
         if key not in sd:
@@ -372,10 +348,8 @@ def convert_state_dict(state_dict: Mapping[str, np.ndarray], key_map: KeyMap,
         for p in path[:-1]:
             node = node.setdefault(p, {})
         node[path[-1]] = value
-    unfilled = []
-    if flat_template is not None:
-        filled = {tuple(p) for p, _ in key_map.values()}
-        unfilled = sorted("/".join(p) for p in flat_template if p not in filled)
+    filled = {tuple(p) for p, _ in key_map.values()}
+    unfilled = sorted("/".join(p) for p in flat_template or {} if p not in filled)
     if missing or unexpected or mismatched or unfilled or nonfinite:
         lines = []
         for title, items in (("missing keys", missing), ("unexpected keys", unexpected),

@@ -192,10 +192,10 @@ OBSERVED, TRIANGULATED, INFERRED = 1, 2, 3
 def cells_without_geometry(kq, kind, qt_size: float):
     """[...] bool: the INFERRED matches whose CPA query cell (`cpa`'s round(k / s)) holds no
     OBSERVED or TRIANGULATED match; kq [..., 2], kind [...] (`combine`)."""
-    cell = np.round(np.asarray(kq, np.float64) / qt_size).astype(np.int64)
-    key = cell[..., 0] * (1 << 32) + cell[..., 1]
+    kind = np.asarray(kind)
+    _, cell = np.unique(np.round(np.asarray(kq) / qt_size).reshape(-1, 2), axis=0, return_inverse=True)
     geometric = (kind == OBSERVED) | (kind == TRIANGULATED)
-    return (kind == INFERRED) & ~np.isin(key, key[geometric])
+    return (kind == INFERRED) & ~np.isin(cell.reshape(kind.shape), cell.reshape(kind.shape)[geometric])
 
 
 def combine(valid, obs_pts3d, is_obs, tri: "Triangulated", pin_pts3d, pin_conf):

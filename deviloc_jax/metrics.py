@@ -36,10 +36,13 @@ def read_results(path) -> dict[str, np.ndarray]:
         elems = line.split()
         if not elems or elems[0].startswith("#") or (len(elems) == 2 and elems[1] == "failed"):
             continue
-        if len(elems) != 8:
-            raise ValueError(f"{path}:{k}: expected 'name qw qx qy qz tx ty tz', got {line!r}")
+        try:
+            if len(elems) != 8:
+                raise ValueError
+            vals = np.array(elems[1:], np.float64)
+        except ValueError:
+            raise ValueError(f"{path}:{k}: expected 'name qw qx qy qz tx ty tz', got {line!r}") from None
         T = np.eye(4)
-        vals = np.array(elems[1:], np.float64)
         T[:3, :3], T[:3, 3] = qvec_to_rotmat(vals[:4]), vals[4:]
         poses[elems[0]] = T
     return poses
@@ -64,7 +67,7 @@ def rotation_error_deg(R_est, R_gt) -> float:
 
 def direction_error_deg(a, b) -> float:
     """Angle in degrees between vectors a and b ([3] each), atan2 form (exact near 0 and 180)."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    a, b = np.asarray([a, b], np.float64)
     return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), a @ b)))
 
 
@@ -101,10 +104,10 @@ def transform_pose(T, s: float, R, t) -> np.ndarray:
 def pose_auc(errors, thresholds) -> dict[str, float]:
     """Area under the recall curve of pose errors (deg, inf = failure) up to each threshold,
     normalised to [0, 1] (trapezoids, as LoFTR / upstream DeViLoc) -> {"auc@<t>": value}."""
-    e = np.sort(np.asarray(errors, np.float64))
+    e = np.sort(errors)
     if len(e) == 0:
         raise ValueError("pose_auc of no errors")
-    e = np.concatenate([[0.0], e])
+    e = np.concatenate([[0.0], e])   # float64 from here
     recall = np.linspace(0, 1, len(e))
     out = {}
     for t in thresholds:
@@ -174,20 +177,20 @@ def reprojection_errors(pts2d, pts3d, camera, T) -> np.ndarray:
     """Pixel distance of each 2D-3D match under a (ground-truth) pose: pts2d [M, 2] in the
     matcher convention, pts3d [M, 3], camera a maps.Camera (distortion applied), T [4, 4]
     world-to-camera. Points behind the camera get inf. Returns [M] float64."""
-    T = np.asarray(T, np.float64)
-    cam = np.asarray(pts3d, np.float64).reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]
+    T = np.asarray(T, np.float64)          # the rest promotes to float64 from here
+    cam = np.reshape(pts3d, (-1, 3)) @ T[:3, :3].T + T[:3, 3]
     err = np.full(len(cam), np.inf)
     front = cam[:, 2] > 1e-9
     if front.any():
-        uv = np.asarray(camera.to_pycolmap().img_from_cam(cam[front]), np.float64) - 0.5
-        err[front] = np.linalg.norm(uv - np.asarray(pts2d, np.float64).reshape(-1, 2)[front], axis=1)
+        uv = camera.to_pycolmap().img_from_cam(cam[front]) - 0.5
+        err[front] = np.linalg.norm(uv - np.reshape(pts2d, (-1, 2))[front], axis=1)
     return err
 
 
 def rank_correlation(a, b) -> float | None:
     """Spearman's rank correlation of a [M] and b [M] (tied values share their mean rank;
     infinite values rank last). None when M < 2 or either is constant."""
-    a, b = np.asarray(a, np.float64).ravel(), np.asarray(b, np.float64).ravel()
+    a, b = np.ravel(a), np.ravel(b)         # ranks do not depend on the dtype
     if len(a) != len(b):
         raise ValueError(f"rank_correlation: {len(a)} values against {len(b)}")
 
@@ -219,7 +222,7 @@ def lifting_report(kind, conf, err) -> dict:
     """
     from .lifting import INFERRED, KIND_NAMES
 
-    kind, conf, err = np.asarray(kind), np.asarray(conf, np.float64), np.asarray(err, np.float64)
+    kind, conf, err = np.asarray(kind), np.asarray(conf), np.asarray(err, np.float64)   # medians in float64
 
     def stats(m):
         e = err[m]
@@ -268,7 +271,7 @@ def _json_safe(x):
     if isinstance(x, (list, tuple)):
         return [_json_safe(v) for v in x]
     if isinstance(x, (float, np.floating)):
-        return float(x) if np.isfinite(x) else ("inf" if x > 0 else "-inf") if not np.isnan(x) else None
+        return float(x) if np.isfinite(x) else None if np.isnan(x) else str(float(x))   # "inf" / "-inf"
     if isinstance(x, np.integer):
         return int(x)
     return x

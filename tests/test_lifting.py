@@ -148,6 +148,49 @@ def test_lift_views_with_zero_distortion_equals_plain(params):
     np.testing.assert_array_equal(a.is_observed, plain.is_observed)
 
 
+# ------------------------------------------------------------ host-side observed assignment
+def test_observed_assignment_rule():
+    from deviloc_jax.lifting import observed_points
+
+    kr = np.array([[[10.0, 10.0], [20.0, 20.0], [30.0, 30.0], [40.0, 40.0], [50.0, 50.0]]])
+    kq = kr + 100
+    # nearest valid observed points: 1 px (lifted), 2.5 px (not), exactly 2 px (not: strictly closer),
+    # an invalid one 0.1 px from keypoint 3 (ignored: its valid one 1.9 px away wins), none near 50
+    o2d = np.array([[[11.0, 10.0], [20.0, 22.5], [32.0, 30.0], [40.1, 40.0], [41.9, 40.0], [0.0, 0.0]]])
+    o3d = np.array([[[1.0, 1, 1], [2, 2, 2], [3, 3, 3], [8, 8, 8], [4, 4, 4], [9, 9, 9]]])
+    ovalid = np.array([[True, True, True, False, True, False]])
+    p3, hit = observed_points(kr, np.ones((1, 5), bool), o2d, o3d, ovalid, 2.0)
+    assert p3.dtype == np.float32 and p3.shape == (1, 5, 3) and hit.shape == (1, 5)
+    np.testing.assert_array_equal(kq[hit], [[110, 110], [140, 140]])
+    np.testing.assert_array_equal(p3[hit], [[1, 1, 1], [4, 4, 4]])
+    assert not p3[~hit].any()
+    # every observed point invalid (a padded view): nothing is lifted, even on top of the padding
+    kr0 = np.zeros((1, 2, 2))
+    _, none = observed_points(kr0, np.ones((1, 2), bool), np.zeros((1, 3, 2)), np.ones((1, 3, 3)),
+                              np.zeros((1, 3), bool), 2.0)
+    assert not none.any()
+    # just inside the radius (1e-7 relative) is observed; views without valid keypoints are skipped
+    kr2 = np.array([[[0.0, 0.0], [9.0, 9.0]], [[0.0, 0.0], [0.0, 0.0]]])
+    o2d2 = np.array([[[2.0 * (1 - 1e-7), 0.0]], [[0.0, 0.0]]])
+    p3, hit = observed_points(kr2, np.array([[True, True], [False, False]]), o2d2, np.ones((2, 1, 3)),
+                              np.ones((2, 1), bool), 2.0)
+    np.testing.assert_array_equal(hit, [[True, False], [False, False]])
+    np.testing.assert_array_equal(p3[0, 0], [1, 1, 1])
+
+
+def test_cells_without_geometry():
+    from deviloc_jax.lifting import INFERRED, OBSERVED, TRIANGULATED, cells_without_geometry
+
+    # qt 4: cells are round(k / 4); 5.9 and 6.1 round to cells 1 and 2 (6 / 4 = 1.5 rounds to even 2)
+    kq = np.array([[[4.0, 4.0], [5.9, 4.0], [6.1, 4.0], [40.0, 40.0], [8.0, 4.0], [0.0, 0.0]]])
+    kind = np.array([[OBSERVED, INFERRED, INFERRED, INFERRED, TRIANGULATED, 0]], np.int8)
+    np.testing.assert_array_equal(cells_without_geometry(kq, kind, 4.0), [[False, False, False, True, False, False]])
+    # cells are (x, y) pairs: same row or same column is not the same cell
+    kq = np.array([[4.0, 4.0], [12.0, 4.0], [4.0, 12.0], [12.0, 12.0]])
+    kind = np.array([OBSERVED, INFERRED, INFERRED, TRIANGULATED], np.int8)
+    np.testing.assert_array_equal(cells_without_geometry(kq, kind, 4.0), [False, True, True, False])
+
+
 # ------------------------------------------------------------ multi-view triangulation
 def _rig(centres, yaws_deg, look_at=(0.0, 0.0, 8.0)):
     """World-to-camera poses looking roughly at `look_at`, and one PINHOLE camera."""
@@ -286,3 +329,157 @@ def test_triangulation_drops_the_worst_view():
     kr[1, :, 1] += 6.0                             # views 0 and 1: a horizontal baseline
     two = triangulate_matches(kq[:2], kr[:2], valid[:2], [cam] * 2, poses[:2])
     assert not two.ok.any()
+
+
+# ------------------------------------------------------------ lift_query, method by method
+def _query_scene():
+    """Two references of 12 facade points: view 0 observes points 0-2 in the map and matches all
+    12; view 1 (no map points) matches points 0-5. So in view 0: 3 observed, 3 triangulated,
+    6 left to PIN; in view 1: 6 triangulated, 6 padding."""
+    poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0)], [6, -6])
+    q_T, _ = _rig([(0.0, 0.0, 0.5)], [0])
+    X = _facade(12, seed=3)
+    kq, kr, valid = _stack(cam, poses, q_T[0], X)
+    valid[1, 6:] = False
+    o2d = np.zeros((2, 4, 2), np.float32)
+    o3d = np.zeros((2, 4, 3), np.float32)
+    o2d[0, :3], o3d[0, :3] = kr[0, :3], X[:3]
+    ovalid = np.array([[True] * 3 + [False], [False] * 4])
+    return dict(kq=kq, kr=kr, valid=valid, obs_pts2d=o2d, obs_pts3d=o3d, obs_valid=ovalid, cameras=[cam] * 2,
+                poses=poses), X
+
+
+def _fake_pin(calls):
+    """PIN stand-in: point (100 + v, n, 0) with confidence n / 10 for keypoint n of view v."""
+    def pin(mask):
+        calls.append(np.array(mask))
+        v, n = np.meshgrid(np.arange(2), np.arange(12), indexing="ij")
+        return np.stack([100.0 + v, n, 0 * n], -1).astype(np.float32), (n / 10).astype(np.float32)
+    return pin
+
+
+def test_lift_query_methods_by_hand():
+    from deviloc_jax.cpa import aggregate
+    from deviloc_jax.lifting import INFERRED, OBSERVED, TRIANGULATED, lift_query, triangulate_matches
+
+    s, X = _query_scene()
+    kq, valid = s["kq"].astype(np.float32), s["valid"]
+    O, T, I = OBSERVED, TRIANGULATED, INFERRED
+    n = np.broadcast_to(np.arange(12), (2, 12))
+    pin3d = np.stack([100.0 + np.arange(2)[:, None] + 0 * n, n, 0 * n], -1).astype(np.float32)
+    pin_conf = (n / 10).astype(np.float32)
+    tri = triangulate_matches(s["kq"], s["kr"], valid, s["cameras"], s["poses"])
+    np.testing.assert_array_equal(tri.ok, [[True] * 6 + [False] * 6, [True] * 6 + [False] * 6])
+    obs = np.zeros((2, 12, 3), np.float32)
+    obs[0, :3] = X[:3]
+
+    def run(method, timings=None, **kw):
+        calls = []
+        out = lift_query(method, pin=_fake_pin(calls), qt_size=2.0, conf_thr=0.25, timings=timings, **{**s, **kw})
+        return out, calls
+
+    def check(out, kind, keep):
+        """out holds exactly the matches `keep` of kinds `kind`, pooled by CPA."""
+        pts3d = np.where((kind == O)[..., None], obs, np.where((kind == T)[..., None], tri.pts3d, pin3d))
+        conf = np.where(kind == I, pin_conf, 1.0).astype(np.float32)
+        m = out.matches
+        np.testing.assert_array_equal(m.kind, kind[keep])
+        np.testing.assert_array_equal(m.kq, kq[keep])
+        np.testing.assert_allclose(m.pts3d, pts3d[keep], rtol=1e-6)
+        np.testing.assert_allclose(m.conf, conf[keep], rtol=1e-6)
+        want = valid_cells(aggregate(kq[keep], pts3d[keep].astype(np.float32), conf[keep], np.ones(keep.sum(), bool),
+                                     qt_size=2.0, conf_thr=0.25, max_cells=int(keep.sum())))
+        for got, w in zip(out[:3], want):
+            np.testing.assert_allclose(got, w, rtol=1e-6)
+
+    # baseline: the observed points as they are, confidence 1, no PIN, no triangulation, no CPA
+    timings = {}
+    out, calls = run("baseline", timings)
+    np.testing.assert_array_equal(out.pts2d, kq[0, :3])
+    np.testing.assert_allclose(out.pts3d, X[:3], rtol=1e-6)
+    assert out.conf.tolist() == [1, 1, 1] and out.conf.dtype == np.float32 and out.matches.kind.tolist() == [O] * 3
+    assert calls == [] and list(timings) == ["observed"]
+    # pin-only: PIN for everything not observed; confidences of 0.25 and below dropped; no CPA
+    kind = np.where(valid, np.where(obs.any(-1), O, I), 0)
+    out, calls = run("pin-only")
+    np.testing.assert_array_equal(calls[0], valid & (kind == I))
+    keep = valid & ((kind == O) | (pin_conf > 0.25))
+    assert keep.sum() == 15
+    np.testing.assert_array_equal(out.matches.kind, kind[keep])
+    np.testing.assert_array_equal(out.pts2d, kq[keep])
+    np.testing.assert_allclose(out.conf, np.where(kind == O, 1.0, pin_conf)[keep], rtol=1e-6)
+    np.testing.assert_array_equal(out.pts3d[3:], pin3d[keep & (kind == I)])
+    # pin-cpa: the same points, every valid one pooled (CPA applies the threshold)
+    out, calls = run("pin-cpa")
+    np.testing.assert_array_equal(calls[0], valid & (kind == I))
+    check(out, kind, valid)
+    # triangulation: the triangulated points alone (observed ones included), pooled
+    timings = {"cpa": 100.0}
+    out, calls = run("triangulation", timings)
+    assert calls == [] and sorted(timings) == ["cpa", "observed", "triangulate"] and timings["cpa"] > 100
+    assert timings["observed"] < 1 and timings["triangulate"] < 1
+    check(out, np.where(tri.ok, T, 0), tri.ok)
+    # deviloc: observed, else triangulated, else PIN (in cells without either)
+    kind = np.where(valid, np.where(obs.any(-1), O, np.where(tri.ok, T, I)), 0)
+    out, calls = run("deviloc")
+    assert len(calls) == 1
+    np.testing.assert_array_equal(calls[0], kind == I)
+    check(out, kind, valid)
+    # pin_below: PIN runs while observed + triangulated matches (12) number fewer
+    out, calls = run("deviloc", pin_below=13)
+    assert len(calls) == 1
+    check(out, kind, valid)
+    out, calls = run("deviloc", pin_below=12)
+    assert calls == []
+    check(out, kind, valid & (kind != I))
+    with pytest.raises(ValueError) as e:
+        run("pin")
+    assert str(e.value) == ("lifting method must be one of ('deviloc', 'pin-cpa', 'pin-only', 'triangulation', "
+                            "'baseline'), got 'pin'")
+
+
+def test_deviloc_keeps_pin_points_only_in_cells_without_geometry():
+    from deviloc_jax.lifting import INFERRED, TRIANGULATED, lift_query
+
+    s, X = _query_scene()
+    s["kq"] = s["kq"].copy()
+    s["kq"][0, 6] = np.round(s["kq"][0, 3] / 2) * 2 + 0.3   # PIN's keypoint 6 in the cell of triangulated 3
+    calls = []
+    out = lift_query("deviloc", pin=_fake_pin(calls), qt_size=2.0, conf_thr=0.25, **s)
+    m = out.matches
+    assert calls[0][0, 6] and not (m.kind == INFERRED)[np.all(m.kq == s["kq"][0, 6].astype(np.float32), -1)].any()
+    assert (m.kind == INFERRED).sum() == 5 and (m.kind == TRIANGULATED).sum() == 9
+
+
+def test_combine_and_counts_by_hand():
+    from deviloc_jax.lifting import INFERRED, OBSERVED, TRIANGULATED, LiftedMatches, Triangulated, combine
+
+    valid = np.array([[True, True, True, False]])
+    obs3d = np.array([[[1.0, 1, 1], [0, 0, 0], [0, 0, 0], [0, 0, 0]]])
+    is_obs = np.array([[True, False, False, False]])
+    tri = Triangulated(np.array([[[9.0, 9, 9], [2, 2, 2], [0, 0, 0], [7, 7, 7]]]),
+                       np.array([[True, True, False, True]]), np.array([[2, 2, 0, 2]]), np.zeros((1, 4)))
+    pin3d = np.full((1, 4, 3), 5.0)
+    pin_conf = np.array([[0.1, 0.2, 0.3, 0.4]])
+    pts3d, conf, kind = combine(valid, obs3d, is_obs, tri, pin3d, pin_conf)
+    np.testing.assert_array_equal(pts3d, [[[1, 1, 1], [2, 2, 2], [5, 5, 5], [7, 7, 7]]])
+    np.testing.assert_array_equal(conf, np.float32([[1, 1, 0.3, 0]]))
+    np.testing.assert_array_equal(kind, [[OBSERVED, TRIANGULATED, INFERRED, 0]])
+    assert pts3d.dtype == conf.dtype == np.float32 and kind.dtype == np.int8
+    lm = LiftedMatches(np.zeros((5, 2)), np.zeros((5, 3)), np.ones(5), np.int8([1, 3, 3, 2, 3]))
+    assert lm.counts() == {"observed": 1, "triangulated": 1, "inferred": 3}
+
+
+@pytest.mark.parametrize("kw,message", [
+    (dict(link_px=0.0), "TriangulationConfig needs link_px > 0, max_reproj_px > 0, min_angle_deg >= 0: "),
+    (dict(max_reproj_px=0.0), "TriangulationConfig needs link_px > 0"),
+    (dict(min_angle_deg=-1e-9), "TriangulationConfig needs link_px > 0"),
+    (dict(affine_k=2), "affine_k must be >= 3 (an affine map has 6 unknowns), got 2"),
+])
+def test_triangulation_config_is_checked(kw, message):
+    from deviloc_jax.lifting import TriangulationConfig
+
+    with pytest.raises(ValueError) as e:
+        TriangulationConfig(**kw)
+    assert str(e.value).startswith(message)
+    assert TriangulationConfig(min_angle_deg=0.0, affine_k=3).affine_k == 3

@@ -6,7 +6,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deviloc_jax.lifting import observed_points
 from deviloc_jax.datasets.evalset import Query
 from deviloc_jax.localize import (LocalizeConfig, Localizer, merge_shards,
                                   poses_of, run_queries)
@@ -129,25 +128,6 @@ def test_baseline_exact_pose_and_view_padding(world):
         assert res.counts == {"observed": res.n_2d3d, "triangulated": 0, "inferred": 0}
 
 
-def test_observed_assignment_rule():
-    kr = np.array([[[10.0, 10.0], [20.0, 20.0], [30.0, 30.0], [40.0, 40.0], [50.0, 50.0]]])
-    kq = kr + 100
-    # nearest valid observed points: 1 px (lifted), 2.5 px (not), exactly 2 px (not: strictly closer),
-    # an invalid one 0.1 px from keypoint 3 (ignored: its valid one 1.9 px away wins), none near 50
-    o2d = np.array([[[11.0, 10.0], [20.0, 22.5], [32.0, 30.0], [40.1, 40.0], [41.9, 40.0], [0.0, 0.0]]])
-    o3d = np.array([[[1.0, 1, 1], [2, 2, 2], [3, 3, 3], [8, 8, 8], [4, 4, 4], [9, 9, 9]]])
-    ovalid = np.array([[True, True, True, False, True, False]])
-    p3, hit = observed_points(kr, np.ones((1, 5), bool), o2d, o3d, ovalid, 2.0)
-    np.testing.assert_array_equal(kq[hit], [[110, 110], [140, 140]])
-    np.testing.assert_array_equal(p3[hit], [[1, 1, 1], [4, 4, 4]])
-    assert not p3[~hit].any()
-    # every observed point invalid (a padded view): nothing is lifted, even on top of the padding
-    kr0 = np.zeros((1, 2, 2))
-    _, none = observed_points(kr0, np.ones((1, 2), bool), np.zeros((1, 3, 2)), np.ones((1, 3, 3)),
-                              np.zeros((1, 3), bool), 2.0)
-    assert not none.any()
-
-
 @pytest.mark.parametrize("method", ["pin-cpa", "pin-only"])
 def test_pin_methods_localize(world, pin, method):
     q = world.queries()[0]
@@ -216,15 +196,6 @@ def test_deviloc_runs_pin_only_where_geometry_is_short(world, pin):
     # pure (conf 1) or PIN's (conf < 1), and the geometric cells are those of the rich run
     assert np.sum(short.conf == 1.0) == len(rich.conf)
     np.testing.assert_array_equal(short.pts2d[short.conf == 1.0], rich.pts2d)
-
-
-def test_cells_without_geometry():
-    from deviloc_jax.lifting import INFERRED, OBSERVED, TRIANGULATED, cells_without_geometry
-
-    # qt 4: cells are round(k / 4); 5.9 and 6.1 round to cells 1 and 2 (6 / 4 = 1.5 rounds to even 2)
-    kq = np.array([[[4.0, 4.0], [5.9, 4.0], [6.1, 4.0], [40.0, 40.0], [8.0, 4.0], [0.0, 0.0]]])
-    kind = np.array([[OBSERVED, INFERRED, INFERRED, INFERRED, TRIANGULATED, 0]], np.int8)
-    np.testing.assert_array_equal(cells_without_geometry(kq, kind, 4.0), [[False, False, False, True, False, False]])
 
 
 def test_pin_dim_mismatch_is_an_error(world, pin):

@@ -201,3 +201,155 @@ def test_alignment_from_three_float32_centres_is_computed_in_float64():
     np.testing.assert_array_equal(M, transform_pose(T.astype(np.float64), s, R2, t))
     a, b = np.float32([1, 2, 3]), np.float32([1, 2, 3.001])
     assert direction_error_deg(a, b) == direction_error_deg(a.astype(np.float64), b.astype(np.float64))
+
+
+def test_pose_auc():
+    from deviloc_jax.metrics import pose_auc
+
+    auc = pose_auc([3.0, np.inf, 1.0], (2, 5, 10, 1.5))
+    assert list(auc) == ["auc@2", "auc@5", "auc@10", "auc@1.5"]
+    # recall 0, 1/3, 2/3 at errors 0, 1, 3 (sorted), held flat to the threshold; trapezoids by hand
+    assert auc["auc@2"] == pytest.approx((1 * (1 / 3) / 2 + 1 * 1 / 3) / 2, abs=1e-12)
+    assert auc["auc@10"] == pytest.approx((0.5 / 3 + 2 * 0.5 + 7 * 2 / 3) / 10, abs=1e-12)
+    assert auc["auc@1.5"] == pytest.approx((1 / 6 + 0.5 / 3) / 1.5, abs=1e-12)
+    # an error exactly at the threshold is not yet recalled there
+    assert pose_auc([1.0, 1.0], (1,)) == {"auc@1": 0.0}
+    assert pose_auc([0.0, 2.0], (1, 4)) == {"auc@1": 0.5, "auc@4": pytest.approx((2 * 0.75 + 2 * 1.0) / 4)}
+    assert pose_auc([np.inf], (1,)) == {"auc@1": 0.0}
+    with pytest.raises(ValueError) as e:
+        pose_auc([], (1,))
+    assert str(e.value) == "pose_auc of no errors"
+
+
+def test_results_file_details(tmp_path):
+    T = _pose([0.5, 0.5, -0.5, 0.5], [0.1, -2.0, 1e-12])
+    write_results(tmp_path / "r.txt", {"q/1.jpg": T})
+    text = (tmp_path / "r.txt").read_text()
+    assert text == "q/1.jpg " + " ".join(f"{v:.10g}" for v in [0.5, 0.5, -0.5, 0.5, *T[:3, 3]]) + "\n"
+    write_results(tmp_path / "empty.txt", {})
+    assert (tmp_path / "empty.txt").read_text() == ""
+    (tmp_path / "c.txt").write_text("# hloc-style comment\n\n" + text + "b failed\n")
+    assert list(read_results(tmp_path / "c.txt")) == ["q/1.jpg"]
+    for bad, k in (("a 1 0 0 0 0 0 0\n\nb c\n", 3), ("a failed x\n", 1), ("a 1 0 0 0 0 0 0 9\n", 1),
+                   ("a 1 0 0 0 x 0 0\n", 1)):
+        (tmp_path / "bad.txt").write_text(bad)
+        with pytest.raises(ValueError) as e:
+            read_results(tmp_path / "bad.txt")
+        line = bad.splitlines()[k - 1]
+        assert str(e.value) == f"{tmp_path / 'bad.txt'}:{k}: expected 'name qw qx qy qz tx ty tz', got {line!r}"
+
+
+def test_summary_and_evaluation_edges():
+    # recalls are strict: an error exactly at a threshold is not within it
+    s = summarize([0.05, 0.1, 0.25], [0.5, 2.0, 1.0])
+    assert s["recall"] == {"5cm_1deg": 0.0, "10cm_2deg": 1 / 3, "5cm_5deg": 0.0, "0.25m_2deg": 1 / 3,
+                           "0.5m_5deg": 1.0, "5m_10deg": 1.0}
+    assert s["median_t_cm"] == pytest.approx(10.0) and s["median_R_deg"] == 1.0
+    with pytest.raises(ValueError) as e:
+        summarize([], [])
+    assert str(e.value) == "no queries to summarize"
+    gt = {"a": np.eye(4), "b": _pose([1, 0, 0, 0], [0, 0, 1])}
+    errs, summ = evaluate({"a": np.eye(4), "b": np.eye(4), "x": np.eye(4)}, gt, queries=["b"])
+    assert list(errs) == ["b"] and errs["b"] == (1.0, 0.0) and summ["median_t_cm"] == 100.0
+    with pytest.raises(KeyError) as e:
+        evaluate({}, gt, queries=["b", "c", "d", "e", "f"])
+    assert e.value.args[0] == "4 queries have no ground truth, e.g. ['c', 'd', 'e']"
+
+
+def test_report_json_and_table_exact(tmp_path):
+    per_query = [{"name": "a", "t_cm": 2.0, "R_deg": 0.5, "n_2d3d": 100, "n_inliers": 40, "seconds": 1.5},
+                 {"name": "b", "t_cm": np.inf, "R_deg": np.inf, "n_2d3d": 7, "n_inliers": 0, "seconds": 0.5},
+                 {"name": "c", "t_cm": 4.0, "R_deg": 1.5, "n_2d3d": 13, "n_inliers": 5, "seconds": 2.5}]
+    rep = build_report(dataset="d", scene="s", method="m", matcher="x", topk=np.int64(3), per_query=per_query)
+    assert type(rep["topk"]) is int and rep["n_queries"] == 3 and rep["n_failed"] == 1
+    assert (rep["median_t_cm"], rep["median_R_deg"]) == (4.0, 1.5)
+    assert (rep["mean_2d3d_matches"], rep["mean_inliers"], rep["seconds_per_query"]) == (40.0, 15.0, 1.5)
+    assert rep["per_query"] is per_query
+    table = format_table([rep, {**rep, "scene": "t"}]).splitlines()
+    assert table[0] == ("| dataset | scene | method | matcher | top-k | queries | failed | median t (cm) | "
+                        "median R (deg) | 5cm_1deg | 10cm_2deg | 5cm_5deg | 0.25m_2deg | 0.5m_5deg | 5m_10deg | "
+                        "2D-3D | inliers | s/query |")
+    assert table[1] == "|" + "---|" * 18
+    assert table[2] == "| d | s | m | x | 3 | 3 | 1 | 4.00 | 1.500 | 33.3 | 66.7 | 66.7 | 66.7 | 66.7 | 66.7 | 40 | 15 | 1.50 |"
+    assert table[3].startswith("| d | t |") and len(table) == 4
+    extra = {"neg": -np.inf, "nan": np.nan, "i": np.int64(4), "f": np.float32(0.5), "nest": ({"x": np.inf},),
+             "median_R_deg": np.inf, "median_t_cm": np.inf}
+    write_report(tmp_path / "m.json", {**rep, **extra})
+    text = (tmp_path / "m.json").read_text()
+    assert text.endswith("}\n") and text.startswith('{\n "dataset": "d",\n')
+    raw = json.loads(text)
+    assert (raw["neg"], raw["nan"], raw["i"], raw["f"], raw["nest"]) == ("-inf", None, 4, 0.5, [{"x": "inf"}])
+    back = read_report(tmp_path / "m.json")
+    assert back["median_R_deg"] == np.inf and back["median_t_cm"] == np.inf
+    assert [q["t_cm"] for q in back["per_query"]] == [2.0, np.inf, 4.0]
+    assert [q["R_deg"] for q in back["per_query"]] == [0.5, np.inf, 1.5]
+    (tmp_path / "bare.json").write_text('{"scene": "s"}')
+    assert read_report(tmp_path / "bare.json") == {"scene": "s"}
+
+
+def test_float32_inputs_are_evaluated_in_float64():
+    """Poses, points and errors often arrive as float32 (features, caches): every metric gives
+    exactly what it gives for the same values in float64."""
+    from deviloc_jax.cameras import Camera
+    from deviloc_jax.metrics import lifting_report, nearest_rotation, pose_auc, reprojection_errors
+
+    rng = np.random.default_rng(5)
+    t, R = rng.uniform(0, 0.3, 6).astype(np.float32), rng.uniform(0, 3, 6).astype(np.float32)
+    assert summarize(t, R) == summarize(t.astype(np.float64), R.astype(np.float64))
+    assert summarize(t, R)["median_t_cm"] != float(np.median(t) * 100)        # float32 arithmetic differs
+    e = rng.uniform(0, 20, 7).astype(np.float32)
+    assert pose_auc(e, (5, 10)) == pose_auc(e.astype(np.float64), (5, 10))
+    M = (_axis_angle([1, 2, 3], 30) + rng.normal(0, 1e-3, (3, 3))).astype(np.float32)
+    np.testing.assert_array_equal(nearest_rotation(M), nearest_rotation(M.astype(np.float64)))
+    cam = Camera("SIMPLE_RADIAL", 200, 100, (100.0, 100.0, 50.0, 0.1))
+    T = _pose([0.9, 0.1, 0.2, -0.3], [1, 2, -3]).astype(np.float32)
+    X = (rng.normal(size=(5, 3)) + [1, 2, 3]).astype(np.float32)
+    uv = rng.uniform(0, 100, (5, 2)).astype(np.float32)
+    np.testing.assert_array_equal(reprojection_errors(uv, X, cam, T),
+                                  reprojection_errors(uv.astype(np.float64), X.astype(np.float64), cam,
+                                                      T.astype(np.float64)))
+    err = np.float32([1.0, 2.0000002, 3.0, 4.0000005])             # medians of an even count average
+    rep32 = lifting_report(np.full(4, 3), np.full(4, 0.5, np.float32), err)
+    assert rep32 == lifting_report(np.full(4, 3), np.full(4, 0.5), err.astype(np.float64))
+
+
+def test_reprojection_errors_at_the_camera_plane():
+    from deviloc_jax.cameras import Camera
+    from deviloc_jax.metrics import reprojection_errors
+
+    cam = Camera("PINHOLE", 100, 100, (100.0, 100.0, 50.0, 50.0))
+    T = np.eye(4)
+    X = np.array([[0.0, 0, 1e-9], [0.0, 0, 0.5], [0.0, 0, 2e-9]])   # at the 1e-9 limit (not in front), beyond
+    err = reprojection_errors(np.full((3, 2), 49.5), X, cam, T)
+    assert np.isinf(err[0]) and err[1] == 0.0 and err[2] == 0.0
+
+
+def test_rank_correlation_of_two():
+    from deviloc_jax.metrics import rank_correlation
+
+    assert rank_correlation([1, 2], [3, 4]) == 1.0 and rank_correlation([1, 2], [4, 3]) == -1.0
+
+
+def test_lifting_report_edges_and_format():
+    from deviloc_jax.lifting import INFERRED, OBSERVED
+    from deviloc_jax.metrics import format_lifting, lifting_report
+
+    # errors exactly at 2 and 8 px are not within them; confidences exactly at a bin edge go up
+    kind = np.array([OBSERVED] * 4 + [INFERRED] * 4)
+    err = np.array([2.0, 2.5, 8.0, 8.5, 1.0, 2.0, 3.0, 4.0])
+    conf = np.array([1, 1, 1, 1, 0.3, 0.5, 0.9, 1.0])
+    rep = lifting_report(kind, conf, err)
+    assert rep["observed"] == {"n": 4, "median_px": 5.25, "within_2px": 0.0, "within_8px": 0.5}
+    assert rep["triangulated"] == {"n": 0, "median_px": None, "within_2px": None, "within_8px": None}
+    assert [(b["conf"], b["n"]) for b in rep["inferred_by_conf"]] == [
+        ("0.0-0.1", 0), ("0.1-0.3", 0), ("0.3-0.5", 1), ("0.5-0.7", 1), ("0.7-0.9", 0), ("0.9-1.0", 2)]
+    assert format_lifting(rep) == "\n".join([
+        "lifted matches under the true pose (px from their query keypoint):",
+        "  observed           4  median    5.25  <2 px   0.0%  <8 px  50.0%",
+        "  inferred           4  median    2.50  <2 px  25.0%  <8 px 100.0%",
+        "  inferred by confidence: 0.3-0.5: 1.0 px (n 1), 0.5-0.7: 2.0 px (n 1), 0.9-1.0: 3.5 px (n 2)",
+        "  inferred by confidence 5-quantile (lowest first): 1.0, 2.0, 3.0, 4.0 px; rank correlation +1.000"])
+    # one confidence for all: no rank correlation; ties keep their input order in the quantiles
+    rep = lifting_report(np.full(100, INFERRED), np.full(100, 0.5), np.arange(100.0))
+    assert [b["median_px"] for b in rep["inferred_by_quantile"]] == [9.5, 29.5, 49.5, 69.5, 89.5]
+    assert format_lifting(rep).endswith("9.5, 29.5, 49.5, 69.5, 89.5 px; rank correlation n/a")

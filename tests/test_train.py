@@ -208,14 +208,6 @@ def test_step_decay_schedule():
     assert [float(sched(s)) for s in (0, 9, 10, 29, 30, 100)] == pytest.approx([1e-3, 1e-3, 5e-4, 5e-4, 2.5e-4, 2.5e-4])
 
 
-def test_pose_auc():
-    from deviloc_jax.metrics import pose_auc
-
-    auc = pose_auc([1.0, 3.0, np.inf], (2, 5, 10))
-    assert auc["auc@2"] == pytest.approx(0.25)
-    assert auc["auc@10"] == pytest.approx((0.5 / 3 + 2 * 0.5 + 7 * 2 / 3) / 10)
-
-
 def _params(workdir: Path):
     from deviloc_jax.checkpoint import load_params
 
