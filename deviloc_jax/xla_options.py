@@ -77,10 +77,15 @@ class _LazyJit:
             return self._nested(*args, **kwargs)
         return self._get()(*args, **kwargs)
 
-    def __getattr__(self, name):  # lower, eval_shape, _cache_size, ...
-        if name.startswith("__"):
+    def __getattr__(self, name):
+        # only the jitted function's own API: tools that probe attributes (pytest collecting a
+        # module, inspect) must not initialise a backend, which makes a later fork unsafe
+        if name not in _JIT_ATTRIBUTES:
             raise AttributeError(name)
         return getattr(self._get(), name)
+
+
+_JIT_ATTRIBUTES = frozenset({"lower", "trace", "eval_shape", "clear_cache", "_cache_size"})
 
 
 def jit(fun=None, *, preset: str, **jit_kwargs):

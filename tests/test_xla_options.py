@@ -45,3 +45,19 @@ def test_unknown_preset_and_opt_out(monkeypatch):
         xo.jit(_layer_norm_mlp, preset="fast")
     monkeypatch.setenv("DEVILOC_XLA_DEFAULTS", "1")
     assert xo.compiler_options("conv") == {}
+
+
+def test_importing_and_probing_wrapped_functions_initialises_no_backend():
+    """pytest's collection (and inspect) probe module attributes: a wrapped function answers
+    them without creating its jit, so no backend exists before the first call (forking after a
+    backend is up is unsafe: mutmut's fork server relies on this)."""
+    import subprocess
+    import sys
+
+    code = ("from jax._src import xla_bridge as xb\n"
+            "from deviloc_jax.lifting import infer_2d3d\n"
+            "assert getattr(infer_2d3d, '_pytestfixturefunction', None) is None\n"
+            "assert not hasattr(infer_2d3d, 'pytestmark') and infer_2d3d.__name__ == 'infer_2d3d'\n"
+            "assert not xb.backends_are_initialized()\n"
+            "assert infer_2d3d._cache_size() == 0 and xb.backends_are_initialized()\n")
+    subprocess.run([sys.executable, "-c", code], check=True)
