@@ -174,10 +174,8 @@ def observed_points(kr, valid, o2d, o3d, ovalid, qt_size: float):
     is_obs = np.zeros((V, N), bool)
     for v in range(V):
         ov, kv = np.flatnonzero(ovalid[v]), np.flatnonzero(valid[v])
-        if len(ov) == 0 or len(kv) == 0:
-            continue
         # the bound is a little looser than qt_size so that the strict rule below decides ties
-        dist, idx = cKDTree(np.asarray(o2d[v])[ov]).query(np.asarray(kr[v])[kv], k=1,
+        dist, idx = cKDTree(np.asarray(o2d[v])[ov]).query(np.asarray(kr[v])[kv],
                                                           distance_upper_bound=qt_size * (1 + 1e-6))
         hit = dist < qt_size
         pts3d[v, kv[hit]] = np.asarray(o3d[v])[ov[idx[hit]]]
@@ -252,6 +250,11 @@ class Triangulated(NamedTuple):
     n_views: np.ndarray
     reproj_px: np.ndarray
 
+    @classmethod
+    def none(cls, shape) -> "Triangulated":
+        """No point triangulated, for matches of `shape` ([V, N])."""
+        return cls(np.zeros(tuple(shape) + (3,)), np.zeros(shape, bool), np.zeros(shape, np.int64), np.full(shape, np.inf))
+
 
 def _local_jacobian(src, dst):
     """Linear part of the least-squares affine map src -> dst of each row's neighbourhood.
@@ -269,7 +272,7 @@ def _triangulate(rays, P, use, refine_iters: int):
     """Multi-view DLT + Gauss-Newton on normalised-plane residuals.
 
     rays: [A, V, 2] normalised image coordinates; P: [V, 3, 4] world-to-camera [R | t];
-    use: [A, V] bool. Returns X [A, 3] (NaN where fewer than 2 views).
+    use: [A, V] bool, at least 2 views per row. Returns X [A, 3].
     """
     x, y = rays[..., 0:1], rays[..., 1:2]
     rows = np.concatenate([x * P[None, :, 2] - P[None, :, 0], y * P[None, :, 2] - P[None, :, 1]], axis=1)
@@ -295,7 +298,6 @@ def _triangulate(rays, P, use, refine_iters: int):
         g = np.einsum("avki,avk->ai", J, res)
         step = np.linalg.solve(H, g[..., None])[..., 0]
         X = X - np.where(np.isfinite(step), step, 0.0)
-    X[use.sum(1) < 2] = np.nan
     return X
 
 
@@ -339,8 +341,7 @@ def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: Triangulat
     nv = len(cameras)
     if valid[nv:].any():
         raise ValueError(f"{V - nv} views have valid matches but no camera")
-    out = Triangulated(np.zeros((V, N, 3)), np.zeros((V, N), bool), np.zeros((V, N), np.int64),
-                       np.full((V, N), np.inf))
+    out = Triangulated.none((V, N))
     cams = list(cameras) + ([query[0]] if query is not None else [])
     nc = len(cams)                                   # the query, if given, is column nv
     min_views = max(2, cfg.min_views)
@@ -402,7 +403,7 @@ def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: Triangulat
             active[:] = False
             active[rows[drop]] = True
         ok = cand & (worst_err <= cfg.max_reproj_px) & np.isfinite(X).all(1)
-        ok[ok] &= _max_ray_angle(X[ok], centres, use[ok]) >= cfg.min_angle_deg
+        ok[ok] = _max_ray_angle(X[ok], centres, use[ok]) >= cfg.min_angle_deg
         out.pts3d[v, a[ok]] = X[ok]
         out.ok[v, a[ok]] = True
         out.n_views[v, a[ok]] = use[ok].sum(1)
@@ -495,20 +496,15 @@ def lift_query(method: str, kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, came
         ones = np.ones(int(is_obs.sum()), np.float32)
         raw = LiftedMatches(kq[is_obs], obs3d[is_obs], ones, np.full(len(ones), OBSERVED, np.int8))
         return Lifted(raw.kq, raw.pts3d, raw.conf, raw)
-    no_tri = Triangulated(np.zeros(valid.shape + (3,)), np.zeros(valid.shape, bool),
-                          np.zeros(valid.shape, np.int64), np.full(valid.shape, np.inf))
     tri = (timed("triangulate", triangulate_matches, kq, kr, valid, cameras, poses, triangulation)
-           if method in ("deviloc", "triangulation") else no_tri)
+           if method in ("deviloc", "triangulation") else Triangulated.none(valid.shape))
     if method == "triangulation":
         return pooled(tri.pts3d.astype(np.float32), tri.ok.astype(np.float32), tri.ok,
                       np.full(valid.shape, TRIANGULATED, np.int8))
     rest = valid & ~is_obs & ~tri.ok
     if method == "deviloc" and pin_below and int((valid & ~rest).sum()) >= pin_below:
         rest = np.zeros_like(rest)          # geometry suffices: no PIN points
-    if rest.any():
-        pin3d, pin_conf = pin(rest)
-    else:
-        pin3d, pin_conf = np.zeros(valid.shape + (3,), np.float32), np.zeros(valid.shape, np.float32)
+    pin3d, pin_conf = pin(rest) if rest.any() else (np.zeros(valid.shape + (3,)), np.zeros(valid.shape))
     pts3d, conf, kind = combine(valid, obs3d, is_obs, tri, pin3d, pin_conf)
     if method == "pin-only":
         keep = valid & (conf > conf_thr)

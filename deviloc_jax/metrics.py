@@ -94,7 +94,7 @@ def similarity_from_centres(src, dst) -> tuple[float, np.ndarray, np.ndarray]:
 
 def transform_pose(T, s: float, R, t) -> np.ndarray:
     """A world-to-camera pose [4, 4] expressed in the frame x' = s R x + t."""
-    T = np.asarray(T, np.float64)
+    T = np.asarray(T)        # float64 from the products below
     out = np.eye(4)
     out[:3, :3] = T[:3, :3] @ R.T
     out[:3, 3] = -out[:3, :3] @ (s * R @ camera_center(T) + t)

@@ -135,8 +135,24 @@ def test_infer_2d3d_padding_and_no_retrace(params):
 
 def test_lift_views_rejects_unknown_batching(params):
     x = _views(np.random.default_rng(2))
-    with pytest.raises(ValueError, match="view_batching"):
+    with pytest.raises(ValueError) as e:
         lift_views(params, CFG, *(x[k] for k in ORDER[1:]), qt_size=2.0, view_batching="pmap")
+    assert str(e.value) == "view_batching must be 'vmap', 'map' or None, got 'pmap'"
+
+
+def test_lift_views_batches_as_asked(params):
+    """"map" lifts one view after the other (a loop in the program), "vmap" all at once; None
+    picks "map" on the CPU."""
+    x = _views(np.random.default_rng(2))
+
+    def primitives(batching):
+        jaxpr = jax.make_jaxpr(lambda p, *a: lift_views(p, CFG, *a, qt_size=2.0, view_batching=batching))(
+            params, *(x[k] for k in ORDER[1:]))
+        return {e.primitive.name for e in jaxpr.jaxpr.eqns}
+
+    assert jax.default_backend() == "cpu"
+    assert primitives("map") == {"scan"} and len(primitives("vmap")) > 5
+    assert primitives(None) == primitives("map")
 
 
 def test_lift_views_with_zero_distortion_equals_plain(params):
@@ -146,6 +162,14 @@ def test_lift_views_with_zero_distortion_equals_plain(params):
     a = f(params, *(x[k] for k in ORDER[1:]), np.zeros((V, 8), np.float32))
     np.testing.assert_allclose(a.pts3d, plain.pts3d, rtol=1e-4, atol=1e-4)
     np.testing.assert_array_equal(a.is_observed, plain.is_observed)
+    # a real distortion reaches every view's PIN
+    dist = np.tile(np.float32([0.2, -0.05, 0, 0, 0, 0, 0, 0]), (V, 1))
+    d = f(params, *(x[k] for k in ORDER[1:]), dist)
+    for i in range(V):
+        vi = jax.jit(lambda p, *a: lift_view(p, CFG, *a[:-1], qt_size=2.0, dist=a[-1]))(
+            params, *(x[k][i] for k in ORDER[1:]), dist[i])
+        np.testing.assert_allclose(d.pts3d[i], vi.pts3d, rtol=1e-5, atol=1e-5)
+    assert np.abs(np.asarray(d.pts3d) - np.asarray(a.pts3d)).max() > 1e-3
 
 
 # ------------------------------------------------------------ host-side observed assignment
@@ -360,7 +384,8 @@ def _fake_pin(calls):
 
 def test_lift_query_methods_by_hand():
     from deviloc_jax.cpa import aggregate
-    from deviloc_jax.lifting import INFERRED, OBSERVED, TRIANGULATED, lift_query, triangulate_matches
+    from deviloc_jax.lifting import (INFERRED, METHODS, OBSERVED, TRIANGULATED, TriangulationConfig, lift_query,
+                                     triangulate_matches)
 
     s, X = _query_scene()
     kq, valid = s["kq"].astype(np.float32), s["valid"]
@@ -436,6 +461,19 @@ def test_lift_query_methods_by_hand():
         run("pin")
     assert str(e.value) == ("lifting method must be one of ('deviloc', 'pin-cpa', 'pin-only', 'triangulation', "
                             "'baseline'), got 'pin'")
+    # dtypes as documented; 0/1 integer masks work as booleans
+    for method in METHODS:
+        out, _ = run(method)
+        m = out.matches
+        assert (m.kq.dtype, m.pts3d.dtype, m.conf.dtype, m.kind.dtype) == (np.float32,) * 3 + (np.int8,), method
+        out_int, _ = run(method, valid=valid.astype(np.int64))
+        for a, b in zip(out_int.matches, m):
+            np.testing.assert_array_equal(a, b)
+    # the triangulation settings are the ones given; PIN's confidence exactly at conf_thr is dropped
+    out, _ = run("triangulation", triangulation=TriangulationConfig(min_angle_deg=60.0))
+    assert len(out.matches.kind) == 0
+    out = lift_query("pin-only", pin=_fake_pin([]), qt_size=2.0, conf_thr=0.3, **s)
+    assert out.matches.conf.min() == pytest.approx(0.4)
 
 
 def test_deviloc_keeps_pin_points_only_in_cells_without_geometry():
@@ -466,6 +504,9 @@ def test_combine_and_counts_by_hand():
     np.testing.assert_array_equal(conf, np.float32([[1, 1, 0.3, 0]]))
     np.testing.assert_array_equal(kind, [[OBSERVED, TRIANGULATED, INFERRED, 0]])
     assert pts3d.dtype == conf.dtype == np.float32 and kind.dtype == np.int8
+    for a, b in zip(combine(valid.astype(np.int64), obs3d, is_obs, tri, pin3d, pin_conf), (pts3d, conf, kind)):
+        np.testing.assert_array_equal(a, b)
+        assert a.dtype == b.dtype
     lm = LiftedMatches(np.zeros((5, 2)), np.zeros((5, 3)), np.ones(5), np.int8([1, 3, 3, 2, 3]))
     assert lm.counts() == {"observed": 1, "triangulated": 1, "inferred": 3}
 
@@ -482,4 +523,288 @@ def test_triangulation_config_is_checked(kw, message):
     with pytest.raises(ValueError) as e:
         TriangulationConfig(**kw)
     assert str(e.value).startswith(message)
-    assert TriangulationConfig(min_angle_deg=0.0, affine_k=3).affine_k == 3
+    assert TriangulationConfig(min_angle_deg=0.0, affine_k=3, link_px=0.5, max_reproj_px=0.5).affine_k == 3
+
+
+# ------------------------------------------------------------ triangulation, step by step
+def _noisy_rig(seed=0, sigma=0.3, n=60):
+    """Three references seeing every point and a fourth seeing the first half; reference
+    keypoints with `sigma` px noise, query keypoints exact (so linking moves nothing)."""
+    poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0), (0, 0.8, 0), (0.3, -0.6, 0)], [6, -6, 0, -2])
+    q_T, _ = _rig([(0.2, 0.1, 0.5)], [1])
+    X = _facade(n, seed)
+    kq, kr, valid = _stack(cam, poses, q_T[0], X)
+    kr += np.random.default_rng(seed).normal(0, sigma, kr.shape)
+    valid[3, n // 2:] = False
+    return kq, kr, valid, cam, poses, X
+
+
+def _least_squares_point(rays, P, x0):
+    """The point minimising the normalised-plane reprojection error of its rays (scipy)."""
+    from scipy.optimize import least_squares
+
+    def res(X):
+        cam = P[:, :, :3] @ X + P[:, :, 3]
+        return (cam[:, :2] / cam[:, 2:] - rays).ravel()
+
+    return least_squares(res, x0, xtol=1e-15, ftol=1e-15, gtol=1e-15).x
+
+
+def test_triangulation_refines_to_the_least_squares_point():
+    """With noisy keypoints the DLT is only close; three Gauss-Newton steps reach the least-squares
+    point (scipy) of the views used, the reported reprojection error is that point's worst, and a
+    view that does not see the point plays no part."""
+    from deviloc_jax.lifting import TriangulationConfig, triangulate_matches
+
+    kq, kr, valid, cam, poses, X = _noisy_rig()
+    tri = triangulate_matches(kq, kr, valid, [cam] * 4, poses)
+    dlt = triangulate_matches(kq, kr, valid, [cam] * 4, poses, TriangulationConfig(refine_iters=0))
+    P = poses[:, :3, :]
+    for v in range(3):
+        for i in (1, 35, 50):                       # seen by 4 views (i < 30) or by 3
+            used = [u for u in range(4) if valid[u, i]]
+            assert tri.ok[v, i] and tri.n_views[v, i] == len(used)
+            rays = np.stack([cam.cam_from_img(kr[u, i])[0] for u in used])
+            ml = _least_squares_point(rays, P[used], X[i])
+            assert np.abs(tri.pts3d[v, i] - ml).max() < 1e-9 * 8
+            assert np.abs(dlt.pts3d[v, i] - ml).max() > 1e-5 * 8       # the steps matter
+            # the DLT itself: unit-normalised rows of the linear system, its null vector
+            rows = np.concatenate([rays[:, :1] * P[used, 2] - P[used, 0], rays[:, 1:] * P[used, 2] - P[used, 1]])
+            Xh = np.linalg.svd(rows / np.linalg.norm(rows, axis=1, keepdims=True))[2][-1]
+            np.testing.assert_allclose(dlt.pts3d[v, i], Xh[:3] / Xh[3], rtol=1e-9)
+            cam_pts = P[used, :, :3] @ ml + P[used, :, 3]
+            err = np.linalg.norm(cam_pts[:, :2] / cam_pts[:, 2:] - rays, axis=1) * 500.0
+            assert tri.reproj_px[v, i] == pytest.approx(err.max(), rel=1e-6)
+    assert tri.n_views.dtype == np.int64
+
+
+def test_triangulation_thresholds_are_inclusive():
+    """A point whose worst error is exactly max_reproj_px keeps all its views; one whose largest
+    ray angle is exactly min_angle_deg is kept; a hair more is refused (angles computed here)."""
+    from deviloc_jax.lifting import TriangulationConfig, triangulate_matches
+
+    kq, kr, valid, cam, poses, X = _noisy_rig(sigma=0.6)
+    tri = triangulate_matches(kq, kr, valid, [cam] * 4, poses)
+    i = int(np.argmax(np.where(tri.ok[0] & (tri.n_views[0] == 4), tri.reproj_px[0], 0)))
+    at = triangulate_matches(kq, kr, valid, [cam] * 4, poses, TriangulationConfig(max_reproj_px=tri.reproj_px[0, i]))
+    assert at.ok[0, i] and at.n_views[0, i] == 4 and at.reproj_px[0, i] == tri.reproj_px[0, i]
+    centres = np.stack([-T[:3, :3].T @ T[:3, 3] for T in poses])
+    d = tri.pts3d[0, i] - centres
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    angle = max(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), a @ b)) for a in d for b in d)
+    for delta, kept in ((-1e-6, True), (1e-6, False)):
+        got = triangulate_matches(kq, kr, valid, [cam] * 4, poses, TriangulationConfig(min_angle_deg=angle + delta))
+        assert got.ok[0, i] == kept
+    from deviloc_jax.lifting import _max_ray_angle
+
+    exact = float(_max_ray_angle(tri.pts3d[0, i][None], centres, np.ones((1, 4), bool))[0])
+    assert exact == pytest.approx(angle, abs=1e-9)
+    assert triangulate_matches(kq, kr, valid, [cam] * 4, poses, TriangulationConfig(min_angle_deg=exact)).ok[0, i]
+
+
+def test_triangulation_with_the_query_ray():
+    """A known query pose adds its ray (counted in n_views, never dropped): one reference is then
+    enough, and with a wrong query keypoint references are dropped, never the query."""
+    from deviloc_jax.lifting import TriangulationConfig, triangulate_matches
+
+    poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0), (0, 0.8, 0)], [6, -6, 0])
+    q_T, qcam = _rig([(0.2, 0.1, 0.5)], [1])
+    X = _facade(50)
+    kq, kr, valid = _stack(cam, poses, q_T[0], X)
+    one = triangulate_matches(kq[:1], kr[:1], valid[:1], [cam], poses[:1], query=(qcam, q_T[0]))
+    assert one.ok.all() and (one.n_views == 2).all()
+    np.testing.assert_allclose(one.pts3d[0], X, rtol=1e-6, atol=1e-6)
+    three = triangulate_matches(kq, kr, valid, [cam] * 3, poses, TriangulationConfig(min_views=4),
+                                query=(qcam, q_T[0]))
+    assert three.ok.all() and (three.n_views == 4).all()
+    kq_bad = kq.copy()
+    kq_bad[:, :, 1] += 6.0                           # the query ray misses by 6 px
+    bad = triangulate_matches(kq_bad, kr, valid, [cam] * 3, poses, query=(qcam, q_T[0]))
+    assert (bad.n_views[bad.ok] == 2).all() and (bad.reproj_px[bad.ok] <= 2).all()
+    assert triangulate_matches(kq_bad, kr, valid, [cam] * 3, poses).ok.mean() > 0.95   # without it: fine
+
+
+def test_triangulation_views_with_few_or_no_matches():
+    from deviloc_jax.lifting import triangulate_matches
+
+    poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0), (0, 0.8, 0)], [6, -6, 0])
+    q_T, _ = _rig([(0.2, 0.1, 0.5)], [1])
+    X = _facade(12, seed=3)
+    kq, kr, valid = _stack(cam, poses, q_T[0], X)
+    # view 0 sees all; view 1 only points 0-2 (three: enough to fit its affine map); view 2 none
+    v3 = valid.copy()
+    v3[1, 3:], v3[2] = False, False
+    tri = triangulate_matches(kq, kr, v3, [cam] * 3, poses)
+    np.testing.assert_array_equal(tri.ok[0], np.arange(12) < 3)
+    np.testing.assert_array_equal(tri.ok[1], np.arange(12) < 3)
+    # two: view 1 builds no tree (view 0's anchors cannot link into it); its own anchors still link
+    v2 = v3.copy()
+    v2[1, 2] = False
+    tri = triangulate_matches(kq, kr, v2, [cam] * 3, poses)
+    assert not tri.ok[0].any() and tri.ok[1, :2].all()
+    # views in the order: none, one match (point 0), all; the loop goes on past the empty one,
+    # and the single anchor links into the last view
+    v1 = v3.copy()
+    v1[1, 1:] = False
+    order = [2, 1, 0]
+    tri = triangulate_matches(kq[order], kr[order], v1[order], [cam] * 3, poses[order])
+    np.testing.assert_array_equal(tri.ok[1], np.arange(12) < 1)
+    assert not tri.ok[2].any()                  # view 1's single match builds no tree to link into
+    # views sharing nothing with the anchor's view do not stop the search in later views
+    vs = valid.copy()
+    vs[1, :6], vs[0, 6:], vs[2, 6:] = False, False, False       # view 1: points 6-11; views 0, 2: 0-5
+    tri = triangulate_matches(kq, kr, vs, [cam] * 3, poses)
+    np.testing.assert_array_equal(tri.ok[0], np.arange(12) < 6)
+    with pytest.raises(ValueError) as e:
+        triangulate_matches(kq, kr, valid, [cam], poses[:1])
+    assert str(e.value) == "2 views have valid matches but no camera"
+
+
+def test_triangulation_drops_a_view_for_a_single_point():
+    """Only point 5 is wrong in view 2: its anchors (the one row that needs a drop) are
+    re-triangulated from the two good views; every other point keeps three."""
+    from deviloc_jax.lifting import triangulate_matches
+
+    poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0), (0, 0.8, 0)], [6, -6, 0])
+    q_T, _ = _rig([(0.2, 0.1, 0.5)], [1])
+    X = _facade(12, seed=3)
+    kq, kr, valid = _stack(cam, poses, q_T[0], X)
+    kr[2, 5, 1] += 6.0
+    tri = triangulate_matches(kq, kr, valid, [cam] * 3, poses)
+    assert tri.ok[:2].all() and (tri.n_views[:2, 5] == 2).all()
+    assert (np.delete(tri.n_views[:2], 5, axis=1) == 3).all()
+    np.testing.assert_allclose(tri.pts3d[0, 5], X[5], rtol=1e-6)
+
+
+def test_triangulation_of_a_close_scene_links_at_the_strict_radius():
+    """The same rig scaled to a 0.4 m scene (depths below 1) triangulates as well; query keypoints
+    exactly link_px apart do not link (strictly closer), a hair closer they do."""
+    from deviloc_jax.lifting import triangulate_matches
+
+    poses, cam = _rig([(-0.05, 0, 0), (0.05, 0, 0)], [6, -6])
+    q_T, _ = _rig([(0.0, 0.0, 0.025)], [0])
+    X = _facade(12, seed=3) / 20
+    kq = np.stack([_project(cam, q_T[0], X)[0]] * 2)
+    kr = np.stack([_project(cam, T, X)[0] for T in poses])
+    valid = np.ones((2, 12), bool)
+    assert (_project(cam, poses[0], X)[1] < 1).all()
+    tri = triangulate_matches(kq, kr, valid, [cam] * 2, poses)
+    assert tri.ok.all()
+    np.testing.assert_allclose(tri.pts3d[0], X, rtol=1e-6)
+    kq = np.round(kq)                                # integer positions: exact distances
+    kq[1, 0] = kq[0, 0] + [4.0, 0.0]
+    assert not triangulate_matches(kq, kr, valid, [cam] * 2, poses).ok[:, 0].any()
+    kq[1, 0] = kq[0, 0] + [3.99, 0.0]
+    assert triangulate_matches(kq, kr, valid, [cam] * 2, poses).ok[:, 0].all()
+
+
+def test_triangulation_of_float32_keypoints_is_float64():
+    from deviloc_jax.lifting import triangulate_matches
+
+    poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0)], [6, -6])
+    q_T, _ = _rig([(0.0, 0.0, 0.5)], [0])
+    kq, kr, valid = _stack(cam, poses, q_T[0], _facade(300), q_jitter=1.5)
+    kq, kr = kq.astype(np.float32), kr.astype(np.float32)
+    a = triangulate_matches(kq, kr, valid, [cam] * 2, poses)
+    b = triangulate_matches(kq.astype(np.float64), kr.astype(np.float64), valid, [cam] * 2, poses)
+    assert a.ok.mean() > 0.9
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+
+
+class _BlindCamera:
+    """A camera that cannot unproject keypoints right of x = 300 (NaN, as some distortion models
+    outside their domain)."""
+
+    def __init__(self, cam):
+        self.cam = cam
+
+    def K(self):
+        return self.cam.K()
+
+    def cam_from_img(self, xy):
+        out = self.cam.cam_from_img(xy)
+        out[np.asarray(xy)[:, 0] > 300] = np.nan
+        return out
+
+
+def test_triangulation_ignores_keypoints_its_camera_cannot_unproject():
+    import warnings
+
+    from deviloc_jax.lifting import triangulate_matches
+
+    poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0), (0, 0.8, 0)], [6, -6, 0])
+    q_T, _ = _rig([(0.2, 0.1, 0.5)], [1])
+    X = _facade(100)
+    kq, kr, valid = _stack(cam, poses, q_T[0], X)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        tri = triangulate_matches(kq, kr, valid, [cam, cam, _BlindCamera(cam)], poses)
+    blind = kr[2, :, 0] > 300
+    assert 10 < blind.sum() < 90
+    assert (tri.n_views[:2][:, blind] == 2).all() and (tri.n_views[:2][:, ~blind] == 3).all()
+    np.testing.assert_allclose(tri.pts3d[0], X, rtol=1e-6)
+
+
+def test_degenerate_triangulation_raises_no_warnings():
+    """Parallel rays, points behind the cameras and a point at a camera centre give no
+    floating-point warnings (they are rejected, not computed with inf / NaN noise)."""
+    import warnings
+
+    from deviloc_jax.lifting import _max_ray_angle, _reprojection, triangulate_matches
+
+    X = _facade(50)
+    q_T, _ = _rig([(0.0, 0.0, 0.5)], [0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        poses, cam = _rig([(0.0, 0, 0), (0.0, 0, 0)], [3, -3])
+        kq, kr, valid = _stack(cam, poses, q_T[0], X)
+        assert not triangulate_matches(kq, kr, valid, [cam] * 2, poses).ok.any()
+        kr[1] = kr[0] + [0.0, 0.0]
+        triangulate_matches(kq, kr, valid, [cam] * 2, poses)
+        P = poses[:, :3]
+        err, z = _reprojection(np.array([[0.0, 0, 0], [0.0, 0.0, 8.0]]), np.zeros((2, 2, 2)), P, np.full(2, 500.0))
+        assert np.isinf(err[0]).all() and z[0].tolist() == [0, 0] and np.isfinite(err[1]).all()
+        centres = np.zeros((2, 3))
+        assert np.isfinite(_max_ray_angle(np.zeros((1, 3)), centres, np.ones((1, 2), bool))).all()
+
+
+def test_max_ray_angle_by_hand():
+    """Only pairs of used views count; opposite rays are 180 deg and identical rays 0 deg (never
+    NaN from a cosine rounded past +-1)."""
+    from deviloc_jax.lifting import _max_ray_angle
+
+    centres = np.array([[0.0, 0, 0], [1.0, 0, 0], [-50.0, 0, 0], [2.0, 0, 0]])
+    X = np.array([[0.0, 0, 1.0]])
+    got = _max_ray_angle(X, centres, np.array([[True, True, False, False]]))
+    assert got[0] == pytest.approx(45.0, abs=1e-12)
+    assert _max_ray_angle(X, centres, np.array([[True, True, True, False]]))[0] > 80
+    assert _max_ray_angle(np.array([[1.0, 0, 0]]), centres[[0, 3]], np.ones((1, 2), bool))[0] == pytest.approx(180.0)
+    # a direction whose normalised dot product with itself rounds above 1
+    rng = np.random.default_rng(0)
+    for _ in range(1000):
+        x = rng.normal(size=3)
+        d = x / (np.linalg.norm(x) + 1e-300)
+        if d @ d > 1.0:
+            break
+    assert d @ d > 1.0
+    assert _max_ray_angle(x[None], np.zeros((2, 3)), np.ones((1, 2), bool))[0] == 0.0
+    for _ in range(1000):
+        x = rng.normal(size=3)
+        d = x / (np.linalg.norm(x) + 1e-300)
+        if d @ -d < -1.0:
+            break
+    assert d @ -d < -1.0
+    assert _max_ray_angle(np.zeros((1, 3)), np.stack([-x, x]), np.ones((1, 2), bool))[0] == 180.0
+
+
+def test_local_jacobian_of_exact_affine_neighbourhoods():
+    from deviloc_jax.lifting import _local_jacobian
+
+    rng = np.random.default_rng(0)
+    J = np.array([[1.1, 0.2], [-0.3, 0.9]])
+    src = rng.uniform(-2, 2, (3, 16, 2)) + [[[100, 50]], [[0, 0]], [[7, -3]]]
+    dst = src @ J + [5.0, -2.0]
+    np.testing.assert_allclose(_local_jacobian(src, dst), np.broadcast_to(J, (3, 2, 2)), atol=1e-6)
+    line = np.stack([np.arange(16.0), np.zeros(16)], -1)[None]      # collinear: still finite
+    assert np.isfinite(_local_jacobian(line, line * 2)).all()

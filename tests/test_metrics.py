@@ -308,6 +308,8 @@ def test_float32_inputs_are_evaluated_in_float64():
     np.testing.assert_array_equal(reprojection_errors(uv, X, cam, T),
                                   reprojection_errors(uv.astype(np.float64), X.astype(np.float64), cam,
                                                       T.astype(np.float64)))
+    # any leading shape: [1, M, 3] points and [1, M, 2] keypoints are M matches
+    np.testing.assert_array_equal(reprojection_errors(uv[None], X[None], cam, T), reprojection_errors(uv, X, cam, T))
     err = np.float32([1.0, 2.0000002, 3.0, 4.0000005])             # medians of an even count average
     rep32 = lifting_report(np.full(4, 3), np.full(4, 0.5, np.float32), err)
     assert rep32 == lifting_report(np.full(4, 3), np.full(4, 0.5), err.astype(np.float64))
@@ -353,3 +355,6 @@ def test_lifting_report_edges_and_format():
     rep = lifting_report(np.full(100, INFERRED), np.full(100, 0.5), np.arange(100.0))
     assert [b["median_px"] for b in rep["inferred_by_quantile"]] == [9.5, 29.5, 49.5, 69.5, 89.5]
     assert format_lifting(rep).endswith("9.5, 29.5, 49.5, 69.5, 89.5 px; rank correlation n/a")
+    # two alternating confidences: stable order puts errors 1, 3, .., 19 first, then 0, 2, .., 18
+    rep = lifting_report(np.full(20, INFERRED), np.tile([0.5, 0.4], 10), np.arange(20.0))
+    assert [b["median_px"] for b in rep["inferred_by_quantile"]] == [4.0, 12.0, 9.5, 7.0, 15.0]
