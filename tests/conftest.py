@@ -25,6 +25,16 @@ def _per_run_cache(tmp_path_factory):
     mp.undo()
 
 
+@pytest.fixture(autouse=True)
+def _retrace_for_mutmut_stats():
+    """mutmut's stats run (docs/testing.md) credits a test with the functions it calls; a jitted
+    function that an earlier test already traced is not called again, so the test would not be
+    run against that function's mutants. Only in that run, every test traces afresh."""
+    if os.environ.get("MUTANT_UNDER_TEST") == "stats":
+        jax.clear_caches()
+    yield
+
+
 @pytest.fixture(scope="session")
 def reference() -> Path:
     """The PyTorch golden outputs ($DEVILOC_REFERENCE or ../shared/reference). Missing = failure."""

@@ -128,6 +128,7 @@ def test_infer_2d3d_padding_and_no_retrace(params):
     for a, b in zip(valid_cells(outp.merged), valid_cells(out.merged)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(outp.views.pts3d[:, :N], out.views.pts3d, rtol=1e-5, atol=1e-5)
+    assert not np.asarray(outp.views.conf[:, N:]).any() and not np.asarray(outp.views.pts3d[:, N:]).any()  # 0 on padding
     # same shapes, new values: no new trace
     infer_2d3d(params, CFG, *(x[k] + np.float32(0.25) if x[k].dtype == np.float32 else x[k] for k in ORDER), **KW)
     assert infer_2d3d._cache_size() == size + 1   # only the padded shape was new
@@ -353,6 +354,11 @@ def test_triangulation_drops_the_worst_view():
     kr[1, :, 1] += 6.0                             # views 0 and 1: a horizontal baseline
     two = triangulate_matches(kq[:2], kr[:2], valid[:2], [cam] * 2, poses[:2])
     assert not two.ok.any()
+    # not even without an angle bound: two views are never cut to one
+    from deviloc_jax.lifting import TriangulationConfig
+
+    assert not triangulate_matches(kq[:2], kr[:2], valid[:2], [cam] * 2, poses[:2],
+                                   TriangulationConfig(min_angle_deg=0.0)).ok.any()
 
 
 # ------------------------------------------------------------ lift_query, method by method
@@ -530,7 +536,7 @@ def test_triangulation_config_is_checked(kw, message):
 def _noisy_rig(seed=0, sigma=0.3, n=60):
     """Three references seeing every point and a fourth seeing the first half; reference
     keypoints with `sigma` px noise, query keypoints exact (so linking moves nothing)."""
-    poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0), (0, 0.8, 0), (0.3, -0.6, 0)], [6, -6, 0, -2])
+    poses, cam = _rig([(-1.2, 0, 0), (1.0, 0, 0), (0, 0.8, 0), (0.3, -0.6, 0)], [6, -6, 0, -2])
     q_T, _ = _rig([(0.2, 0.1, 0.5)], [1])
     X = _facade(n, seed)
     kq, kr, valid = _stack(cam, poses, q_T[0], X)
@@ -705,10 +711,18 @@ def test_triangulation_of_float32_keypoints_is_float64():
     q_T, _ = _rig([(0.0, 0.0, 0.5)], [0])
     kq, kr, valid = _stack(cam, poses, q_T[0], _facade(300), q_jitter=1.5)
     kq, kr = kq.astype(np.float32), kr.astype(np.float32)
-    a = triangulate_matches(kq, kr, valid, [cam] * 2, poses)
-    b = triangulate_matches(kq.astype(np.float64), kr.astype(np.float64), valid, [cam] * 2, poses)
+    a = triangulate_matches(kq, kr, valid, [cam] * 2, poses.astype(np.float32))
+    poses32 = poses.astype(np.float32).astype(np.float64)
+    b = triangulate_matches(kq.astype(np.float64), kr.astype(np.float64), valid, [cam] * 2, poses32)
     assert a.ok.mean() > 0.9
     for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    # the query pose as float32, too
+    qa = triangulate_matches(kq[:1], kr[:1], valid[:1], [cam], poses32[:1], query=(cam, q_T[0].astype(np.float32)))
+    qb = triangulate_matches(kq[:1].astype(np.float64), kr[:1].astype(np.float64), valid[:1], [cam], poses32[:1],
+                             query=(cam, q_T[0].astype(np.float32).astype(np.float64)))
+    assert qa.ok.mean() > 0.9
+    for x, y in zip(qa, qb):
         np.testing.assert_array_equal(x, y)
 
 
@@ -763,8 +777,11 @@ def test_degenerate_triangulation_raises_no_warnings():
         kr[1] = kr[0] + [0.0, 0.0]
         triangulate_matches(kq, kr, valid, [cam] * 2, poses)
         P = poses[:, :3]
-        err, z = _reprojection(np.array([[0.0, 0, 0], [0.0, 0.0, 8.0]]), np.zeros((2, 2, 2)), P, np.full(2, 500.0))
+        side = poses[0, :3, :3].T @ [1.0, 0, 0]        # in the cameras' z = 0 plane
+        err, z = _reprojection(np.array([[0.0, 0, 0], [0.0, 0.0, 8.0], side]), np.zeros((3, 2, 2)), P,
+                               np.full(2, 500.0))
         assert np.isinf(err[0]).all() and z[0].tolist() == [0, 0] and np.isfinite(err[1]).all()
+        assert np.isinf(err[2, 0]) and z[2, 0] == 0
         centres = np.zeros((2, 3))
         assert np.isfinite(_max_ray_angle(np.zeros((1, 3)), centres, np.ones((1, 2), bool))).all()
 
@@ -780,21 +797,15 @@ def test_max_ray_angle_by_hand():
     assert got[0] == pytest.approx(45.0, abs=1e-12)
     assert _max_ray_angle(X, centres, np.array([[True, True, True, False]]))[0] > 80
     assert _max_ray_angle(np.array([[1.0, 0, 0]]), centres[[0, 3]], np.ones((1, 2), bool))[0] == pytest.approx(180.0)
-    # a direction whose normalised dot product with itself rounds above 1
+    # rays whose normalised dot product rounds past +1 (identical) or -1 (opposite)
+    def cosines(d):
+        d = d[None] / (np.linalg.norm(d[None], axis=-1, keepdims=True) + 1e-300)
+        return np.einsum("avi,awi->avw", d, d)
+
     rng = np.random.default_rng(0)
-    for _ in range(1000):
-        x = rng.normal(size=3)
-        d = x / (np.linalg.norm(x) + 1e-300)
-        if d @ d > 1.0:
-            break
-    assert d @ d > 1.0
+    x = next(x for x in rng.normal(size=(1000, 3)) if cosines(np.stack([x, x])).max() > 1)
     assert _max_ray_angle(x[None], np.zeros((2, 3)), np.ones((1, 2), bool))[0] == 0.0
-    for _ in range(1000):
-        x = rng.normal(size=3)
-        d = x / (np.linalg.norm(x) + 1e-300)
-        if d @ -d < -1.0:
-            break
-    assert d @ -d < -1.0
+    x = next(x for x in rng.normal(size=(1000, 3)) if cosines(np.stack([x, -x])).min() < -1)
     assert _max_ray_angle(np.zeros((1, 3)), np.stack([-x, x]), np.ones((1, 2), bool))[0] == 180.0
 
 

@@ -212,3 +212,7 @@ def test_confidence_label_radius():
     batched = [a[None] for a in args]
     point = float(query_loss_terms(*args)[0])
     assert float(_loss(*batched, 1.0, 2.0)) == pytest.approx(0.5 * bce[2.0] + point, rel=1e-5)
+    # 40 points (no point term below 51): the batched loss is the BCE of the radius it is given
+    few = [a[:40] for a in args[:4]] + list(args[4:])
+    for r in (2.0, 8.0):
+        assert float(_loss(*(a[None] for a in few), 1.0, r)) == pytest.approx(0.5 * bce[r], rel=1e-5)
