@@ -192,8 +192,9 @@ def cells_without_geometry(kq, kind, qt_size: float):
     OBSERVED or TRIANGULATED match; kq [..., 2], kind [...] (`combine`)."""
     kind = np.asarray(kind)
     _, cell = np.unique(np.round(np.asarray(kq) / qt_size).reshape(-1, 2), axis=0, return_inverse=True)
+    cell = cell.reshape(kind.shape)
     geometric = (kind == OBSERVED) | (kind == TRIANGULATED)
-    return (kind == INFERRED) & ~np.isin(cell.reshape(kind.shape), cell.reshape(kind.shape)[geometric])
+    return (kind == INFERRED) & ~np.isin(cell, cell[geometric])
 
 
 def combine(valid, obs_pts3d, is_obs, tri: "Triangulated", pin_pts3d, pin_conf):

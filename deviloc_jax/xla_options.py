@@ -53,6 +53,10 @@ def compiler_options(preset: str) -> dict[str, str]:
     return {k: v for k, v in PRESETS[preset].items() if _known(k)}
 
 
+# what a lazily jitted function forwards to its jit (everything else is an AttributeError)
+_JIT_ATTRIBUTES = frozenset({"lower", "trace", "eval_shape", "clear_cache", "_cache_size"})
+
+
 class _LazyJit:
     """jax.jit of `fun` with a preset's options, created at first use (importing a module that
     wraps functions does not initialise a backend); attributes pass through to it."""
@@ -83,9 +87,6 @@ class _LazyJit:
         if name not in _JIT_ATTRIBUTES:
             raise AttributeError(name)
         return getattr(self._get(), name)
-
-
-_JIT_ATTRIBUTES = frozenset({"lower", "trace", "eval_shape", "clear_cache", "_cache_size"})
 
 
 def jit(fun=None, *, preset: str, **jit_kwargs):

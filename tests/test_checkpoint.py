@@ -13,13 +13,80 @@ from deviloc_jax.checkpoint import (CheckpointError, Placeholder, convert_state_
                                     state_dict_from_checkpoint)
 
 
+# ---------------------------------------------------------------- archives built by hand
+def _int(x: int) -> bytes:
+    import struct
+
+    return b"J" + struct.pack("<i", x)
+
+
+def _pk(x) -> bytes:
+    """Protocol-2 opcodes building the Python value x (ints, floats, bools, str, tuples, None), or
+    x itself when it is already opcodes (bytes)."""
+    import struct
+
+    if isinstance(x, bytes):
+        return x
+    if isinstance(x, bool):
+        return b"\x88" if x else b"\x89"
+    if isinstance(x, int):
+        if -2 ** 31 <= x < 2 ** 31:
+            return _int(x)
+        n = (x.bit_length() + 8) // 8
+        return b"\x8a" + bytes([n]) + x.to_bytes(n, "little", signed=True)      # LONG1
+    if isinstance(x, float):
+        return b"G" + struct.pack(">d", x)
+    if isinstance(x, str):
+        return b"X" + len(x).to_bytes(4, "little") + x.encode()
+    if isinstance(x, tuple):
+        return b"(" + b"".join(map(_pk, x)) + b"t"
+    if x is None:
+        return b"N"
+    raise TypeError(x)
+
+
+def _glob(mod, name) -> bytes:
+    return b"c" + mod.encode() + b"\n" + name.encode() + b"\n"
+
+
+def _call(mod, name, *args) -> bytes:
+    return _glob(mod, name) + _pk(tuple(args)) + b"R"
+
+
+def _storage(numel, storage=("torch", "FloatStorage"), key="0", tag="storage") -> bytes:
+    """A persistent id as torch.save writes it: (tag, storage class or dtype, key, device, numel)."""
+    return _pk((tag, _glob(*storage), key, "cpu", numel)) + b"Q"
+
+
+def _tensor(storage_ops, offset, size, stride) -> bytes:
+    return _call("torch._utils", "_rebuild_tensor_v2", storage_ops, offset, size, stride, False,
+                 _call("collections", "OrderedDict"))
+
+
+def _sd_pickle(**tensors) -> bytes:
+    """{"state_dict": {name: value opcodes}} as a protocol-2 pickle."""
+    items = b"".join(_pk(k) + v for k, v in tensors.items())
+    return b"\x80\x02}(" + _pk("state_dict") + b"}(" + items + b"uu."
+
+
+def _error(path) -> str:
+    """The CheckpointError message of loading path, with the path itself written <path>."""
+    with pytest.raises(CheckpointError) as e:
+        load_torch_checkpoint(path)
+    return str(e.value).replace(str(path), "<path>")
+
+
+def _zip(path, entries: dict, compression=zipfile.ZIP_STORED):
+    with zipfile.ZipFile(path, "w", compression=compression) as z:
+        for name, data in entries.items():
+            z.writestr(name, data)
+    return path
+
+
 def _write_archive(path, pickle_bytes, storages=None):
-    with zipfile.ZipFile(path, "w") as z:
-        z.writestr("archive/data.pkl", pickle_bytes)
-        z.writestr("archive/byteorder", "little")
-        z.writestr("archive/version", "3\n")
-        for key, raw in (storages or {}).items():
-            z.writestr(f"archive/data/{key}", raw)
+    """A torch.save-style archive: data.pkl, byteorder, version and the storages by key."""
+    _zip(path, {"archive/data.pkl": pickle_bytes, "archive/byteorder": "little", "archive/version": "3\n",
+                **{f"archive/data/{key}": raw for key, raw in (storages or {}).items()}})
 
 
 def test_reference_checkpoint_matches_shape_listing(reference):
@@ -89,29 +156,11 @@ def test_unknown_classes_become_inert_placeholders(tmp_path):
 
 def _manual_pickle() -> bytes:
     """Protocol-2 opcodes for {"state_dict": {"w": T, "wt": T.t()}, "hyper_parameters": CfgNode(...)}."""
-    def glob(mod, name):
-        return b"c" + mod.encode() + b"\n" + name.encode() + b"\n"
-
-    def s(x):
-        return b"X" + len(x).to_bytes(4, "little") + x.encode()
-
-    def i(x):
-        return b"K" + bytes([x])
-
-    def tensor(stride):
-        return (glob("torch._utils", "_rebuild_tensor_v2") + b"(" +
-                b"(" + s("storage") + glob("torch", "FloatStorage") + s("0") + s("cpu") + i(6) + b"tQ" +
-                i(0) + b"(" + i(2) + i(3) + b"t" + b"(" + i(stride[0]) + i(stride[1]) + b"t" +
-                b"\x89" + glob("collections", "OrderedDict") + b")R" + b"tR")
-
-    # transposed view: size (3, 2) over the same storage
-    t = (glob("torch._utils", "_rebuild_tensor_v2") + b"(" +
-         b"(" + s("storage") + glob("torch", "FloatStorage") + s("0") + s("cpu") + i(6) + b"tQ" +
-         i(0) + b"(" + i(3) + i(2) + b"t" + b"(" + i(1) + i(3) + b"t" +
-         b"\x89" + glob("collections", "OrderedDict") + b")R" + b"tR")
-    sd = b"}(" + s("w") + tensor((3, 1)) + s("wt") + t + b"u"
-    cfg = glob("yacs.config", "CfgNode") + b")R" + b"}(" + s("lr") + b"G" + np.float64(1e-3).tobytes()[::-1] + b"ub"
-    return b"\x80\x02}(" + s("state_dict") + sd + s("hyper_parameters") + cfg + b"u."
+    w = _tensor(_storage(6), 0, (2, 3), (3, 1))
+    wt = _tensor(_storage(6), 0, (3, 2), (1, 3))          # transposed view of the same storage
+    cfg = _call("yacs.config", "CfgNode") + b"}(" + _pk("lr") + _pk(1e-3) + b"ub"
+    return (b"\x80\x02}(" + _pk("state_dict") + b"}(" + _pk("w") + w + _pk("wt") + wt + b"u"
+            + _pk("hyper_parameters") + cfg + b"u.")
 
 
 def test_corrupt_and_legacy_files_are_named(tmp_path):
@@ -145,30 +194,14 @@ def test_corrupt_and_legacy_files_are_named(tmp_path):
 
 
 # ---------------------------------------------------------------- crafted tensors
-def _int(x: int) -> bytes:
-    import struct
-
-    return b"J" + struct.pack("<i", x)
-
-
 def _tensor_pickle(size, stride, offset=0, numel=6, storage="FloatStorage") -> bytes:
     """Protocol-2 opcodes for {"state_dict": {"w": T}} with T's rebuild arguments as given."""
-    def glob(mod, name):
-        return b"c" + mod.encode() + b"\n" + name.encode() + b"\n"
-
-    def s(x):
-        return b"X" + len(x).to_bytes(4, "little") + x.encode()
-
-    t = (glob("torch._utils", "_rebuild_tensor_v2") + b"(" +
-         b"(" + s("storage") + glob("torch", storage) + s("0") + s("cpu") + _int(numel) + b"tQ" +
-         _int(offset) + b"(" + b"".join(map(_int, size)) + b"t" + b"(" + b"".join(map(_int, stride)) + b"t" +
-         b"\x89" + glob("collections", "OrderedDict") + b")R" + b"tR")
-    return b"\x80\x02}(" + s("state_dict") + b"}(" + s("w") + t + b"uu."
+    return _sd_pickle(w=_tensor(_storage(numel, ("torch", storage)), offset, size, stride))
 
 
-def _load_w(tmp_path, pkl, raw, name="t.ckpt", **kw):
+def _load_w(tmp_path, pkl, raw, name="t.ckpt"):
     path = tmp_path / name
-    _write_archive(path, pkl, {"0": raw}, **kw)
+    _write_archive(path, pkl, {"0": raw})
     return load_torch_checkpoint(path)["state_dict"]["w"]
 
 
@@ -279,69 +312,6 @@ def test_one_element_tensors_and_the_byte_cap(tmp_path):
 
 
 # ---------------------------------------------------------------- exact errors, rare layouts
-def _pk(x) -> bytes:
-    """Protocol-2 opcodes building the Python value x (ints, floats, bools, str, tuples, None), or
-    x itself when it is already opcodes (bytes)."""
-    import struct
-
-    if isinstance(x, bytes):
-        return x
-    if isinstance(x, bool):
-        return b"\x88" if x else b"\x89"
-    if isinstance(x, int):
-        if -2 ** 31 <= x < 2 ** 31:
-            return _int(x)
-        n = (x.bit_length() + 8) // 8
-        return b"\x8a" + bytes([n]) + x.to_bytes(n, "little", signed=True)      # LONG1
-    if isinstance(x, float):
-        return b"G" + struct.pack(">d", x)
-    if isinstance(x, str):
-        return b"X" + len(x).to_bytes(4, "little") + x.encode()
-    if isinstance(x, tuple):
-        return b"(" + b"".join(map(_pk, x)) + b"t"
-    if x is None:
-        return b"N"
-    raise TypeError(x)
-
-
-def _glob(mod, name) -> bytes:
-    return b"c" + mod.encode() + b"\n" + name.encode() + b"\n"
-
-
-def _call(mod, name, *args) -> bytes:
-    return _glob(mod, name) + _pk(tuple(args)) + b"R"
-
-
-def _storage(numel, storage=("torch", "FloatStorage"), key="0", tag="storage") -> bytes:
-    """A persistent id as torch.save writes it: (tag, storage class or dtype, key, device, numel)."""
-    return _pk((tag, _glob(*storage), key, "cpu", numel)) + b"Q"
-
-
-def _tensor(storage_ops, offset, size, stride) -> bytes:
-    return _call("torch._utils", "_rebuild_tensor_v2", storage_ops, offset, size, stride, False,
-                 _call("collections", "OrderedDict"))
-
-
-def _sd_pickle(**tensors) -> bytes:
-    """{"state_dict": {name: value opcodes}} as a protocol-2 pickle."""
-    items = b"".join(_pk(k) + v for k, v in tensors.items())
-    return b"\x80\x02}(" + _pk("state_dict") + b"}(" + items + b"uu."
-
-
-def _error(path) -> str:
-    """The CheckpointError message of loading path, with the path itself written <path>."""
-    with pytest.raises(CheckpointError) as e:
-        load_torch_checkpoint(path)
-    return str(e.value).replace(str(path), "<path>")
-
-
-def _zip(path, entries: dict, compression=zipfile.ZIP_STORED):
-    with zipfile.ZipFile(path, "w", compression=compression) as z:
-        for name, data in entries.items():
-            z.writestr(name, data)
-    return path
-
-
 def test_file_level_errors_are_exact(tmp_path):
     bad = tmp_path / "a.ckpt"
     bad.write_bytes(b"not a checkpoint at all")

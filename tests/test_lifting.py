@@ -232,6 +232,14 @@ def _rig(centres, yaws_deg, look_at=(0.0, 0.0, 8.0)):
     return np.stack(poses), Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))
 
 
+def _three_references():
+    """Three references (a horizontal and a vertical baseline, 6 deg yaws) and a query pose
+    [1, 4, 4] between them; one PINHOLE camera for all."""
+    poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0), (0, 0.8, 0)], [6, -6, 0])
+    q_T, _ = _rig([(0.2, 0.1, 0.5)], [1])
+    return poses, cam, q_T
+
+
 def _project(cam, T, X):
     c = X @ T[:3, :3].T + T[:3, 3]
     K = cam.K_center()
@@ -273,8 +281,7 @@ def _backproject_to_surface(cam, T, kq, iters=30):
 def test_triangulation_recovers_exact_points():
     from deviloc_jax.lifting import triangulate_matches
 
-    poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0), (0, 0.8, 0)], [6, -6, 0])
-    q_T, _ = _rig([(0.2, 0.1, 0.5)], [1])
+    poses, cam, q_T = _three_references()
     X = _facade()
     kq, kr, valid = _stack(cam, poses, q_T[0], X)
     tri = triangulate_matches(kq, kr, valid, [cam] * 3, poses)
@@ -341,8 +348,7 @@ def test_triangulation_drops_the_worst_view():
     views cannot see an error along them) rejects the point."""
     from deviloc_jax.lifting import triangulate_matches
 
-    poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0), (0, 0.8, 0)], [6, -6, 0])
-    q_T, _ = _rig([(0.2, 0.1, 0.5)], [1])
+    poses, cam, q_T = _three_references()
     X = _facade()
     kq, kr, valid = _stack(cam, poses, q_T[0], X)
     kr[2, :, 1] += 6.0                             # view 2 wrong everywhere by 6 px
@@ -613,19 +619,18 @@ def test_triangulation_with_the_query_ray():
     enough, and with a wrong query keypoint references are dropped, never the query."""
     from deviloc_jax.lifting import TriangulationConfig, triangulate_matches
 
-    poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0), (0, 0.8, 0)], [6, -6, 0])
-    q_T, qcam = _rig([(0.2, 0.1, 0.5)], [1])
+    poses, cam, q_T = _three_references()
     X = _facade(50)
     kq, kr, valid = _stack(cam, poses, q_T[0], X)
-    one = triangulate_matches(kq[:1], kr[:1], valid[:1], [cam], poses[:1], query=(qcam, q_T[0]))
+    one = triangulate_matches(kq[:1], kr[:1], valid[:1], [cam], poses[:1], query=(cam, q_T[0]))
     assert one.ok.all() and (one.n_views == 2).all()
     np.testing.assert_allclose(one.pts3d[0], X, rtol=1e-6, atol=1e-6)
     three = triangulate_matches(kq, kr, valid, [cam] * 3, poses, TriangulationConfig(min_views=4),
-                                query=(qcam, q_T[0]))
+                                query=(cam, q_T[0]))
     assert three.ok.all() and (three.n_views == 4).all()
     kq_bad = kq.copy()
     kq_bad[:, :, 1] += 6.0                           # the query ray misses by 6 px
-    bad = triangulate_matches(kq_bad, kr, valid, [cam] * 3, poses, query=(qcam, q_T[0]))
+    bad = triangulate_matches(kq_bad, kr, valid, [cam] * 3, poses, query=(cam, q_T[0]))
     assert (bad.n_views[bad.ok] == 2).all() and (bad.reproj_px[bad.ok] <= 2).all()
     assert triangulate_matches(kq_bad, kr, valid, [cam] * 3, poses).ok.mean() > 0.95   # without it: fine
 
@@ -633,8 +638,7 @@ def test_triangulation_with_the_query_ray():
 def test_triangulation_views_with_few_or_no_matches():
     from deviloc_jax.lifting import triangulate_matches
 
-    poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0), (0, 0.8, 0)], [6, -6, 0])
-    q_T, _ = _rig([(0.2, 0.1, 0.5)], [1])
+    poses, cam, q_T = _three_references()
     X = _facade(12, seed=3)
     kq, kr, valid = _stack(cam, poses, q_T[0], X)
     # view 0 sees all; view 1 only points 0-2 (three: enough to fit its affine map); view 2 none
@@ -671,8 +675,7 @@ def test_triangulation_drops_a_view_for_a_single_point():
     re-triangulated from the two good views; every other point keeps three."""
     from deviloc_jax.lifting import triangulate_matches
 
-    poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0), (0, 0.8, 0)], [6, -6, 0])
-    q_T, _ = _rig([(0.2, 0.1, 0.5)], [1])
+    poses, cam, q_T = _three_references()
     X = _facade(12, seed=3)
     kq, kr, valid = _stack(cam, poses, q_T[0], X)
     kr[2, 5, 1] += 6.0
@@ -747,8 +750,7 @@ def test_triangulation_ignores_keypoints_its_camera_cannot_unproject():
 
     from deviloc_jax.lifting import triangulate_matches
 
-    poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0), (0, 0.8, 0)], [6, -6, 0])
-    q_T, _ = _rig([(0.2, 0.1, 0.5)], [1])
+    poses, cam, q_T = _three_references()
     X = _facade(100)
     kq, kr, valid = _stack(cam, poses, q_T[0], X)
     with warnings.catch_warnings():
