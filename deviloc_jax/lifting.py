@@ -244,17 +244,24 @@ class Triangulated(NamedTuple):
     ok: [V, N] bool, the point passed every check.
     n_views: [V, N] int, references whose rays made the point (0 where not ok).
     reproj_px: [V, N] largest reprojection error over those references (inf where not ok).
+    used: [V, N, V'] bool, which of the V' reference cameras' rays made the point.
+    ref_xy: [V, N, V', 2] float64 its observation in each of them (reference pixels, the linked
+      keypoints moved along their local affine maps; 0 where not used): the point's track.
     """
 
     pts3d: np.ndarray
     ok: np.ndarray
     n_views: np.ndarray
     reproj_px: np.ndarray
+    used: np.ndarray
+    ref_xy: np.ndarray
 
     @classmethod
-    def none(cls, shape) -> "Triangulated":
-        """No point triangulated, for matches of `shape` ([V, N])."""
-        return cls(np.zeros(tuple(shape) + (3,)), np.zeros(shape, bool), np.zeros(shape, np.int64), np.full(shape, np.inf))
+    def none(cls, shape, n_refs: int = 0) -> "Triangulated":
+        """No point triangulated, for matches of `shape` ([V, N]) and n_refs reference cameras."""
+        shape = tuple(shape)
+        return cls(np.zeros(shape + (3,)), np.zeros(shape, bool), np.zeros(shape, np.int64), np.full(shape, np.inf),
+                   np.zeros(shape + (n_refs,), bool), np.zeros(shape + (n_refs, 2)))
 
 
 def _local_jacobian(src, dst):
@@ -284,21 +291,44 @@ def _triangulate(rays, P, use, refine_iters: int):
     Xh = vt[:, -1, :]
     with np.errstate(divide="ignore", invalid="ignore"):
         X = Xh[:, :3] / Xh[:, 3:4]
+    return _gauss_newton(X, rays, P, use, refine_iters)
+
+
+def damped_solve(H, b):
+    """H^-1 b for symmetric positive semi-definite H [..., n, n] and b [..., n, k], never raising.
+
+    Levenberg's damping of 1e-9 of the mean eigenvalue (plus 1e-12) keeps exactly singular
+    systems, e.g. the Gauss-Newton matrix of parallel rays, solvable: the step along their null
+    direction is then ~0 instead of a LinAlgError. Rows with non-finite entries get 0.
+    """
+    n = H.shape[-1]
+    with np.errstate(over="ignore", invalid="ignore"):
+        lam = 1e-9 * np.trace(H, axis1=-2, axis2=-1) / n + 1e-12
+        Hd = H + lam[..., None, None] * np.eye(n)
+    ok = np.isfinite(Hd).all((-2, -1)) & np.isfinite(b).all((-2, -1))
+    x = np.zeros(np.broadcast_shapes(Hd.shape[:-2], b.shape[:-2]) + b.shape[-2:])
+    if ok.any():
+        x[ok] = np.linalg.solve(Hd[ok], b[ok])
+    return np.where(np.isfinite(x), x, 0.0)
+
+
+def _gauss_newton(X, rays, P, use, iters: int):
+    """`iters` Gauss-Newton steps on the normalised-plane residuals of points X [A, 3] seen along
+    rays [A, V, 2] by the views `use` [A, V] of P [V, 3, 4]. Returns X [A, 3]."""
     R, t = P[:, :, :3], P[:, :, 3]
-    for _ in range(refine_iters):
+    for _ in range(iters):
         cam = np.einsum("vij,aj->avi", R, X) + t[None]                           # [A, V, 3]
         z = cam[..., 2:3]
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             res = cam[..., :2] / z - rays                                         # [A, V, 2]
             # d(cam_xy / z)/dX = (R[:2] - (cam_xy / z) R[2]) / z
             J = (R[None, :, :2, :] - (cam[..., :2] / z)[..., None] * R[None, :, 2:3, :]) / z[..., None]
-        m = use[..., None, None] & np.isfinite(J)
-        J = np.where(m, J, 0.0)
-        res = np.where(m[..., 0], res, 0.0)
-        H = np.einsum("avki,avkj->aij", J, J) + 1e-12 * np.eye(3)
-        g = np.einsum("avki,avk->ai", J, res)
-        step = np.linalg.solve(H, g[..., None])[..., 0]
-        X = X - np.where(np.isfinite(step), step, 0.0)
+            m = use[..., None, None] & np.isfinite(J)
+            J = np.where(m, J, 0.0)
+            res = np.where(m[..., 0], res, 0.0)
+            H = np.einsum("avki,avkj->aij", J, J)
+            g = np.einsum("avki,avk->ai", J, res)
+        X = X - damped_solve(H, g[..., None])[..., 0]
     return X
 
 
@@ -342,7 +372,7 @@ def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: Triangulat
     nv = len(cameras)
     if valid[nv:].any():
         raise ValueError(f"{V - nv} views have valid matches but no camera")
-    out = Triangulated.none((V, N))
+    out = Triangulated.none((V, N), nv)
     cams = list(cameras) + ([query[0]] if query is not None else [])
     nc = len(cams)                                   # the query, if given, is column nv
     min_views = max(2, cfg.min_views)
@@ -409,6 +439,8 @@ def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: Triangulat
         out.ok[v, a[ok]] = True
         out.n_views[v, a[ok]] = use[ok].sum(1)
         out.reproj_px[v, a[ok]] = worst_err[ok]
+        out.used[v, a[ok]] = use[ok, :nv]
+        out.ref_xy[v, a[ok]] = np.where(use[ok, :nv, None], ref_xy[ok, :nv], 0.0)
     return out
 
 

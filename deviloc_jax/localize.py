@@ -16,6 +16,7 @@ import hashlib
 import json
 import os
 import time
+import traceback
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -76,13 +77,14 @@ class LocalizeConfig:
 
 @dataclass
 class QueryResult:
-    """Outcome of one query. T is None when localization failed (error says why).
+    """Outcome of one query. T is None when localization failed (failure says why).
 
     timings: seconds per stage: read (image files), extract, match (the matcher), observed,
       triangulate, sample (PIN's features), pin, cpa, pnp.
     counts: matches lifted by each kind before CPA (observed, triangulated, inferred).
     pts2d/pts3d/conf/inliers: the final 2D-3D matches given to PnP (for pictures; not logged).
     lifted: lifting.LiftedMatches before CPA (for diagnostics; not logged).
+    traceback: of an unexpected error (not a DevilocError), for bug reports; logged.
     """
 
     name: str
@@ -93,7 +95,8 @@ class QueryResult:
     n_inliers: int
     timings: dict[str, float]
     counts: dict[str, int] = field(default_factory=dict)
-    error: str = ""
+    failure: str = ""
+    traceback: str = ""
     pts2d: np.ndarray | None = None
     pts3d: np.ndarray | None = None
     conf: np.ndarray | None = None
@@ -104,7 +107,8 @@ class QueryResult:
         return {"name": self.name, "T": None if self.T is None else np.asarray(self.T).tolist(),
                 "refs": self.refs, "n_matches": self.n_matches, "n_2d3d": self.n_2d3d,
                 "n_inliers": self.n_inliers, "timings": self.timings, "counts": self.counts,
-                "seconds": float(sum(self.timings.values())), "error": self.error}
+                "seconds": float(sum(self.timings.values())), "failure": self.failure,
+                **({"traceback": self.traceback} if self.traceback else {})}
 
 
 # ----------------------------------------------------------------- 2D-3D steps
@@ -337,8 +341,19 @@ class Localizer:
         return [r for r in query.refs if len(self.smap.obs_ids[r]) >= self.cfg.min_obs][: self.cfg.topk]
 
     def localize(self, query: Query) -> QueryResult:
-        """Pose of one query (never raises for a failed localization: see QueryResult.error)."""
+        """Pose of one query. Never raises for a problem of this query: a failed localization or
+        any error in its matching, lifting or PnP is a QueryResult with T None and `failure`
+        saying why (the seconds spent so far stay in its timings)."""
         timings: dict[str, float] = {}
+        try:
+            return self._localize(query, timings)
+        except Exception as e:      # one query's trouble never ends a run
+            expected = isinstance(e, DevilocError)
+            return QueryResult(query.name, None, [], 0, 0, 0, timings,
+                               failure=str(e) if expected else f"{type(e).__name__}: {e}",
+                               traceback="" if expected else traceback.format_exc())
+
+    def _localize(self, query: Query, timings: dict) -> QueryResult:
         refs = self.usable_refs(query)
         groups = self.smap.covisibility_clusters(refs) if self.cfg.covis_clustering else [refs]
         best: QueryResult | None = None
@@ -354,13 +369,13 @@ class Localizer:
                                   lifted.counts(), inliers=pnp.inliers, **kw)
             except PnPError as e:
                 res = QueryResult(query.name, None, group, n_matches, len(pts2d), 0, timings, lifted.counts(),
-                                  error=str(e), **kw)
+                                  failure=str(e), **kw)
             timings["pnp"] = timings.get("pnp", 0.0) + time.perf_counter() - t0
             if best is None or res.n_inliers > best.n_inliers:
                 best = res
         if best is None:
             return QueryResult(query.name, None, [], 0, 0, 0, timings,
-                               error=f"no reference of {query.refs[:3]}... observes >= {self.cfg.min_obs} points")
+                               failure=f"no reference of {query.refs[:3]}... observes >= {self.cfg.min_obs} points")
         best.timings = timings
         return best
 
@@ -465,8 +480,13 @@ def run_queries(localizer: Localizer, queries: list[Query], out_dir: str | os.Pa
             log.write(json.dumps(rec) + "\n")
             log.flush()
             done[q.name] = rec
+            if res.failure:
+                tqdm.write(f"{q.name}: failed: {res.failure}")
             if on_result is not None:
-                on_result(res)
+                try:
+                    on_result(res)
+                except Exception as e:     # pictures and diagnostics never end a run either
+                    tqdm.write(f"{q.name}: its pictures / diagnostics failed: {type(e).__name__}: {e}")
     return {q.name: done[q.name] for q in mine}
 
 
@@ -508,7 +528,7 @@ def localize_and_merge(localizer: Localizer, queries: list[Query], log_dir, resu
 
     Returns name -> log record of every query, or None while other shards are unfinished.
     """
-    from .metrics import write_results
+    from .metrics import failure_counts, write_results
 
     run_queries(localizer, queries, log_dir, shard=shard, progress=progress, on_result=on_result, restart=restart)
     try:
@@ -520,4 +540,7 @@ def localize_and_merge(localizer: Localizer, queries: list[Query], log_dir, resu
     names = result_names or {}
     write_results(results_path, {names.get(n, n): T for n, T in poses.items()})
     print(f"{len(poses)}/{len(records)} queries localized -> {results_path}")
+    failures = failure_counts(r.get("failure") for r in records.values() if r["T"] is None)
+    if failures:
+        print(f"{sum(failures.values())} failed: " + "; ".join(f"{n} x {why}" for why, n in failures.items()))
     return records

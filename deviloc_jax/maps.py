@@ -38,6 +38,16 @@ class ObservedPoints(NamedTuple):
     valid: np.ndarray
 
 
+class Tracks(NamedTuple):
+    """The observations of every 3D point of a SceneMap, grouped by point: those of point p are
+    rows start[p]:start[p + 1] of image ([K] int, index into SceneMap.names) and xy ([K, 2]
+    float64, matcher convention)."""
+
+    start: np.ndarray
+    image: np.ndarray
+    xy: np.ndarray
+
+
 @dataclass
 class SceneMap:
     """Reference images with cameras, world-to-camera poses and observed 3D points.
@@ -58,7 +68,7 @@ class SceneMap:
     obs_xy: dict[str, np.ndarray]
     obs_ids: dict[str, np.ndarray]
     image_dir: Path
-    _point_images: list[np.ndarray] | None = field(default=None, repr=False)
+    _tracks: "Tracks | None" = field(default=None, repr=False)
 
     def __post_init__(self):
         missing = [n for n in self.names if n not in self.cameras or n not in self.poses]
@@ -171,15 +181,22 @@ class SceneMap:
         valid[:n] = True
         return ObservedPoints(out_xy, out_xyz, out_id, valid)
 
+    def tracks(self) -> "Tracks":
+        """Every 3D point's observations (built once): see `Tracks`."""
+        if self._tracks is None:
+            ids = np.concatenate([self.obs_ids[n] for n in self.names] + [np.zeros(0, np.int64)])
+            image = np.concatenate([np.full(len(self.obs_ids[n]), i, np.int64) for i, n in enumerate(self.names)]
+                                   + [np.zeros(0, np.int64)])
+            xy = np.concatenate([np.reshape(self.obs_xy[n], (-1, 2)) for n in self.names] + [np.zeros((0, 2))])
+            order = np.argsort(ids, kind="stable")
+            start = np.searchsorted(ids[order], np.arange(len(self.points3d) + 1))
+            self._tracks = Tracks(start, image[order], np.asarray(xy[order], np.float64))
+        return self._tracks
+
     def covisibility_clusters(self, names: list[str]) -> list[list[str]]:
         """Groups `names` into connected components of the covisibility graph (images sharing
         a 3D point), largest first; order within a cluster follows `names`."""
-        if self._point_images is None:
-            per_point: list[list[int]] = [[] for _ in range(len(self.points3d))]
-            for i, n in enumerate(self.names):
-                for p in self.obs_ids[n]:
-                    per_point[p].append(i)
-            self._point_images = [np.array(v, np.int64) for v in per_point]
+        tr = self.tracks()
         index = {n: i for i, n in enumerate(self.names)}
         wanted = {index[n] for n in names}
         seen: set[int] = set()
@@ -195,7 +212,7 @@ class SceneMap:
                     continue
                 seen.add(i)
                 comp.add(i)
-                nbrs = set(np.concatenate([self._point_images[p] for p in self.obs_ids[self.names[i]]]
+                nbrs = set(np.concatenate([tr.image[tr.start[p]:tr.start[p + 1]] for p in self.obs_ids[self.names[i]]]
                                           + [np.zeros(0, np.int64)]).tolist())
                 stack.extend((nbrs & wanted) - seen)
             clusters.append([m for m in names if index[m] in comp])

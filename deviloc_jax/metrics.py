@@ -141,11 +141,24 @@ def evaluate(results: dict[str, np.ndarray], gt: dict[str, np.ndarray], queries:
     return errs, summarize([e[0] for e in errs.values()], [e[1] for e in errs.values()])
 
 
+def failure_counts(reasons) -> dict[str, int]:
+    """Failed queries by reason (numbers masked as N, so alike failures count together), most
+    frequent first; reasons: one string per failed query (empty or None: "unknown")."""
+    import re
+
+    counts: dict[str, int] = {}
+    for why in reasons:
+        why = re.sub(r"\d+(\.\d+)?", "N", why or "unknown")
+        counts[why] = counts.get(why, 0) + 1
+    return dict(sorted(counts.items(), key=lambda kv: -kv[1]))
+
+
 def build_report(*, dataset: str, scene: str, method: str, matcher: str, topk: int,
                  per_query: list[dict]) -> dict:
     """The metrics JSON of a run (keys fixed by issue 5).
 
-    per_query: dicts with name, t_cm, R_deg (inf when failed), n_2d3d, n_inliers, seconds.
+    per_query: dicts with name, t_cm, R_deg (inf when failed), n_2d3d, n_inliers, seconds and,
+    for failed queries, failure (the reason).
     """
     t = [q["t_cm"] / 100 for q in per_query]
     R = [q["R_deg"] for q in per_query]
@@ -153,6 +166,7 @@ def build_report(*, dataset: str, scene: str, method: str, matcher: str, topk: i
     failed = [q for q in per_query if not np.isfinite(q["t_cm"])]
     return {"dataset": dataset, "scene": scene, "method": method, "matcher": matcher, "topk": int(topk),
             "n_queries": len(per_query), "n_failed": len(failed),
+            "failures": failure_counts(q.get("failure") for q in failed),
             "median_t_cm": s["median_t_cm"], "median_R_deg": s["median_R_deg"], "recall": s["recall"],
             "mean_2d3d_matches": float(np.mean([q["n_2d3d"] for q in per_query])),
             "mean_inliers": float(np.mean([q["n_inliers"] for q in per_query])),
@@ -271,27 +285,28 @@ def _json_safe(x):
     if isinstance(x, (list, tuple)):
         return [_json_safe(v) for v in x]
     if isinstance(x, (float, np.floating)):
-        return float(x) if np.isfinite(x) else None if np.isnan(x) else str(float(x))   # "inf" / "-inf"
+        return float(x) if np.isfinite(x) else None      # JSON numbers stay numbers, or null
     if isinstance(x, np.integer):
         return int(x)
     return x
 
 
 def write_report(path, report: dict) -> None:
-    """Writes the metrics JSON atomically (infinite errors are written as "inf")."""
+    """Writes the metrics JSON atomically (non-finite numbers, e.g. the errors of failed
+    queries, are written as null)."""
     atomic_write_text(Path(path), json.dumps(_json_safe(report), indent=1) + "\n")
 
 
 def read_report(path) -> dict:
-    """Reads a metrics JSON; "inf" strings in per-query errors become float inf."""
+    """Reads a metrics JSON; null errors (failed queries) become float inf again."""
     rep = json.loads(Path(path).read_text())
     for q in rep.get("per_query", []):
         for k in ("t_cm", "R_deg"):
-            if isinstance(q.get(k), str):
-                q[k] = float(q[k])
+            if k in q and q[k] is None:
+                q[k] = np.inf
     for k in ("median_t_cm", "median_R_deg"):
-        if isinstance(rep.get(k), str):
-            rep[k] = float(rep[k])
+        if k in rep and rep[k] is None:
+            rep[k] = np.inf
     return rep
 
 

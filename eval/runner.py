@@ -43,10 +43,13 @@ def run_evaluation(evset, *, method: str, matcher, matcher_name: str, preset: Pr
 
     def on_result(res):
         q = by_name[res.name]
+        path = diag / _diag_name(res.name)
         if res.lifted is not None and res.name in evset.gt:       # lifting errors under the true pose
             m = res.lifted
-            atomic_savez(diag / _diag_name(res.name), kind=m.kind, conf=m.conf,
+            atomic_savez(path, kind=m.kind, conf=m.conf,
                          err=reprojection_errors(m.kq, m.pts3d, q.camera, evset.gt[res.name]))
+        else:
+            path.unlink(missing_ok=True)      # none of an earlier run's
         if len(drawn) < pictures and res.pts2d is not None:
             from deviloc_jax.io import read_rgb
             from deviloc_jax.viz import plot_query_matches
@@ -66,13 +69,13 @@ def run_evaluation(evset, *, method: str, matcher, matcher_name: str, preset: Pr
     errs, _ = evaluate(poses, evset.gt, [q.name for q in evset.queries])
     per_query = [{"name": n, "t_cm": errs[n][0] * 100, "R_deg": errs[n][1], "n_2d3d": r["n_2d3d"],
                   "n_inliers": r["n_inliers"], "seconds": r["seconds"], "timings": r["timings"],
-                  "counts": r.get("counts", {})}
+                  "counts": r.get("counts", {}), **({"failure": r.get("failure")} if r["T"] is None else {})}
                  for n, r in records.items()]
     report = build_report(dataset=evset.dataset, scene=evset.scene, method=method, matcher=matcher_name,
                           topk=preset.topk, per_query=per_query)
     report["stage_seconds"] = stage_seconds(records.values())
-    files = [diag / _diag_name(n) for n in records]
-    if all(f.is_file() for f in files):
+    files = [f for f in (diag / _diag_name(n) for n in records) if f.is_file()]   # failed queries may have none
+    if files:
         arrays = [np.load(f) for f in files]
         report["lifting"] = lifting_report(*(np.concatenate([a[k] for a in arrays]) for k in ("kind", "conf", "err")))
     write_report(json_path or out / "metrics.json", report)

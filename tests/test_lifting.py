@@ -508,7 +508,8 @@ def test_combine_and_counts_by_hand():
     obs3d = np.array([[[1.0, 1, 1], [0, 0, 0], [0, 0, 0], [0, 0, 0]]])
     is_obs = np.array([[True, False, False, False]])
     tri = Triangulated(np.array([[[9.0, 9, 9], [2, 2, 2], [0, 0, 0], [7, 7, 7]]]),
-                       np.array([[True, True, False, True]]), np.array([[2, 2, 0, 2]]), np.zeros((1, 4)))
+                       np.array([[True, True, False, True]]), np.array([[2, 2, 0, 2]]), np.zeros((1, 4)),
+                       np.zeros((1, 4, 2), bool), np.zeros((1, 4, 2, 2)))
     pin3d = np.full((1, 4, 3), 5.0)
     pin_conf = np.array([[0.1, 0.2, 0.3, 0.4]])
     pts3d, conf, kind = combine(valid, obs3d, is_obs, tri, pin3d, pin_conf)
@@ -821,3 +822,38 @@ def test_local_jacobian_of_exact_affine_neighbourhoods():
     np.testing.assert_allclose(_local_jacobian(src, dst), np.broadcast_to(J, (3, 2, 2)), atol=1e-6)
     line = np.stack([np.arange(16.0), np.zeros(16)], -1)[None]      # collinear: still finite
     assert np.isfinite(_local_jacobian(line, line * 2)).all()
+
+
+def test_gauss_newton_on_an_exactly_singular_system_keeps_the_point():
+    # Two cameras whose centres and the point lie on one line: both rays are (1, 1), the normal
+    # matrix J^T J has the exact null direction (1, 1, 1) and an undamped solve raises.
+    from deviloc_jax.lifting import _gauss_newton
+
+    e = 2.0 ** -20
+    P = np.stack([np.c_[np.eye(3), np.zeros(3)], np.c_[np.eye(3), np.full(3, e)]])
+    X = np.full((1, 3), e)
+    rays, use = np.ones((1, 2, 2)), np.ones((1, 2), bool)
+    cam = np.einsum("vij,aj->avi", P[:, :, :3], X) + P[None, :, :, 3]
+    J = (P[None, :, :2, :3] - (cam[..., :2] / cam[..., 2:])[..., None] * P[None, :, 2:3, :3]) / cam[..., 2:, None]
+    H = np.einsum("avki,avkj->aij", J, J)[0]
+    with pytest.raises(np.linalg.LinAlgError):
+        np.linalg.solve(H + 1e-12 * np.eye(3), np.ones(3))        # what the Gauss-Newton step used to do
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = _gauss_newton(X.copy(), rays, P, use, iters=3)
+    np.testing.assert_allclose(out, X, rtol=1e-9)
+
+
+def test_damped_solve_never_raises():
+    # Gauss-Newton's right side J^T r lies in the range of H = J^T J: no step along H's null space.
+    from deviloc_jax.lifting import damped_solve
+
+    H = np.stack([np.zeros((3, 3)), np.diag([1.0, 1.0, 0.0]), np.diag([np.nan, 1, 1]), np.diag([2.0, 4, 8])])
+    b = np.array([[0.0, 0, 0], [1, 1, 0], [1, 1, 1], [1, 1, 1]])[..., None]
+    x = damped_solve(H, b)[..., 0]
+    np.testing.assert_array_equal(x[0], 0.0)
+    np.testing.assert_allclose(x[1], [1, 1, 0], rtol=1e-8)
+    np.testing.assert_array_equal(x[2], 0.0)                   # non-finite rows: no step
+    np.testing.assert_allclose(x[3], [0.5, 0.25, 0.125], rtol=1e-8)

@@ -227,7 +227,7 @@ def test_cache_features_once_resume_and_shards(world, tmp_path):
         assert merged[n]["n_inliers"] == recs[n]["n_inliers"]
     log = [json.loads(x) for x in (tmp_path / "run" / "log_1-of-1.jsonl").read_text().splitlines()]
     assert set(log[0]) == {"name", "T", "refs", "n_matches", "n_2d3d", "n_inliers", "timings", "counts", "seconds",
-                           "error"}
+                           "failure"}
     from argparse import ArgumentTypeError
 
     from deviloc_jax.errors import shard
@@ -375,3 +375,61 @@ def test_match_cache_keys_on_content_and_matcher_settings(world, tmp_path):
     xf = XFeatStarMatcher.__new__(XFeatStarMatcher)
     xf.config, xf.n_matches, xf.weights_digest = PRESETS["xfeat_star"], 8192, "abc"
     assert match_cache_name(xf).startswith("xfeat-s1024-n8192-")
+
+
+class FailingMatcher(ExactMatcher):
+    """Exact matches, except that matching one query raises what a degenerate solve raises."""
+
+    def __init__(self, world, bad):
+        super().__init__(world)
+        self.bad = bad
+
+    def match(self, fq, fr):
+        if fq == self.bad:
+            raise np.linalg.LinAlgError("Singular matrix")
+        return super().match(fq, fr)
+
+
+def test_one_failing_query_is_recorded_and_the_run_goes_on(world, tmp_path, capsys):
+    from deviloc_jax.datasets.evalset import EvalSet, Preset
+    from deviloc_jax.eval.runner import run_evaluation
+    import deviloc_jax.eval.runner as runner
+
+    ev = EvalSet("synthetic", "toy", world.smap, world.queries(), {n: world.poses[n] for n in ("q0.png", "q1.png")})
+    preset = Preset(image_size=None, qt_size=0.5, topk=3, ransac=2.0, min_obs=10, max_obs=300, n_matches=N_MATCHES)
+    orig = runner.Localizer
+    runner.Localizer = lambda *a, **k: orig(*a, **k, read_image=world.read_image)
+    try:
+        rep = run_evaluation(ev, method="triangulation", matcher=FailingMatcher(world, "q0.png"),
+                             matcher_name="exact", preset=preset, out_dir=tmp_path, pictures=0, progress=False)
+    finally:
+        runner.Localizer = orig
+    out = capsys.readouterr().out
+    assert "q0.png: failed: LinAlgError: Singular matrix" in out
+    assert "1 failed: 1 x LinAlgError: Singular matrix" in out
+    assert rep["n_queries"] == 2 and rep["n_failed"] == 1
+    assert rep["failures"] == {"LinAlgError: Singular matrix": 1}
+    raw = json.loads((tmp_path / "metrics.json").read_text())
+    q0, q1 = (next(q for q in raw["per_query"] if q["name"] == n) for n in ("q0.png", "q1.png"))
+    assert q0["t_cm"] is None and q0["R_deg"] is None and q0["failure"] == "LinAlgError: Singular matrix"
+    assert q1["t_cm"] < 0.1 and "failure" not in q1
+    assert raw["median_t_cm"] is None and isinstance(raw["mean_inliers"], float) and q0["seconds"] >= 0  # 1 of 2 failed
+    from deviloc_jax.metrics import read_report
+
+    assert read_report(tmp_path / "metrics.json")["median_t_cm"] == np.inf
+    log = [json.loads(x) for x in (tmp_path / "log_1-of-1.jsonl").read_text().splitlines()]
+    bad = next(r for r in log if r["name"] == "q0.png")
+    assert bad["T"] is None and "Traceback" in bad["traceback"] and "LinAlgError" in bad["traceback"]
+
+
+def test_a_query_without_usable_geometry_fails_with_its_reason(world):
+    class Collapsed(ExactMatcher):       # every match on one pixel pair: no pose can come out
+        def match(self, fq, fr):
+            m = super().match(fq, fr)
+            return m._replace(kq=np.broadcast_to(m.kq[:1], m.kq.shape).copy(),
+                              kr=np.broadcast_to(m.kr[:1], m.kr.shape).copy())
+
+    for method in ("baseline", "triangulation"):
+        res = Localizer(world.smap, Collapsed(world), _cfg(method), read_image=world.read_image).localize(
+            world.queries()[0])
+        assert res.T is None and res.failure and not res.traceback, (method, res.failure, res.traceback)

@@ -97,14 +97,14 @@ def test_summary_with_failures_and_report_keys(tmp_path):
     per_query = [{"name": n, "t_cm": 100 * a, "R_deg": b, "n_2d3d": 10 * i, "n_inliers": i, "seconds": 1.0}
                  for i, (n, a, b) in enumerate(zip("wxyz", t, R))]
     rep = build_report(dataset="strecha", scene="s", method="baseline", matcher="xfeat", topk=5, per_query=per_query)
-    assert set(rep) == {"dataset", "scene", "method", "matcher", "topk", "n_queries", "n_failed", "median_t_cm",
+    assert set(rep) == {"dataset", "scene", "method", "matcher", "topk", "n_queries", "n_failed", "failures", "median_t_cm",
                         "median_R_deg", "recall", "mean_2d3d_matches", "mean_inliers", "seconds_per_query",
                         "per_query"}
     assert set(rep["recall"]) == {k for k, _, _ in THRESHOLDS}
     assert rep["n_failed"] == 1 and rep["mean_2d3d_matches"] == 15.0
     write_report(tmp_path / "m.json", rep)
     raw = json.loads((tmp_path / "m.json").read_text())  # strict JSON (no Infinity tokens)
-    assert raw["per_query"][3]["t_cm"] == "inf"
+    assert raw["per_query"][3]["t_cm"] is None and raw["failures"] == {"unknown": 1}
     back = read_report(tmp_path / "m.json")
     assert back["per_query"][3]["t_cm"] == np.inf and back["median_t_cm"] == pytest.approx(18.5)
     table = format_table([rep])
@@ -278,7 +278,7 @@ def test_report_json_and_table_exact(tmp_path):
     text = (tmp_path / "m.json").read_text()
     assert text.endswith("}\n") and text.startswith('{\n "dataset": "d",\n')
     raw = json.loads(text)
-    assert (raw["neg"], raw["nan"], raw["i"], raw["f"], raw["nest"]) == ("-inf", None, 4, 0.5, [{"x": "inf"}])
+    assert (raw["neg"], raw["nan"], raw["i"], raw["f"], raw["nest"]) == (None, None, 4, 0.5, [{"x": None}])
     back = read_report(tmp_path / "m.json")
     assert back["median_R_deg"] == np.inf and back["median_t_cm"] == np.inf
     assert [q["t_cm"] for q in back["per_query"]] == [2.0, np.inf, 4.0]
