@@ -15,8 +15,9 @@ view, C feature width; all padded with validity masks):
 
 Methods built from them (`METHODS`; `lift_query` runs one on a query's stacked views):
 
-  "deviloc"        observed assignment, then triangulation, then PIN for the rest (keypoints
-                   seen in one reference or failing the checks) when those two give fewer than
+  "deviloc"        triangulation, then observed assignment where no point triangulates (the
+                   more precise kind first, `combine`), then PIN for the rest (keypoints seen
+                   in one reference or failing the checks) when those two give fewer than
                    `pin_below` matches, pooled by CPA; PIN's points only fill the CPA cells no
                    observed or triangulated point falls in (default);
   "pin-cpa"        the paper's DeViLoc: observed assignment + PIN + CPA (`infer_2d3d`);
@@ -198,7 +199,11 @@ def cells_without_geometry(kq, kind, qt_size: float):
 
 
 def combine(valid, obs_pts3d, is_obs, tri: "Triangulated", pin_pts3d, pin_conf):
-    """DeViLoc's per-match choice: an observed point, else a triangulated one, else PIN's.
+    """DeViLoc's per-match choice: a triangulated point, else an observed one, else PIN's.
+
+    Triangulated first: under the true pose they are ~0.8 px from their query keypoints, the
+    observed snaps (a map point within qt_size of the reference keypoint) ~2.9 px
+    (docs/results.md).
 
     valid: [V, N]; obs_pts3d, is_obs: `observed_points`; tri: `triangulate_matches`;
     pin_pts3d: [V, N, 3], pin_conf: [V, N] PIN's output (read only where neither applies).
@@ -207,10 +212,10 @@ def combine(valid, obs_pts3d, is_obs, tri: "Triangulated", pin_pts3d, pin_conf):
     0 on padding).
     """
     valid = np.asarray(valid, bool)
-    tri_ok = tri.ok & ~is_obs
-    kind = np.where(is_obs, OBSERVED, np.where(tri_ok, TRIANGULATED, INFERRED)).astype(np.int8) * valid
-    pts3d = np.where(is_obs[..., None], obs_pts3d, np.where(tri_ok[..., None], tri.pts3d, pin_pts3d))
-    conf = np.where(is_obs | tri_ok, 1.0, pin_conf) * valid
+    obs = is_obs & ~tri.ok
+    kind = np.where(tri.ok, TRIANGULATED, np.where(obs, OBSERVED, INFERRED)).astype(np.int8) * valid
+    pts3d = np.where(tri.ok[..., None], tri.pts3d, np.where(obs[..., None], obs_pts3d, pin_pts3d))
+    conf = np.where(obs | tri.ok, 1.0, pin_conf) * valid
     return pts3d.astype(np.float32), conf.astype(np.float32), kind
 
 
@@ -264,16 +269,19 @@ class Triangulated(NamedTuple):
                    np.zeros(shape + (n_refs,), bool), np.zeros(shape + (n_refs, 2)))
 
 
-def _local_jacobian(src, dst):
+def _local_jacobian(src, dst, w=None):
     """Linear part of the least-squares affine map src -> dst of each row's neighbourhood.
 
-    src, dst: [A, k, 2] neighbour positions (query, reference). Returns J [A, 2, 2] with
-    dst - mean(dst) ~ (src - mean(src)) @ J. A tiny ridge keeps collinear neighbourhoods finite.
+    src, dst: [A, k, 2] neighbour positions (query, reference); w: optional [A, k] weights
+    (default 1). Returns J [A, 2, 2] with dst - mean(dst) ~ (src - mean(src)) @ J, means
+    weighted. A tiny ridge keeps collinear neighbourhoods finite.
     """
-    x = src - src.mean(axis=1, keepdims=True)
-    y = dst - dst.mean(axis=1, keepdims=True)
-    A = np.einsum("akc,akd->acd", x, x) + 1e-6 * np.eye(2)[None]
-    return np.linalg.solve(A, np.einsum("akc,akd->acd", x, y))
+    w = np.ones(src.shape[:2]) if w is None else w
+    w = w[..., None] / np.maximum(w.sum(1), 1e-12)[:, None, None]
+    x = src - (w * src).sum(axis=1, keepdims=True)
+    y = dst - (w * dst).sum(axis=1, keepdims=True)
+    A = np.einsum("akc,akd->acd", w * x, x) + 1e-6 / src.shape[1] * np.eye(2)[None]
+    return np.linalg.solve(A, np.einsum("akc,akd->acd", w * x, y))
 
 
 def _triangulate(rays, P, use, refine_iters: int):
@@ -449,7 +457,7 @@ METHODS = ("deviloc", "pin-cpa", "pin-only", "triangulation", "baseline")
 # LocalizeConfig.pin_below and --pin-below; docs/results.md)
 PIN_BELOW = 500
 USES_PIN = ("deviloc", "pin-cpa", "pin-only")
-METHODS_HELP = ("deviloc: observed map points, multi-view triangulation, PIN for the rest when those are fewer "
+METHODS_HELP = ("deviloc: multi-view triangulation, else observed map points, PIN for the rest when those are fewer "
                 "than --pin-below (cells without either), CPA (default); "
                 "pin-cpa: the paper's observed + PIN + CPA; pin-only: observed + PIN without CPA; "
                 "triangulation: triangulated points only, CPA; baseline: hloc-style snap onto map points")

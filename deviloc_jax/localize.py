@@ -31,6 +31,7 @@ from .lifting import METHODS, PIN_BELOW, USES_PIN, TriangulationConfig
 from .maps import SceneMap
 from .matching import MatchSet
 from .pnp import PnPError, PnPOptions, estimate_pose
+from .subpixel import SubpixelConfig, SubpixelRefiner, grey
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,9 @@ class LocalizeConfig:
     pin_below: "deviloc" runs PIN only when the observed and triangulated matches of a query
       are fewer than this (0: always): where geometry alone gives that many, PIN's points,
       a few pixels off, cost accuracy (docs/results.md) and time.
+    subpixel: Lucas-Kanade refinement of every match's query keypoint before lifting, the
+      poorly placed matches dropped (`subpixel.SubpixelConfig`; None: matches as the matcher
+      gives them).
     """
 
     method: str = "deviloc"
@@ -67,6 +71,7 @@ class LocalizeConfig:
     pnp: PnPOptions = field(default_factory=PnPOptions)
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     pin_below: int = PIN_BELOW
+    subpixel: SubpixelConfig | None = field(default_factory=SubpixelConfig)
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -79,8 +84,8 @@ class LocalizeConfig:
 class QueryResult:
     """Outcome of one query. T is None when localization failed (failure says why).
 
-    timings: seconds per stage: read (image files), extract, match (the matcher), observed,
-      triangulate, sample (PIN's features), pin, cpa, pnp.
+    timings: seconds per stage: read (image files), extract, match (the matcher), subpixel,
+      observed, triangulate, sample (PIN's features), pin, cpa, pnp.
     counts: matches lifted by each kind before CPA (observed, triangulated, inferred).
     pts2d/pts3d/conf/inliers: the final 2D-3D matches given to PnP (for pictures; not logged).
     lifted: lifting.LiftedMatches before CPA (for diagnostics; not logged).
@@ -140,6 +145,19 @@ class _LRU(OrderedDict):
         return val
 
 
+def _load_matches(path: Path | None, key: str) -> MatchSet | None:
+    """The MatchSet cached at `path` for pair `key` (None: not there)."""
+    if path is None or not path.exists():
+        return None
+    with np.load(path) as f:
+        return MatchSet(f["kq"], f["kr"], f["conf"], f["valid"]) if str(f["pair"]) == key else None
+
+
+def _save_matches(path: Path | None, key: str, m: MatchSet) -> None:
+    if path is not None:
+        atomic_savez(path, kq=m.kq, kr=m.kr, conf=m.conf, valid=m.valid, pair=np.array(key))
+
+
 def match_cache_name(matcher) -> str:
     """The match-cache folder of a matcher: its name, image size and match count, readable,
     then a hash of its whole config and weights (every setting that changes matches)."""
@@ -173,6 +191,12 @@ class Localizer:
         self.cache_dir = None if cache_dir is None else Path(cache_dir) / "matches" / match_cache_name(matcher)
         self._digests: dict[Path, str] = {}
         self._feats = _LRU(max(feature_cache_size, cfg.topk + 1))
+        self._grey = _LRU(max(feature_cache_size, cfg.topk + 1))
+        self._subpixel = (None if cfg.subpixel is None else
+                          SubpixelRefiner(cfg.subpixel, getattr(matcher.config, "image_size", None)))
+        # refined matches beside the matcher's own, keyed by the refinement's settings too
+        self.subpixel_dir = (None if self.cache_dir is None or cfg.subpixel is None else self.cache_dir /
+                             f"subpixel-{hashlib.sha256(repr(cfg.subpixel).encode()).hexdigest()[:10]}")
         self._obs = _LRU(256)
         self._lift = _lift_fn(pin_cfg, cfg.qt_size) if uses_pin else None
 
@@ -182,16 +206,30 @@ class Localizer:
         the seconds of reading and extracting go to timings["read"] and timings["extract"]."""
         import jax
 
+        key = str(Path(path).resolve())
+
         def make():
             t0 = time.perf_counter()
             image = self.read_image(path)
             _add(timings, "read", t0)
+            if self._subpixel is not None:       # read once for both
+                self._grey.get_or(key, lambda: grey(image, self._subpixel.image_size))
             t0 = time.perf_counter()
             out = jax.block_until_ready(self.matcher.extract(image))
             _add(timings, "extract", t0)
             return out
 
-        return self._feats.get_or(str(Path(path).resolve()), make)
+        return self._feats.get_or(key, make)
+
+    def grey(self, path: Path, timings: dict):
+        """The image `subpixel.grey` makes for the refinement, kept like the features (LRU)."""
+        def make():
+            t0 = time.perf_counter()
+            out = grey(self.read_image(path), self._subpixel.image_size)
+            _add(timings, "read", t0)
+            return out
+
+        return self._grey.get_or(str(Path(path).resolve()), make)
 
     def digest(self, path: Path) -> str:
         """Content hash of an image file, computed once per Localizer (names repeat across
@@ -212,21 +250,29 @@ class Localizer:
         return None if self.cache_dir is None else self.cache_dir / f"{key}.npz"
 
     def match(self, query: Query, rname: str, timings: dict) -> MatchSet:
-        """Matches query vs reference (numpy MatchSet), from the disk cache when there."""
+        """Matches query vs reference (numpy MatchSet), refined by cfg.subpixel, from the disk
+        cache when there."""
         key = self._pair_key(query, rname)
-        path = self._match_path(key)
-        if path is not None and path.exists():
-            with np.load(path) as f:
-                if str(f["pair"]) == key:
-                    return MatchSet(f["kq"], f["kr"], f["conf"], f["valid"])
-        fq = self.features(query.image_path, timings)
-        fr = self.features(self.smap.image_path(rname), timings)
+        path = None if self.subpixel_dir is None else self.subpixel_dir / f"{key}.npz"
+        m = None if self._subpixel is None else _load_matches(path, key)
+        if m is not None:
+            return m
+        m = _load_matches(self._match_path(key), key)
+        if m is None:
+            fq = self.features(query.image_path, timings)
+            fr = self.features(self.smap.image_path(rname), timings)
+            t0 = time.perf_counter()
+            m = self.matcher.match(fq, fr)
+            m = MatchSet(*(np.asarray(x) for x in m))
+            _add(timings, "match", t0)
+            _save_matches(self._match_path(key), key, m)
+        if self._subpixel is None:
+            return m
+        gq, gr = self.grey(query.image_path, timings), self.grey(self.smap.image_path(rname), timings)
         t0 = time.perf_counter()
-        m = self.matcher.match(fq, fr)
-        m = MatchSet(*(np.asarray(x) for x in m))
-        _add(timings, "match", t0)
-        if path is not None:
-            atomic_savez(path, kq=m.kq, kr=m.kr, conf=m.conf, valid=m.valid, pair=np.array(key))
+        m = self._subpixel(gq, gr, m)
+        _add(timings, "subpixel", t0)
+        _save_matches(path, key, m)
         return m
 
     def observed(self, rname: str, size: int):

@@ -71,7 +71,8 @@ def run(args) -> int:
     ds = eval_dataset(args.dataset)
     _check_args(args, ds)
     preset = ds.preset.replace(topk=args.topk, image_size=args.image_size, qt_size=args.qt_size, ransac=args.ransac,
-                               n_matches=args.n_matches, n_features=args.n_features, pin_below=args.pin_below)
+                               n_matches=args.n_matches, n_features=args.n_features, pin_below=args.pin_below,
+                               subpixel=False if args.no_subpixel else None)
     cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
     pin = load_pin(args.weights, args.matcher) if args.method in USES_PIN else None
     matcher = make_matcher(args.matcher, preset.image_size, preset.n_matches, preset.n_features, args.matcher_weights)

@@ -15,6 +15,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", default="deviloc", choices=METHODS, help=METHODS_HELP)
     p.add_argument("--pin-below", type=nonnegative_int, default=PIN_BELOW,
                    help="deviloc: run PIN only when observed + triangulated matches are fewer (0: always)")
+    p.add_argument("--no-subpixel", action="store_true",
+                   help="lift the matcher's keypoints as they are (default: Lucas-Kanade refinement of every "
+                        "match's query keypoint, the poorly placed matches dropped; never for baseline)")
     p.add_argument("--matcher", default="xfeat", choices=MATCHERS)
     p.add_argument("--weights", help="PIN weights: converted-params folder or DeViLoc .ckpt "
                                      "(default deviloc_jax/weights/pin_<matcher>)")
@@ -89,7 +92,8 @@ def run(args) -> int:
     qdir = Path(args.query_images or args.images)
     preset = Preset(image_size=args.image_size, qt_size=args.qt_size, topk=args.topk, ransac=args.ransac,
                     conf_thr=args.conf_thr, max_obs=args.max_obs, min_obs=10, n_matches=args.n_matches,
-                    n_features=args.n_features, pin_below=args.pin_below)
+                    n_features=args.n_features, pin_below=args.pin_below,
+                    subpixel=not args.no_subpixel)
     matcher = make_matcher(args.matcher, preset.image_size, preset.n_matches, preset.n_features, args.matcher_weights)
     if pairs is None:
         from deviloc_jax.retrieval import pairs_from_matcher

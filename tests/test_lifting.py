@@ -456,8 +456,8 @@ def test_lift_query_methods_by_hand():
     assert calls == [] and sorted(timings) == ["cpa", "observed", "triangulate"] and timings["cpa"] > 100
     assert timings["observed"] < 1 and timings["triangulate"] < 1
     check(out, np.where(tri.ok, T, 0), tri.ok)
-    # deviloc: observed, else triangulated, else PIN (in cells without either)
-    kind = np.where(valid, np.where(obs.any(-1), O, np.where(tri.ok, T, I)), 0)
+    # deviloc: triangulated, else observed, else PIN (in cells without either)
+    kind = np.where(valid, np.where(tri.ok, T, np.where(obs.any(-1), O, I)), 0)
     out, calls = run("deviloc")
     assert len(calls) == 1
     np.testing.assert_array_equal(calls[0], kind == I)
@@ -498,7 +498,7 @@ def test_deviloc_keeps_pin_points_only_in_cells_without_geometry():
     out = lift_query("deviloc", pin=_fake_pin(calls), qt_size=2.0, conf_thr=0.25, **s)
     m = out.matches
     assert calls[0][0, 6] and not (m.kind == INFERRED)[np.all(m.kq == s["kq"][0, 6].astype(np.float32), -1)].any()
-    assert (m.kind == INFERRED).sum() == 5 and (m.kind == TRIANGULATED).sum() == 9
+    assert (m.kind == INFERRED).sum() == 5 and (m.kind == TRIANGULATED).sum() == 12   # the 3 observed too
 
 
 def test_combine_and_counts_by_hand():
@@ -513,13 +513,17 @@ def test_combine_and_counts_by_hand():
     pin3d = np.full((1, 4, 3), 5.0)
     pin_conf = np.array([[0.1, 0.2, 0.3, 0.4]])
     pts3d, conf, kind = combine(valid, obs3d, is_obs, tri, pin3d, pin_conf)
-    np.testing.assert_array_equal(pts3d, [[[1, 1, 1], [2, 2, 2], [5, 5, 5], [7, 7, 7]]])
+    np.testing.assert_array_equal(pts3d, [[[9, 9, 9], [2, 2, 2], [5, 5, 5], [7, 7, 7]]])   # triangulated first
     np.testing.assert_array_equal(conf, np.float32([[1, 1, 0.3, 0]]))
-    np.testing.assert_array_equal(kind, [[OBSERVED, TRIANGULATED, INFERRED, 0]])
+    np.testing.assert_array_equal(kind, [[TRIANGULATED, TRIANGULATED, INFERRED, 0]])
     assert pts3d.dtype == conf.dtype == np.float32 and kind.dtype == np.int8
     for a, b in zip(combine(valid.astype(np.int64), obs3d, is_obs, tri, pin3d, pin_conf), (pts3d, conf, kind)):
         np.testing.assert_array_equal(a, b)
         assert a.dtype == b.dtype
+    tri_off = tri._replace(ok=np.array([[False, True, False, True]]))     # not triangulated: observed
+    pts3d, conf, kind = combine(valid, obs3d, is_obs, tri_off, pin3d, pin_conf)
+    np.testing.assert_array_equal(pts3d, [[[1, 1, 1], [2, 2, 2], [5, 5, 5], [7, 7, 7]]])
+    np.testing.assert_array_equal(kind, [[OBSERVED, TRIANGULATED, INFERRED, 0]])
     lm = LiftedMatches(np.zeros((5, 2)), np.zeros((5, 3)), np.ones(5), np.int8([1, 3, 3, 2, 3]))
     assert lm.counts() == {"observed": 1, "triangulated": 1, "inferred": 3}
 

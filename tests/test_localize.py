@@ -111,7 +111,7 @@ def pin():
 
 
 def _cfg(method, **kw):
-    return LocalizeConfig(**{"method": method, "topk": 4, "qt_size": 0.5, "max_obs": 300, "min_obs": 10,
+    return LocalizeConfig(**{"method": method, "topk": 4, "qt_size": 0.5, "max_obs": 300, "min_obs": 10, "subpixel": None,
                              "pnp": PnPOptions(ransac=2.0), **kw})
 
 
@@ -157,7 +157,7 @@ def test_pin_methods_localize(world, pin, method):
 
 def test_deviloc_triangulates_what_the_map_lacks(world, pin):
     """Exact matches: points not in the map but seen by >= 2 references come out of the
-    triangulation at their true positions; observed ones keep their map point."""
+    triangulation at their true positions; so do the map points they see (triangulated first)."""
     q = world.queries()[0]
     X = np.concatenate([world.sfm, world.extra])
     in_q = _project(world.poses[q.name], X)[1]
@@ -172,7 +172,7 @@ def test_deviloc_triangulates_what_the_map_lacks(world, pin):
     found = set(idx.tolist())
     extra_seen = {len(world.sfm) + i for i in np.flatnonzero(in_q[len(world.sfm):] & (n_refs[len(world.sfm):] >= 2))}
     assert len(extra_seen) > 20 and extra_seen <= found
-    assert strict.counts["observed"] > 0 and strict.counts["triangulated"] > 0
+    assert strict.counts["triangulated"] > 0 and set(np.flatnonzero(in_q & (n_refs >= 2))) <= found
     t, r = pose_error(strict.T, world.poses[q.name])
     assert t < 1e-3 and r < 1e-2, (t, r)
 
@@ -263,7 +263,8 @@ def test_run_evaluation_writes_results_metrics_pictures(world, tmp_path):
     from deviloc_jax.eval.runner import run_evaluation
 
     ev = EvalSet("synthetic", "toy", world.smap, world.queries(), {n: world.poses[n] for n in ("q0.png", "q1.png")})
-    preset = Preset(image_size=None, qt_size=0.5, topk=3, ransac=2.0, min_obs=10, max_obs=300, n_matches=N_MATCHES)
+    preset = Preset(image_size=None, qt_size=0.5, topk=3, ransac=2.0, min_obs=10, max_obs=300, n_matches=N_MATCHES,
+                    subpixel=False)       # 4x4 stand-in images: no patches to refine
     m = ExactMatcher(world)
     import deviloc_jax.eval.runner as runner
 
@@ -289,7 +290,7 @@ def test_observed_padding_bucket(world):
     loc = Localizer(world.smap, ExactMatcher(world), _cfg("baseline"), read_image=world.read_image)
     n = max(len(world.smap.obs_ids[r]) for r in world.smap.names)
     assert 128 < n <= 256 and loc.obs_size(world.smap.names) == 256
-    capped = Localizer(world.smap, ExactMatcher(world), LocalizeConfig(method="baseline", max_obs=200),
+    capped = Localizer(world.smap, ExactMatcher(world), LocalizeConfig(method="baseline", max_obs=200, subpixel=None),
                        read_image=world.read_image)
     assert capped.obs_size(world.smap.names) == 200
 
@@ -396,7 +397,8 @@ def test_one_failing_query_is_recorded_and_the_run_goes_on(world, tmp_path, caps
     import deviloc_jax.eval.runner as runner
 
     ev = EvalSet("synthetic", "toy", world.smap, world.queries(), {n: world.poses[n] for n in ("q0.png", "q1.png")})
-    preset = Preset(image_size=None, qt_size=0.5, topk=3, ransac=2.0, min_obs=10, max_obs=300, n_matches=N_MATCHES)
+    preset = Preset(image_size=None, qt_size=0.5, topk=3, ransac=2.0, min_obs=10, max_obs=300, n_matches=N_MATCHES,
+                    subpixel=False)       # 4x4 stand-in images: no patches to refine
     orig = runner.Localizer
     runner.Localizer = lambda *a, **k: orig(*a, **k, read_image=world.read_image)
     try:

@@ -41,6 +41,9 @@ class Preset:
     n_matches: matches kept per pair; n_features: XFeat* features per image (None: 4000).
     pin_below: "deviloc" runs PIN only below this many observed + triangulated matches (None:
       LocalizeConfig's default).
+    subpixel: refine the matches' query keypoints (LocalizeConfig.subpixel's default settings)
+      for every method but "baseline": its snap onto map points discards the query keypoint's
+      precision and would only lose the dropped matches.
     """
 
     image_size: int | None
@@ -53,6 +56,7 @@ class Preset:
     n_matches: int = 2048
     n_features: int | None = None
     pin_below: int | None = None
+    subpixel: bool = True
 
     def replace(self, **overrides) -> "Preset":
         """The preset with the non-None overrides applied."""
@@ -62,11 +66,13 @@ class Preset:
         """The `localize.LocalizeConfig` of this protocol for a lifting method."""
         from ..localize import LocalizeConfig
         from ..pnp import PnPOptions
+        from ..subpixel import SubpixelConfig
 
         return LocalizeConfig(method=method, topk=self.topk, qt_size=self.qt_size, conf_thr=self.conf_thr,
                               max_obs=self.max_obs, min_obs=self.min_obs, covis_clustering=covis_clustering,
                               pnp=PnPOptions(ransac=self.ransac),
-                              pin_below=LocalizeConfig.pin_below if self.pin_below is None else self.pin_below)
+                              pin_below=LocalizeConfig.pin_below if self.pin_below is None else self.pin_below,
+                              subpixel=SubpixelConfig() if self.subpixel and method != "baseline" else None)
 
 
 @dataclass(frozen=True)

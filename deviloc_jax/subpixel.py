@@ -1,0 +1,192 @@
+"""Sub-pixel refinement of the query keypoints of 2D-2D matches (Lucas-Kanade on image patches).
+
+A semi-dense matcher's query keypoints sit about half a pixel (Sampson distance under the true
+pose) from where their reference keypoints really are; every 3D point lifted from them inherits
+that. For each match, the reference patch around kr is the template; the query image is sampled
+around kq through the local affine map of the pair (from the match's neighbours), and an
+inverse-compositional Lucas-Kanade moves kq (translation only) until the zero-mean, unit-variance
+patches agree. Matches whose patches still disagree (ZNCC <= min_zncc) or that moved too far are
+dropped: they are the ones whose keypoints the matcher placed worst (docs/results.md).
+
+    refiner = SubpixelRefiner(SubpixelConfig(), image_size=1536)
+    m = refiner(query_grey, ref_grey, matchset)       # MatchSet, refined and compacted
+
+Images are refined at the matcher's resolution (`image_size`, long side) and keypoints map back
+to the full-resolution pixel grid (matcher convention: integer = pixel centre).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .matching import MatchSet
+
+
+@dataclass(frozen=True)
+class SubpixelConfig:
+    """half: patch half-size (the patch is 2 half + 1 pixels square, at the matcher's resolution).
+    iters: Lucas-Kanade steps (each clipped to 1 px).
+    neighbours: matches (the match itself included) that fit each match's local affine map.
+    min_zncc: a match is kept only if its patches' normalised cross-correlation ends above this.
+    max_shift_px: ... and its query keypoint moved less than this (matcher-resolution pixels).
+    """
+
+    half: int = 4
+    iters: int = 5
+    neighbours: int = 16
+    min_zncc: float = 0.8
+    max_shift_px: float = 2.0
+
+    def __post_init__(self):
+        if not (self.half >= 1 and self.iters >= 1 and self.neighbours >= 3 and -1 <= self.min_zncc < 1
+                and self.max_shift_px > 0):
+            raise ValueError("SubpixelConfig needs half >= 1, iters >= 1, neighbours >= 3 (an affine map), "
+                             f"-1 <= min_zncc < 1, max_shift_px > 0: {self}")
+
+
+def grey(image: np.ndarray, image_size: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """The float32 grey image [h, w] Lucas-Kanade works on (long side image_size, None: as is)
+    and scale [2] (x, y) = full-resolution / its pixels."""
+    import cv2
+
+    from .io import resize_long_side
+
+    g = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+    scale = np.ones(2, np.float32)
+    if image_size is not None:
+        g, scale = resize_long_side(g, image_size, enlarge=False)
+    return np.asarray(g, np.float32) / 255.0, scale
+
+
+def local_affine(kr: np.ndarray, kq: np.ndarray, k: int) -> np.ndarray:
+    """Linear part J [M, 2, 2] of each match's local affine map reference -> query, fitted to
+    its k nearest matches in the reference (itself included): (q - q0) ~ (r - r0) @ J, the
+    neighbours off the fit by more than max(1 px, 3 x the median) left out.
+
+    kr, kq: [M, 2] the matches' reference and query keypoints (M >= 3).
+    """
+    from scipy.spatial import cKDTree
+
+    from .lifting import _local_jacobian
+
+    k = min(k, len(kr))
+    _, nb = cKDTree(kr).query(kr, k=k)
+    src, dst = kr[nb], kq[nb]
+    w = np.ones(nb.shape)
+    for _ in range(2):          # refits without the neighbours the map does not explain (wrong matches)
+        J = _local_jacobian(src, dst, w)
+        c_src = (w[..., None] * src).sum(1, keepdims=True) / w.sum(1)[:, None, None]
+        c_dst = (w[..., None] * dst).sum(1, keepdims=True) / w.sum(1)[:, None, None]
+        res = np.linalg.norm(dst - c_dst - np.einsum("akc,acd->akd", src - c_src, J), axis=-1)
+        w = (res <= np.maximum(1.0, 3 * np.median(res, axis=1, keepdims=True))).astype(np.float64)
+    return _local_jacobian(src, dst, w)
+
+
+def _bilinear(img, xy):
+    """img [h, w] at xy [..., 2] (x, y; integer = pixel centre) and whether inside [...]."""
+    h, w = img.shape
+    x, y = xy[..., 0], xy[..., 1]
+    inside = (x >= 0) & (y >= 0) & (x <= w - 1) & (y <= h - 1)
+    x0 = jnp.clip(jnp.floor(x), 0, w - 2)
+    y0 = jnp.clip(jnp.floor(y), 0, h - 2)
+    fx, fy = x - x0, y - y0
+    i, j = y0.astype(jnp.int32), x0.astype(jnp.int32)
+    v = ((1 - fy) * ((1 - fx) * img[i, j] + fx * img[i, j + 1])
+         + fy * ((1 - fx) * img[i + 1, j] + fx * img[i + 1, j + 1]))
+    return v, inside
+
+
+def _normalise(p):
+    """Zero mean, unit variance over the last axis, and 1 / std [..., 1]."""
+    p = p - p.mean(-1, keepdims=True)
+    inv = 1.0 / jnp.sqrt((p * p).mean(-1, keepdims=True) + 1e-12)
+    return p * inv, inv
+
+
+@partial(jax.jit, static_argnames=("half", "iters"))
+def lucas_kanade(iq, ir, kq, kr, J, valid, *, half: int, iters: int):
+    """Inverse-compositional Lucas-Kanade of query keypoints (translation; fixed local affine).
+
+    iq [hq, wq], ir [hr, wr]: float32 grey images; kq, kr [M, 2] keypoints in their pixels
+    (integer = pixel centre); J [M, 2, 2] local affine maps (query offset = reference offset @ J);
+    valid [M] bool (padding: its output is unused and changes nothing else).
+    Returns shift [M, 2] (add to kq), zncc [M] (patch agreement at the end, in [-1, 1]) and
+    inside [M] bool (every sample of both patches fell inside the images).
+    """
+    r = jnp.arange(-half, half + 1, dtype=jnp.float32)
+    d = jnp.stack(jnp.meshgrid(r, r, indexing="xy"), -1).reshape(-1, 2)              # [P, 2]
+    # Sobel / 8: the image gradient per pixel, then sampled like the intensities
+    pad = jnp.pad(ir, 1, mode="edge")
+    sx = (pad[:-2, 2:] + 2 * pad[1:-1, 2:] + pad[2:, 2:] - pad[:-2, :-2] - 2 * pad[1:-1, :-2] - pad[2:, :-2]) / 8
+    sy = (pad[2:, :-2] + 2 * pad[2:, 1:-1] + pad[2:, 2:] - pad[:-2, :-2] - 2 * pad[:-2, 1:-1] - pad[:-2, 2:]) / 8
+    tpos = kr[:, None, :] + d[None]                                                  # [M, P, 2]
+    t, t_in = _bilinear(ir, tpos)
+    gx, _ = _bilinear(sx, tpos)
+    gy, _ = _bilinear(sy, tpos)
+    tn, inv = _normalise(t)
+    g = jnp.stack([gx, gy], -1)
+    # the patches are zero-mean: so is what a shift changes in them (else H is too big, steps short)
+    g = (g - g.mean(1, keepdims=True)) * inv[..., None]                              # [M, P, 2]
+    # the template moved by delta in the query is moved by delta @ J^-1 in the reference
+    Jinv = jnp.linalg.inv(jnp.where(valid[:, None, None], J, jnp.eye(2)[None]))
+    sd = jnp.einsum("mij,mpj->mpi", Jinv, g)                                          # [M, P, 2]
+    H = jnp.einsum("mpi,mpj->mij", sd, sd) + 1e-9 * jnp.eye(2)[None]
+    qoff = jnp.einsum("pj,mji->mpi", d, J)                                            # [M, P, 2]
+
+    def step(u, _):
+        s, _ = _bilinear(iq, kq[:, None, :] + u[:, None, :] + qoff)
+        sn, _ = _normalise(s)
+        delta = jnp.linalg.solve(H, jnp.einsum("mpi,mp->mi", sd, sn - tn)[..., None])[..., 0]
+        norm = jnp.linalg.norm(delta, axis=-1, keepdims=True)
+        return u - delta * jnp.minimum(1.0, 1.0 / jnp.maximum(norm, 1e-12)), None
+
+    u, _ = jax.lax.scan(step, jnp.zeros_like(kq), None, length=iters)
+    s, q_in = _bilinear(iq, kq[:, None, :] + u[:, None, :] + qoff)
+    sn, _ = _normalise(s)
+    zncc = (sn * tn).mean(-1)
+    ok = valid & jnp.all(jnp.isfinite(u), -1)
+    return jnp.where(ok[:, None], u, 0.0), jnp.where(ok, zncc, -1.0), ok & t_in.all(-1) & q_in.all(-1)
+
+
+class SubpixelRefiner:
+    """Refines the query keypoints of MatchSets (see the module docstring).
+
+    cfg: SubpixelConfig. image_size: the matcher's long side (None: full resolution).
+    Call with the query's and the reference's `grey` images (with their scales) and a MatchSet
+    [N]: returns a MatchSet [N] whose first entries are the kept matches (query keypoints
+    refined, reference keypoints, confidences as they were) and the rest invalid padding.
+    Pairs with fewer than cfg.neighbours valid matches come back unchanged (no local map).
+    """
+
+    def __init__(self, cfg: SubpixelConfig, image_size: int | None):
+        self.cfg, self.image_size = cfg, image_size
+
+    def __call__(self, q: tuple[np.ndarray, np.ndarray], r: tuple[np.ndarray, np.ndarray], m: MatchSet) -> MatchSet:
+        (iq, sq), (ir, sr) = q, r
+        valid = np.asarray(m.valid, bool)
+        idx = np.flatnonzero(valid)
+        if len(idx) < self.cfg.neighbours:
+            return m
+        # full-resolution pixel centres -> the refinement images' pixel centres
+        kq = (np.asarray(m.kq, np.float64)[idx] + 0.5) / sq - 0.5
+        kr = (np.asarray(m.kr, np.float64)[idx] + 0.5) / sr - 0.5
+        J = local_affine(kr, kq, self.cfg.neighbours)
+        n = len(m.valid)
+        M = min(n, max(256, 1 << (len(idx) - 1).bit_length()))        # few shapes: one compile each
+        pad = lambda a: np.concatenate([a, np.zeros((M - len(a),) + a.shape[1:], a.dtype)]).astype(np.float32)
+        shift, zncc, inside = (np.asarray(x)[:len(idx)] for x in lucas_kanade(
+            iq, ir, pad(kq), pad(kr), pad(J), np.arange(M) < len(idx), half=self.cfg.half, iters=self.cfg.iters))
+        keep = inside & (zncc > self.cfg.min_zncc) & (np.linalg.norm(shift, axis=-1) < self.cfg.max_shift_px)
+        sel = idx[keep]
+        out_q = np.zeros_like(np.asarray(m.kq))
+        out_r = np.zeros_like(np.asarray(m.kr))
+        out_c = np.zeros_like(np.asarray(m.conf))
+        out_v = np.zeros_like(np.asarray(m.valid))
+        k = len(sel)
+        out_q[:k] = (kq[keep] + shift[keep] + 0.5) * sq - 0.5
+        out_r[:k], out_c[:k], out_v[:k] = np.asarray(m.kr)[sel], np.asarray(m.conf)[sel], True
+        return MatchSet(out_q, out_r, out_c, out_v)
