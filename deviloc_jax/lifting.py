@@ -249,24 +249,17 @@ class Triangulated(NamedTuple):
     ok: [V, N] bool, the point passed every check.
     n_views: [V, N] int, references whose rays made the point (0 where not ok).
     reproj_px: [V, N] largest reprojection error over those references (inf where not ok).
-    used: [V, N, V'] bool, which of the V' reference cameras' rays made the point.
-    ref_xy: [V, N, V', 2] float64 its observation in each of them (reference pixels, the linked
-      keypoints moved along their local affine maps; 0 where not used): the point's track.
     """
 
     pts3d: np.ndarray
     ok: np.ndarray
     n_views: np.ndarray
     reproj_px: np.ndarray
-    used: np.ndarray
-    ref_xy: np.ndarray
 
     @classmethod
-    def none(cls, shape, n_refs: int = 0) -> "Triangulated":
-        """No point triangulated, for matches of `shape` ([V, N]) and n_refs reference cameras."""
-        shape = tuple(shape)
-        return cls(np.zeros(shape + (3,)), np.zeros(shape, bool), np.zeros(shape, np.int64), np.full(shape, np.inf),
-                   np.zeros(shape + (n_refs,), bool), np.zeros(shape + (n_refs, 2)))
+    def none(cls, shape) -> "Triangulated":
+        """No point triangulated, for matches of `shape` ([V, N])."""
+        return cls(np.zeros(tuple(shape) + (3,)), np.zeros(shape, bool), np.zeros(shape, np.int64), np.full(shape, np.inf))
 
 
 def _local_jacobian(src, dst, w=None):
@@ -380,7 +373,7 @@ def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: Triangulat
     nv = len(cameras)
     if valid[nv:].any():
         raise ValueError(f"{V - nv} views have valid matches but no camera")
-    out = Triangulated.none((V, N), nv)
+    out = Triangulated.none((V, N))
     cams = list(cameras) + ([query[0]] if query is not None else [])
     nc = len(cams)                                   # the query, if given, is column nv
     min_views = max(2, cfg.min_views)
@@ -447,8 +440,6 @@ def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: Triangulat
         out.ok[v, a[ok]] = True
         out.n_views[v, a[ok]] = use[ok].sum(1)
         out.reproj_px[v, a[ok]] = worst_err[ok]
-        out.used[v, a[ok]] = use[ok, :nv]
-        out.ref_xy[v, a[ok]] = np.where(use[ok, :nv, None], ref_xy[ok, :nv], 0.0)
     return out
 
 

@@ -508,8 +508,7 @@ def test_combine_and_counts_by_hand():
     obs3d = np.array([[[1.0, 1, 1], [0, 0, 0], [0, 0, 0], [0, 0, 0]]])
     is_obs = np.array([[True, False, False, False]])
     tri = Triangulated(np.array([[[9.0, 9, 9], [2, 2, 2], [0, 0, 0], [7, 7, 7]]]),
-                       np.array([[True, True, False, True]]), np.array([[2, 2, 0, 2]]), np.zeros((1, 4)),
-                       np.zeros((1, 4, 2), bool), np.zeros((1, 4, 2, 2)))
+                       np.array([[True, True, False, True]]), np.array([[2, 2, 0, 2]]), np.zeros((1, 4)))
     pin3d = np.full((1, 4, 3), 5.0)
     pin_conf = np.array([[0.1, 0.2, 0.3, 0.4]])
     pts3d, conf, kind = combine(valid, obs3d, is_obs, tri, pin3d, pin_conf)
