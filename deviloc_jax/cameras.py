@@ -81,6 +81,14 @@ class Camera:
         return cls("PINHOLE", int(width), int(height), (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
 
     @classmethod
+    def from_K_center(cls, K: np.ndarray, width: int, height: int) -> "Camera":
+        """A PINHOLE camera from a 3x3 K in the matcher convention (integer = pixel centre):
+        the inverse of `K_center`, principal point + 0.5."""
+        K = np.array(K, np.float64)
+        K[:2, 2] += 0.5
+        return cls.pinhole(K, width, height)
+
+    @classmethod
     def from_pycolmap(cls, cam) -> "Camera":
         return cls(cam.model.name, int(cam.width), int(cam.height), tuple(np.asarray(cam.params).tolist()))
 

@@ -82,7 +82,7 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, *, seed: int = 0, n_mapping: int
     from deviloc_jax.datasets.evalset import Preset
     from deviloc_jax.datasets.synthetic_eval import load_eval
     from deviloc_jax.eval.runner import run_evaluation
-    from deviloc_jax.matching import make_matcher
+    from deviloc_jax.matchers import make_matcher
     from deviloc_jax.metrics import format_table
     from deviloc_jax.weights import load_pin
 

@@ -149,28 +149,32 @@ def _read_array(path: Path, raw: bytes, key: str, objects: bool = False):
     return load_pickled_npy(io.BytesIO(raw), f"{path}:{key}")
 
 
-def long_side_size(h: int, w: int, size: int | None, enlarge: bool = False) -> tuple[int, int]:
+def long_side_size(h: int, w: int, size: int | None, enlarge: bool = False, min_side: int = 1) -> tuple[int, int]:
     """(h, w) scaled so that the long side is `size` (DeViLoc's rule: scale = size / max(h, w),
-    each side rounded); None or a smaller image (unless enlarge) keeps its size."""
-    if size is None or (max(h, w) <= size and not enlarge):
-        return h, w
-    s = size / max(h, w)
-    return max(1, int(round(h * s))), max(1, int(round(w * s)))
+    each side rounded half to even, as Python's round); None or a smaller image (unless
+    enlarge) keeps its size. Each side is at least min_side."""
+    if size is not None and (max(h, w) > size or enlarge):
+        s = size / max(h, w)
+        h, w = int(round(h * s)), int(round(w * s))
+    return max(min_side, h), max(min_side, w)
 
 
-def resize_long_side(image: np.ndarray, size: int, enlarge: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """`image` resized to `long_side_size` (cv2.INTER_AREA down, INTER_LINEAR up).
+def resize_long_side(image: np.ndarray, size: int | None, enlarge: bool = True, interpolation: int | None = None,
+                     min_side: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """`image` [H, W, ...] resized to `long_side_size` (interpolation: default cv2.INTER_AREA
+    down, INTER_LINEAR up).
 
     Returns (image, scale [2] float32 = original / resized, x then y).
     """
     import cv2
 
     H, W = image.shape[:2]
-    h, w = long_side_size(H, W, size, enlarge)
+    h, w = long_side_size(H, W, size, enlarge, min_side)
     if (h, w) == (H, W):
         return image, np.ones(2, np.float32)
-    out = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if h < H else cv2.INTER_LINEAR)
-    return out, np.array([W / w, H / h], np.float32)
+    if interpolation is None:
+        interpolation = cv2.INTER_AREA if h < H else cv2.INTER_LINEAR
+    return cv2.resize(image, (w, h), interpolation=interpolation), np.array([W / w, H / h], np.float32)
 
 
 class ImageReadError(DevilocError, OSError):
@@ -182,6 +186,18 @@ def read_rgb(path) -> np.ndarray:
 
     Raises ImageReadError for a missing, empty or undecodable file, and for a JPEG or PNG cut
     short (no end marker), which OpenCV would otherwise decode into a partly grey image."""
+    return np.ascontiguousarray(_decode(path, colour=True)[:, :, ::-1])
+
+
+def read_grey(path) -> np.ndarray:
+    """Reads an image file as [H, W] uint8 grey, decoded as cv2.IMREAD_GRAYSCALE decodes it (what
+    TopicFM's and DeViLoc's read_img_gray read: libpng and libjpeg convert colour to grey
+    themselves, and differ from RGB2GRAY of the colour decode by a grey level in up to half the
+    pixels). Raises ImageReadError as `read_rgb`."""
+    return _decode(path, colour=False)
+
+
+def _decode(path, colour: bool) -> np.ndarray:
     import cv2
 
     path = Path(path)
@@ -194,10 +210,10 @@ def read_rgb(path) -> np.ndarray:
                  or (data[:8] == b"\x89PNG\r\n\x1a\n" and b"IEND" not in data[-64:]))
     if truncated:
         raise ImageReadError(f"image {path} is truncated ({len(data)} bytes, no end-of-image marker): copy it again")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR if colour else cv2.IMREAD_GRAYSCALE)
     if img is None:
         raise ImageReadError(f"cannot decode image {path} ({len(data)} bytes): not an image format OpenCV reads")
-    return np.ascontiguousarray(img[:, :, ::-1])
+    return img
 
 
 @contextmanager

@@ -1,7 +1,7 @@
 """The interface every matcher (TopicFM, XFeat*) presents to the rest of the pipeline.
 
-    feats_q = matcher.extract(query_rgb)        # once per image, reusable across pairs
-    feats_r = matcher.extract(ref_rgb)
+    feats_q = matcher.extract(matcher.read_image(path))   # once per image, reusable across pairs
+    feats_r = matcher.extract(matcher.read_image(ref_path))
     m = matcher.match(feats_q, feats_r)         # MatchSet, static size n_matches
     desc = matcher.sample(feats_r, xy)          # [M, dim_feat] visual features for PIN
 
@@ -40,6 +40,9 @@ class Matcher(Protocol):
     config: Any          # a frozen dataclass of every setting that changes matches
     weights_digest: str  # `params_digest` of the weights (a different file = different matches)
 
+    def read_image(self, path) -> np.ndarray:
+        """An image file as the matcher's original reads it (`extract`'s input)."""
+
     def extract(self, image: np.ndarray) -> Any:
         """image: [H, W, 3] uint8 RGB at original size -> per-image features (a pytree)."""
 
@@ -48,39 +51,6 @@ class Matcher(Protocol):
 
     def sample(self, ref: Any, xy: Any) -> Any:
         """Visual features of the reference at xy [M, 2] (original pixels) -> [M, dim_feat]."""
-
-
-MATCHERS = ("xfeat", "topicfm")
-
-
-def make_matcher(name: str, image_size: int | None = None, n_matches: int = 2048, n_features: int | None = None,
-                 weights: str | None = None) -> Matcher:
-    """The matcher `name` (one of MATCHERS) at a long side of image_size px (None: its
-    default), keeping n_matches matches per pair; n_features: XFeat* features per image.
-
-    weights: the TopicFM checkpoint (topicfm_fast.ckpt or the DeViLoc .ckpt; required for
-    topicfm); XFeat* fetches its own (`models.xfeat.load_xfeat_params`).
-    """
-    import dataclasses
-
-    if name == "xfeat":
-        from deviloc_jax.models.xfeat import PRESETS, XFeatStarMatcher
-
-        cfg = PRESETS["xfeat_star"]
-        return XFeatStarMatcher(config=dataclasses.replace(cfg, n_matches=n_matches,
-                                                           image_size=image_size or cfg.image_size,
-                                                           top_k=n_features or cfg.top_k))
-    if name == "topicfm":
-        from deviloc_jax.checkpoint import load_torch_checkpoint
-        from deviloc_jax.errors import UsageError
-        from deviloc_jax.models.topicfm import TopicFMConfig, TopicFMMatcher
-
-        if weights is None:
-            raise UsageError("--matcher topicfm needs --matcher-weights (topicfm_fast.ckpt or the DeViLoc .ckpt)")
-        cfg = TopicFMConfig.fast()
-        cfg = dataclasses.replace(cfg, n_matches=n_matches, image_size=image_size or cfg.image_size)
-        return TopicFMMatcher.from_checkpoint(load_torch_checkpoint(weights), cfg)
-    raise ValueError(f"unknown matcher {name!r}; known: {MATCHERS}")
 
 
 def params_digest(params) -> str:

@@ -187,7 +187,7 @@ class SfmOptions:
 
 
 def _retrieval_pairs(image_dir: Path, names: list[str], k: int) -> dict[str, list[str]]:
-    from .matching import make_matcher
+    from .matchers import make_matcher
     from .retrieval import pairs_from_matcher
 
     paths = {n: image_dir / n for n in names}

@@ -63,7 +63,7 @@ def _check_args(args, ds) -> None:
 
 def run(args) -> int:
     from deviloc_jax.io import default_cache_dir
-    from deviloc_jax.matching import make_matcher
+    from deviloc_jax.matchers import make_matcher
     from deviloc_jax.weights import load_pin
 
     from .runner import run_evaluation

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from deviloc_jax.errors import fraction, nonnegative_int, positive_float, positive_int, shard, unit_interval
 from deviloc_jax.lifting import METHODS, METHODS_HELP, PIN_BELOW, USES_PIN
-from deviloc_jax.matching import MATCHERS
+from deviloc_jax.matchers import MATCHERS
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
@@ -66,7 +66,7 @@ def run(args) -> int:
     from deviloc_jax.io import default_cache_dir
     from deviloc_jax.localize import Localizer, localize_and_merge
     from deviloc_jax.maps import SceneMap
-    from deviloc_jax.matching import make_matcher
+    from deviloc_jax.matchers import make_matcher
     from deviloc_jax.retrieval import read_pairs
     from deviloc_jax.weights import load_pin
 

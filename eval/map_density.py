@@ -47,7 +47,7 @@ def run(args) -> int:
     from deviloc_jax.errors import UsageError
     from deviloc_jax.io import atomic_write_text, default_cache_dir
     from deviloc_jax.lifting import METHODS, USES_PIN
-    from deviloc_jax.matching import make_matcher
+    from deviloc_jax.matchers import make_matcher
     from deviloc_jax.weights import load_pin
 
     from .runner import run_evaluation

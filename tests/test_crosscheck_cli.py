@@ -61,7 +61,7 @@ def test_live_matches_the_original(reference):
 def test_compare_f64_bounds_the_port_by_the_originals_own_float32_error():
     import numpy as np
 
-    from deviloc_jax.crosscheck import F32_FLOOR, compare_f64
+    from deviloc_jax.crosscheck.compare import F32_FLOOR, compare_f64
 
     exact = np.linspace(-8, 8, 101)
     orig32 = exact + 1e-5 * np.sign(exact)               # original's float32 error: 1e-5 / 8 of the scale
@@ -89,7 +89,7 @@ def test_compare_f64_bounds_the_port_by_the_originals_own_float32_error():
 def test_compare_scaled_holds_every_element_to_the_tensors_scale():
     import numpy as np
 
-    from deviloc_jax.crosscheck import compare_scaled
+    from deviloc_jax.crosscheck.compare import compare_scaled
 
     want = np.array([8.0, -4.0, 1e-6])
     ok = compare_scaled("f", "q", want + [0, 0, 7.9e-5], want, 1e-5)       # 1e-5 x 8
@@ -119,7 +119,7 @@ def test_match_set_check_excuses_only_cells_that_rounding_decides():
 
 
 def test_seed_summary_takes_the_worst_seed():
-    from deviloc_jax.crosscheck import Check
+    from deviloc_jax.crosscheck.compare import Check
     from deviloc_jax.crosscheck.live import seed_summary
 
     checks = [Check("s0", "a", 1e-6, 1e-7, 4e-6, 0, True), Check("s1", "a", 2e-6, 3e-7, 3e-6, 0, True),

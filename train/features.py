@@ -38,7 +38,7 @@ QUERY_KEYS = ("q_K", "q_T", "q_depth")
 
 def frozen_matcher(cfg: TrainConfig):
     """The frozen matcher named by cfg.matcher (None for "oracle"), at cfg.image_size."""
-    from deviloc_jax.matching import make_matcher
+    from deviloc_jax.matchers import make_matcher
 
     if cfg.matcher == "oracle":
         return None
@@ -62,8 +62,7 @@ def _query_arrays(sample: QuerySample, cfg: TrainConfig, depth: np.ndarray | Non
 
 def _pinhole(K: np.ndarray, image: np.ndarray) -> Camera:
     """A PINHOLE Camera (COLMAP convention) of a matcher-convention K and its image."""
-    K = np.asarray(K, np.float64) + np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
-    return Camera.pinhole(K, image.shape[1], image.shape[0])
+    return Camera.from_K_center(K, image.shape[1], image.shape[0])
 
 
 def triangulated_depth(sample: QuerySample, kq, kr, valid) -> np.ndarray:

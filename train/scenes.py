@@ -23,7 +23,7 @@ import numpy as np
 
 from deviloc_jax.datasets import QuerySample, RefView
 from deviloc_jax.datasets.posed import PosedImages
-from deviloc_jax.io import atomic_save_npy, atomic_write_text, long_side_size, read_rgb
+from deviloc_jax.io import atomic_save_npy, atomic_write_text, read_rgb, resize_long_side
 from deviloc_jax.cameras import Camera
 from deviloc_jax.maps import SceneMap
 from deviloc_jax.sfm import SiftMapOptions, build_sift_map
@@ -93,9 +93,9 @@ def _rectify(array: np.ndarray, cam: Camera, image_size: int, nearest: bool = Fa
                                            cv2.CV_32FC1)
         array = cv2.remap(array, *maps, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    h, w = long_side_size(H, W, image_size)
-    if (w, h) != (W, H):
-        array = cv2.resize(array, (w, h), interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
+    array, _ = resize_long_side(array, image_size, enlarge=False,
+                                interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
+    h, w = array.shape[:2]
     sx, sy = w / W, h / H
     return array, Camera("PINHOLE", w, h, (K[0, 0] * sx, K[1, 1] * sy, K[0, 2] * sx, K[1, 2] * sy))
 

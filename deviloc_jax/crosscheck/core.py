@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from deviloc_jax.crosscheck import Check, compare, compare_exact, compare_scaled
+from deviloc_jax.crosscheck.compare import Check, compare, compare_exact, compare_scaled
 from deviloc_jax.xla_options import jit as xla_jit
 
 
@@ -27,13 +27,13 @@ REL_TOL = {"kpts3d": 5.5e-6, "conf": 2.1e-6, "loss": 6e-7, "grad_pts3d": 1.8e-4,
 @lru_cache(maxsize=4)
 def _pin_from_checkpoint(path: str):
     from deviloc_jax.checkpoint import load_torch_checkpoint, state_dict_from_checkpoint
-    from deviloc_jax.models.pin import PINConfig, params_from_checkpoint
+    from deviloc_jax.models.pin import pin_from_checkpoint
 
     obj = load_torch_checkpoint(path)
-    params, cfg = params_from_checkpoint(obj)
+    params, cfg = pin_from_checkpoint(obj)
     sd = state_dict_from_checkpoint(obj, "model.pts3d_infer.")
     n_torch = sum(v.size for k, v in sd.items() if not k.endswith("num_batches_tracked"))
-    return params, PINConfig.from_dict(cfg), n_torch
+    return params, cfg, n_torch
 
 
 def _pad_rows(x, n, rng, fill=None):

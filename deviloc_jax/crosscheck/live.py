@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import Check, compare
+from .compare import Check, compare
 
 
 class LiveUnavailable(RuntimeError):
@@ -60,6 +60,16 @@ def _stand_in_optional_modules() -> None:
             sys.modules.setdefault(name, mod)
 
 
+def enter_packages(folders: dict[str, Path]) -> None:
+    """Registers each package name with its folder without running its `__init__` (packages
+    already imported stay as they are)."""
+    for pkg, folder in folders.items():
+        if pkg not in sys.modules:
+            mod = types.ModuleType(pkg)
+            mod.__path__ = [str(folder)]
+            sys.modules[pkg] = mod
+
+
 def import_upstream(upstream_dir: str | Path):
     """Imports torch and the original modules. Returns (torch, Pts3DInfer, DevilocLoss)."""
     try:
@@ -72,11 +82,8 @@ def import_upstream(upstream_dir: str | Path):
     _stand_in_optional_modules()
     # The package __init__ files pull in the matcher (yacs, third_party TopicFM); the modules
     # compared here need none of it, so their packages are entered without running them.
-    for pkg in ("deviloc", "deviloc.models", "deviloc.losses", "deviloc.utils"):
-        if pkg not in sys.modules:
-            mod = types.ModuleType(pkg)
-            mod.__path__ = [str(upstream.joinpath(*pkg.split(".")))]
-            sys.modules[pkg] = mod
+    enter_packages({pkg: upstream.joinpath(*pkg.split(".")) for pkg in
+                    ("deviloc", "deviloc.models", "deviloc.losses", "deviloc.utils")})
     try:
         from deviloc.losses.loss import DevilocLoss
         from deviloc.models.modules import Pts3DInfer
@@ -195,12 +202,11 @@ def run_live(upstream_dir: str | Path, ckpt: str | Path, seed: int = 0, max_obs:
              n_kpts: int = 1500) -> list[Check]:
     """PIN (user's checkpoint) and loss, original vs port, on seeded random inputs."""
     from deviloc_jax.checkpoint import load_torch_checkpoint, state_dict_from_checkpoint
-    from deviloc_jax.models.pin import PINConfig, params_from_checkpoint
+    from deviloc_jax.models.pin import pin_from_checkpoint
 
     torch, Pts3DInfer, DevilocLoss = import_upstream(upstream_dir)
     obj = load_torch_checkpoint(ckpt)
-    params, cfg_dict = params_from_checkpoint(obj)
-    cfg = PINConfig.from_dict(cfg_dict)
+    params, cfg = pin_from_checkpoint(obj)
     net = _original_pin(torch, Pts3DInfer, cfg, state_dict_from_checkpoint(obj, ("model.pts3d_infer.",
                                                                                  "pts3d_infer.", "")))
     rng = np.random.default_rng(seed)
@@ -237,13 +243,12 @@ def _perturbed(sd: dict, rng: np.random.Generator, rel: float = 0.1) -> dict:
 def pin_seed(torch, Pts3DInfer, DevilocLoss, sd: dict, seed: int, max_obs: int = 800, n_kpts: int = 1500):
     """PIN (weights `sd` perturbed by `seed`) and the loss with its gradients: port float32 against
     the original in float32 and float64 on seeded inputs (`compare_f64`)."""
-    from deviloc_jax.crosscheck import compare_f64
-    from deviloc_jax.models.pin import PINConfig, params_from_checkpoint
+    from deviloc_jax.crosscheck.compare import compare_f64
+    from deviloc_jax.models.pin import pin_from_checkpoint
 
     rng = np.random.default_rng(seed)
     sd = _perturbed(sd, rng)
-    params, cfg_dict = params_from_checkpoint(sd)
-    cfg = PINConfig.from_dict(cfg_dict)
+    params, cfg = pin_from_checkpoint(sd)
     net32 = _original_pin(torch, Pts3DInfer, cfg, sd)
     net64 = copy.deepcopy(net32).double()
     v = random_view(rng, max_obs, n_kpts, cfg.dim_feat)
@@ -290,7 +295,7 @@ def xfeat_seed(torch, xfeat_module, sd: dict, seed: int, images: list[Path], hw=
     `seed`, weights perturbed by `seed`: port float32 against the original in float32 and float64."""
     import cv2
 
-    from deviloc_jax.crosscheck import compare_f64
+    from deviloc_jax.crosscheck.compare import compare_f64
     from deviloc_jax.models import xfeat as X
 
     rng = np.random.default_rng(seed)

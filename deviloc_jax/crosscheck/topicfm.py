@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deviloc_jax.crosscheck import Check, compare, compare_exact
+from deviloc_jax.crosscheck.compare import Check, compare, compare_exact
 
 CONF_ATOL = 3e-5
 BACKBONE_ATOL = 1.2e-4

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deviloc_jax.crosscheck import Check, compare, compare_scaled
+from deviloc_jax.crosscheck.compare import Check, compare, compare_scaled
 
 FIXTURE = "xfeat_pair.npz"
 SET_TOL_PX = 0.05

@@ -1,5 +1,8 @@
 """Data sources for training and demos, all reduced to one sample type.
 
+`Query` is one localization query of a benchmark (`evalset.EvalSet`), `PosedImages` a set
+of images with cameras and poses as every posed-image reader returns it (`posed`).
+
 A `QuerySample` is what PIN training (and a localization demo) consumes: one
 query image with its ground-truth camera and depth, plus V reference views,
 each with the sparse observed 3D points of a SfM-like map and their 2D
@@ -12,6 +15,8 @@ world-to-camera; depth is the camera-frame z in the query's pixels, 0 = unknown.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -49,6 +54,38 @@ class QuerySample:
     depth: np.ndarray
     refs: list[RefView] = field(default_factory=list)
     name: str = ""
+
+
+@dataclass
+class Query:
+    """name: result-file name; image_path; camera (COLMAP params); refs: ranked map names."""
+
+    name: str
+    image_path: Path
+    camera: Camera
+    refs: list[str]
+
+
+@dataclass
+class PosedImages:
+    """Images with cameras and world-to-camera poses.
+
+    image_dir: folder of the images; names: relative image names (sorted);
+    cameras: name -> Camera (COLMAP convention); poses: name -> [4,4] world-to-camera;
+    depth: None, or name -> [H, W] float32 camera-frame z in metres at each pixel of the
+      image (0 = unknown), for images with measured depth.
+    """
+
+    image_dir: Path
+    names: list[str]
+    cameras: dict[str, Camera]
+    poses: dict[str, np.ndarray]
+    depth: Callable[[str], np.ndarray] | None = None
+
+    def subset(self, names) -> "PosedImages":
+        names = list(names)
+        return PosedImages(self.image_dir, names, {n: self.cameras[n] for n in names},
+                           {n: self.poses[n] for n in names}, self.depth)
 
 
 def pad_points(pts2d: np.ndarray, pts3d: np.ndarray, n_max: int, rng: np.random.Generator | None):

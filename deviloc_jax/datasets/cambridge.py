@@ -69,9 +69,8 @@ def load_eval(scene_dir, sfm_dir, pairs=None, topk: int = 20, query_model_dir=No
     pairs: hloc pairs file (NetVLAD top-20); None = pose-based from dataset_test.txt.
     Ground truth: the poses of dataset_test.txt.
     """
-    from .evalset import Query
     from ..retrieval import pairs_from_poses, read_pairs
-    from .evalset import EvalSet
+    from .evalset import EvalSet, queries_from_pairs
 
     scene = Path(scene_dir)
     train = read_dataset_file(scene / "dataset_train.txt")
@@ -88,7 +87,7 @@ def load_eval(scene_dir, sfm_dir, pairs=None, topk: int = 20, query_model_dir=No
     if missing:
         raise MapError(f"{len(missing)} test images have no camera in {query_model_dir}, e.g. {missing[:3]}")
     ranked = read_pairs(pairs) if pairs is not None else pairs_from_poses(test, smap.poses, topk)
-    queries = [Query(n, scene / n, cams[n], ranked[n]) for n in test]
+    queries = queries_from_pairs(cams, ranked, scene, names=list(test))
     return EvalSet("cambridge", scene.name, smap, queries, test)
 
 

@@ -18,9 +18,8 @@ from .evalset import EvalDataset, Preset
 
 
 def load_eval(root, slice_id: int, pair_type: str = "cosplace10"):
-    from .evalset import Query
     from ..retrieval import read_pairs
-    from .evalset import EvalSet, read_name_list, read_query_list
+    from .evalset import EvalSet, queries_from_pairs, read_name_list, read_query_list
 
     root = Path(root)
     sdir = root / f"slice{slice_id}"
@@ -28,15 +27,14 @@ def load_eval(root, slice_id: int, pair_type: str = "cosplace10"):
     smap = SceneMap.from_colmap(sdir / "sparse", sdir / "database")
     raw = read_pairs(sdir / f"pairs-query-{pair_type}.txt")
     ranked = {q.replace("query/", "", 1): [r.replace("database/", "", 1) for r in rs] for q, rs in raw.items()}
-    queries = []
+    qcams = {}
     for name in read_name_list(sdir / f"test-images-slice{slice_id}.txt"):
         parts = name.split("_")
         if len(parts) < 3 or parts[2] not in cams:
             raise MapError(f"query {name}: camera {parts[2] if len(parts) > 2 else '?'} not in intrinsics.txt "
                            f"({sorted(cams)})")
-        if name not in ranked:
-            raise MapError(f"query {name} has no pairs in pairs-query-{pair_type}.txt")
-        queries.append(Query(name, sdir / "query" / name, cams[parts[2]], ranked[name]))
+        qcams[name] = cams[parts[2]]
+    queries = queries_from_pairs(qcams, ranked, sdir / "query")
     return EvalSet("cmu", sdir.name, smap, queries, {}, {q.name: Path(q.name).name for q in queries})
 
 

@@ -18,16 +18,7 @@ import numpy as np
 from ..cameras import Camera
 from ..errors import MapError
 from ..maps import SceneMap
-
-
-@dataclass
-class Query:
-    """name: result-file name; image_path; camera (COLMAP params); refs: ranked map names."""
-
-    name: str
-    image_path: Path
-    camera: Camera
-    refs: list[str]
+from . import Query
 
 
 @dataclass(frozen=True)
@@ -143,12 +134,12 @@ def read_name_list(path) -> list[str]:
 
 
 def queries_from_pairs(cameras: dict[str, Camera], pairs: dict[str, list[str]], image_dir: Path,
-                       names: list[str] | None = None, name_map=lambda n: n) -> list[Query]:
-    """Query objects for `names` (default: all cameras) with references from `pairs`.
-
-    name_map: query name -> key in `pairs` (e.g. adding a "query/" prefix)."""
+                       names: list[str] | None = None) -> list[Query]:
+    """Query objects for `names` (default: all cameras, in their order), each with its camera,
+    image `image_dir / name` and ranked references `pairs[name]`; MapError naming the queries
+    that have no pairs."""
     names = list(cameras) if names is None else names
-    missing = [n for n in names if name_map(n) not in pairs]
+    missing = [n for n in names if n not in pairs]
     if missing:
         raise MapError(f"{len(missing)} queries have no pairs, e.g. {missing[:3]}")
-    return [Query(n, Path(image_dir) / n, cameras[n], pairs[name_map(n)]) for n in names]
+    return [Query(n, Path(image_dir) / n, cameras[n], pairs[n]) for n in names]

@@ -19,37 +19,14 @@ non-rotation pose names its file.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from ..cameras import Camera, check_pose
 from ..errors import MapError
+from . import PosedImages
 from .evalset import EvalDataset, Preset
-
-
-@dataclass
-class PosedImages:
-    """Images with cameras and world-to-camera poses.
-
-    image_dir: folder of the images; names: relative image names (sorted);
-    cameras: name -> Camera (COLMAP convention); poses: name -> [4,4] world-to-camera;
-    depth: None, or name -> [H, W] float32 camera-frame z in metres at each pixel of the
-      image (0 = unknown), for images with measured depth.
-    """
-
-    image_dir: Path
-    names: list[str]
-    cameras: dict[str, Camera]
-    poses: dict[str, np.ndarray]
-    depth: Callable[[str], np.ndarray] | None = None
-
-    def subset(self, names) -> "PosedImages":
-        names = list(names)
-        return PosedImages(self.image_dir, names, {n: self.cameras[n] for n in names},
-                           {n: self.poses[n] for n in names}, self.depth)
 
 
 def _read_matrix_lines(path: Path, width: int) -> np.ndarray:
@@ -78,7 +55,7 @@ def read_dvmvs(scene_dir) -> PosedImages:
     first = cv2.imread(str(scene / "images" / names[0]), cv2.IMREAD_UNCHANGED)
     if first is None:
         raise MapError(f"cannot decode {scene / 'images' / names[0]}")
-    cam = Camera.pinhole(K + np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]]), first.shape[1], first.shape[0])
+    cam = Camera.from_K_center(K, first.shape[1], first.shape[0])
     poses = {n: check_pose(np.linalg.inv(T), f"{scene / 'poses.txt'} line {i + 1}")
              for i, (n, T) in enumerate(zip(names, c2w))}
 
@@ -116,7 +93,7 @@ def read_idr(scene_dir) -> PosedImages:
         T = np.eye(4)
         T[:3, :3] = R
         T[:3, 3] = -R @ (c[:3, 0] / c[3, 0])
-        cameras[n] = Camera("PINHOLE", w, h, (K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5))
+        cameras[n] = Camera.from_K_center(K, w, h)
         poses[n] = check_pose(T, f"{scene / 'cameras.npz'} {key}")
     return PosedImages(scene / "image", names, cameras, poses)
 

@@ -59,7 +59,7 @@ def load_eval(root, pairs=None, locations=None):
     """EvalSet of RobotCar Seasons (no ground truth). locations: location numbers to load
     (default: every *_aligned model found)."""
     from ..retrieval import read_pairs
-    from .evalset import EvalSet
+    from .evalset import EvalSet, queries_from_pairs
 
     root = Path(root)
     image_dir = root / "images"
@@ -80,9 +80,7 @@ def load_eval(root, pairs=None, locations=None):
     smap = merge_maps(maps, image_dir)
     cams = {c: read_intrinsics(root / "intrinsics" / f"{c}_intrinsics.txt") for c in ("left", "rear", "right")}
     ranked = read_pairs(Path(pairs) if pairs else root / "pairs-query-cosplace20.txt")
-    from .evalset import Query
-
-    queries = []
+    qcams = {}
     for d in model_dirs:
         qfile = q_dir / f"queries_location_{d.name.split('_')[0]}.txt"
         if not qfile.is_file():
@@ -93,9 +91,8 @@ def load_eval(root, pairs=None, locations=None):
             cam = name.split("/")[1]
             if cam not in cams:
                 raise MapError(f"{qfile}: query {name} names unknown camera {cam!r}")
-            if name not in ranked:
-                raise MapError(f"query {name} has no pairs")
-            queries.append(Query(name, image_dir / name, cams[cam], ranked[name]))
+            qcams[name] = cams[cam]
+    queries = queries_from_pairs(qcams, ranked, image_dir)
     return EvalSet("robotcar", root.name, smap, queries, {},
                    {q.name: "/".join(q.name.split("/")[-2:]) for q in queries})
 

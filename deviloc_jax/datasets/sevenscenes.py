@@ -13,7 +13,7 @@ import numpy as np
 
 from ..cameras import Camera
 from ..errors import MapError
-from .posed import PosedImages
+from . import PosedImages
 from .evalset import EvalDataset, Preset
 
 COLOR_CAMERA = Camera("SIMPLE_PINHOLE", 640, 480, (525.0, 320.0, 240.0))
@@ -81,11 +81,10 @@ def load_eval(scene_dir, sfm_dir=None, pairs=None, topk: int = 10, cache_dir=Non
       `seq-XX/frame-XXXXXX.color.png`); None builds a SIFT map from the training frames with
       their GT poses. pairs: hloc pairs file (e.g. DenseVLAD top-10); None = pose-based.
     """
-    from .evalset import Query
     from ..maps import SceneMap
     from ..sfm import SiftMapOptions, build_sift_map
     from ..retrieval import pairs_from_poses, read_pairs
-    from .evalset import EvalSet
+    from .evalset import EvalSet, queries_from_pairs
 
     train, test = load_split(scene_dir, "train"), load_split(scene_dir, "test")
     if sfm_dir is not None:
@@ -95,10 +94,7 @@ def load_eval(scene_dir, sfm_dir=None, pairs=None, topk: int = 10, cache_dir=Non
         smap = build_sift_map(train.image_dir, train.names, train.cameras, train.poses,
                               sift_options or SiftMapOptions(), cache_dir=cache_dir)
     ranked = read_pairs(pairs) if pairs is not None else pairs_from_poses(test.poses, smap.poses, topk)
-    missing = [n for n in test.names if n not in ranked]
-    if missing:
-        raise MapError(f"{len(missing)} test frames have no pairs, e.g. {missing[:3]}")
-    queries = [Query(n, test.image_dir / n, test.cameras[n], ranked[n]) for n in test.names]
+    queries = queries_from_pairs(test.cameras, ranked, test.image_dir, names=test.names)
     return EvalSet("7scenes", Path(scene_dir).name, smap, queries, dict(test.poses))
 
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..cameras import Camera, check_pose
 from ..errors import MapError
-from .posed import PosedImages
+from . import PosedImages
 from .evalset import EvalDataset, Preset
 
 
@@ -76,14 +76,14 @@ def posed_eval(scene: PosedImages, dataset: str, name: str, topk: int = 5, cache
     to the `topk` mapping cameras closest to their known centre (optical axes within 60 deg)."""
     from ..retrieval import pairs_from_poses
     from ..sfm import SiftMapOptions, build_sift_map
-    from .evalset import EvalSet, Query
+    from .evalset import EvalSet, queries_from_pairs
 
     map_names, query_names = split_even_odd(scene)
     smap = build_sift_map(scene.image_dir, map_names, scene.cameras, scene.poses,
                           sift_options or SiftMapOptions(), cache_dir=cache_dir)
     gt = {n: scene.poses[n] for n in query_names}
     pairs = pairs_from_poses(gt, smap.poses, topk)
-    queries = [Query(n, scene.image_dir / n, scene.cameras[n], pairs[n]) for n in query_names]
+    queries = queries_from_pairs(scene.cameras, pairs, scene.image_dir, names=query_names)
     return EvalSet(dataset, name, smap, queries, gt)
 
 

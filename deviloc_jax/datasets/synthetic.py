@@ -37,7 +37,7 @@ import numpy as np
 
 from deviloc_jax.datasets import QuerySample, RefView
 from deviloc_jax.io import atomic_save_npy, atomic_write_bytes, atomic_write_text
-from deviloc_jax.cameras import rotmat_to_qvec
+from deviloc_jax.cameras import Camera, rotmat_to_qvec
 
 _GLYPHS = "ABCDEFGHKLMNPRSTUVWXYZ0123456789#@&%"
 _FONTS = (cv2.FONT_HERSHEY_SIMPLEX, cv2.FONT_HERSHEY_DUPLEX, cv2.FONT_HERSHEY_COMPLEX,
@@ -343,9 +343,8 @@ class SyntheticScene:
         point_tracks: dict[int, list[tuple[int, int]]] = {}
         for i, m in enumerate(self.mapping):
             H, W = m.depth.shape
-            K = m.K
-            cams.append(f"{i + 1} PINHOLE {W} {H} {K[0, 0]:.10g} {K[1, 1]:.10g} {K[0, 2] + 0.5:.10g} "
-                        f"{K[1, 2] + 0.5:.10g}")
+            cam = Camera.from_K_center(m.K, W, H)
+            cams.append(f"{i + 1} {cam.model} {W} {H} " + " ".join(f"{p:.10g}" for p in cam.params))
             qvec = rotmat_to_qvec(m.T[:3, :3].astype(np.float64))
             tvec = m.T[:3, 3]
             line = f"{i + 1} " + " ".join(f"{x:.12g}" for x in (*qvec, *tvec)) + f" {i + 1} {m.name}.png"

@@ -21,9 +21,8 @@ from ..maps import SceneMap
 
 def load_eval(scene_dir, topk: int = 3) -> "EvalSet":
     """EvalSet of a written synthetic scene (ground truth for every query)."""
-    from .evalset import Query
     from ..retrieval import pairs_from_poses
-    from .evalset import EvalSet
+    from .evalset import EvalSet, queries_from_pairs
 
     scene = Path(scene_dir)
     qfile = scene / "queries.json"
@@ -34,10 +33,8 @@ def load_eval(scene_dir, topk: int = 3) -> "EvalSet":
     doc = json.loads(qfile.read_text())
     gt, cams = {}, {}
     for q in doc["queries"]:
-        K = np.asarray(q["K"], np.float64).copy()
-        K[:2, 2] += 0.5  # COLMAP: pixel centre at +0.5
-        cams[q["name"]] = Camera.pinhole(K, q["width"], q["height"])
+        cams[q["name"]] = Camera.from_K_center(q["K"], q["width"], q["height"])
         gt[q["name"]] = np.asarray(q["T"], np.float64)
     pairs = pairs_from_poses(gt, smap.poses, topk)
-    queries = [Query(n, scene / "images" / n, cams[n], pairs[n]) for n in gt]
+    queries = queries_from_pairs(cams, pairs, scene / "images", names=list(gt))
     return EvalSet("synthetic", f"seed{doc.get('seed', 0)}", smap, queries, gt)

@@ -415,3 +415,9 @@ def params_from_checkpoint(obj: Any, cfg: PINConfig | None = None) -> tuple[dict
     cfg = cfg or config_from_state_dict(sd)
     params = convert_state_dict(sd, pin_key_map(cfg), param_shapes(cfg))
     return params, cfg.to_dict()
+
+
+def pin_from_checkpoint(obj: Any) -> tuple[dict, PINConfig]:
+    """`params_from_checkpoint` with the config as a PINConfig: (params, PINConfig)."""
+    params, cfg = params_from_checkpoint(obj)
+    return params, PINConfig.from_dict(cfg)

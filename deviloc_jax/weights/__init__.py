@@ -38,7 +38,7 @@ def load_pin(weights: str | os.PathLike | None = None, matcher: str = "xfeat"):
     Raises CheckpointError when no weights exist for the matcher or the files are unreadable.
     """
     from deviloc_jax.checkpoint import load_torch_checkpoint
-    from deviloc_jax.models.pin import PINConfig, params_from_checkpoint
+    from deviloc_jax.models.pin import PINConfig, pin_from_checkpoint
 
     if weights is None:
         if matcher not in DEFAULT_PIN:
@@ -47,8 +47,7 @@ def load_pin(weights: str | os.PathLike | None = None, matcher: str = "xfeat"):
     else:
         directory = Path(weights)
         if directory.is_file():
-            params, config = params_from_checkpoint(load_torch_checkpoint(directory))
-            return params, PINConfig.from_dict(config)
+            return pin_from_checkpoint(load_torch_checkpoint(directory))
         if not directory.is_dir():
             raise CheckpointError(f"PIN weights not found: {directory}")
     params, config = load_params(directory)

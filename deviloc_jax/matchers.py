@@ -1,0 +1,37 @@
+"""The matchers by name: `make_matcher("xfeat" | "topicfm", ...)` builds one behind the
+`matching.Matcher` interface (kept apart from matching.py, which the models import)."""
+from __future__ import annotations
+
+from .matching import Matcher
+
+MATCHERS = ("xfeat", "topicfm")
+
+
+def make_matcher(name: str, image_size: int | None = None, n_matches: int = 2048, n_features: int | None = None,
+                 weights: str | None = None) -> Matcher:
+    """The matcher `name` (one of MATCHERS) at a long side of image_size px (None: its
+    default), keeping n_matches matches per pair; n_features: XFeat* features per image.
+
+    weights: the TopicFM checkpoint (topicfm_fast.ckpt or the DeViLoc .ckpt; required for
+    topicfm); XFeat* fetches its own (`models.xfeat.load_xfeat_params`).
+    """
+    import dataclasses
+
+    if name == "xfeat":
+        from deviloc_jax.models.xfeat import PRESETS, XFeatStarMatcher
+
+        cfg = PRESETS["xfeat_star"]
+        return XFeatStarMatcher(config=dataclasses.replace(cfg, n_matches=n_matches,
+                                                           image_size=image_size or cfg.image_size,
+                                                           top_k=n_features or cfg.top_k))
+    if name == "topicfm":
+        from deviloc_jax.checkpoint import load_torch_checkpoint
+        from deviloc_jax.errors import UsageError
+        from deviloc_jax.models.topicfm import TopicFMConfig, TopicFMMatcher
+
+        if weights is None:
+            raise UsageError("--matcher topicfm needs --matcher-weights (topicfm_fast.ckpt or the DeViLoc .ckpt)")
+        cfg = TopicFMConfig.fast()
+        cfg = dataclasses.replace(cfg, n_matches=n_matches, image_size=image_size or cfg.image_size)
+        return TopicFMMatcher.from_checkpoint(load_torch_checkpoint(weights), cfg)
+    raise ValueError(f"unknown matcher {name!r}; known: {MATCHERS}")
