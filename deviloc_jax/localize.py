@@ -23,7 +23,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .datasets.evalset import Query
+from .datasets import Query
 from .errors import DevilocError, MapError
 from .io import ImageReadError, atomic_savez, atomic_write_text, read_rgb
 from .lifting import METHODS, PIN_BELOW, USES_PIN, TriangulationConfig
@@ -42,7 +42,8 @@ class LocalizeConfig:
     max_obs: observed points per reference (subsampled above). Views are padded to the
       smallest power of two (>= 256) holding the largest reference of the query, capped at
       max_obs: few distinct shapes (compiles), little padding for PIN's attention.
-    min_obs: references observing fewer points are skipped (upstream n_pts[0]).
+    min_obs: references observing min_obs points or fewer are skipped (upstream n_pts[0]: it keeps
+      those with `len(pts3d_ids) > n_pts[0]`).
     pin_obs: observed points PIN attends to per reference (a seeded subsample beyond it; the
       observed assignment always sees max_obs). PIN's cost grows with keypoints x observed
       points, and the shipped PIN was trained with 1024.
@@ -152,11 +153,12 @@ class Localizer:
     cache_dir: folder for per-pair match caches (None: no disk cache).
     feature_cache_size: images whose features stay in memory (at least topk + 1, so that a
       query's references are still there when PIN samples them after matching).
+    read_image: path -> image for matcher.extract (default: the matcher's own `read_image`).
     """
 
     def __init__(self, smap: SceneMap, matcher, cfg: LocalizeConfig, pin_params=None, pin_cfg=None,
                  cache_dir: str | os.PathLike | None = None, feature_cache_size: int = 32,
-                 read_image: Callable[[Path], np.ndarray] = read_rgb):
+                 read_image: Callable[[Path], np.ndarray] | None = None):
         uses_pin = cfg.method in USES_PIN
         if uses_pin and (pin_params is None or pin_cfg is None):
             raise ValueError(f"method {cfg.method!r} needs PIN weights (pin_params, pin_cfg)")
@@ -165,7 +167,7 @@ class Localizer:
                              f"{matcher.dim_feat}-d: use PIN weights trained for this matcher")
         self.smap, self.matcher, self.cfg = smap, matcher, cfg
         self.pin_params, self.pin_cfg = pin_params, pin_cfg
-        self.read_image = read_image
+        self.read_image = read_image or getattr(matcher, "read_image", read_rgb)
         self.cache_dir = None if cache_dir is None else Path(cache_dir) / "matches" / match_cache_name(matcher)
         self._digests: dict[Path, str] = {}
         self._feats = _LRU(max(feature_cache_size, cfg.topk + 1))
@@ -334,7 +336,7 @@ class Localizer:
         unknown = [r for r in query.refs if r not in self.smap.obs_ids]
         if unknown:
             raise MapError(f"query {query.name}: references not in the map: {unknown[:3]}")
-        return [r for r in query.refs if len(self.smap.obs_ids[r]) >= self.cfg.min_obs][: self.cfg.topk]
+        return [r for r in query.refs if len(self.smap.obs_ids[r]) > self.cfg.min_obs][: self.cfg.topk]
 
     def localize(self, query: Query) -> QueryResult:
         """Pose of one query (never raises for a failed localization: see QueryResult.error)."""
@@ -360,7 +362,7 @@ class Localizer:
                 best = res
         if best is None:
             return QueryResult(query.name, None, [], 0, 0, 0, timings,
-                               error=f"no reference of {query.refs[:3]}... observes >= {self.cfg.min_obs} points")
+                               error=f"no reference of {query.refs[:3]}... observes more than {self.cfg.min_obs} points")
         best.timings = timings
         return best
 

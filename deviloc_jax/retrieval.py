@@ -114,6 +114,6 @@ def pairs_from_matcher(matcher, query_images: dict, ref_images: dict, k: int, re
     """
     from .io import read_rgb
 
-    read_image = read_image or read_rgb
+    read_image = read_image or getattr(matcher, "read_image", read_rgb)
     desc = lambda imgs: {n: global_descriptor(dense_map(matcher.extract(read_image(p)))) for n, p in imgs.items()}
     return pairs_from_descriptors(desc(query_images), desc(ref_images), k)

@@ -12,12 +12,13 @@ import importlib
 import json
 import os
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
-import numpy as np
 
 from deviloc_jax.errors import positive_int
+
+from .compare import Check
 
 DEFAULT_REFERENCE = Path(__file__).resolve().parents[2].parent / "shared" / "reference"
 
@@ -31,93 +32,6 @@ FIXTURES: dict[str, str] = {
     "topicfm_matching.npz": "deviloc_jax.crosscheck.topicfm:check_matching",
     "deviloc_forward.npz": "deviloc_jax.crosscheck.topicfm:check_deviloc_forward",
 }
-
-
-@dataclass
-class Check:
-    """One compared quantity. Passes when |got - want| <= atol + rtol * |want| everywhere."""
-
-    fixture: str
-    quantity: str
-    max_abs_err: float
-    max_rel_err: float
-    atol: float
-    rtol: float
-    passed: bool
-    note: str = ""
-
-
-def compare(fixture: str, quantity: str, got, want, atol: float = 1e-5, rtol: float = 1e-4,
-            note: str = "") -> Check:
-    """Elementwise comparison in float64; a shape mismatch is a failure, not an exception."""
-    got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
-    if got.shape != want.shape:
-        return Check(fixture, quantity, float("inf"), float("inf"), atol, rtol, False,
-                     f"shape {got.shape} != reference {want.shape}")
-    if got.size == 0:
-        return Check(fixture, quantity, 0.0, 0.0, atol, rtol, True, note or "empty")
-    err = np.abs(got - want)
-    rel = err / np.maximum(np.abs(want), 1e-12)
-    ok = bool(np.all(err <= atol + rtol * np.abs(want)) and np.all(np.isfinite(got)))
-    return Check(fixture, quantity, float(err.max()), float(rel.max()), atol, rtol, ok, note)
-
-
-def compare_scaled(fixture: str, quantity: str, got, want, rel: float, note: str = "") -> Check:
-    """`compare` within rel x max |want|: a tolerance relative to the tensor's scale, so that
-    near-zero elements of a large tensor are held to its rounding, not to their own."""
-    scale = float(np.abs(np.asarray(want, np.float64)).max(initial=0.0))
-    return compare(fixture, quantity, got, want, atol=rel * scale, rtol=0.0, note=note)
-
-
-F64_FACTOR = 4.0      # the port may be this many times as far from float64 as the float32 original
-F32_FLOOR = 2.0 ** -24  # relative error floor of one float32 rounding (an original exact by luck)
-
-
-def compare_f64(fixture: str, quantity: str, got, want32, want64, factor: float = F64_FACTOR,
-                statistic: str = "max") -> Check:
-    """Port float32 output against the original run in float32 and in float64 on the same inputs.
-
-    With scale = max |want64|, e_orig = max |want32 - want64| / scale (the original's own float32
-    error) and e_port = max |got - want64| / scale, the check passes when
-    e_port <= factor * max(e_orig, F32_FLOOR): the port is as close to the exact result as the
-    original is. statistic "rms" takes both errors as root mean squares over the elements
-    instead of maxima (for quantities whose float32 error is chaotic element by element, where
-    the maximum over a few elements is one draw of a heavy tail). Check.atol is the bound in
-    absolute units; the note gives both errors and the margin (bound / e_port).
-    """
-    if statistic not in ("max", "rms"):
-        raise ValueError(f"statistic must be 'max' or 'rms', got {statistic!r}")
-    got, w32, w64 = (np.asarray(a, np.float64) for a in (got, want32, want64))
-    if not (got.shape == w32.shape == w64.shape):
-        return Check(fixture, quantity, float("inf"), float("inf"), 0.0, 0.0, False,
-                     f"shapes {got.shape}, {w32.shape}, {w64.shape} differ")
-    scale = float(np.abs(w64).max()) if w64.size else 0.0
-    if scale == 0.0:
-        ok = bool(np.all(got == 0))
-        return Check(fixture, quantity, float(np.abs(got).max(initial=0)), 0.0, 0.0, 0.0, ok, "all-zero reference")
-
-    def err(a):
-        d = np.abs(a - w64)
-        return float(d.max() if statistic == "max" else np.sqrt(np.mean(d * d))) / scale
-
-    e_orig, e_port = err(w32), err(got)
-    bound = factor * max(e_orig, F32_FLOOR)
-    ok = bool(np.isfinite(got).all() and e_port <= bound)
-    return Check(fixture, quantity, e_port * scale, e_port, bound * scale, 0.0, ok,
-                 f"vs float64 (scale {scale:.3g}{', rms' if statistic == 'rms' else ''}): original f32 "
-                 f"{e_orig:.2e}, port {e_port:.2e}, margin {bound / max(e_port, 1e-300):.2f}x")
-
-
-def compare_exact(fixture: str, quantity: str, got, want, note: str = "") -> Check:
-    """Index outputs (ids, match lists) must be identical."""
-    got, want = np.asarray(got), np.asarray(want)
-    if got.shape != want.shape:
-        return Check(fixture, quantity, float("inf"), float("inf"), 0.0, 0.0, False,
-                     f"shape {got.shape} != reference {want.shape}")
-    n_diff = int(np.sum(got != want))
-    err = float(np.abs(got.astype(np.float64) - want.astype(np.float64)).max()) if got.size else 0.0
-    return Check(fixture, quantity, err, err, 0.0, 0.0, n_diff == 0,
-                 note or (f"{n_diff} of {got.size} differ" if n_diff else "exact"))
 
 
 def reference_dir(path: str | os.PathLike | None = None) -> Path:
@@ -179,7 +93,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="with --topicfm and --ckpt: write the TopicFM border fixture (topicfm_pair format: the "
                         "original on a seeded texture and itself shifted, matches on the image border) and exit")
     p.add_argument("--datasets", default=None,
-                   help="with --seeds: images to draw from (default $DEVILOC_DATASETS or ../shared/datasets)")
+                   help="with --seeds or --loaders: the shared datasets (default $DEVILOC_DATASETS or ../shared/datasets)")
+    p.add_argument("--loaders", action="store_true",
+                   help="build mini scenes in the five benchmark layouts (Cambridge, 7-Scenes, Aachen, RobotCar, CMU) "
+                        "into the cache and check this project's loaders query by query against the files and, with "
+                        "--live, against the original's dataset classes (docs/crosscheck.md)")
+    p.add_argument("--layouts", default=None, help="with --loaders: comma-separated layouts (default: all five)")
+    p.add_argument("--cache-dir", default=None, help="with --loaders: cache for the mini scenes (default $DEVILOC_CACHE "
+                                                     "or ~/.cache/deviloc_jax)")
     p.set_defaults(func=run)
 
 
@@ -187,6 +108,8 @@ def run(args) -> int:
     ref = reference_dir(args.reference)
     if args.write_border_fixture:
         return _write_border_fixture(args)
+    if args.loaders:
+        return _run_loaders(args)
     if args.live and not args.ckpt:
         print("--live needs --ckpt FILE (the weights to run both implementations with)", file=sys.stderr)
         return 2
@@ -210,20 +133,51 @@ def run(args) -> int:
     if not results:
         print(f"no known fixture in {ref} (known: {', '.join(FIXTURES)})", file=sys.stderr)
         return 2
-    print(format_table(results))
+    summary = ""
     if args.live and args.seeds:
         from .live import seed_summary
 
-        print("\nper quantity over the seeds (error relative to the tensor's scale; margin = tolerance / error):")
-        for q, n, err, margin in seed_summary(results["live"]):
-            print(f"  {q:24s} {n:3d} seeds  largest error {err:.2e}  smallest margin {margin:.2f}x")
+        summary = "\nper quantity over the seeds (error relative to the tensor's scale; margin = tolerance / error):\n"
+        summary += "\n".join(f"  {q:24s} {n:3d} seeds  largest error {err:.2e}  smallest margin {margin:.2f}x"
+                             for q, n, err, margin in seed_summary(results["live"]))
+    return _report(results, args.json, summary)
+
+
+def _report(results: dict[str, list[Check]], json_path, summary: str = "") -> int:
+    """Prints the table and `summary` (and writes the JSON); 0 when every check passed, else 1."""
+    print(format_table(results))
+    if summary:
+        print(summary)
     passed = all(c.passed for checks in results.values() for c in checks)
-    if args.json:
+    if json_path:
         doc = {"fixtures": {n: {"pass": all(c.passed for c in cs), "checks": [asdict(c) for c in cs]}
                             for n, cs in results.items()}, "pass": passed}
-        Path(args.json).write_text(json.dumps(doc, indent=1))
+        Path(json_path).write_text(json.dumps(doc, indent=1))
     print("all checks passed" if passed else "SOME CHECKS FAILED")
     return 0 if passed else 1
+
+
+def _run_loaders(args) -> int:
+    from deviloc_jax.io import default_cache_dir, default_datasets_dir
+
+    from .live import LiveUnavailable
+    from .loaders import run_loaders
+    from .mini_scenes import LAYOUTS
+
+    layouts = args.layouts.split(",") if args.layouts else list(LAYOUTS)
+    unknown = [x for x in layouts if x not in LAYOUTS]
+    if unknown:
+        print(f"--layouts: unknown {unknown}; known: {', '.join(LAYOUTS)}", file=sys.stderr)
+        return 2
+    try:
+        results = run_loaders(args.datasets or default_datasets_dir(), args.cache_dir or default_cache_dir(),
+                              args.live, args.topicfm, layouts)
+    except LiveUnavailable as e:
+        print(f"--live: {e}", file=sys.stderr)
+        return 2
+    if not args.live:
+        print("(loaders against the files only: --live DEVILOC_DIR also runs the original's dataset classes)")
+    return _report(results, args.json)
 
 
 def _write_border_fixture(args) -> int:

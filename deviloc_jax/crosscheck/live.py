@@ -418,7 +418,7 @@ def topicfm_pair_checks(torch, TopicFM, cfg: dict, sd: dict, g0: np.ndarray, g1:
     three share, and again on those whose fine window reaches past the image."""
     import jax
 
-    from deviloc_jax.crosscheck import compare_f64
+    from deviloc_jax.crosscheck.compare import compare_f64
     from deviloc_jax.models.topicfm import TopicFM as PortTopicFM
     from deviloc_jax.models.topicfm import TopicFMConfig, TopicFMMatcher, params_from_checkpoint
 
@@ -481,7 +481,7 @@ def _match_set_check(fx, cp, c32, c64, conf64, row_max32, row_max64, thr: float 
     best other cell of its row or column: |c - other| / c) no larger than the tolerance the port's
     values are held to: 4x the float32 original's largest relative error on the row maxima above
     thr (floor one float32 rounding)."""
-    from deviloc_jax.crosscheck import F32_FLOOR, F64_FACTOR
+    from deviloc_jax.crosscheck.compare import F32_FLOOR, F64_FACTOR
 
     above = row_max64 > thr
     rel = float(np.max(np.abs(row_max32 - row_max64)[above] / row_max64[above], initial=0.0))
@@ -507,7 +507,7 @@ def _fine_stage_checks(torch, fx, matcher, pcfg, fine, hw, common, o32, o64, r32
 
     import jax
 
-    from deviloc_jax.crosscheck import compare_f64
+    from deviloc_jax.crosscheck.compare import compare_f64
     from deviloc_jax.models.topicfm import FineNetwork, dynamic_fine_matching, gather_windows
 
     if not common:

@@ -25,7 +25,7 @@ import numpy as np
 
 from deviloc_jax.checkpoint import (ModelNotInCheckpoint, conv_kernel, convert_state_dict, identity,
                                     linear_kernel, state_dict_from_checkpoint)
-from deviloc_jax.io import long_side_size
+from deviloc_jax.io import long_side_size, read_grey
 from deviloc_jax.matching import MatchSet, params_digest, row_block
 from deviloc_jax.models.layers import TORCH_LN_EPS, FrozenBatchNorm, gelu
 from deviloc_jax.xla_options import jit as xla_jit
@@ -858,6 +858,7 @@ class TopicFMMatcher:
     """
 
     name = "topicfm"
+    read_image = staticmethod(read_grey)     # grey straight from the file, as the original reads it
 
     def __init__(self, params: Mapping, cfg: TopicFMConfig | None = None, dtype=None):
         self.config = cfg or TopicFMConfig.fast()
