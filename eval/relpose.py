@@ -282,7 +282,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--strecha", default=None,
                    help="Strecha folder (default: $DEVILOC_DATASETS/strecha or ../shared/datasets/strecha)")
     p.add_argument("--scenes", default=",".join(SCENES), help="comma-separated scene names")
-    p.add_argument("--max-side", type=positive_int, default=1024, help="XFeat* image size (longer side, default 1024)")
+    p.add_argument("--image-size", type=positive_int, default=1024, help="XFeat* image size (longer side, default 1024)")
     p.add_argument("--out", default=None, help="write the full results as JSON here")
     p.set_defaults(func=run)
 

@@ -1,22 +1,22 @@
-"""The demo's code path on a reduced setting: outputs exist, numbers finite and plausible."""
+"""`deviloc-jax demo` on a reduced setting: outputs exist, numbers finite and plausible."""
 import json
 import math
 
+from deviloc_jax.cli import main
 from deviloc_jax.demo import run_demo
 from deviloc_jax.metrics import read_results
 
 
 def test_demo_small(tmp_path, capsys):
-    reports = run_demo(tmp_path / "demo", seed=1, n_mapping=5, n_queries=2, hw=(360, 480), topk=3,
-                       pictures=1, progress=False)
+    assert main(["demo", "--out", str(tmp_path / "demo"), "--seed", "1", "--n-mapping", "5", "--n-queries", "2",
+                 "--size", "360", "480", "--topk", "3", "--no-progress"]) == 0
     out = capsys.readouterr().out
-    assert set(reports) == {"deviloc", "baseline"}, out
+    reports = {m: json.loads((tmp_path / "demo" / m / "metrics.json").read_text()) for m in ("deviloc", "baseline")}
     for method, rep in reports.items():
         run = tmp_path / "demo" / method
         poses = read_results(run / "results.txt")
         assert len(poses) == rep["n_queries"] - rep["n_failed"] >= 1
-        saved = json.loads((run / "metrics.json").read_text())
-        assert saved["method"] == method and saved["n_queries"] == 2
+        assert rep["method"] == method and rep["n_queries"] == 2
         assert (run / "pictures" / "camera_positions.png").stat().st_size > 10_000
         assert any(p.name.endswith("_2d3d.png") for p in (run / "pictures").iterdir())
         assert math.isfinite(rep["median_t_cm"]) and rep["median_t_cm"] < 50, rep  # scene spans ~20 m

@@ -254,6 +254,23 @@ def test_checkpoint_resume_equals_uninterrupted(cache, tmp_path):
         np.testing.assert_array_equal(x, y)
 
 
+def test_train_command_runs_and_exports(cache, tmp_path, capsys):
+    """`deviloc-jax train` end to end on the tiny preset (the compiled step and validation are
+    the ones the tests above built, so this takes seconds), then `--export` loads back."""
+    from deviloc_jax.cli import main
+    from deviloc_jax.weights import load_pin
+
+    root, _ = cache
+    work, export = tmp_path / "run", tmp_path / "pin"
+    assert main(["train", "--config", "tiny", "--max-steps", "2", "--datasets", "none", "--workdir", str(work),
+                 "--cache", str(root), "--export", str(export), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    summary = json.loads(out[out.index("{\n"):])
+    assert summary["step"] == 2 and np.isfinite(summary["loss"]) and summary["exported"] == str(export)
+    params, cfg = load_pin(export)
+    assert cfg.dim_feat > 0 and all(np.isfinite(v).all() for v in jax.tree_util.tree_leaves(params))
+
+
 _SHARDED = textwrap.dedent("""
     import os, sys
     import jax, numpy as np

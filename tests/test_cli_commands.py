@@ -1,0 +1,128 @@
+"""The main path of the commands no other test runs end to end through `deviloc-jax` itself, on
+tiny inputs: evaluate, map-density and relpose on a five-image Strecha scene at a quarter of its
+size, fetch-data from a local git repository, bench on one record.
+(demo: test_demo; convert: test_convert; crosscheck: test_crosscheck_*; gpu-check: test_gpu_check;
+map and localize: test_sfm_map; train: test_train, which shares its compiled step.)"""
+import json
+import re
+import subprocess
+
+import cv2
+import numpy as np
+import pytest
+
+from deviloc_jax.cli import main
+
+SCALE = 0.25
+
+
+@pytest.fixture(scope="module")
+def strecha(datasets, tmp_path_factory):
+    """fountain-P11 images 0000-0004 at a quarter size (384x256) with their cameras, in the
+    Strecha layout: 0000, 0002 and 0004 map, 0001 and 0003 query (pycolmap 4.2 triangulates
+    nothing from a two-image map)."""
+    src = datasets / "strecha" / "fountain-P11"
+    root = tmp_path_factory.mktemp("strecha")
+    scene = root / "fountain-P11"
+    (scene / "images").mkdir(parents=True)
+    (scene / "gt_dense_cameras").mkdir()
+    for i in range(5):
+        name = f"{i:04d}.jpg"
+        img = cv2.imread(str(src / "images" / name))
+        cv2.imwrite(str(scene / "images" / name), cv2.resize(img, None, fx=SCALE, fy=SCALE,
+                                                              interpolation=cv2.INTER_AREA))
+        lines = (src / "gt_dense_cameras" / f"{name}.camera").read_text().splitlines()
+        K = np.array([list(map(float, ln.split())) for ln in lines[:3]])
+        K[:2] *= SCALE                                     # COLMAP-convention K scales with the image
+        w, h = (int(v) for v in lines[8].split())
+        text = "\n".join(" ".join(f"{v:.6f}" for v in row) for row in K)
+        (scene / "gt_dense_cameras" / f"{name}.camera").write_text(
+            text + "\n" + "\n".join(lines[3:8]) + f"\n{int(w * SCALE)} {int(h * SCALE)}\n")
+    return scene
+
+
+def test_evaluate_runs_a_scene_end_to_end(strecha, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["evaluate", "strecha", "--scene", str(strecha), "--topk", "2", "--n-features", "1024",
+                 "--n-matches", "512", "--out-dir", str(out), "--cache-dir", str(tmp_path / "cache"),
+                 "--pictures", "1", "--no-progress"]) == 0
+    rep = json.loads((out / "metrics.json").read_text())
+    assert rep["dataset"] == "strecha" and rep["method"] == "deviloc" and rep["n_queries"] == 2
+    assert rep["n_failed"] == 0 and rep["median_t_cm"] < 50 and rep["median_R_deg"] < 2, rep
+    assert [ln.split()[0] for ln in (out / "results.txt").read_text().splitlines()] == ["0001.jpg", "0003.jpg"]
+    assert any(p.suffix == ".png" for p in (out / "pictures").iterdir())
+    assert "median" in capsys.readouterr().out
+
+
+def test_map_density_runs_every_fraction(strecha, tmp_path):
+    out = tmp_path / "density"
+    assert main(["map-density", "strecha", "--scene", str(strecha), "--methods", "baseline", "--fractions", "1,0.5",
+                 "--topk", "2", "--out", str(out), "--cache-dir", str(tmp_path / "cache"), "--no-progress"]) == 0
+    rows = json.loads((out / "map_density.json").read_text())
+    assert [(r["method"], r["fraction"]) for r in rows] == [("baseline", 1.0), ("baseline", 0.5)]
+    assert rows[1]["points"] == round(0.5 * rows[0]["points"])
+    assert (out / "table.md").read_text().count("| fountain-P11 | baseline |") == 2
+    assert (out / "map_density.png").stat().st_size > 1000
+
+
+def test_relpose_runs_and_writes_json(strecha, tmp_path, capsys):
+    out = tmp_path / "relpose.json"
+    assert main(["relpose", "--strecha", str(strecha.parent), "--scenes", "fountain-P11", "--image-size", "384",
+                 "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert [(p["query"], p["ref"]) for p in res["pairs"]] == [(f"{i:04d}.jpg", f"{i + 1:04d}.jpg")
+                                                           for i in range(4)]
+    assert set(res["auc"]) == {"as_is", "query+1", "geometric"} and res["matcher"]["image_size"] == 384
+    assert all(p["n_matches"] > 50 for p in res["pairs"])
+    assert "AUC@5" in capsys.readouterr().out
+
+
+def test_fetch_data_from_a_local_git_repository(tmp_path, capsys):
+    from deviloc_jax.datasets.posed import read_posed
+    from deviloc_jax.train.public_data import SCENES
+
+    spec = SCENES["fox"]
+    repo = tmp_path / "repo"
+    scene = repo / spec.path
+    (scene / "images").mkdir(parents=True)
+    frames = []
+    for i in range(2):
+        cv2.imwrite(str(scene / "images" / f"{i:04d}.jpg"), np.full((24, 32, 3), 40 * i, np.uint8))
+        c2w = np.eye(4)
+        c2w[0, 3] = i
+        frames.append({"file_path": f"images/{i:04d}.jpg", "transform_matrix": c2w.tolist()})
+    (scene / "transforms.json").write_text(json.dumps({"w": 32, "h": 24, "fl_x": 30.0, "fl_y": 30.0, "cx": 16.0,
+                                                       "cy": 12.0, "frames": frames}))
+    git = ["git", "-C", str(repo), "-c", "user.name=t", "-c", "user.email=t@t"]
+    subprocess.run(["git", "init", "-q", str(repo)], check=True)
+    subprocess.run(git + ["add", "."], check=True)
+    subprocess.run(git + ["commit", "-q", "-m", "scene"], check=True)
+    assert main(["fetch-data", "fox", "--from-git", str(repo), "--cache", str(tmp_path / "cache")]) == 0
+    got = tmp_path / "cache" / "public_data" / "fox"
+    assert f"fox: {got}" in capsys.readouterr().out
+    posed = read_posed(got)
+    assert posed.names == ["images/0000.jpg", "images/0001.jpg"]
+    np.testing.assert_allclose(-posed.poses["images/0001.jpg"][:3, 3] @ posed.poses["images/0001.jpg"][:3, :3],
+                               [1, 0, 0], atol=1e-12)       # camera centre, back from OpenGL axes
+    with pytest.raises(SystemExit, match="unknown scenes"):
+        main(["fetch-data", "nope", "--cache", str(tmp_path / "cache")])
+
+
+def test_bench_writes_the_chosen_record(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--only", "cpa_3x2048", "--runs", "1", "--json", str(out)]) == 0
+    recs = json.loads(out.read_text())
+    assert [r["name"] for r in recs] == ["sgemm_peak", "cpa_3x2048"]       # the peak always comes first
+    assert all(r["runs"] == 1 and r["median_ms"] > 0 for r in recs)
+    assert "cpa_3x2048" in capsys.readouterr().out
+
+
+def test_every_command_has_a_test_running_it():
+    """Each subcommand of `deviloc-jax` is run, returning 0, by some test: `main(["NAME", ...]) == 0`."""
+    from pathlib import Path
+
+    from deviloc_jax.cli import COMMANDS
+
+    text = "".join(p.read_text() for p in Path(__file__).parent.glob("test_*.py"))
+    calls = set(re.findall(r'main\(\["([a-z-]+)"[^\]]*\]\) == 0', text.replace("\n", " ")))
+    assert {name for name, _ in COMMANDS} - calls == set()
