@@ -4,12 +4,14 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo install clean gpu-check
+.PHONY: test demo install clean gpu-check constraints
 
-$(STAMP): pyproject.toml
+# constraints.txt pins every package to the versions the suite last passed with (repeatable
+# installs); `pip install .` alone does not read it.
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --upgrade pip >/dev/null
-	$(PY) -m pip install -e '.[test]'
+	$(PY) -m pip install -c constraints.txt -e '.[test]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -24,6 +26,11 @@ demo: $(STAMP)
 # No install step: the venv (jax with CUDA, torch) and $$DEVILOC_CACHE/wheels come with the machine.
 gpu-check:
 	$(VENV)/bin/deviloc-jax gpu-check --out $(or $(GPU_CHECK_OUT),gpu_check.json)
+
+# after `make test` passed on upgraded packages: record their versions
+constraints: $(STAMP)
+	{ sed -n '1,2p' constraints.txt; $(PY) -m pip freeze --exclude-editable | grep -iv '^deviloc'; } > constraints.txt.new
+	mv constraints.txt.new constraints.txt
 
 clean:
 	rm -rf $(VENV) build *.egg-info
