@@ -82,7 +82,6 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, *, seed: int = 0, n_mapping: int
     from deviloc_jax.datasets.evalset import Preset
     from deviloc_jax.datasets.synthetic_eval import load_eval
     from deviloc_jax.eval.runner import run_evaluation
-    from deviloc_jax.matchers import make_matcher
     from deviloc_jax.metrics import format_table
     from deviloc_jax.weights import load_pin
 
@@ -93,11 +92,11 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, *, seed: int = 0, n_mapping: int
     except OSError as e:
         _fail("creating the output folder", e)
         return {}
-    preset = Preset(image_size=max(hw), qt_size=2, topk=topk, ransac=8.0, min_obs=10, n_matches=2048)
+    preset = Preset(image_size=max(hw), qt_size=2, topk=topk, ransac=8.0, min_obs=10)
 
     print("[demo] loading XFeat* (weights are fetched and converted on first use)", flush=True)
     try:
-        matcher = make_matcher("xfeat", preset.image_size, preset.n_matches)
+        matcher = preset.matcher("xfeat")
     except Exception as e:  # no network, no disk, ...
         _fail("loading XFeat* weights", e)
         return {}

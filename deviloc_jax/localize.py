@@ -57,11 +57,11 @@ class LocalizeConfig:
     """
 
     method: str = "deviloc"
-    topk: int = 5
+    topk: int = 10
     qt_size: float = 4.0
     conf_thr: float = 0.1
     max_obs: int = 8192
-    min_obs: int = 10
+    min_obs: int = 50
     pin_obs: int = 1024
     covis_clustering: bool = False
     pnp: PnPOptions = field(default_factory=PnPOptions)

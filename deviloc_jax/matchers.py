@@ -7,13 +7,14 @@ from .matching import Matcher
 MATCHERS = ("xfeat", "topicfm")
 
 
-def make_matcher(name: str, image_size: int | None = None, n_matches: int = 2048, n_features: int | None = None,
-                 weights: str | None = None) -> Matcher:
-    """The matcher `name` (one of MATCHERS) at a long side of image_size px (None: its
-    default), keeping n_matches matches per pair; n_features: XFeat* features per image.
+def make_matcher(name: str, image_size: int | None = None, n_matches: int | None = None,
+                 n_features: int | None = None, weights: str | None = None, match_thr: float | None = None) -> Matcher:
+    """The matcher `name` (one of MATCHERS) at a long side of image_size px, keeping n_matches
+    matches per pair; n_features: XFeat* features per image (None: each its config's default).
 
     weights: the TopicFM checkpoint (topicfm_fast.ckpt or the DeViLoc .ckpt; required for
-    topicfm); XFeat* fetches its own (`models.xfeat.load_xfeat_params`).
+    topicfm); XFeat* fetches its own (`models.xfeat.load_xfeat_params`). match_thr: TopicFM's
+    coarse-matching threshold (None: its default); XFeat* has none.
     """
     import dataclasses
 
@@ -21,7 +22,7 @@ def make_matcher(name: str, image_size: int | None = None, n_matches: int = 2048
         from deviloc_jax.models.xfeat import PRESETS, XFeatStarMatcher
 
         cfg = PRESETS["xfeat_star"]
-        return XFeatStarMatcher(config=dataclasses.replace(cfg, n_matches=n_matches,
+        return XFeatStarMatcher(config=dataclasses.replace(cfg, n_matches=n_matches or cfg.n_matches,
                                                            image_size=image_size or cfg.image_size,
                                                            top_k=n_features or cfg.top_k))
     if name == "topicfm":
@@ -32,6 +33,7 @@ def make_matcher(name: str, image_size: int | None = None, n_matches: int = 2048
         if weights is None:
             raise UsageError("--matcher topicfm needs --matcher-weights (topicfm_fast.ckpt or the DeViLoc .ckpt)")
         cfg = TopicFMConfig.fast()
-        cfg = dataclasses.replace(cfg, n_matches=n_matches, image_size=image_size or cfg.image_size)
+        cfg = dataclasses.replace(cfg, n_matches=n_matches or cfg.n_matches, image_size=image_size or cfg.image_size,
+                                  match_thr=cfg.match_thr if match_thr is None else match_thr)
         return TopicFMMatcher.from_checkpoint(load_torch_checkpoint(weights), cfg)
     raise ValueError(f"unknown matcher {name!r}; known: {MATCHERS}")

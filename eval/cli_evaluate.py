@@ -7,7 +7,7 @@ import argparse
 from pathlib import Path
 
 from deviloc_jax.datasets.evalset import EVAL_DATASETS, eval_dataset
-from deviloc_jax.errors import UsageError, nonnegative_int, positive_float, positive_int
+from deviloc_jax.errors import UsageError, nonnegative_int, positive_float, positive_int, unit_interval
 from deviloc_jax.lifting import USES_PIN
 
 from .cli_localize import add_run_arguments
@@ -33,6 +33,7 @@ def register(sub) -> None:
     p.add_argument("--ransac", type=positive_float, help="PnP-RANSAC inlier threshold in px (default: preset)")
     p.add_argument("--n-matches", type=positive_int, help="matches kept per pair (default: preset)")
     p.add_argument("--n-features", type=positive_int, help="XFeat* features per image (default: preset)")
+    p.add_argument("--match-thr", type=unit_interval, help="TopicFM's coarse-matching threshold (default: preset)")
     for opt, (kind, metavar) in OPTIONS.items():
         helps = "; ".join(f"{n}: {d.options[opt]}" for n, d in datasets.items() if opt in d.options)
         p.add_argument("--" + opt.replace("_", "-"), type=kind, metavar=metavar, help=helps)
@@ -63,7 +64,6 @@ def _check_args(args, ds) -> None:
 
 def run(args) -> int:
     from deviloc_jax.io import default_cache_dir
-    from deviloc_jax.matchers import make_matcher
     from deviloc_jax.weights import load_pin
 
     from .runner import run_evaluation
@@ -71,10 +71,11 @@ def run(args) -> int:
     ds = eval_dataset(args.dataset)
     _check_args(args, ds)
     preset = ds.preset.replace(topk=args.topk, image_size=args.image_size, qt_size=args.qt_size, ransac=args.ransac,
-                               n_matches=args.n_matches, n_features=args.n_features, pin_below=args.pin_below)
+                               n_matches=args.n_matches, n_features=args.n_features, pin_below=args.pin_below,
+                               match_thr=args.match_thr)
     cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
     pin = load_pin(args.weights, args.matcher) if args.method in USES_PIN else None
-    matcher = make_matcher(args.matcher, preset.image_size, preset.n_matches, preset.n_features, args.matcher_weights)
+    matcher = preset.matcher(args.matcher, args.matcher_weights)
     evset = ds.load(args.scene, preset, cache, **{o: getattr(args, o) for o in ds.options if getattr(args, o)
                                                    is not None})
     if not evset.queries:

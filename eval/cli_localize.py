@@ -35,11 +35,16 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub) -> None:
+    from deviloc_jax.localize import LocalizeConfig
+    from deviloc_jax.pnp import PnPOptions
+
+    d = LocalizeConfig()              # the pipeline's defaults, the ones `evaluate`'s presets start from
     p = sub.add_parser(
         "localize", help="localize query images against a COLMAP map -> results file",
         description="For each query in an hloc query list (`name MODEL W H params`), match it to its "
                     "references from --pairs, lift the matches to 2D-3D (--method) "
-                    "and solve PnP. Writes `name qw qx qy qz tx ty tz` (world-to-camera) to --out.",
+                    "and solve PnP. Writes `name qw qx qy qz tx ty tz` (world-to-camera) to --out. "
+                    "Runs as `evaluate` does, on an evaluation set without ground truth.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--map", required=True, help="COLMAP model folder (bin or txt) or a SceneMap .npz")
     p.add_argument("--images", required=True, help="folder of the map images")
@@ -47,28 +52,32 @@ def register(sub) -> None:
     p.add_argument("--query-images", help="folder of the query images (default: --images)")
     p.add_argument("--pairs", help="hloc pairs file: `query reference` per line, best first (default: "
                                    "global-descriptor retrieval from the matcher's dense features)")
-    p.add_argument("--out", required=True, help="results file")
-    p.add_argument("--topk", type=positive_int, default=10)
-    p.add_argument("--image-size", type=positive_int, default=1024, help="matcher long side (px)")
-    p.add_argument("--n-matches", type=positive_int, default=2048, help="matches kept per pair")
+    p.add_argument("--out", required=True, help="results file (its run log goes to OUT_logs/, pictures to "
+                                                "OUT_pictures/)")
+    p.add_argument("--topk", type=positive_int, default=d.topk, help="references per query")
+    p.add_argument("--image-size", type=positive_int, help="matcher long side in px (default: the matcher's, "
+                                                           "XFeat* 1024, TopicFM 640)")
+    p.add_argument("--n-matches", type=positive_int, help="matches kept per pair (default: the matcher's, 2048)")
     p.add_argument("--n-features", type=positive_int, help="XFeat* features per image (default 4000)")
-    p.add_argument("--qt-size", type=positive_float, default=4.0)
-    p.add_argument("--ransac", type=positive_float, default=12.0, help="PnP-RANSAC inlier threshold (px)")
-    p.add_argument("--conf-thr", type=unit_interval, default=0.1)
-    p.add_argument("--max-obs", type=positive_int, default=8192)
+    p.add_argument("--qt-size", type=positive_float, default=d.qt_size, help="observed snap / CPA cell (px)")
+    p.add_argument("--ransac", type=positive_float, default=PnPOptions.ransac, help="PnP-RANSAC inlier threshold (px)")
+    p.add_argument("--conf-thr", type=unit_interval, default=d.conf_thr, help="PIN confidence threshold")
+    p.add_argument("--max-obs", type=positive_int, default=d.max_obs, help="observed points per reference")
+    p.add_argument("--min-obs", type=nonnegative_int, default=d.min_obs,
+                   help="references observing this many points or fewer are skipped")
     add_run_arguments(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from deviloc_jax.datasets.evalset import Preset, queries_from_pairs, read_query_list
+    from deviloc_jax.datasets.evalset import EvalSet, Preset, queries_from_pairs, read_query_list
     from deviloc_jax.errors import UsageError
     from deviloc_jax.io import default_cache_dir
-    from deviloc_jax.localize import Localizer, localize_and_merge
     from deviloc_jax.maps import SceneMap
-    from deviloc_jax.matchers import make_matcher
     from deviloc_jax.retrieval import read_pairs
     from deviloc_jax.weights import load_pin
+
+    from .runner import run_evaluation
 
     for flag in ("map", "images", "queries", "pairs", "weights", "matcher_weights", "query_images"):
         path = getattr(args, flag)
@@ -80,7 +89,7 @@ def run(args) -> int:
     if not cams:
         raise UsageError(f"--queries {args.queries}: the query list is empty")
     pairs = read_pairs(args.pairs) if args.pairs else None
-    pin = load_pin(args.weights, args.matcher) if args.method in USES_PIN else (None, None)
+    pin = load_pin(args.weights, args.matcher) if args.method in USES_PIN else None
     m = Path(args.map)
     smap = SceneMap.load(m) if m.suffix == ".npz" else SceneMap.from_colmap(m, args.images)
     smap.image_dir = Path(args.images)
@@ -88,40 +97,19 @@ def run(args) -> int:
         smap = smap.thinned(args.map_fraction, args.map_seed)
     qdir = Path(args.query_images or args.images)
     preset = Preset(image_size=args.image_size, qt_size=args.qt_size, topk=args.topk, ransac=args.ransac,
-                    conf_thr=args.conf_thr, max_obs=args.max_obs, min_obs=10, n_matches=args.n_matches,
+                    conf_thr=args.conf_thr, max_obs=args.max_obs, min_obs=args.min_obs, n_matches=args.n_matches,
                     n_features=args.n_features, pin_below=args.pin_below)
-    matcher = make_matcher(args.matcher, preset.image_size, preset.n_matches, preset.n_features, args.matcher_weights)
+    matcher = preset.matcher(args.matcher, args.matcher_weights)
     if pairs is None:
         from deviloc_jax.retrieval import pairs_from_matcher
 
         pairs = pairs_from_matcher(matcher, {n: qdir / n for n in cams}, {n: smap.image_path(n) for n in smap.names},
                                    args.topk)
-    queries = queries_from_pairs(cams, pairs, qdir)
-    cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
-    loc = Localizer(smap, matcher, preset.localize_config(args.method, args.covis_clustering), *pin, cache_dir=cache)
+    evset = EvalSet("localize", m.name, smap, queries_from_pairs(cams, pairs, qdir))
     out = Path(args.out)
-    pictures = out.with_name(out.stem + "_pictures")   # --pictures draws here
-    drawn = []
-
-    def draw(res):
-        if len(drawn) < args.pictures and res.pts2d is not None:
-            from deviloc_jax.io import read_rgb
-            from deviloc_jax.viz import plot_query_matches
-
-            q = next(q for q in queries if q.name == res.name)
-            plot_query_matches(read_rgb(q.image_path), res.pts2d, res.conf, res.inliers,
-                               pictures / f"{Path(res.name).stem}_2d3d.png", title=res.name)
-            drawn.append(res.name)
-
-    records = localize_and_merge(loc, queries, out.with_name(out.stem + "_logs"), out, shard=args.shard,
-                                 progress=not args.no_progress, restart=args.overwrite, on_result=draw)
-    if records is not None and args.pictures:
-        import numpy as np
-
-        from deviloc_jax.viz import plot_map_and_queries
-
-        located = {n: np.array(r["T"]) for n, r in records.items() if r["T"] is not None}
-        plot_map_and_queries(smap.poses, located, smap.points3d, pictures / "camera_positions.png",
-                             title=f"{len(located)}/{len(records)} queries localized ({args.method})")
-        print(f"pictures in {pictures}")
+    run_evaluation(evset, method=args.method, matcher=matcher, matcher_name=args.matcher, preset=preset,
+                   out_dir=out.with_name(out.stem + "_logs"), pin=pin, shard=args.shard,
+                   cache_dir=Path(args.cache_dir) if args.cache_dir else default_cache_dir(),
+                   covis_clustering=args.covis_clustering, pictures=args.pictures, progress=not args.no_progress,
+                   restart=args.overwrite, results_path=out, pictures_dir=out.with_name(out.stem + "_pictures"))
     return 0

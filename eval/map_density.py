@@ -47,7 +47,6 @@ def run(args) -> int:
     from deviloc_jax.errors import UsageError
     from deviloc_jax.io import atomic_write_text, default_cache_dir
     from deviloc_jax.lifting import METHODS, USES_PIN
-    from deviloc_jax.matchers import make_matcher
     from deviloc_jax.weights import load_pin
 
     from .runner import run_evaluation
@@ -63,7 +62,7 @@ def run(args) -> int:
     preset = ds.preset.replace(topk=args.topk)
     cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
     pin = load_pin(args.weights) if any(m in USES_PIN for m in methods) else None
-    matcher = make_matcher("xfeat", preset.image_size, preset.n_matches, preset.n_features)
+    matcher = preset.matcher("xfeat")
     out = Path(args.out)
     rows = []
     for scene in args.scene:

@@ -24,16 +24,21 @@ def _diag_name(query: str) -> str:
 
 def run_evaluation(evset, *, method: str, matcher, matcher_name: str, preset: Preset, out_dir,
                    pin=None, shard=(1, 1), cache_dir=None, covis_clustering: bool = False,
-                   json_path=None, pictures: int = 0, progress: bool = True, restart: bool = False) -> dict | None:
+                   json_path=None, pictures: int = 0, progress: bool = True, restart: bool = False,
+                   results_path=None, pictures_dir=None) -> dict | None:
     """Localizes this shard's queries; when every shard is done, merges them into
-    out_dir/results.txt (+ metrics JSON and a table when ground truth exists).
+    out_dir/results.txt (+ metrics JSON and a table when ground truth exists). `localize` runs
+    here too, on an EvalSet without ground truth.
 
     pin: (params, PINConfig) for the methods with PIN. pictures: draw the first n queries'
     2D-3D matches and, with ground truth, the camera-position plot. restart: start over in
-    an out_dir that holds a run with other settings (see `localize.run_queries`).
+    an out_dir that holds a run with other settings (see `localize.run_queries`). results_path,
+    pictures_dir: where the results file and pictures go (default out_dir/results.txt, out_dir/pictures).
     Returns the metrics report (None while other shards are unfinished or without ground truth).
     """
     out = Path(out_dir)
+    results_path = Path(results_path) if results_path else out / "results.txt"
+    pictures_dir = Path(pictures_dir) if pictures_dir else out / "pictures"
     params, pin_cfg = pin if pin is not None else (None, None)
     loc = Localizer(evset.smap, matcher, preset.localize_config(method, covis_clustering), params, pin_cfg,
                     cache_dir=cache_dir)
@@ -52,15 +57,22 @@ def run_evaluation(evset, *, method: str, matcher, matcher_name: str, preset: Pr
             from deviloc_jax.viz import plot_query_matches
 
             plot_query_matches(read_rgb(q.image_path), res.pts2d, res.conf, res.inliers,
-                               out / "pictures" / f"{Path(res.name).stem}_2d3d.png", title=res.name)
+                               pictures_dir / f"{Path(res.name).stem}_2d3d.png", title=res.name)
             drawn.append(res.name)
 
-    records = localize_and_merge(loc, evset.queries, out, out / "results.txt", shard=shard, progress=progress,
+    records = localize_and_merge(loc, evset.queries, out, results_path, shard=shard, progress=progress,
                                  on_result=on_result, restart=restart, result_names=evset.result_names)
     if records is None:
         return None
     if not evset.gt:
-        print(f"no ground truth here: submit {out / 'results.txt'} to the benchmark")
+        if pictures:                      # without ground truth: the map's cameras and the localized queries
+            from deviloc_jax.viz import plot_map_and_queries
+
+            located = {n: np.array(r["T"]) for n, r in records.items() if r["T"] is not None}
+            plot_map_and_queries(evset.smap.poses, located, evset.smap.points3d, pictures_dir / "camera_positions.png",
+                                 title=f"{len(located)}/{len(records)} queries localized ({method})")
+            print(f"pictures in {pictures_dir}")
+        print(f"no ground truth here: the poses are in {results_path} (for a benchmark: submit that file)")
         return None
     poses = {n: np.array(r["T"]) for n, r in records.items() if r["T"] is not None}
     errs, _ = evaluate(poses, evset.gt, [q.name for q in evset.queries])
@@ -69,7 +81,7 @@ def run_evaluation(evset, *, method: str, matcher, matcher_name: str, preset: Pr
                   "counts": r.get("counts", {})}
                  for n, r in records.items()]
     report = build_report(dataset=evset.dataset, scene=evset.scene, method=method, matcher=matcher_name,
-                          topk=preset.topk, per_query=per_query)
+                          topk=loc.cfg.topk, per_query=per_query)
     report["stage_seconds"] = stage_seconds(records.values())
     files = [diag / _diag_name(n) for n in records]
     if all(f.is_file() for f in files):
@@ -79,7 +91,7 @@ def run_evaluation(evset, *, method: str, matcher, matcher_name: str, preset: Pr
     if pictures:
         from deviloc_jax.viz import plot_camera_positions
 
-        plot_camera_positions(evset.gt, poses, out / "pictures" / "camera_positions.png",
+        plot_camera_positions(evset.gt, poses, pictures_dir / "camera_positions.png",
                               title=f"{evset.dataset}/{evset.scene} {method} {matcher_name}")
     print(format_table([report]))
     print("seconds per query by stage: " + ", ".join(f"{k} {v:.2f}" for k, v in report["stage_seconds"].items()))

@@ -87,3 +87,23 @@ def test_loaders_match_the_original(datasets, cache):
         assert QUANTITIES | {"query image pixels", "reference image pixels"} <= original, layout
         assert any(c.quantity.startswith("selection above max_obs") for c in checks), layout
         assert all(c.passed for c in checks), [c for c in checks if not c.passed]
+    presets = results["presets vs original"]
+    assert len(presets) == 3 * len(LAYOUTS) and all(c.passed for c in presets), [c for c in presets if not c.passed]
+
+
+@pytest.mark.skipif(not os.environ.get("DEVILOC_UPSTREAM"), reason="set DEVILOC_UPSTREAM to a DeViLoc checkout "
+                    "(and install torch, yacs) to compare the presets with the original's configs")
+def test_a_preset_off_the_original_config_fails(monkeypatch):
+    """Aachen's CPA cell was 4 px (configs/aachen.yml: qt_size 3), CMU's RANSAC 20 px (cmu.yml: 15)."""
+    import dataclasses
+
+    from deviloc_jax.crosscheck import loaders
+    from deviloc_jax.datasets import aachen, cmu
+
+    pytest.importorskip("torch")
+    loaders.import_upstream_datasets(os.environ["DEVILOC_UPSTREAM"], os.environ.get("DEVILOC_TOPICFM"))
+    monkeypatch.setattr(aachen, "EVAL", dataclasses.replace(aachen.EVAL, preset=aachen.EVAL.preset.replace(qt_size=4)))
+    monkeypatch.setattr(cmu, "EVAL", dataclasses.replace(cmu.EVAL, preset=cmu.EVAL.preset.replace(ransac=20.0)))
+    bad = [c for c in loaders.preset_checks(os.environ["DEVILOC_UPSTREAM"]) if not c.passed]
+    assert [(c.fixture, c.note) for c in bad] == [("presets vs original aachen", "qt_size 4 != 3"),
+                                                  ("presets vs original cmu", "ransac 20.0 != 15")]

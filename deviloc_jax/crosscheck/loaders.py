@@ -27,6 +27,7 @@ float64 xy - 0.5 to float32, the original COLMAP's xy: within one float32 roundi
 """
 from __future__ import annotations
 
+import dataclasses
 import types
 from collections import Counter
 from dataclasses import dataclass, field
@@ -325,6 +326,54 @@ def selection_checks(fixture: str, got: dict[str, Loaded], want: dict[str, Loade
     return list(w.rows.values())
 
 
+# ------------------------------------------------------------------ the settings
+# layout -> the original's config file (configs/NAME.yml, over deviloc/default_config.py)
+UPSTREAM_CONFIG = {"cambridge": "cambridge", "7scenes": "se7scenes", "aachen": "aachen", "robotcar": "robotcar",
+                   "cmu": "cmu"}
+
+
+def preset_checks(upstream_dir) -> list[Check]:
+    """Each layout's preset against the original's config as its evaluate.py assembles it
+    (get_cfg_defaults, then configs/NAME.yml): top-k, image size, n_pts, qt_size, conf_thr,
+    ransac_thr, TopicFM's coarse threshold, and UPSTREAM_TEST (what the dataset classes are given
+    here) against the file. Exact. n_matches is the XFeat*-sized preset's (2048) where the file
+    asks TopicFM for 5000: reported, not failed (`evaluate --matcher topicfm --n-matches 5000`)."""
+    from yacs.config import CfgNode
+
+    from deviloc_jax.datasets.evalset import eval_dataset
+
+    up = Path(upstream_dir).resolve()
+    defaults = __import__("deviloc.default_config", fromlist=["get_cfg_defaults"]).get_cfg_defaults
+    update = __import__("deviloc.utils.misc", fromlist=["update_config"]).update_config
+    checks = []
+    for layout, name in UPSTREAM_CONFIG.items():
+        cfg = defaults()
+        with open(up / "configs" / f"{name}.yml") as f:
+            update(cfg, CfgNode().load_cfg(f))
+        # configs/cmu.yml spells its dataset section `ddataset` (the original's evaluate.py would
+        # not find its test settings): read as meant
+        data = cfg.dataset if "test" in cfg.dataset else cfg.get("ddataset", cfg.dataset)
+        test, model, pre = data.test, cfg.model, eval_dataset(layout).preset
+        want = {"topk": test.topk_retrieval, "image_size": test.img_size, "min_obs": test.n_pts[0],
+                "max_obs": test.n_pts[1], "qt_size": model.qt_size, "conf_thr": model.conf_thr,
+                "ransac": cfg.trainer.ransac_thr, "match_thr": model.matcher.topicfm.match_coarse.thr}
+        loc = pre.localize_config("deviloc")
+        got = {"topk": loc.topk, "image_size": pre.image_size, "min_obs": loc.min_obs, "max_obs": loc.max_obs,
+               "qt_size": loc.qt_size, "conf_thr": loc.conf_thr, "ransac": loc.pnp.ransac, "match_thr": pre.match_thr}
+        c = _same(got, want, "" if got == want else
+                  "; ".join(f"{k} {got[k]} != {want[k]}" for k in want if got[k] != want[k]))
+        checks.append(dataclasses.replace(c, fixture=f"presets vs original {layout}",
+                                          quantity=f"preset = configs/{name}.yml"))
+        ours = {"topk_retrieval": test.topk_retrieval, "img_size": test.img_size, "n_pts": tuple(test.n_pts)}
+        c = _same(UPSTREAM_TEST[layout], ours)
+        checks.append(dataclasses.replace(c, fixture=f"presets vs original {layout}",
+                                          quantity="UPSTREAM_TEST = the file"))
+        n, ours = model.matcher.n_matches, pre.n_matches or 2048       # 2048: both matchers' config default
+        checks.append(Check(f"presets vs original {layout}", "n_matches (reported)", abs(ours - n), 0.0,
+                            0, 0, True, f"preset {ours}, TopicFM in the original {n}"))
+    return checks
+
+
 # ------------------------------------------------------------------ the command
 def run_loaders(datasets, cache_dir, upstream_dir=None, topicfm_dir=None, layouts=LAYOUTS,
                 selection_max_obs: int = 40) -> dict[str, list[Check]]:
@@ -345,5 +394,7 @@ def run_loaders(datasets, cache_dir, upstream_dir=None, topicfm_dir=None, layout
             low_u = upstream_records(scene, classes, max_obs=selection_max_obs, images=False)
             checks += selection_checks(fx + " vs original", low_g, low_u, got, selection_max_obs)
         results[fx] = checks
+    if classes is not None:
+        results["presets vs original"] = preset_checks(upstream_dir)
     return results
 

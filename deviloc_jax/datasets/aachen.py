@@ -45,7 +45,8 @@ def _load(scene, preset, cache_dir, sfm=None, pairs=None):
 
 
 EVAL = EvalDataset(
-    "aachen", Preset(image_size=864, qt_size=4, topk=50, ransac=15.0, conf_thr=0.5, max_obs=8000), _load,
+    "aachen", Preset(image_size=864, qt_size=3, topk=50, ransac=15.0, conf_thr=0.5, max_obs=8000,
+                     match_thr=0.25), _load,
     options={"sfm": "the 3D model (default ROOT/3D-models/aachen_v_1_0)",
              "pairs": "hloc pairs file (default ROOT/pairs/pairs-query-netvlad50.txt)"},
     about="Aachen Day-Night (no ground truth: submit the results file)")

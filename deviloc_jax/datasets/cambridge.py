@@ -96,7 +96,7 @@ def _load(scene, preset, cache_dir, sfm=None, pairs=None, query_model=None):
 
 
 EVAL = EvalDataset(
-    "cambridge", Preset(image_size=864, qt_size=4, topk=20, ransac=20.0, max_obs=10000), _load,
+    "cambridge", Preset(image_size=864, qt_size=4, topk=20, ransac=20.0, max_obs=10000, match_thr=0.25), _load,
     options={"sfm": "the scene's model_train", "pairs": "hloc pairs file (default: pose-based)",
              "query_model": "a model holding the test images (empty_all), for their intrinsics"},
     required=("sfm",), about="one Cambridge Landmarks scene (hloc layout)")

@@ -42,6 +42,6 @@ def _load(scene, preset, cache_dir, slice=None):
     return load_eval(scene, slice)
 
 
-EVAL = EvalDataset("cmu", Preset(image_size=864, qt_size=4, topk=10, ransac=20.0, max_obs=10000), _load,
+EVAL = EvalDataset("cmu", Preset(image_size=864, qt_size=4, topk=10, ransac=15.0, max_obs=10000, match_thr=0.25), _load,
                    options={"slice": "the slice number"}, required=("slice",),
                    about="Extended CMU-Seasons, one slice (no ground truth: submit the results file)")

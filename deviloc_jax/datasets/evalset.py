@@ -23,27 +23,31 @@ from . import Query
 
 @dataclass(frozen=True)
 class Preset:
-    """A dataset's evaluation protocol (the paper's supplementary and the upstream configs).
+    """A dataset's evaluation protocol (the paper's supplementary and the upstream configs): the
+    settings it fixes, None for the pipeline's own default (each setting has one default, where
+    it is used: `localize.LocalizeConfig`, `pnp.PnPOptions`, the matcher's config). `localize`
+    runs on `Preset()`, the defaults.
 
-    image_size: long side the matcher works at (None: the matcher's own default).
-    qt_size: observed-assignment radius / CPA cell (px). topk: references per query.
-    ransac: PnP-RANSAC inlier threshold (px). conf_thr: PIN confidence threshold.
-    max_obs / min_obs: observed points per reference (upstream n_pts = (min, max)).
-    n_matches: matches kept per pair; n_features: XFeat* features per image (None: 4000).
-    pin_below: "deviloc" runs PIN only below this many observed + triangulated matches (None:
-      LocalizeConfig's default).
+    image_size: long side the matcher works at (matcher's config). qt_size: observed-assignment
+    radius / CPA cell (px). topk: references per query. ransac: PnP-RANSAC inlier threshold (px).
+    conf_thr: PIN confidence threshold. max_obs / min_obs: observed points per reference
+    (upstream n_pts = (min, max)). n_matches: matches kept per pair; n_features: XFeat*
+    features per image. pin_below: "deviloc" runs PIN only below this many observed +
+    triangulated matches. match_thr: TopicFM's coarse-matching threshold (upstream
+    match_coarse.thr); XFeat* has none.
     """
 
-    image_size: int | None
-    qt_size: float
-    topk: int
-    ransac: float
-    conf_thr: float = 0.1
-    max_obs: int = 8192
-    min_obs: int = 50
-    n_matches: int = 2048
+    image_size: int | None = None
+    qt_size: float | None = None
+    topk: int | None = None
+    ransac: float | None = None
+    conf_thr: float | None = None
+    max_obs: int | None = None
+    min_obs: int | None = None
+    n_matches: int | None = None
     n_features: int | None = None
     pin_below: int | None = None
+    match_thr: float | None = None
 
     def replace(self, **overrides) -> "Preset":
         """The preset with the non-None overrides applied."""
@@ -54,10 +58,17 @@ class Preset:
         from ..localize import LocalizeConfig
         from ..pnp import PnPOptions
 
-        return LocalizeConfig(method=method, topk=self.topk, qt_size=self.qt_size, conf_thr=self.conf_thr,
-                              max_obs=self.max_obs, min_obs=self.min_obs, covis_clustering=covis_clustering,
-                              pnp=PnPOptions(ransac=self.ransac),
-                              pin_below=LocalizeConfig.pin_below if self.pin_below is None else self.pin_below)
+        given = {k: getattr(self, k) for k in ("topk", "qt_size", "conf_thr", "max_obs", "min_obs", "pin_below")
+                 if getattr(self, k) is not None}
+        return LocalizeConfig(method=method, covis_clustering=covis_clustering,
+                              pnp=PnPOptions() if self.ransac is None else PnPOptions(ransac=self.ransac), **given)
+
+    def matcher(self, name: str, weights: str | None = None):
+        """The matcher `name` at this protocol's image size, matches and features
+        (`matchers.make_matcher`; weights: TopicFM's checkpoint)."""
+        from ..matchers import make_matcher
+
+        return make_matcher(name, self.image_size, self.n_matches, self.n_features, weights, self.match_thr)
 
 
 @dataclass(frozen=True)

@@ -102,5 +102,6 @@ def _load(scene, preset, cache_dir, pairs=None):
 
 
 EVAL = EvalDataset(
-    "robotcar", Preset(image_size=864, qt_size=4, topk=20, ransac=15.0, conf_thr=0.5, max_obs=10000), _load,
+    "robotcar", Preset(image_size=864, qt_size=4, topk=20, ransac=15.0, conf_thr=0.5, max_obs=10000,
+                       match_thr=0.25), _load,
     options={"pairs": "hloc pairs file"}, about="RobotCar Seasons (no ground truth: submit the results file)")

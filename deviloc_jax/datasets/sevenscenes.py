@@ -103,7 +103,7 @@ def _load(scene, preset, cache_dir, sfm=None, pairs=None):
 
 
 EVAL = EvalDataset(
-    "7scenes", Preset(image_size=640, qt_size=2, topk=10, ransac=20.0, max_obs=5000), _load,
+    "7scenes", Preset(image_size=640, qt_size=2, topk=10, ransac=20.0, max_obs=5000, match_thr=0.3), _load,
     options={"sfm": "hloc 7scenes_sfm_triangulated/SCENE/triangulated model (default: a SIFT map of the "
                     "training frames)", "pairs": "hloc pairs file (default: pose-based)"},
     about="one 7-Scenes scene: map from the training sequences, the test sequences are queries")
