@@ -18,45 +18,40 @@ import numpy as np
 from ..cameras import Camera
 from ..errors import MapError
 from ..maps import SceneMap
-
-
-@dataclass
-class Query:
-    """name: result-file name; image_path; camera (COLMAP params); refs: ranked map names."""
-
-    name: str
-    image_path: Path
-    camera: Camera
-    refs: list[str]
+from . import Query
 
 
 @dataclass(frozen=True)
 class Preset:
-    """A dataset's evaluation protocol (the paper's supplementary and the upstream configs).
+    """A dataset's evaluation protocol (the paper's supplementary and the upstream configs): the
+    settings it fixes, None for the pipeline's own default (each setting has one default, where
+    it is used: `localize.LocalizeConfig`, `pnp.PnPOptions`, the matcher's config). `localize`
+    runs on `Preset()`, the defaults.
 
-    image_size: long side the matcher works at (None: the matcher's own default).
-    qt_size: observed-assignment radius / CPA cell (px). topk: references per query.
-    ransac: PnP-RANSAC inlier threshold (px). conf_thr: PIN confidence threshold.
-    max_obs / min_obs: observed points per reference (upstream n_pts = (min, max)).
-    n_matches: matches kept per pair; n_features: XFeat* features per image (None: 4000).
-    pin_below: "deviloc" runs PIN only below this many observed + triangulated matches (None:
-      LocalizeConfig's default).
-    subpixel: refine the matches' query keypoints (LocalizeConfig.subpixel's default settings)
-      for every method but "baseline": its snap onto map points discards the query keypoint's
-      precision and would only lose the dropped matches.
+    image_size: long side the matcher works at (matcher's config). qt_size: observed-assignment
+    radius / CPA cell (px). topk: references per query. ransac: PnP-RANSAC inlier threshold (px).
+    conf_thr: PIN confidence threshold. max_obs / min_obs: observed points per reference
+    (upstream n_pts = (min, max)). n_matches: matches kept per pair; n_features: XFeat*
+    features per image. pin_below: "deviloc" runs PIN only below this many observed +
+    triangulated matches. match_thr: TopicFM's coarse-matching threshold (upstream
+    match_coarse.thr); XFeat* has none. subpixel: False turns off the refinement of the
+    matches' query keypoints (`LocalizeConfig.subpixel`); "baseline" never refines: its snap
+    onto map points discards the query keypoint's precision and would only lose the dropped
+    matches.
     """
 
-    image_size: int | None
-    qt_size: float
-    topk: int
-    ransac: float
-    conf_thr: float = 0.1
-    max_obs: int = 8192
-    min_obs: int = 50
-    n_matches: int = 2048
+    image_size: int | None = None
+    qt_size: float | None = None
+    topk: int | None = None
+    ransac: float | None = None
+    conf_thr: float | None = None
+    max_obs: int | None = None
+    min_obs: int | None = None
+    n_matches: int | None = None
     n_features: int | None = None
     pin_below: int | None = None
-    subpixel: bool = True
+    match_thr: float | None = None
+    subpixel: bool | None = None
 
     def replace(self, **overrides) -> "Preset":
         """The preset with the non-None overrides applied."""
@@ -66,13 +61,20 @@ class Preset:
         """The `localize.LocalizeConfig` of this protocol for a lifting method."""
         from ..localize import LocalizeConfig
         from ..pnp import PnPOptions
-        from ..subpixel import SubpixelConfig
 
-        return LocalizeConfig(method=method, topk=self.topk, qt_size=self.qt_size, conf_thr=self.conf_thr,
-                              max_obs=self.max_obs, min_obs=self.min_obs, covis_clustering=covis_clustering,
-                              pnp=PnPOptions(ransac=self.ransac),
-                              pin_below=LocalizeConfig.pin_below if self.pin_below is None else self.pin_below,
-                              subpixel=SubpixelConfig() if self.subpixel and method != "baseline" else None)
+        given = {k: getattr(self, k) for k in ("topk", "qt_size", "conf_thr", "max_obs", "min_obs", "pin_below")
+                 if getattr(self, k) is not None}
+        if self.subpixel is False or method == "baseline":
+            given["subpixel"] = None
+        return LocalizeConfig(method=method, covis_clustering=covis_clustering,
+                              pnp=PnPOptions() if self.ransac is None else PnPOptions(ransac=self.ransac), **given)
+
+    def matcher(self, name: str, weights: str | None = None):
+        """The matcher `name` at this protocol's image size, matches and features
+        (`matchers.make_matcher`; weights: TopicFM's checkpoint)."""
+        from ..matchers import make_matcher
+
+        return make_matcher(name, self.image_size, self.n_matches, self.n_features, weights, self.match_thr)
 
 
 @dataclass(frozen=True)
@@ -149,12 +151,12 @@ def read_name_list(path) -> list[str]:
 
 
 def queries_from_pairs(cameras: dict[str, Camera], pairs: dict[str, list[str]], image_dir: Path,
-                       names: list[str] | None = None, name_map=lambda n: n) -> list[Query]:
-    """Query objects for `names` (default: all cameras) with references from `pairs`.
-
-    name_map: query name -> key in `pairs` (e.g. adding a "query/" prefix)."""
+                       names: list[str] | None = None) -> list[Query]:
+    """Query objects for `names` (default: all cameras, in their order), each with its camera,
+    image `image_dir / name` and ranked references `pairs[name]`; MapError naming the queries
+    that have no pairs."""
     names = list(cameras) if names is None else names
-    missing = [n for n in names if name_map(n) not in pairs]
+    missing = [n for n in names if n not in pairs]
     if missing:
         raise MapError(f"{len(missing)} queries have no pairs, e.g. {missing[:3]}")
-    return [Query(n, Path(image_dir) / n, cameras[n], pairs[name_map(n)]) for n in names]
+    return [Query(n, Path(image_dir) / n, cameras[n], pairs[n]) for n in names]
