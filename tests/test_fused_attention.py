@@ -1,4 +1,7 @@
-"""The fused C++ CPU attention kernel against XLA's attention: values, masks, NaN, gradients, vmap, PIN."""
+"""The fused C++ CPU attention kernel against XLA's attention: values, masks, NaN, gradients, vmap, PIN.
+
+Every test that runs the kernel runs once per instruction set of `fused_attention.ISAS` that
+this CPU has (DEVILOC_FUSED_ATTENTION picks it); the others skip and say which flags are missing."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,11 +12,21 @@ from deviloc_jax.models.attention import multihead_attention
 from deviloc_jax.models.pin import PIN, PINConfig, init_params
 
 
-@pytest.fixture(scope="module")
-def kernel():
-    reason = fused_attention.unavailable_reason()
-    if reason is not None:
-        pytest.skip(f"fused attention kernel unavailable: {reason}")
+@pytest.fixture(scope="module", params=list(fused_attention.ISAS))
+def kernel(request):
+    """The kernel built for one instruction set, chosen through DEVILOC_FUSED_ATTENTION. Skips where
+    the CPU lacks it or there is no compiler; a build failure fails."""
+    isa = request.param
+    if isa not in fused_attention.cpu_isas():
+        pytest.skip(f"this CPU cannot run the {isa} kernel (needs {', '.join(fused_attention.ISAS[isa][1])})")
+    if fused_attention._compiler() is None:
+        pytest.skip("no C++ compiler")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("DEVILOC_FUSED_ATTENTION", isa)
+        fused_attention.unavailable_reason.cache_clear()
+        assert fused_attention.chosen_isa() == isa and fused_attention.unavailable_reason() is None
+        yield isa
+    fused_attention.unavailable_reason.cache_clear()
 
 
 def _inputs(rng, nq, nk, nhead, d, masked=0.2):
@@ -97,7 +110,7 @@ def test_pin_runs_the_kernel_on_cpu_and_matches_xla(kernel):
     fns = {impl: jax.jit(lambda p, *a, impl=impl: PIN(cfg, attention_impl=impl).apply({"params": p}, *a))
            for impl in ("auto", "xla")}
     hlo = {impl: f.lower(params, *args).as_text() for impl, f in fns.items()}
-    assert "deviloc_attention_d32" in hlo["auto"] and "deviloc_attention_d64" in hlo["auto"]
+    assert f"deviloc_attention_{kernel}_d32" in hlo["auto"] and f"deviloc_attention_{kernel}_d64" in hlo["auto"]
     assert "deviloc_attention" not in hlo["xla"]
     (p_auto, c_auto), (p_xla, c_xla) = fns["auto"](params, *args), fns["xla"](params, *args)
     np.testing.assert_allclose(p_auto, p_xla, atol=1e-4, rtol=1e-5)
@@ -131,9 +144,45 @@ def test_unavailable_kernel_falls_back_or_names_the_reason(monkeypatch, tmp_path
         multihead_attention(qv, kvv, kv_valid, 2, impl="triton")
 
 
+def test_the_best_instruction_set_runs_unless_one_is_named(monkeypatch):
+    """AVX-512 before AVX2 by the CPU's flags; DEVILOC_FUSED_ATTENTION names one, turns the kernel off,
+    or is refused; a named set the CPU lacks is reported, not built."""
+    monkeypatch.setattr(fused_attention.platform, "system", lambda: "Linux")
+    monkeypatch.setattr(fused_attention.platform, "machine", lambda: "x86_64")
+    cases = [({"avx512f", "avx512dq", "avx2", "fma"}, "1", ["avx512", "avx2"], "avx512"),
+             ({"avx512f", "avx512dq", "avx2", "fma"}, "avx2", ["avx512", "avx2"], "avx2"),
+             ({"avx2", "fma"}, "1", ["avx2"], "avx2"),
+             ({"avx2", "fma"}, "avx512", ["avx2"], "avx512"),
+             ({"avx2", "fma", "avx512f"}, "1", ["avx2"], "avx2"),        # AVX-512 without DQ
+             ({"avx2"}, "1", [], None),                                  # AVX2 without FMA
+             ({"avx512f", "avx512dq", "avx2", "fma"}, "0", ["avx512", "avx2"], None)]
+    try:
+        for flags, setting, runnable, chosen in cases:
+            monkeypatch.setattr(fused_attention, "_cpu_flags", lambda flags=flags: flags)
+            monkeypatch.setenv("DEVILOC_FUSED_ATTENTION", setting)
+            fused_attention.unavailable_reason.cache_clear()
+            assert (fused_attention.cpu_isas(), fused_attention.chosen_isa()) == (runnable, chosen), (flags, setting)
+            if chosen == "avx512" and "avx512" not in runnable:
+                assert fused_attention.unavailable_reason() == "this CPU lacks avx512f, avx512dq (avx512)"
+            elif chosen is None:
+                assert fused_attention.unavailable_reason() == (
+                    "disabled by DEVILOC_FUSED_ATTENTION=0" if setting == "0" else
+                    "this CPU has none of avx512 (avx512f, avx512dq, fma); avx2 (avx2, fma)")
+        monkeypatch.setenv("DEVILOC_FUSED_ATTENTION", "avx3")
+        with pytest.raises(ValueError, match="DEVILOC_FUSED_ATTENTION='avx3'.*avx512, avx2"):
+            fused_attention.chosen_isa()
+        monkeypatch.setattr(fused_attention.platform, "machine", lambda: "aarch64")
+        monkeypatch.setenv("DEVILOC_FUSED_ATTENTION", "1")
+        fused_attention.unavailable_reason.cache_clear()
+        assert fused_attention.cpu_isas() == []
+        assert fused_attention.unavailable_reason() == "needs x86-64 Linux, this is Linux aarch64"
+    finally:
+        fused_attention.unavailable_reason.cache_clear()
+
+
 def test_build_compiles_once_and_leaves_no_temporary_files(kernel, tmp_path):
     cxx = fused_attention._compiler()
-    lib = fused_attention.build(tmp_path / "kernels", cxx)
+    lib = fused_attention.build(tmp_path / "kernels", cxx, kernel)
     mtime = lib.stat().st_mtime_ns
-    assert fused_attention.build(tmp_path / "kernels", cxx) == lib and lib.stat().st_mtime_ns == mtime
-    assert [p.name for p in (tmp_path / "kernels").iterdir()] == [lib.name]
+    assert fused_attention.build(tmp_path / "kernels", cxx, kernel) == lib and lib.stat().st_mtime_ns == mtime
+    assert [p.name for p in (tmp_path / "kernels").iterdir()] == [lib.name] and kernel in lib.name

@@ -2,7 +2,7 @@
 (`models.fused_attention`), and the dispatch between them (`multihead_attention`).
 
 Both give the same results to float32 rounding; the kernel is faster on x86-64 CPUs with
-AVX-512 and is taken by default there (docs/benchmarks.md).
+AVX-512 or AVX2 + FMA and is taken by default there (docs/benchmarks.md).
 """
 from __future__ import annotations
 
