@@ -277,3 +277,17 @@ def test_gelu_is_the_exact_erf_gelu():
     x = jnp.linspace(-8.0, 8.0, 4001, dtype=jnp.float32)
     np.testing.assert_allclose(gelu(x), jax.nn.gelu(x, approximate=False), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(gelu(jnp.array([-1.0, 0.0, 1.0])), [-0.15865525, 0.0, 0.84134475], rtol=1e-6)
+
+
+@pytest.mark.parametrize("barrier", [True, False])
+def test_depth_prior_takes_the_k_nearest_from_xla_topk_not_a_full_sort(monkeypatch, barrier):
+    """The depth prior's k nearest observed points come from XLA:CPU's TopK kernel: a sort of all
+    [Nk, No] distances was ~10x slower at 4096 x 1024 (docs/benchmarks.md). Without the
+    optimization barrier of `_nearest_depth_prior` (monkeypatched away), XLA sorts."""
+    if not barrier:
+        monkeypatch.setattr(jax.lax, "optimization_barrier", lambda x: x)
+    v = _view(np.random.default_rng(3), no=48, nk=64)
+    params = init_params(SMALL_PRIOR)
+    hlo = jax.jit(lambda p, *a: PIN(SMALL_PRIOR).apply({"params": p}, *a)).lower(
+        params, *(v[k] for k in ORDER)).compile().as_text()
+    assert ("TopK" in hlo and " sort(" not in hlo) == barrier

@@ -256,7 +256,9 @@ def _nearest_depth_prior(rays, obs_cam, obs_valid, K, min_z, range_z, k: int):
     xy = obs_cam[:, :2] / jnp.where(ok, z, 1.0)[:, None]
     focal = jnp.sqrt(jnp.abs(K[0, 0] * K[1, 1]))
     d2 = jnp.sum((rays[:, None, :2] - xy[None]) ** 2, axis=-1) * focal ** 2          # [Nk, No] px^2
-    neg, idx = jax.lax.top_k(jnp.where(ok[None], -d2, -jnp.inf), k)
+    # the barrier keeps XLA:CPU's TopK kernel: without it the slices of top_k's sort fold into
+    # their users and the whole [Nk, No] sort runs (4096 x 1024: ~1 s against ~0.1 s)
+    neg, idx = jax.lax.optimization_barrier(jax.lax.top_k(jnp.where(ok[None], -d2, -jnp.inf), k))
     hit = jnp.isfinite(neg)                                                           # [Nk, k]
     zk = z[idx]
     z0 = jnp.where(hit[:, 0], zk[:, 0], min_z)
