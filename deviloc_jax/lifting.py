@@ -80,7 +80,8 @@ class ViewPoints(NamedTuple):
 
 
 def lift_view(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats,
-              obs_valid, K, T, *, qt_size: float, dist=None, softmax_shift: str = "auto") -> ViewPoints:
+              obs_valid, K, T, *, qt_size: float, dist=None, softmax_shift: str = "auto",
+              chunk: int | None = None) -> ViewPoints:
     """3D points for the reference keypoints of one view (observed assignment + PIN).
 
     pin_params: PIN params; pin_cfg: its PINConfig.
@@ -89,15 +90,48 @@ def lift_view(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, ob
     K: [3, 3]; T: [4, 4] world-to-camera; qt_size: observed-assignment radius (pixels).
     dist: optional [8] OpenCV distortion of the reference keypoints (PIN only).
     softmax_shift: PIN's (`models.attention.attention`); "max" under vmap.
+    chunk: None = PIN on all N keypoints at once. An int: PIN's observed stream once, then its
+      keypoint stream on chunks of this many keypoints one after the other (`lax.map`), a chunk
+      without a keypoint for PIN skipped (`lax.cond`: padding costs nothing where valid keypoints
+      come first). Same results; pays only outside vmap (under vmap both branches run).
     Returns ViewPoints.
     """
     valid = valid.astype(bool)
     obs_pts3d_kr, is_obs = assign_observed(kr, valid, obs_pts2d, obs_pts3d, obs_valid, qt_size)
-    pin_pts3d, pin_conf = PIN(pin_cfg, softmax_shift=softmax_shift).apply(
-        {"params": pin_params}, obs_pts3d, obs_feats, obs_valid, kr, kr_feats, valid & ~is_obs, K, T, dist)
+    pin = PIN(pin_cfg, softmax_shift=softmax_shift)
+    variables = {"params": pin_params}
+    for_pin = valid & ~is_obs
+    n = kr.shape[0]
+    if chunk is None or chunk >= n:
+        pin_pts3d, pin_conf = pin.apply(variables, obs_pts3d, obs_feats, obs_valid, kr, kr_feats, for_pin, K, T, dist)
+    else:
+        obs = pin.apply(variables, obs_pts3d, obs_feats, obs_valid, T, method=PIN.observed)
+        m = -(-n // chunk)
+
+        def split(x):
+            return jnp.pad(x, [(0, m * chunk - n)] + [(0, 0)] * (x.ndim - 1)).reshape((m, chunk) + x.shape[1:])
+
+        def one(x):
+            def run():
+                return pin.apply(variables, obs, *x, K, T, dist, method=PIN.keypoints)
+            return jax.lax.cond(jnp.any(x[2]), run, lambda: _zeros_like_output(run))
+
+        pts, conf = jax.lax.map(one, (split(kr), split(kr_feats), split(for_pin)))
+        pin_pts3d, pin_conf = pts.reshape(m * chunk, 3)[:n], conf.reshape(m * chunk)[:n]
     pts3d = jnp.where(is_obs[:, None], obs_pts3d_kr, pin_pts3d)
     conf = jnp.where(is_obs, 1.0, pin_conf)
     return ViewPoints(pts3d, conf, is_obs, valid)
+
+
+def _zeros_like_output(fn):
+    """Zeros shaped like fn()'s output (a pytree), without running it: what PIN and `lift_view` give
+    for keypoints that are all invalid."""
+    return jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(fn))
+
+
+# keypoints per PIN chunk of `lift_views`' sequential path: large enough to keep the matmuls
+# efficient, small enough that a view's padding is mostly skipped (docs/benchmarks.md)
+PIN_CHUNK = 512
 
 
 def lift_views(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats,
@@ -108,6 +142,8 @@ def lift_views(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, o
       None = "map" on the CPU backend, where it is 1.5-2.2x faster (PIN's attention blocks keep
       their size instead of growing V-fold, docs/benchmarks.md), else "vmap". Same results.
       PIN's softmax shift is "auto" with "map" and "max" with "vmap" (see `models.attention.attention`).
+      "map" also skips views without a valid keypoint and runs PIN in chunks of PIN_CHUNK keypoints,
+      skipping chunks of padding (`lift_view`'s chunk).
     """
     if view_batching is None:
         view_batching = "map" if jax.default_backend() == "cpu" else "vmap"
@@ -117,8 +153,12 @@ def lift_views(pin_params, pin_cfg: PINConfig, kr, kr_feats, valid, obs_pts2d, o
 
     def one(x):
         *arrays, d = x
-        return lift_view(pin_params, pin_cfg, *arrays, qt_size=qt_size, dist=d,
-                         softmax_shift="max" if view_batching == "vmap" else "auto")
+        if view_batching == "vmap":
+            return lift_view(pin_params, pin_cfg, *arrays, qt_size=qt_size, dist=d, softmax_shift="max")
+
+        def run():
+            return lift_view(pin_params, pin_cfg, *arrays, qt_size=qt_size, dist=d, chunk=PIN_CHUNK)
+        return jax.lax.cond(jnp.any(arrays[2]), run, lambda: _zeros_like_output(run))
 
     return jax.vmap(one)(xs) if view_batching == "vmap" else jax.lax.map(one, xs)
 

@@ -173,6 +173,43 @@ def test_lift_views_with_zero_distortion_equals_plain(params):
     assert np.abs(np.asarray(d.pts3d) - np.asarray(a.pts3d)).max() > 1e-3
 
 
+def test_lift_view_in_chunks_equals_all_at_once(params):
+    """PIN's keypoint stream in chunks (the last one padded, one of padding only, skipped) gives
+    lift_view's results on all keypoints at once."""
+    x = _views(np.random.default_rng(5))
+    v = {k: x[k][0] for k in ORDER}
+    v["valid"] = np.arange(N) < 30                  # valid first, as the localizer's buckets
+    whole = _lift1(params, CFG, *(v[k] for k in ORDER[1:]), qt_size=2.0)
+    for chunk in (16, 20):                          # 3 chunks, one without a valid keypoint; 48 = 2 x 20 + 8
+        part = jax.jit(lambda p, *a: lift_view(p, CFG, *a, qt_size=2.0, chunk=chunk))(
+            params, *(v[k] for k in ORDER[1:]))
+        for a, b in zip(part, whole):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    assert not np.asarray(whole.conf)[30:].any() and not np.asarray(whole.pts3d)[30:].any()
+    jaxpr = jax.make_jaxpr(lambda p, *a: lift_view(p, CFG, *a, qt_size=2.0, chunk=16))(
+        params, *(v[k] for k in ORDER[1:]))
+    bodies = [e.params["jaxpr"].jaxpr for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan"]
+    assert any("cond" in {e.primitive.name for e in b.eqns} for b in bodies)   # the chunk loop skips
+
+
+def test_lift_views_map_skips_views_without_keypoints_and_chunks(params, monkeypatch):
+    """"map" (chunks of PIN_CHUNK keypoints, views without a valid keypoint skipped) equals "vmap"."""
+    import deviloc_jax.lifting as lifting
+
+    x = _views(np.random.default_rng(6))
+    x["valid"] = x["valid"].copy()
+    x["valid"][1] = False                            # a padding view
+    x["valid"][0, 40:] = False
+    args = [x[k] for k in ORDER[1:]]
+    ref = jax.jit(lambda p, *a: lift_views(p, CFG, *a, qt_size=2.0, view_batching="vmap"))(params, *args)
+    monkeypatch.setattr(lifting, "PIN_CHUNK", 16)
+    out = jax.jit(lambda p, *a: lift_views(p, CFG, *a, qt_size=2.0, view_batching="map"))(params, *args)
+    for a, b in zip(out, ref):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    assert not np.asarray(out.conf)[1].any() and not np.asarray(out.pts3d)[1].any()
+    assert np.asarray(out.conf)[0, :40].all()
+
+
 # ------------------------------------------------------------ host-side observed assignment
 def test_observed_assignment_rule():
     from deviloc_jax.lifting import observed_points

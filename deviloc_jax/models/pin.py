@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -150,6 +150,24 @@ class _Head(nn.Module):
         return MLP(self.dim, 1, name="mlp2")(x)[:, 0]
 
 
+class ObservedState(NamedTuple):
+    """What PIN's keypoint stream needs of one view's observed points (`PIN.observed`); a pytree.
+
+    obs_cam: [No, 3] observed points, camera frame; obs_valid: [No] bool; min_z, range_z: []
+    the depth normalisation (min and max - min + 1e-8 over valid points; 0 and 1 + 1e-8 without);
+    any_obs: [] bool; opts3d: [No, dim_point] keys of the propagation layers; ofeats: n_infer_layers
+    x [No, dim_model], the keys of each keypoint cross-attention layer.
+    """
+
+    obs_cam: Any
+    obs_valid: Any
+    min_z: Any
+    range_z: Any
+    any_obs: Any
+    opts3d: Any
+    ofeats: tuple
+
+
 class PIN(nn.Module):
     """Point Inference Network of DeViLoc (upstream `Pts3DInfer`), one reference view.
 
@@ -166,6 +184,9 @@ class PIN(nn.Module):
     Returns:
       kpts3d: [Nk, 3] predicted 3D points, world frame (0 where invalid).
       conf: [Nk] confidence in (0, 1) (0 where invalid or no valid observed point).
+    The observed points never attend to keypoints, so the two streams run apart too:
+    `apply(..., method=PIN.observed)` once per view, then `method=PIN.keypoints` on any subset of
+    its keypoints (`lifting.lift_view` does so in chunks), with __call__'s results.
     attn_block_bytes, softmax_shift, attention_impl: implementation choices of
       `multihead_attention` (same results to float32 rounding). On the CPU "auto" runs the fused
       C++ kernel; XLA's attention is blocked by attn_block_bytes and shifted by softmax_shift,
@@ -177,19 +198,33 @@ class PIN(nn.Module):
     softmax_shift: str = "auto"
     attention_impl: str = "auto"
 
-    @nn.compact
-    def __call__(self, obs_pts3d, obs_feats, obs_valid, kpts2d, kpts_feats, kpts_valid, K, T, dist=None):
+    def setup(self):
         c = self.cfg
-        obs_valid = obs_valid.astype(bool)
-        kpts_valid = kpts_valid.astype(bool)
-        pts2d_scale = self.param("pts2d_scale", nn.initializers.constant(10.0), (2,))
-        depth_scale = self.param("depth_scale", nn.initializers.constant(10.0), (1,))
-        pts2d_emb = MLP(c.dim_point, c.dim_point, name="pts2d_emb")
+        if c.conf_prior and not c.depth_prior:
+            raise ValueError("PINConfig.conf_prior needs depth_prior > 0 (its inputs are the prior's)")
 
         def layer(dim, name):
             return AttentionLayer(dim, c.nhead, self.attn_block_bytes, self.softmax_shift, self.attention_impl,
                                   name=name)
 
+        self.pts2d_scale = self.param("pts2d_scale", nn.initializers.constant(10.0), (2,))
+        self.depth_scale = self.param("depth_scale", nn.initializers.constant(10.0), (1,))
+        self.pts2d_emb = MLP(c.dim_point, c.dim_point, name="pts2d_emb")
+        self.depth_emb = MLP(c.dim_point, c.dim_point, name="depth_emb")
+        self.depth_enc = layer(c.dim_point, "depth_enc")
+        self.pts3d_emb = nn.Dense(c.dim_point, use_bias=False, name="pts3d_emb")
+        self.propa = [layer(c.dim_point, f"propa_{i}") for i in range(c.n_propa_layers)]
+        self.merge2d = MLP(c.dim_model, c.dim_model, name="merge2d")
+        self.merge3d = MLP(c.dim_model, c.dim_model, name="merge3d")
+        self.infer = [layer(c.dim_model, f"infer_{i}") for i in range(2 * c.n_infer_layers)]
+        self.out_coords = _Head(c.dim_model, c.dim_model, name="out_coords")
+        self.out_conf = _Head(2 * c.dim_model, c.dim_model, name="out_conf")
+        if c.conf_prior:
+            self.conf_prior_term = nn.Dense(1, name="conf_prior")
+
+    def observed(self, obs_pts3d, obs_feats, obs_valid, T) -> ObservedState:
+        """The observed-point stream of one view (inputs as __call__'s). Returns ObservedState."""
+        obs_valid = obs_valid.astype(bool)
         obs_cam = world_to_cam(T, obs_pts3d)
         z = obs_cam[:, 2]
         any_obs = jnp.any(obs_valid)
@@ -197,48 +232,56 @@ class PIN(nn.Module):
         max_z = jnp.where(any_obs, jnp.max(jnp.where(obs_valid, z, -jnp.inf)), 1.0)
         range_z = (max_z - min_z) + 1e-8
 
+        obs_xy = obs_cam[:, :2] / (z[:, None] + 1e-8) * self.pts2d_scale[None, :]
+        obs_depth = ((z - min_z) / range_z)[:, None]
+        opts2d = self.pts2d_emb(obs_xy)
+        odepth = self.depth_emb(obs_depth * self.depth_scale[None, :])
+        odepth = self.depth_enc(odepth, odepth, obs_valid)
+        opts3d = self.pts3d_emb(jnp.concatenate([opts2d, odepth], axis=-1))
+        ofeat = self.merge3d(jnp.concatenate([opts3d, obs_feats], axis=-1))
+        ofeats = []
+        for i in range(self.cfg.n_infer_layers):
+            ofeat = self.infer[2 * i](ofeat, ofeat, obs_valid)        # observed self
+            ofeats.append(ofeat)
+        return ObservedState(obs_cam, obs_valid, min_z, range_z, any_obs, opts3d, tuple(ofeats))
+
+    def keypoints(self, obs: ObservedState, kpts2d, kpts_feats, kpts_valid, K, T, dist=None):
+        """The keypoint stream: kpts2d [Nk, 2], kpts_feats, kpts_valid, K, T, dist as __call__'s against
+        one view's `observed` state. Returns (kpts3d [Nk, 3], conf [Nk]) as __call__."""
+        c = self.cfg
+        kpts_valid = kpts_valid.astype(bool)
         if dist is not None:
             kpts2d = undistort_points(kpts2d, K, dist)
         rays = pixel_rays(K, kpts2d)
-        kpts = pts2d_emb(rays[:, :2] * pts2d_scale[None, :])
-
-        obs_xy = obs_cam[:, :2] / (z[:, None] + 1e-8) * pts2d_scale[None, :]
-        obs_depth = ((z - min_z) / range_z)[:, None]
-        opts2d = pts2d_emb(obs_xy)
-        odepth = MLP(c.dim_point, c.dim_point, name="depth_emb")(obs_depth * depth_scale[None, :])
-        odepth = layer(c.dim_point, "depth_enc")(odepth, odepth, obs_valid)
-        opts3d = nn.Dense(c.dim_point, use_bias=False, name="pts3d_emb")(
-            jnp.concatenate([opts2d, odepth], axis=-1))
-
-        for i in range(c.n_propa_layers):
-            kpts = layer(c.dim_point, f"propa_{i}")(kpts, opts3d, obs_valid)
-
-        kfeat = MLP(c.dim_model, c.dim_model, name="merge2d")(jnp.concatenate([kpts, kpts_feats], axis=-1))
-        ofeat = MLP(c.dim_model, c.dim_model, name="merge3d")(jnp.concatenate([opts3d, obs_feats], axis=-1))
-        for i in range(c.n_infer_layers):
-            ofeat = layer(c.dim_model, f"infer_{2 * i}")(ofeat, ofeat, obs_valid)        # observed self
-            kfeat = layer(c.dim_model, f"infer_{2 * i + 1}")(kfeat, ofeat, obs_valid)    # keypoints cross
+        kpts = self.pts2d_emb(rays[:, :2] * self.pts2d_scale[None, :])
+        for lay in self.propa:
+            kpts = lay(kpts, obs.opts3d, obs.obs_valid)
+        kfeat = self.merge2d(jnp.concatenate([kpts, kpts_feats], axis=-1))
+        for i, ofeat in enumerate(obs.ofeats):
+            kfeat = self.infer[2 * i + 1](kfeat, ofeat, obs.obs_valid)   # keypoints cross
 
         if c.depth_prior:
-            z0, prior = _nearest_depth_prior(rays, obs_cam, obs_valid, K, min_z, range_z, c.depth_prior)
-            depth = z0 + _Head(c.dim_model, c.dim_model, name="out_coords")(
-                jnp.concatenate([kfeat, prior], axis=-1)) * range_z
+            z0, prior = _nearest_depth_prior(rays, obs.obs_cam, obs.obs_valid, K, obs.min_z, obs.range_z,
+                                             c.depth_prior)
+            depth = z0 + self.out_coords(jnp.concatenate([kfeat, prior], axis=-1)) * obs.range_z
             extra = [prior]
         else:
-            depth = _Head(c.dim_model, c.dim_model, name="out_coords")(kfeat) * range_z + min_z
+            depth = self.out_coords(kfeat) * obs.range_z + obs.min_z
             extra = []
         kpts3d = cam_to_world(T, rays * depth[:, None])
-        conf_in = jnp.concatenate([kfeat, (jax.lax.stop_gradient(depth) / range_z)[:, None]] + extra, axis=-1)
-        logit = _Head(2 * c.dim_model, c.dim_model, name="out_conf")(conf_in)
+        conf_in = jnp.concatenate([kfeat, (jax.lax.stop_gradient(depth) / obs.range_z)[:, None]] + extra, axis=-1)
+        logit = self.out_conf(conf_in)
         if c.conf_prior:
-            if not c.depth_prior:
-                raise ValueError("PINConfig.conf_prior needs depth_prior > 0 (its inputs are the prior's)")
-            logit = logit + nn.Dense(1, name="conf_prior")(prior[:, 1:] * jnp.array([[_TRUST_SCALE, 1.0]]))[:, 0]
+            logit = logit + self.conf_prior_term(prior[:, 1:] * jnp.array([[_TRUST_SCALE, 1.0]]))[:, 0]
         conf = jax.nn.sigmoid(logit)
 
         kpts3d = jnp.where(kpts_valid[:, None], kpts3d, 0.0)
-        conf = jnp.where(kpts_valid & any_obs, conf, 0.0)
+        conf = jnp.where(kpts_valid & obs.any_obs, conf, 0.0)
         return kpts3d, conf
+
+    def __call__(self, obs_pts3d, obs_feats, obs_valid, kpts2d, kpts_feats, kpts_valid, K, T, dist=None):
+        obs = self.observed(obs_pts3d, obs_feats, obs_valid, T)
+        return self.keypoints(obs, kpts2d, kpts_feats, kpts_valid, K, T, dist)
 
 
 def _nearest_depth_prior(rays, obs_cam, obs_valid, K, min_z, range_z, k: int):
