@@ -53,3 +53,27 @@ def test_the_original_train_step_takes_the_ports_sizes():
     cfg = load_config("synthetic")          # what train/bench.py's train_step records run
     assert torch_original.TRAIN_STEP_SIZES == (cfg.batch_size, cfg.topk, cfg.n_matches, cfg.max_obs,
                                                pin_config(cfg).dim_feat)
+
+
+def test_bench_times_the_original_before_and_after_the_port(tmp_path, capsys):
+    """`bench --original PY`: the original's records of both runs in the JSON, original / port and
+    the stages both sides timed in the table."""
+    from deviloc_jax.bench import Record, _fmt_stages
+
+    fake = tmp_path / "python"            # writes one original record where --json points
+    fake.write_text('#!/bin/sh\nwhile [ "$1" != --json ]; do shift; done\n'
+                    'echo \'{"device": "fake", "skipped": {}, "records": [{"name": "cpa_3x2048", '
+                    '"precision": "fp32", "median_ms": 100.0, "side": "original"}]}\' > "$2"\n')
+    fake.chmod(0o755)
+    out = tmp_path / "b.json"
+    assert main(["bench", "--only", "cpa_3x2048", "--runs", "1", "--original", str(fake), "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert [(r["side"], r.get("run")) for r in d if r["name"] == "cpa_3x2048"] == [
+        ("port", None), ("original", 0), ("original", 1)]
+    port = next(r["median_ms"] for r in d if r["side"] == "port" and r["name"] == "cpa_3x2048")
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("cpa_3x2048") and " / " in line)
+    assert row.split()[1:4] == ["100.0", "/", "100.0"] and row.endswith(f"{100 / port:5.2f}x")
+    rec = Record("r", 10.0, 10.0, 10.0, 1, None, "cpu", stages={"a": 5.0, "b": 2.0, "c": 1.0})
+    originals = [{"stages": {"a": 10.0, "b": 4.0}}, {"stages": {"a": 20.0}}, {"stages": {"b": 6.0}}]
+    lines = _fmt_stages(rec, originals).splitlines()   # a and b timed twice, c never
+    assert [ln.split()[0] for ln in lines] == ["a", "b"] and lines[0].endswith(" 3.00x") and lines[1].endswith(" 2.50x")

@@ -1,13 +1,17 @@
 """`deviloc-jax bench`: medians of repeated jitted runs, achieved GFLOP/s, JSON records.
 
 Each benchmark is `fn(runs) -> Record` in a module of this package; BENCHES
-lists them by record name.
+lists them by record name. With --original PY the PyTorch originals of the chosen records
+(`bench.torch_original`, run by that Python) are timed right before and right after the port's,
+and the table gives original / port (the mean of the two original medians): only ratios
+within one run mean anything on a shared machine.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
 import json
+import os
 import time
 from dataclasses import asdict, dataclass
 from typing import Callable
@@ -44,6 +48,7 @@ class Record:
     gflops: float | None  # achieved GFLOP/s (XLA cost analysis FLOPs / median time)
     device: str
     note: str = ""
+    stages: dict[str, float] | None = None   # median ms per stage, for the records that time stages
 
 
 def pin_inputs(nk: int, no: int, dim_feat: int, seed: int = 0) -> tuple:
@@ -130,6 +135,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--only", default=None, help="comma-separated record names; known: " + ", ".join(BENCHES))
     p.add_argument("--runs", type=positive_int, default=10, help="timed runs per benchmark (default 10)")
     p.add_argument("--json", default=None, help="write the records as a JSON list to this file")
+    p.add_argument("--original", metavar="PY", default=None,
+                   help="also time the PyTorch originals of these records in this Python (with torch), right "
+                        "before and right after the port's, and print original / port")
+    p.add_argument("--upstream", default=os.environ.get("DEVILOC_UPSTREAM"),
+                   help="with --original: a TruongKhang/DeViLoc checkout, for PIN (default $DEVILOC_UPSTREAM)")
+    p.add_argument("--topicfm", default=os.environ.get("DEVILOC_TOPICFM"),
+                   help="with --original: a TruongKhang/TopicFM checkout, for TopicFM (default $DEVILOC_TOPICFM)")
     p.set_defaults(func=run)
 
 
@@ -138,6 +150,18 @@ def run(args) -> int:
     unknown = [n for n in names if n not in BENCHES and n != "sgemm_peak"]
     if unknown:
         raise SystemExit(f"unknown benchmark(s) {unknown}; known: {', '.join(BENCHES)}")
+    originals = []
+
+    def original():
+        from deviloc_jax.bench.gpu_check import original_records
+
+        res = original_records(args.original, args.upstream, args.runs, names, args.topicfm)
+        originals.append(res)
+        for why in res["skipped"].values():
+            print(f"original not timed: {why}", flush=True)
+
+    if args.original:
+        original()
     records = [sgemm_peak(args.runs)]
     print(f"{'name':24s} {'median ms':>10s} {'min':>9s} {'max':>9s} {'GFLOP/s':>8s}")
     print(_fmt(records[0]))
@@ -148,12 +172,35 @@ def run(args) -> int:
         rec = getattr(importlib.import_module(module), fn)(args.runs)
         records.append(rec)
         print(_fmt(rec), flush=True)
+    out = [asdict(r) | {"side": "port"} for r in records]
+    if args.original:
+        original()
+        out += [r | {"run": i} for i, res in enumerate(originals) for r in res["records"]]
+        print(f"\n{'name':24s} {'original ms':>24s} {'port ms':>9s} {'ratio':>6s}   (original: {originals[0]['device']})")
+        for r in records:
+            orig = [o["median_ms"] for res in originals for o in res["records"]
+                    if o["name"] == r.name and o.get("precision", "fp32") == "fp32"]
+            if len(orig) == 2:
+                print(f"{r.name:24s} {orig[0]:11.1f} / {orig[1]:10.1f} {r.median_ms:9.1f} "
+                      f"{(orig[0] + orig[1]) / 2 / r.median_ms:5.2f}x")
+                print(_fmt_stages(r, [o for res in originals for o in res["records"] if o["name"] == r.name]), end="")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump([asdict(r) for r in records], f, indent=1)
+            json.dump(out, f, indent=1)
     return 0
 
 
 def _fmt(r: Record) -> str:
     g = f"{r.gflops:8.1f}" if r.gflops is not None else f"{'-':>8s}"
-    return f"{r.name:24s} {r.median_ms:10.2f} {r.min_ms:9.2f} {r.max_ms:9.2f} {g}  {r.note}"
+    stages = "" if not r.stages else " [" + ", ".join(f"{k} {v:.1f}" for k, v in r.stages.items()) + "]"
+    return f"{r.name:24s} {r.median_ms:10.2f} {r.min_ms:9.2f} {r.max_ms:9.2f} {g}  {r.note}{stages}"
+
+
+def _fmt_stages(r: Record, originals: list[dict]) -> str:
+    """Lines `  stage  original ms (both runs)  port ms  ratio` for the stages both sides timed."""
+    lines = []
+    for k, v in (r.stages or {}).items():
+        orig = [o["stages"][k] for o in originals if k in (o.get("stages") or {})]
+        if len(orig) == 2 and v > 0:
+            lines.append(f"  {k:22s} {orig[0]:11.1f} / {orig[1]:10.1f} {v:9.1f} {(orig[0] + orig[1]) / 2 / v:5.2f}x\n")
+    return "".join(lines)

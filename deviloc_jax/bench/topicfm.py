@@ -1,4 +1,6 @@
-"""TopicFM benchmarks: one whole pair match (both backbones + TopicFormer + coarse + fine + top-k).
+"""TopicFM benchmarks: one whole pair match (both backbones + TopicFormer + coarse + fine + top-k),
+with the median of each stage timed alone (`Record.stages`: backbone for both images, transformer,
+coarse_matching, fine on the bucket that ran), as `bench.torch_original` times the original's.
 
 Weights and images: the converted reference checkpoint and the topicfm_pair.npz ScanNet
 frames (resized) when the reference folder is present, else random weights and a
@@ -54,6 +56,38 @@ def _fine_flops(m, fq, fr, k: int) -> float | None:
     return flops_of(fine, m.params, fq["fine"][None], fr["fine"][None])
 
 
+def _stage_times(m, g0, g1, scale, bucket: int, runs: int) -> dict[str, float]:
+    """Median ms of each stage of one pair match, each jitted and timed alone."""
+    import jax
+    import jax.numpy as jnp
+
+    from deviloc_jax.models.topicfm import TopicFM, coarse_matching
+    from deviloc_jax.xla_options import jit as xla_jit
+
+    cfg = m.config
+    fq, fr = m.extract_grey(g0, scale), m.extract_grey(g1, scale)
+    hw0, hw1 = fq["coarse"].shape[:2], fr["coarse"].shape[:2]
+    flat = [f["coarse"].reshape(1, -1, f["coarse"].shape[-1]) for f in (fq, fr)]
+    transformer = xla_jit(lambda p, a, b: m.model.apply({"params": p}, a, b,
+                                                        method=lambda mod, a, b: mod.coarse_net(a, b)),
+                          preset="attention")
+    f0, f1 = transformer(m.params, *flat)
+    coarse = xla_jit(lambda a, b: coarse_matching(a, b, hw0, hw1, cfg.match_thr, cfg.border_rm), preset="attention")
+    co = coarse(f0, f1)
+    # the best coarse matches, as `TopicFM.match_stages` hands them to the fine stage
+    cells = jnp.argsort(-jnp.where(co["valid"], co["conf"], -1.0), axis=1)[:, :bucket]
+    j = jnp.take_along_axis(co["j_ids"], cells, axis=1)
+    mk = jnp.zeros((1, bucket, 2), jnp.float32)
+    fine = xla_jit(lambda p, c0, c1, a, b: m.model.apply(
+        {"params": p}, c0, c1, a, b, hw0, hw1, mk, mk, fq["scale"][None], fr["scale"][None],
+        method=TopicFM._fine_stage), preset="attention")
+    calls = {"backbone": lambda: (m.extract_grey(g0, scale), m.extract_grey(g1, scale)),
+             "transformer": lambda: transformer(m.params, *flat),
+             "coarse_matching": lambda: coarse(f0, f1),
+             "fine": lambda: fine(m.params, cells, j, fq["fine"][None], fr["fine"][None])}
+    return {k: time_call(k, fn, runs=runs, warmup=1).median_ms for k, fn in calls.items()}
+
+
 def _record(name: str, h: int, w: int, runs: int, dtype=None) -> Record:
     import jax.numpy as jnp
 
@@ -73,9 +107,11 @@ def _record(name: str, h: int, w: int, runs: int, dtype=None) -> Record:
     fl = dict(extract=flops_of(m._extract, m.params, jnp.asarray(g0)), match=flops_of(m._match, m.params, fq, fr),
               fine_all=_fine_flops(m, fq, fr, n_cells), fine_run=_fine_flops(m, fq, fr, bucket))
     flops = None if None in fl.values() else 2 * fl["extract"] + fl["match"] - fl["fine_all"] + fl["fine_run"]
-    return time_call(name, pair, runs=runs, warmup=1, flops=flops,
-                     note=f"{source}; {n_valid} matches, fine stage on {bucket} cells"
-                          f"{'; ' + str(jnp.dtype(dtype)) + ' backbone' if dtype is not None else ''}")
+    rec = time_call(name, pair, runs=runs, warmup=1, flops=flops,
+                    note=f"{source}; {n_valid} matches, fine stage on {bucket} cells"
+                         f"{'; ' + str(jnp.dtype(dtype)) + ' backbone' if dtype is not None else ''}")
+    rec.stages = _stage_times(m, g0, g1, scale, bucket, runs)
+    return rec
 
 
 def topicfm_640x480(runs: int = 10) -> Record:
