@@ -1,8 +1,9 @@
 """`deviloc-jax map --images DIR --out MODEL_DIR`: a map from photos, for `localize --map`.
 
 Unposed photos go through structure-from-motion (`sfm.build_sfm_map`); with `--poses` (and
-`--cameras`) the poses are known and the SIFT points are triangulated with them
-(`sfm.build_sift_map`). Either way MODEL_DIR holds a COLMAP model and summary.json.
+`--cameras`) the poses are known and the points are triangulated with them (`sfm.build_sift_map`,
+or `sparse.build_sparse_map` for `--features xfeat-lg`). Either way MODEL_DIR holds a COLMAP model and
+summary.json.
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
 
 def register(sub) -> None:
     p = sub.add_parser("map", help="build a map (COLMAP model) from a folder of photos with pycolmap",
-                       description="Structure-from-motion of the photos in --images (SIFT, matching, incremental "
+                       description="Structure-from-motion of the photos in --images (SIFT or XFeat + LighterGlue, matching, incremental "
                                    "mapping by pycolmap), or triangulation with known poses (--poses, --cameras). "
                                    "Writes a COLMAP model that `deviloc-jax localize --map` reads, and a summary.",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -26,6 +27,9 @@ def register(sub) -> None:
     p.add_argument("--poses", help="known poses: `name qw qx qy qz tx ty tz` per line (world-to-camera); "
                                    "then the map is triangulated, not reconstructed")
     p.add_argument("--cameras", help="with --poses: intrinsics, `name MODEL W H params...` per line")
+    p.add_argument("--features", default="sift", choices=["sift", "xfeat-lg"],
+                   help="sift: pycolmap's SIFT and matching; xfeat-lg: XFeat sparse keypoints matched by LighterGlue "
+                        "(1024 px, 4096 keypoints), imported into pycolmap (hloc's way); see docs/own_photos.md")
     p.add_argument("--matching", default="auto", choices=["auto", "exhaustive", "retrieval"],
                    help="pairs to match: every pair, or each photo with its --neighbours most similar (XFeat* "
                         "global descriptors); auto = exhaustive up to 60 photos")
@@ -52,12 +56,12 @@ def run(args) -> int:
             raise UsageError(f"--{flag} {getattr(args, flag)}: not found")
     names = sorted(str(p.relative_to(images)) for p in images.rglob("*") if p.suffix.lower() in IMAGE_EXTS)
     if args.poses:
-        summary = _from_poses(images, names, Path(args.poses), Path(args.cameras), out)
+        summary = _from_poses(images, names, Path(args.poses), Path(args.cameras), out, args.features)
     else:
         from deviloc_jax.sfm import SfmOptions, build_sfm_map
 
-        opts = SfmOptions(matching=args.matching, neighbours=args.neighbours, camera_model=args.camera_model,
-                          single_camera=args.single_camera)
+        opts = SfmOptions(features=args.features, matching=args.matching, neighbours=args.neighbours,
+                          camera_model=args.camera_model, single_camera=args.single_camera)
         _, summary = build_sfm_map(images, names, out, opts, progress=not args.no_progress)
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(f"map of {images}: {summary['registered']}/{summary['images']} images registered, {summary['points']} "
@@ -66,7 +70,8 @@ def run(args) -> int:
     return 0
 
 
-def _from_poses(images: Path, names: list[str], poses_file: Path, cameras_file: Path, out: Path) -> dict:
+def _from_poses(images: Path, names: list[str], poses_file: Path, cameras_file: Path, out: Path,
+                features: str) -> dict:
     from deviloc_jax.cameras import check_pose
     from deviloc_jax.datasets.evalset import read_query_list
     from deviloc_jax.errors import UsageError
@@ -81,10 +86,17 @@ def _from_poses(images: Path, names: list[str], poses_file: Path, cameras_file: 
         raise UsageError(f"--cameras {cameras_file} has no intrinsics for {missing[:3]}")
     if len(names) < 2:
         raise UsageError(f"--poses {poses_file} names fewer than 2 of the photos in {images}")
-    smap = build_sift_map(images, names, cams, {n: check_pose(poses[n], f"{poses_file}: {n}") for n in names})
+    known = {n: check_pose(poses[n], f"{poses_file}: {n}") for n in names}
+    if features == "xfeat-lg":
+        from deviloc_jax.matching import make_matcher
+        from deviloc_jax.sparse import build_sparse_map
+
+        smap = build_sparse_map(images, names, cams, known, make_matcher("xfeat-lg"))
+    else:
+        smap = build_sift_map(images, names, cams, known)
     smap.to_colmap(out)
     rec = smap.to_reconstruction()
     return {"images": len(names), "registered": len(names), "points": len(smap.points3d),
             "mean_track_length": float(rec.compute_mean_track_length()),
             "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()), "matching": "exhaustive",
-            "models": 1}
+            "features": features, "models": 1}

@@ -22,7 +22,9 @@ Methods built from them (`METHODS`; `lift_query` runs one on a query's stacked v
   "pin-cpa"        the paper's DeViLoc: observed assignment + PIN + CPA (`infer_2d3d`);
   "pin-only"       observed assignment + PIN, views concatenated, no CPA (paper Model-B);
   "triangulation"  triangulated points only, pooled by CPA;
-  "baseline"       observed assignment only (hloc-style, paper Model-A).
+  "baseline"       observed assignment only (hloc-style, paper Model-A);
+  "sparse"         hloc's pipeline on a map triangulated from the matcher's own keypoints:
+                   observed assignment by keypoint identity (`sparse.lift_by_identity`).
 
     views = lift_views(pin_params, pin_cfg, kr, kr_feats, valid, obs_pts2d, obs_pts3d,
                        obs_feats, obs_valid, K, T, qt_size=2.0)           # [V, N] per view
@@ -412,7 +414,7 @@ def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: Triangulat
     return out
 
 
-METHODS = ("deviloc", "pin-cpa", "pin-only", "triangulation", "baseline")
+METHODS = ("deviloc", "pin-cpa", "pin-only", "triangulation", "baseline", "sparse")
 # "deviloc" runs PIN below this many observed + triangulated matches per query (the default of
 # LocalizeConfig.pin_below and --pin-below; docs/results.md)
 PIN_BELOW = 500
@@ -420,7 +422,8 @@ USES_PIN = ("deviloc", "pin-cpa", "pin-only")
 METHODS_HELP = ("deviloc: observed map points, multi-view triangulation, PIN for the rest when those are fewer "
                 "than --pin-below (cells without either), CPA (default); "
                 "pin-cpa: the paper's observed + PIN + CPA; pin-only: observed + PIN without CPA; "
-                "triangulation: triangulated points only, CPA; baseline: hloc-style snap onto map points")
+                "triangulation: triangulated points only, CPA; baseline: hloc-style snap onto map points; "
+                "sparse: hloc's pipeline, XFeat + LighterGlue keypoints and a map triangulated from them")
 
 
 KIND_NAMES = {OBSERVED: "observed", TRIANGULATED: "triangulated", INFERRED: "inferred"}
@@ -464,7 +467,8 @@ def lift_query(method: str, kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, came
     poses: [V', 4, 4] world-to-camera.
     pin: mask [V, N] bool -> (pts3d [V, N, 3], conf [V, N]), PIN's points for the masked
       keypoints (only called by the methods in USES_PIN).
-    qt_size: observed radius and CPA cell (px); conf_thr: PIN points with conf <= it are dropped.
+    qt_size: observed radius ("sparse": sparse.KEYPOINT_IDENTITY_PX) and CPA cell (px); conf_thr:
+      PIN points with conf <= it are dropped.
     pin_below: "deviloc" calls PIN only when observed + triangulated matches number fewer (0: always).
     timings: optional dict that gets the seconds of each step added (observed, triangulate, cpa;
       PIN's own are the callable's business).
@@ -492,6 +496,12 @@ def lift_query(method: str, kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, came
 
     kq = np.asarray(kq, np.float32)
     valid = np.asarray(valid, bool)
+    if method == "sparse":
+        from deviloc_jax.sparse import KEYPOINT_IDENTITY_PX, lift_by_identity
+
+        obs3d, is_obs = timed("observed", observed_points, kr, valid, obs_pts2d, obs_pts3d, obs_valid,
+                              KEYPOINT_IDENTITY_PX)
+        return lift_by_identity(kq, obs3d, is_obs)
     obs3d, is_obs = timed("observed", observed_points, kr, valid, obs_pts2d, obs_pts3d, obs_valid, qt_size)
     if method == "baseline":
         ones = np.ones(int(is_obs.sum()), np.float32)

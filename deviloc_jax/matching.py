@@ -34,8 +34,8 @@ class MatchSet(NamedTuple):
 class Matcher(Protocol):
     """What the localization and training code need from a matcher."""
 
-    name: str            # "topicfm" | "xfeat"
-    dim_feat: int        # width of `sample` features (PIN's dim_feat)
+    name: str            # "topicfm" | "xfeat" | "xfeat-lg"
+    dim_feat: int        # width of `sample` features (PIN's dim_feat; 0: none, no PIN)
     n_matches: int       # static size of every MatchSet
     config: Any          # a frozen dataclass of every setting that changes matches
     weights_digest: str  # `params_digest` of the weights (a different file = different matches)
@@ -50,16 +50,18 @@ class Matcher(Protocol):
         """Visual features of the reference at xy [M, 2] (original pixels) -> [M, dim_feat]."""
 
 
-MATCHERS = ("xfeat", "topicfm")
+MATCHERS = ("xfeat", "topicfm", "xfeat-lg")
 
 
 def make_matcher(name: str, image_size: int | None = None, n_matches: int = 2048, n_features: int | None = None,
                  weights: str | None = None) -> Matcher:
     """The matcher `name` (one of MATCHERS) at a long side of image_size px (None: its
-    default), keeping n_matches matches per pair; n_features: XFeat* features per image.
+    default), keeping n_matches matches per pair; n_features: XFeat* features (xfeat-lg: XFeat
+    sparse keypoints) per image.
 
     weights: the TopicFM checkpoint (topicfm_fast.ckpt or the DeViLoc .ckpt; required for
-    topicfm); XFeat* fetches its own (`models.xfeat.load_xfeat_params`).
+    topicfm), or xfeat-lighterglue.pt for xfeat-lg (default: fetched with XFeat's); XFeat*
+    fetches its own (`models.xfeat.load_xfeat_params`).
     """
     import dataclasses
 
@@ -70,6 +72,13 @@ def make_matcher(name: str, image_size: int | None = None, n_matches: int = 2048
         return XFeatStarMatcher(config=dataclasses.replace(cfg, n_matches=n_matches,
                                                            image_size=image_size or cfg.image_size,
                                                            top_k=n_features or cfg.top_k))
+    if name == "xfeat-lg":
+        from deviloc_jax.models.lighterglue import PRESETS as LG_PRESETS
+        from deviloc_jax.models.lighterglue import XFeatLGMatcher
+
+        cfg = LG_PRESETS["xfeat-lg"]
+        return XFeatLGMatcher(dataclasses.replace(cfg, n_matches=n_matches, image_size=image_size or cfg.image_size,
+                                                  top_k=n_features or cfg.top_k), weights=weights)
     if name == "topicfm":
         from deviloc_jax.checkpoint import load_torch_checkpoint
         from deviloc_jax.errors import UsageError

@@ -1,7 +1,8 @@
 """Maps with pycolmap: SIFT features, matching with geometric verification, then either
 triangulation with known poses and intrinsics held fixed (`build_sift_map`, cached on disk,
 keyed by the images, cameras, poses and options) or incremental structure-from-motion from
-unposed photos (`build_sfm_map`).
+unposed photos (`build_sfm_map`, SIFT or XFeat + LighterGlue features). The XFeat + LighterGlue
+twin of `build_sift_map` is `sparse.build_sparse_map`.
 
     smap = build_sift_map(image_dir, names, cameras, poses, SiftMapOptions(), cache_dir)
     rec, summary = build_sfm_map(image_dir, names, SfmOptions(), out_dir)   # unposed photos
@@ -86,6 +87,38 @@ def _match(db_path: Path, work: Path, num_threads: int, pairs: dict[str, list[st
                                device=pycolmap.Device.cpu)
 
 
+def set_known_cameras(db_path: Path, names: list[str], cameras: dict[str, Camera], db_images: dict) -> None:
+    """The known intrinsics into the database, for the cameras of `names`."""
+    import pycolmap
+
+    with pycolmap.Database.open(db_path) as db:
+        for n in names:
+            cam = cameras[n].to_pycolmap()
+            cam.camera_id = db_images[n].camera_id
+            cam.has_prior_focal_length = True
+            db.update_camera(cam)
+
+
+def triangulate_known(db_path: Path, image_dir: Path, names: list[str], cameras: dict[str, Camera],
+                       poses: dict[str, np.ndarray], db_images: dict, work: Path):
+    """`pycolmap.triangulate_points` of the database's verified matches with the known cameras and
+    world-to-camera poses held fixed (under the database's ids). Returns the pycolmap.Reconstruction."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction()
+    for n in names:
+        img = db_images[n]
+        cam = cameras[n].to_pycolmap()
+        cam.camera_id = img.camera_id
+        rec.add_camera_with_trivial_rig(cam)
+        T = poses[n]
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=n, camera_id=img.camera_id, image_id=img.image_id),
+                                         pycolmap.Rigid3d(pycolmap.Rotation3d(T[:3, :3]), T[:3, 3]))
+    out_dir = work / "triangulated"
+    out_dir.mkdir()
+    return pycolmap.triangulate_points(rec, db_path, image_dir, out_dir)
+
+
 def build_sift_map(image_dir: str | os.PathLike, names: list[str], cameras: dict[str, Camera],
                    poses: dict[str, np.ndarray], options: SiftMapOptions = SiftMapOptions(),
                    cache_dir: str | os.PathLike | None = None, verbose: bool = False) -> SceneMap:
@@ -125,12 +158,7 @@ def build_sift_map(image_dir: str | os.PathLike, names: list[str], cameras: dict
         db_path = work / "database.db"
         db_images = _extract(db_path, image_dir, names, options.max_image_size, options.max_num_features,
                              options.num_threads, camera_model="PINHOLE", single_camera=False)
-        with pycolmap.Database.open(db_path) as db:
-            for n in names:
-                cam = cameras[n].to_pycolmap()
-                cam.camera_id = db_images[n].camera_id
-                cam.has_prior_focal_length = True
-                db.update_camera(cam)
+        set_known_cameras(db_path, names, cameras, db_images)
         pairs = None
         if options.pairs_per_image is not None and options.pairs_per_image < len(names) - 1:
             from .retrieval import pairs_from_poses
@@ -138,18 +166,7 @@ def build_sift_map(image_dir: str | os.PathLike, names: list[str], cameras: dict
             sel = {n: poses[n] for n in names}
             pairs = pairs_from_poses(sel, sel, options.pairs_per_image, max_angle_deg=90.0)
         _match(db_path, work, options.num_threads, pairs)
-        rec = pycolmap.Reconstruction()            # the known cameras and poses, under the database's ids
-        for n in names:
-            img = db_images[n]
-            cam = cameras[n].to_pycolmap()
-            cam.camera_id = img.camera_id
-            rec.add_camera_with_trivial_rig(cam)
-            T = poses[n]
-            rec.add_image_with_trivial_frame(pycolmap.Image(name=n, camera_id=img.camera_id, image_id=img.image_id),
-                                             pycolmap.Rigid3d(pycolmap.Rotation3d(T[:3, :3]), T[:3, 3]))
-        out_dir = work / "triangulated"
-        out_dir.mkdir()
-        rec = pycolmap.triangulate_points(rec, db_path, image_dir, out_dir)
+        rec = triangulate_known(db_path, image_dir, names, cameras, poses, db_images, work)
         if options.min_track_length > 2:
             for pid in [p for p, pt in rec.points3D.items() if pt.track.length() < options.min_track_length]:
                 rec.delete_point3D(pid)
@@ -169,12 +186,16 @@ def build_sift_map(image_dir: str | os.PathLike, names: list[str], cameras: dict
 class SfmOptions:
     """Options of `build_sfm_map`.
 
+    features: "sift" (pycolmap's SIFT and matcher, at max_image_size / max_num_features) or
+      "xfeat-lg" (XFeat sparse keypoints matched by LighterGlue, imported into the database;
+      the matcher preset "xfeat-lg": 1024 px, 4096 keypoints).
     matching: "exhaustive", "retrieval" (each image with its `neighbours` most similar by the
       XFeat* global descriptor) or "auto" (exhaustive up to `exhaustive_max` images).
     camera_model: COLMAP model estimated per camera; single_camera: one camera for all images
       (photos from one device at one zoom).
     """
 
+    features: str = "sift"
     matching: str = "auto"
     neighbours: int = 20
     exhaustive_max: int = 60
@@ -196,8 +217,9 @@ def _retrieval_pairs(image_dir: Path, names: list[str], k: int) -> dict[str, lis
 
 def build_sfm_map(image_dir: str | os.PathLike, names: list[str], out_dir: str | os.PathLike,
                   options: SfmOptions = SfmOptions(), progress: bool = True):
-    """Structure-from-motion of unposed photos with pycolmap (SIFT, matching, incremental
-    mapping); the largest model is written to out_dir (COLMAP binary) and returned.
+    """Structure-from-motion of unposed photos with pycolmap (SIFT or XFeat + LighterGlue features and
+    matches, geometric verification, incremental mapping); the largest model is written to out_dir
+    (COLMAP binary) and returned.
 
     Returns (pycolmap.Reconstruction, summary dict: images, registered, points,
     mean_track_length, mean_reprojection_error_px, matching). Raises MapError for too few
@@ -216,6 +238,8 @@ def build_sfm_map(image_dir: str | os.PathLike, names: list[str], out_dir: str |
         ("exhaustive" if len(names) <= options.exhaustive_max else "retrieval")
     if matching not in ("exhaustive", "retrieval"):
         raise MapError(f"matching must be auto, exhaustive or retrieval, got {options.matching!r}")
+    if options.features not in ("sift", "xfeat-lg"):
+        raise MapError(f"features must be sift or xfeat-lg, got {options.features!r}")
     steps = ["features", "matches", "mapping"]
     from tqdm import tqdm
 
@@ -223,11 +247,23 @@ def build_sfm_map(image_dir: str | os.PathLike, names: list[str], out_dir: str |
     work = Path(tempfile.mkdtemp(prefix="sfm_"))
     try:
         db_path = work / "database.db"
-        _extract(db_path, image_dir, names, options.max_image_size, options.max_num_features, options.num_threads,
-                 options.camera_model, options.single_camera)
-        bar.update(1)
         pairs = _retrieval_pairs(image_dir, names, options.neighbours) if matching == "retrieval" else None
-        _match(db_path, work, options.num_threads, pairs)
+        if options.features == "sift":
+            _extract(db_path, image_dir, names, options.max_image_size, options.max_num_features,
+                     options.num_threads, options.camera_model, options.single_camera)
+            bar.update(1)
+            _match(db_path, work, options.num_threads, pairs)
+        else:
+            from .matching import make_matcher
+            from .sparse import import_sparse, sparse_features
+
+            matcher = make_matcher("xfeat-lg")
+            feats = sparse_features(matcher, image_dir, names)
+            bar.update(1)
+            pair_list = ([(a, b) for i, a in enumerate(names) for b in names[i + 1:]] if pairs is None else
+                         sorted({tuple(sorted((a, b))) for a, refs in pairs.items() for b in refs}))
+            import_sparse(db_path, work, image_dir, feats, pair_list, matcher, options.camera_model,
+                          options.single_camera)
         with pycolmap.Database.open(db_path) as db:
             _, geometries = db.read_two_view_geometries()
             verified = sum(1 for g in geometries if len(g.inlier_matches) >= 15)
@@ -254,5 +290,6 @@ def build_sfm_map(image_dir: str | os.PathLike, names: list[str], out_dir: str |
     summary = {"images": len(names), "registered": rec.num_reg_images(), "points": rec.num_points3D(),
                "mean_track_length": float(rec.compute_mean_track_length()),
                "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()), "matching": matching,
-               "models": len(models)}
+               "features": options.features, "models": len(models)}
     return rec, summary
+

@@ -10,7 +10,7 @@ from deviloc_jax.datasets.evalset import EVAL_DATASETS, eval_dataset
 from deviloc_jax.errors import UsageError, nonnegative_int, positive_float, positive_int
 from deviloc_jax.lifting import USES_PIN
 
-from .cli_localize import add_run_arguments
+from .cli_localize import add_run_arguments, resolve_matcher
 
 # per-dataset options: flag -> (argparse type, metavar)
 OPTIONS = {"sfm": (str, "DIR"), "pairs": (str, "FILE"), "query_model": (str, "DIR"), "slice": (nonnegative_int, "N")}
@@ -69,6 +69,7 @@ def run(args) -> int:
     from .runner import run_evaluation
 
     ds = eval_dataset(args.dataset)
+    args.matcher = resolve_matcher(args)
     _check_args(args, ds)
     preset = ds.preset.replace(topk=args.topk, image_size=args.image_size, qt_size=args.qt_size, ransac=args.ransac,
                                n_matches=args.n_matches, n_features=args.n_features, pin_below=args.pin_below)
@@ -79,6 +80,10 @@ def run(args) -> int:
                                                    is not None})
     if not evset.queries:
         raise UsageError(f"{args.scene}: the {args.dataset} scene has no queries")
+    if args.method == "sparse":    # hloc's map: the same images and poses, points from the matcher's keypoints
+        from deviloc_jax.sparse import sparse_map_like
+
+        evset.smap = sparse_map_like(evset.smap, matcher, cache, progress=not args.no_progress)
     if args.map_fraction != 1.0:
         evset.smap = evset.smap.thinned(args.map_fraction, args.map_seed)
     thin = "" if args.map_fraction == 1.0 else f"-map{args.map_fraction:g}"

@@ -15,10 +15,12 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", default="deviloc", choices=METHODS, help=METHODS_HELP)
     p.add_argument("--pin-below", type=nonnegative_int, default=PIN_BELOW,
                    help="deviloc: run PIN only when observed + triangulated matches are fewer (0: always)")
-    p.add_argument("--matcher", default="xfeat", choices=MATCHERS)
+    p.add_argument("--matcher", default=None, choices=MATCHERS,
+                   help="default: xfeat-lg (XFeat + LighterGlue) for --method sparse, else xfeat (XFeat*)")
     p.add_argument("--weights", help="PIN weights: converted-params folder or DeViLoc .ckpt "
                                      "(default deviloc_jax/weights/pin_<matcher>)")
-    p.add_argument("--matcher-weights", help="TopicFM checkpoint (required for --matcher topicfm)")
+    p.add_argument("--matcher-weights", help="TopicFM checkpoint (required for --matcher topicfm); for xfeat-lg "
+                                             "xfeat-lighterglue.pt (default: fetched with XFeat's weights)")
     p.add_argument("--map-fraction", type=fraction, default=1.0,
                    help="keep this random fraction of the map's 3D points (a dropped point loses all its "
                         "observations): localization against sparser maps")
@@ -32,6 +34,21 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pictures", type=nonnegative_int, default=2,
                    help="draw the first N queries' 2D-3D matches, and the camera positions")
     p.add_argument("--no-progress", action="store_true")
+
+
+def resolve_matcher(args) -> str:
+    """The matcher of a run: --matcher, else xfeat-lg for --method sparse and xfeat otherwise. Refuses
+    (UsageError) what cannot work: sparse with another matcher, xfeat-lg with a method that runs PIN."""
+    from deviloc_jax.errors import UsageError
+
+    name = args.matcher or ("xfeat-lg" if args.method == "sparse" else "xfeat")
+    if args.method == "sparse" and name != "xfeat-lg":
+        raise UsageError("--method sparse matches the map's own XFeat keypoints with LighterGlue: "
+                         "--matcher xfeat-lg (the default for it)")
+    if name == "xfeat-lg" and args.method in USES_PIN:
+        raise UsageError(f"--method {args.method} runs PIN, and --matcher xfeat-lg has no features for it: use "
+                         "--method sparse, baseline or triangulation")
+    return name
 
 
 def register(sub) -> None:
@@ -70,6 +87,7 @@ def run(args) -> int:
     from deviloc_jax.retrieval import read_pairs
     from deviloc_jax.weights import load_pin
 
+    args.matcher = resolve_matcher(args)
     for flag in ("map", "images", "queries", "pairs", "weights", "matcher_weights", "query_images"):
         path = getattr(args, flag)
         if path is not None and not Path(path).exists():
@@ -84,20 +102,26 @@ def run(args) -> int:
     m = Path(args.map)
     smap = SceneMap.load(m) if m.suffix == ".npz" else SceneMap.from_colmap(m, args.images)
     smap.image_dir = Path(args.images)
-    if args.map_fraction != 1.0:
-        smap = smap.thinned(args.map_fraction, args.map_seed)
     qdir = Path(args.query_images or args.images)
     preset = Preset(image_size=args.image_size, qt_size=args.qt_size, topk=args.topk, ransac=args.ransac,
                     conf_thr=args.conf_thr, max_obs=args.max_obs, min_obs=10, n_matches=args.n_matches,
                     n_features=args.n_features, pin_below=args.pin_below)
     matcher = make_matcher(args.matcher, preset.image_size, preset.n_matches, preset.n_features, args.matcher_weights)
+    cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
+    if args.method == "sparse":    # the map's poses, its points triangulated from the matcher's keypoints (cached)
+        from deviloc_jax.sparse import sparse_map_like
+
+        smap = sparse_map_like(smap, matcher, cache, progress=not args.no_progress)
+    if args.map_fraction != 1.0:
+        smap = smap.thinned(args.map_fraction, args.map_seed)
     if pairs is None:
         from deviloc_jax.retrieval import pairs_from_matcher
 
-        pairs = pairs_from_matcher(matcher, {n: qdir / n for n in cams}, {n: smap.image_path(n) for n in smap.names},
-                                   args.topk)
+        # retrieval by dense XFeat* descriptors (sparse keypoints have none)
+        retrieval = matcher if args.matcher != "xfeat-lg" else make_matcher("xfeat", preset.image_size)
+        pairs = pairs_from_matcher(retrieval, {n: qdir / n for n in cams},
+                                   {n: smap.image_path(n) for n in smap.names}, args.topk)
     queries = queries_from_pairs(cams, pairs, qdir)
-    cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
     loc = Localizer(smap, matcher, preset.localize_config(args.method, args.covis_clustering), *pin, cache_dir=cache)
     out = Path(args.out)
     pictures = out.with_name(out.stem + "_pictures")   # --pictures draws here

@@ -63,16 +63,24 @@ def run(args) -> int:
     preset = ds.preset.replace(topk=args.topk)
     cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
     pin = load_pin(args.weights) if any(m in USES_PIN for m in methods) else None
-    matcher = make_matcher("xfeat", preset.image_size, preset.n_matches, preset.n_features)
+    matchers = {"xfeat": make_matcher("xfeat", preset.image_size, preset.n_matches, preset.n_features)}
+    if "sparse" in methods:         # hloc's pipeline: its own matcher and map (`sparse.build_sparse_map`)
+        matchers["xfeat-lg"] = make_matcher("xfeat-lg", preset.image_size, preset.n_matches, preset.n_features)
     out = Path(args.out)
     rows = []
     for scene in args.scene:
         full = ds.load(scene, preset, cache)
+        maps = {"xfeat": full.smap}
+        if "sparse" in methods:
+            from deviloc_jax.sparse import sparse_map_like
+
+            maps["xfeat-lg"] = sparse_map_like(full.smap, matchers["xfeat-lg"], cache, progress=not args.no_progress)
         for f in args.fractions:
-            smap = full.smap.thinned(f, args.map_seed) if f < 1 else full.smap
             for m in methods:
+                name = "xfeat-lg" if m == "sparse" else "xfeat"
+                smap = maps[name].thinned(f, args.map_seed) if f < 1 else maps[name]
                 evset = type(full)(full.dataset, full.scene, smap, full.queries, full.gt, full.result_names)
-                rep = run_evaluation(evset, method=m, matcher=matcher, matcher_name="xfeat", preset=preset,
+                rep = run_evaluation(evset, method=m, matcher=matchers[name], matcher_name=name, preset=preset,
                                      out_dir=out / full.scene / f"{m}-{f:g}", pin=pin if m in USES_PIN else None,
                                      cache_dir=cache, progress=not args.no_progress, restart=True)
                 rows.append({"scene": full.scene, "method": m, "fraction": f, "points": len(smap.points3d),

@@ -472,7 +472,7 @@ def test_lift_query_methods_by_hand():
     with pytest.raises(ValueError) as e:
         run("pin")
     assert str(e.value) == ("lifting method must be one of ('deviloc', 'pin-cpa', 'pin-only', 'triangulation', "
-                            "'baseline'), got 'pin'")
+                            "'baseline', 'sparse'), got 'pin'")
     # dtypes as documented; 0/1 integer masks work as booleans
     for method in METHODS:
         out, _ = run(method)

@@ -1,0 +1,153 @@
+"""`--method sparse` (hloc's pipeline): XFeat + LighterGlue keypoints, a map triangulated from them with
+the known poses (`sparse.build_sparse_map`), lifting by keypoint identity; end to end on the demo scene,
+`map --features xfeat-lg`, and the one-line errors."""
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+
+from deviloc_jax.cli import main
+from deviloc_jax.errors import MapError
+from deviloc_jax.lifting import lift_query
+from deviloc_jax.sparse import KEYPOINT_IDENTITY_PX
+
+
+@pytest.fixture(scope="module")
+def matcher():
+    from deviloc_jax.models.lighterglue import PRESETS, XFeatLGMatcher
+
+    return XFeatLGMatcher(dataclasses.replace(PRESETS["xfeat-lg"], top_k=1024, image_size=480))
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    """The demo's street-corner scene, small: 5 mapping views, 2 queries at 240x320."""
+    from deviloc_jax.datasets.synthetic_eval import load_eval
+    from deviloc_jax.demo import make_demo_scene
+
+    return load_eval(make_demo_scene(tmp_path_factory.mktemp("demo"), 1, 5, 2, (360, 480)), topk=3)
+
+
+@pytest.fixture(scope="module")
+def sparse_map(demo, matcher, tmp_path_factory):
+    from deviloc_jax.sparse import sparse_map_like
+
+    cache = tmp_path_factory.mktemp("cache")
+    return sparse_map_like(demo.smap, matcher, cache), cache
+
+
+def test_sparse_lifting_takes_points_by_keypoint_identity_once():
+    """Two views see point A at the keypoints matched from query keypoint (10, 10): one correspondence.
+    A match 0.01 px off an observation (not that keypoint) takes nothing; (30, 30) -> C in one view counts."""
+    kq = np.array([[[10, 10], [20, 20], [30, 30]], [[10, 10], [40, 40], [0, 0]]], np.float32)
+    kr = np.array([[[100, 100], [200.01, 200], [300, 300]], [[110, 100], [400, 400], [0, 0]]], np.float32)
+    valid = np.array([[True, True, True], [True, True, False]])
+    o2d = np.array([[[100, 100], [200, 200], [300, 300]], [[110, 100], [0, 0], [0, 0]]], np.float32)
+    o3d = np.array([[[1, 2, 3], [4, 5, 6], [7, 8, 9]], [[1, 2, 3], [0, 0, 0], [0, 0, 0]]], np.float32)
+    ovalid = np.array([[True, True, True], [True, False, False]])
+    out = lift_query("sparse", kq, kr, valid, o2d, o3d, ovalid, [], np.zeros((0, 4, 4)), pin=None, qt_size=4.0,
+                     conf_thr=0.1)
+    assert sorted(map(tuple, np.c_[out.pts2d, out.pts3d].tolist())) == [(10, 10, 1, 2, 3), (30, 30, 7, 8, 9)]
+    assert out.matches.counts() == {"observed": 2, "triangulated": 0, "inferred": 0}
+    base = lift_query("baseline", kq, kr, valid, o2d, o3d, ovalid, [], np.zeros((0, 4, 4)), pin=None, qt_size=4.0,
+                      conf_thr=0.1)
+    assert len(base.pts2d) == 4                # the snap takes the 0.01 px neighbour and both views of A
+    assert KEYPOINT_IDENTITY_PX < 0.01
+
+
+def test_sparse_map_observations_are_the_keypoints(sparse_map, demo, matcher):
+    from deviloc_jax.io import read_rgb
+
+    smap, cache = sparse_map
+    assert smap.names == demo.smap.names and len(smap.points3d) >= 200
+    n = smap.names[2]
+    f = matcher.extract(read_rgb(smap.image_path(n)))
+    kpts = np.asarray(f.original_keypoints())[np.asarray(f.valid)].astype(np.float64)
+    # bit for bit: each observation is one of the image's keypoints
+    assert len(smap.obs_xy[n]) >= 50 and all((kpts == xy).all(1).any() for xy in smap.obs_xy[n])
+    # the known poses are kept, and the points reproject onto their keypoints within pycolmap's
+    # triangulation bound (4 px); XFeat keypoints on these 320 px renders: median 1.2 px (measured)
+    np.testing.assert_array_equal(smap.poses[n], demo.smap.poses[n])
+    from deviloc_jax.metrics import reprojection_errors
+
+    err = reprojection_errors(smap.obs_xy[n], smap.points3d[smap.obs_ids[n]], smap.cameras[n], smap.poses[n])
+    assert np.median(err) < 2.0 and err.max() < 4.5
+    assert len(list((cache / "sparse_maps").glob("*.npz"))) == 1
+
+
+def test_sparse_method_end_to_end_on_the_demo_scene(demo, sparse_map, matcher, tmp_path):
+    """The same runner, presets, metrics and stage breakdown as every other method."""
+    from deviloc_jax.datasets.evalset import Preset
+    from deviloc_jax.eval.runner import run_evaluation
+
+    smap, cache = sparse_map
+    evset = dataclasses.replace(demo, smap=smap)
+    preset = Preset(image_size=480, qt_size=2, topk=3, ransac=8.0, min_obs=10, n_matches=1024)
+    rep = run_evaluation(evset, method="sparse", matcher=matcher, matcher_name="xfeat-lg", preset=preset,
+                         out_dir=tmp_path / "run", cache_dir=cache, progress=False)
+    assert rep["method"] == "sparse" and rep["n_failed"] == 0
+    assert rep["median_t_cm"] < 20 and rep["median_R_deg"] < 1, rep        # the scene spans ~20 m
+    assert rep["mean_2d3d_matches"] >= 50 and rep["mean_inliers"] >= 30
+    assert {"extract", "match", "observed", "pnp"} <= set(rep["stage_seconds"])
+    q = rep["per_query"][0]
+    assert q["counts"]["observed"] == q["n_2d3d"] and q["counts"]["inferred"] == 0
+
+
+def test_bad_input_gives_one_line(demo, matcher, tmp_path):
+    from deviloc_jax.sparse import build_sparse_map
+
+    blank = tmp_path / "blank"
+    blank.mkdir()
+    for n in demo.smap.names[:2]:
+        cv2.imwrite(str(blank / n), np.full((240, 320, 3), 128, np.uint8))
+    with pytest.raises(MapError, match=r"finds 0 keypoints, fewer than the 15 needed to verify a pair"):
+        build_sparse_map(blank, demo.smap.names[:2], demo.smap.cameras, demo.smap.poses, matcher, cache_dir=tmp_path)
+    apart = tmp_path / "apart"                  # two unrelated textures: nothing to triangulate
+    apart.mkdir()
+    rng = np.random.default_rng(0)
+    for n in demo.smap.names[:2]:
+        cv2.imwrite(str(apart / n), cv2.GaussianBlur(rng.integers(0, 255, (240, 320, 3), np.uint8), (3, 3), 0))
+    with pytest.raises(MapError, match="found no 3D points"):
+        build_sparse_map(apart, demo.smap.names[:2], demo.smap.cameras, demo.smap.poses, matcher, cache_dir=tmp_path)
+
+
+def test_sparse_needs_its_matcher_and_xfeat_lg_no_pin(tmp_path, capsys, datasets):
+    scene = str(datasets / "strecha" / "fountain-P11")
+    assert main(["evaluate", "strecha", "--scene", scene, "--method", "sparse", "--matcher", "xfeat"]) == 2
+    assert "--matcher xfeat-lg" in capsys.readouterr().err
+    assert main(["evaluate", "strecha", "--scene", scene, "--method", "deviloc", "--matcher", "xfeat-lg"]) == 2
+    assert "no features for it" in capsys.readouterr().err
+
+
+def test_map_with_xfeat_lg_features_then_localize(datasets, tmp_path, capsys):
+    """`map --features xfeat-lg` (structure from motion on imported XFeat + LighterGlue matches), then
+    `localize --method sparse` of a held-back photo, checked after aligning the map to the ground truth."""
+    from deviloc_jax.cameras import camera_center
+    from deviloc_jax.datasets.strecha import load_scene
+    from deviloc_jax.maps import SceneMap
+    from deviloc_jax.metrics import pose_error, read_results, similarity_from_centres, transform_pose
+
+    src = datasets / "strecha" / "fountain-P11" / "images"
+    for i in range(7):                          # the layout of test_sfm_map: 0, 2, 4, 6 map, 3 query
+        sub = tmp_path / ("map" if i % 2 == 0 else "query")
+        sub.mkdir(exist_ok=True)
+        cv2.imwrite(str(sub / f"{i:04d}.jpg"), cv2.resize(cv2.imread(str(src / f"{i:04d}.jpg")), (768, 512),
+                                                        interpolation=cv2.INTER_AREA))
+    model = tmp_path / "model"
+    assert main(["map", "--images", str(tmp_path / "map"), "--out", str(model), "--features", "xfeat-lg",
+                 "--no-progress"]) == 0
+    assert "4/4 images registered" in capsys.readouterr().out
+    smap = SceneMap.from_colmap(model, tmp_path / "map")
+    assert len(smap.points3d) > 300
+    (tmp_path / "q.txt").write_text("0003.jpg PINHOLE 768 512 689.87 691.04 380.1725 251.7025\n")
+    assert main(["localize", "--map", str(model), "--images", str(tmp_path / "map"), "--query-images",
+                 str(tmp_path / "query"), "--queries", str(tmp_path / "q.txt"), "--out", str(tmp_path / "res.txt"),
+                 "--method", "sparse", "--topk", "4", "--image-size", "768", "--n-features", "1024",
+                 "--no-progress", "--pictures", "0", "--cache-dir", str(tmp_path / "cache")]) == 0
+    est = read_results(tmp_path / "res.txt")["0003.jpg"]
+    gt = load_scene(datasets / "strecha" / "fountain-P11")
+    s, R, t = similarity_from_centres([camera_center(smap.poses[n]) for n in smap.names],
+                                      [camera_center(gt.poses[n]) for n in smap.names])
+    t_err, r_err = pose_error(transform_pose(est, s, R, t), gt.poses["0003.jpg"])
+    assert t_err < 0.05 and r_err < 0.5, (t_err, r_err)
