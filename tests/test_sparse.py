@@ -94,15 +94,24 @@ def test_sparse_method_end_to_end_on_the_demo_scene(demo, sparse_map, matcher, t
     assert q["counts"]["observed"] == q["n_2d3d"] and q["counts"]["inferred"] == 0
 
 
-def test_bad_input_gives_one_line(demo, matcher, tmp_path):
+def test_bad_input_gives_one_line(demo, matcher, tmp_path, capsys):
+    from deviloc_jax.metrics import write_results
     from deviloc_jax.sparse import build_sparse_map
 
     blank = tmp_path / "blank"
     blank.mkdir()
-    for n in demo.smap.names[:2]:
+    names = demo.smap.names[:2]
+    for n in names:
         cv2.imwrite(str(blank / n), np.full((240, 320, 3), 128, np.uint8))
     with pytest.raises(MapError, match=r"finds 0 keypoints, fewer than the 15 needed to verify a pair"):
-        build_sparse_map(blank, demo.smap.names[:2], demo.smap.cameras, demo.smap.poses, matcher, cache_dir=tmp_path)
+        build_sparse_map(blank, names, demo.smap.cameras, demo.smap.poses, matcher, cache_dir=tmp_path)
+    # the same through `map --poses --features xfeat-lg`: one line
+    write_results(tmp_path / "poses.txt", {n: demo.smap.poses[n] for n in names})
+    (tmp_path / "cams.txt").write_text("".join(demo.smap.cameras[n].to_line(n) + "\n" for n in names))
+    assert main(["map", "--images", str(blank), "--out", str(tmp_path / "m"), "--poses", str(tmp_path / "poses.txt"),
+                 "--cameras", str(tmp_path / "cams.txt"), "--features", "xfeat-lg", "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("deviloc-jax: error:") and "fewer than the 15" in err[0], err
     apart = tmp_path / "apart"                  # two unrelated textures: nothing to triangulate
     apart.mkdir()
     rng = np.random.default_rng(0)

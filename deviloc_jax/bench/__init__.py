@@ -28,6 +28,11 @@ BENCHES: dict[str, str] = {
     "cpa_10x2048": "deviloc_jax.bench.core:cpa_10x2048",
     "xfeat_star_768x512": "deviloc_jax.bench.xfeat:xfeat_star_768x512",
     "xfeat_star_1024x683": "deviloc_jax.bench.xfeat:xfeat_star_1024x683",
+    "lighterglue_2048": "deviloc_jax.bench.lighterglue:lighterglue_2048",
+    "lighterglue_4096": "deviloc_jax.bench.lighterglue:lighterglue_4096",
+    # the original in the same process (torch, kornia and the wheel: bench/lighterglue.py)
+    "lighterglue_2048_torch": "deviloc_jax.bench.lighterglue:lighterglue_2048_torch",
+    "lighterglue_4096_torch": "deviloc_jax.bench.lighterglue:lighterglue_4096_torch",
     "pnp_2000": "deviloc_jax.bench.localize:pnp_2000",
     "lift_observed_5x8192": "deviloc_jax.bench.localize:lift_observed_5x8192",
     "infer_2d3d_5x2048x1024": "deviloc_jax.bench.localize:infer_2d3d_5x2048x1024",
