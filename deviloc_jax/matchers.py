@@ -1,19 +1,21 @@
-"""The matchers by name: `make_matcher("xfeat" | "topicfm", ...)` builds one behind the
+"""The matchers by name: `make_matcher("xfeat" | "topicfm" | "xfeat-lg", ...)` builds one behind the
 `matching.Matcher` interface (kept apart from matching.py, which the models import)."""
 from __future__ import annotations
 
 from .matching import Matcher
 
-MATCHERS = ("xfeat", "topicfm")
+MATCHERS = ("xfeat", "topicfm", "xfeat-lg")
 
 
 def make_matcher(name: str, image_size: int | None = None, n_matches: int | None = None,
                  n_features: int | None = None, weights: str | None = None, match_thr: float | None = None) -> Matcher:
     """The matcher `name` (one of MATCHERS) at a long side of image_size px, keeping n_matches
-    matches per pair; n_features: XFeat* features per image (None: each its config's default).
+    matches per pair; n_features: XFeat* features (xfeat-lg: XFeat sparse keypoints) per image
+    (None: each its config's default).
 
     weights: the TopicFM checkpoint (topicfm_fast.ckpt or the DeViLoc .ckpt; required for
-    topicfm); XFeat* fetches its own (`models.xfeat.load_xfeat_params`). match_thr: TopicFM's
+    topicfm), or xfeat-lighterglue.pt for xfeat-lg (default: fetched with XFeat's); XFeat*
+    fetches its own (`models.xfeat.load_xfeat_params`). match_thr: TopicFM's
     coarse-matching threshold (None: its default); XFeat* has none.
     """
     import dataclasses
@@ -25,6 +27,14 @@ def make_matcher(name: str, image_size: int | None = None, n_matches: int | None
         return XFeatStarMatcher(config=dataclasses.replace(cfg, n_matches=n_matches or cfg.n_matches,
                                                            image_size=image_size or cfg.image_size,
                                                            top_k=n_features or cfg.top_k))
+    if name == "xfeat-lg":
+        from deviloc_jax.models.lighterglue import PRESETS as LG_PRESETS
+        from deviloc_jax.models.lighterglue import XFeatLGMatcher
+
+        cfg = LG_PRESETS["xfeat-lg"]
+        return XFeatLGMatcher(dataclasses.replace(cfg, n_matches=n_matches or cfg.n_matches,
+                                                  image_size=image_size or cfg.image_size,
+                                                  top_k=n_features or cfg.top_k), weights=weights)
     if name == "topicfm":
         from deviloc_jax.checkpoint import load_torch_checkpoint
         from deviloc_jax.errors import UsageError

@@ -34,8 +34,8 @@ class MatchSet(NamedTuple):
 class Matcher(Protocol):
     """What the localization and training code need from a matcher."""
 
-    name: str            # "topicfm" | "xfeat"
-    dim_feat: int        # width of `sample` features (PIN's dim_feat)
+    name: str            # "topicfm" | "xfeat" | "xfeat-lg"
+    dim_feat: int        # width of `sample` features (PIN's dim_feat; 0: none, no PIN)
     n_matches: int       # static size of every MatchSet
     config: Any          # a frozen dataclass of every setting that changes matches
     weights_digest: str  # `params_digest` of the weights (a different file = different matches)

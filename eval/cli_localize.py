@@ -17,11 +17,13 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="deviloc: run PIN only when observed + triangulated matches are fewer (0: always)")
     p.add_argument("--no-subpixel", action="store_true",
                    help="lift the matcher's keypoints as they are (default: Lucas-Kanade refinement of every "
-                        "match's query keypoint, the poorly placed matches dropped; never for baseline)")
-    p.add_argument("--matcher", default="xfeat", choices=MATCHERS)
+                        "match's query keypoint, the poorly placed matches dropped; never for baseline or sparse)")
+    p.add_argument("--matcher", default=None, choices=MATCHERS,
+                   help="default: xfeat-lg (XFeat + LighterGlue) for --method sparse, else xfeat (XFeat*)")
     p.add_argument("--weights", help="PIN weights: converted-params folder or DeViLoc .ckpt "
                                      "(default deviloc_jax/weights/pin_<matcher>)")
-    p.add_argument("--matcher-weights", help="TopicFM checkpoint (required for --matcher topicfm)")
+    p.add_argument("--matcher-weights", help="TopicFM checkpoint (required for --matcher topicfm); for xfeat-lg "
+                                             "xfeat-lighterglue.pt (default: fetched with XFeat's weights)")
     p.add_argument("--map-fraction", type=fraction, default=1.0,
                    help="keep this random fraction of the map's 3D points (a dropped point loses all its "
                         "observations): localization against sparser maps")
@@ -35,6 +37,21 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pictures", type=nonnegative_int, default=2,
                    help="draw the first N queries' 2D-3D matches, and the camera positions")
     p.add_argument("--no-progress", action="store_true")
+
+
+def resolve_matcher(args) -> str:
+    """The matcher of a run: --matcher, else xfeat-lg for --method sparse and xfeat otherwise. Refuses
+    (UsageError) what cannot work: sparse with another matcher, xfeat-lg with a method that runs PIN."""
+    from deviloc_jax.errors import UsageError
+
+    name = args.matcher or ("xfeat-lg" if args.method == "sparse" else "xfeat")
+    if args.method == "sparse" and name != "xfeat-lg":
+        raise UsageError("--method sparse matches the map's own XFeat keypoints with LighterGlue: "
+                         "--matcher xfeat-lg (the default for it)")
+    if name == "xfeat-lg" and args.method in USES_PIN:
+        raise UsageError(f"--method {args.method} runs PIN, and --matcher xfeat-lg has no features for it: use "
+                         "--method sparse, baseline or triangulation")
+    return name
 
 
 def register(sub) -> None:
@@ -82,6 +99,7 @@ def run(args) -> int:
 
     from .runner import run_evaluation
 
+    args.matcher = resolve_matcher(args)
     for flag in ("map", "images", "queries", "pairs", "weights", "matcher_weights", "query_images"):
         path = getattr(args, flag)
         if path is not None and not Path(path).exists():
@@ -96,24 +114,30 @@ def run(args) -> int:
     m = Path(args.map)
     smap = SceneMap.load(m) if m.suffix == ".npz" else SceneMap.from_colmap(m, args.images)
     smap.image_dir = Path(args.images)
-    if args.map_fraction != 1.0:
-        smap = smap.thinned(args.map_fraction, args.map_seed)
     qdir = Path(args.query_images or args.images)
     preset = Preset(image_size=args.image_size, qt_size=args.qt_size, topk=args.topk, ransac=args.ransac,
                     conf_thr=args.conf_thr, max_obs=args.max_obs, min_obs=args.min_obs, n_matches=args.n_matches,
                     n_features=args.n_features, pin_below=args.pin_below,
                     subpixel=False if args.no_subpixel else None)
     matcher = preset.matcher(args.matcher, args.matcher_weights)
+    cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
+    if args.method == "sparse":    # the map's poses, its points triangulated from the matcher's keypoints (cached)
+        from deviloc_jax.sparse import sparse_map_like
+
+        smap = sparse_map_like(smap, matcher, cache, progress=not args.no_progress)
+    if args.map_fraction != 1.0:
+        smap = smap.thinned(args.map_fraction, args.map_seed)
     if pairs is None:
         from deviloc_jax.retrieval import pairs_from_matcher
 
-        pairs = pairs_from_matcher(matcher, {n: qdir / n for n in cams}, {n: smap.image_path(n) for n in smap.names},
-                                   args.topk)
+        # retrieval by dense XFeat* descriptors (sparse keypoints have none)
+        retrieval = matcher if args.matcher != "xfeat-lg" else preset.matcher("xfeat")
+        pairs = pairs_from_matcher(retrieval, {n: qdir / n for n in cams},
+                                   {n: smap.image_path(n) for n in smap.names}, args.topk)
     evset = EvalSet("localize", m.name, smap, queries_from_pairs(cams, pairs, qdir))
     out = Path(args.out)
     run_evaluation(evset, method=args.method, matcher=matcher, matcher_name=args.matcher, preset=preset,
                    out_dir=out.with_name(out.stem + "_logs"), pin=pin, shard=args.shard,
-                   cache_dir=Path(args.cache_dir) if args.cache_dir else default_cache_dir(),
-                   covis_clustering=args.covis_clustering, pictures=args.pictures, progress=not args.no_progress,
+                   cache_dir=cache, covis_clustering=args.covis_clustering, pictures=args.pictures, progress=not args.no_progress,
                    restart=args.overwrite, results_path=out, pictures_dir=out.with_name(out.stem + "_pictures"))
     return 0

@@ -35,9 +35,9 @@ class Preset:
     features per image. pin_below: "deviloc" runs PIN only below this many observed +
     triangulated matches. match_thr: TopicFM's coarse-matching threshold (upstream
     match_coarse.thr); XFeat* has none. subpixel: False turns off the refinement of the
-    matches' query keypoints (`LocalizeConfig.subpixel`); "baseline" never refines: its snap
+    matches' query keypoints (`LocalizeConfig.subpixel`); "baseline" never refines (its snap
     onto map points discards the query keypoint's precision and would only lose the dropped
-    matches.
+    matches), nor does "sparse" (hloc's pipeline as users run it).
     """
 
     image_size: int | None = None
@@ -64,7 +64,7 @@ class Preset:
 
         given = {k: getattr(self, k) for k in ("topk", "qt_size", "conf_thr", "max_obs", "min_obs", "pin_below")
                  if getattr(self, k) is not None}
-        if self.subpixel is False or method == "baseline":
+        if self.subpixel is False or method in ("baseline", "sparse"):
             given["subpixel"] = None
         return LocalizeConfig(method=method, covis_clustering=covis_clustering,
                               pnp=PnPOptions() if self.ransac is None else PnPOptions(ransac=self.ransac), **given)
