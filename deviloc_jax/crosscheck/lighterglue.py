@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import Check, compare_f64
+from .compare import Check, compare_f64
 from .live import LiveUnavailable, dataset_images, import_xfeat_wheel, synthetic_texture
 
 F64_FACTOR = 4
