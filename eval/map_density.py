@@ -36,6 +36,8 @@ def register(sub) -> None:
     p.add_argument("--map-seed", type=int, default=0)
     p.add_argument("--weights", help="PIN weights (default: the shipped PIN for the matcher)")
     p.add_argument("--topk", type=positive_int, help="references per query (default: preset)")
+    p.add_argument("--n-features", type=positive_int,
+                   help="XFeat* features (sparse: XFeat keypoints) per image (default: preset)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--cache-dir", help="maps/matches cache (default $DEVILOC_CACHE or ~/.cache/deviloc_jax)")
     p.add_argument("--no-progress", action="store_true")
@@ -59,7 +61,7 @@ def run(args) -> int:
         if not Path(s).is_dir():
             raise UsageError(f"--scene {s}: not a folder")
     ds = eval_dataset(args.dataset)
-    preset = ds.preset.replace(topk=args.topk)
+    preset = ds.preset.replace(topk=args.topk, n_features=args.n_features)
     cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
     pin = load_pin(args.weights) if any(m in USES_PIN for m in methods) else None
     matchers = {"xfeat": preset.matcher("xfeat")}
