@@ -90,6 +90,7 @@ def test_sparse_method_end_to_end_on_the_demo_scene(demo, sparse_map, matcher, t
     assert rep["median_t_cm"] < 20 and rep["median_R_deg"] < 1, rep        # the scene spans ~20 m
     assert rep["mean_2d3d_matches"] >= 50 and rep["mean_inliers"] >= 30
     assert {"extract", "match", "observed", "pnp"} <= set(rep["stage_seconds"])
+    assert "subpixel" not in rep["stage_seconds"]     # hloc's pipeline: its keypoints as they are
     q = rep["per_query"][0]
     assert q["counts"]["observed"] == q["n_2d3d"] and q["counts"]["inferred"] == 0
 
