@@ -236,5 +236,5 @@ def _write_lighterglue_fixture(args) -> int:
         print(f"--write-lighterglue-fixture: {e}", file=sys.stderr)
         return 2
     print(f"wrote {args.write_lighterglue_fixture}: {len(d['kpts0'])} and {len(d['kpts1'])} keypoints, "
-          f"{int(np.sum(d['matches0'] >= 0))} matches")
+          f"{int((d['matches0'] >= 0).sum())} matches")
     return 0
