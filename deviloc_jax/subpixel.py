@@ -25,6 +25,9 @@ import numpy as np
 
 from .matching import MatchSet
 
+# matches per Lucas-Kanade call: every pair of image shapes compiles once, whatever its match count
+CHUNK = 1024
+
 
 @dataclass(frozen=True)
 class SubpixelConfig:
@@ -87,17 +90,40 @@ def local_affine(kr: np.ndarray, kq: np.ndarray, k: int) -> np.ndarray:
 
 
 def _bilinear(img, xy):
-    """img [h, w] at xy [..., 2] (x, y; integer = pixel centre) and whether inside [...]."""
-    h, w = img.shape
+    """img [h, w, c] at xy [..., 2] (x, y; integer = pixel centre) -> [..., c], and whether inside [...]."""
+    h, w = img.shape[:2]
     x, y = xy[..., 0], xy[..., 1]
     inside = (x >= 0) & (y >= 0) & (x <= w - 1) & (y <= h - 1)
     x0 = jnp.clip(jnp.floor(x), 0, w - 2)
     y0 = jnp.clip(jnp.floor(y), 0, h - 2)
-    fx, fy = x - x0, y - y0
+    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
     i, j = y0.astype(jnp.int32), x0.astype(jnp.int32)
     v = ((1 - fy) * ((1 - fx) * img[i, j] + fx * img[i, j + 1])
          + fy * ((1 - fx) * img[i + 1, j] + fx * img[i + 1, j + 1]))
     return v, inside
+
+
+def _patches(img, centre, half: int):
+    """img [h, w] on the (2 half + 1)^2 grid around each centre [M, 2] (x, y), one window copy
+    per patch (the grid shares one fractional offset, so no per-sample gather):
+    [M, (2 half + 1)^2] (row-major, x fastest) and whether the window lies inside [M]."""
+    h, w = img.shape
+    size = 2 * half + 2
+    base = jnp.floor(centre)
+    f = centre - base
+    start = base.astype(jnp.int32) - half                                            # [M, 2] (x, y)
+    inside = (start >= 0).all(-1) & (start[:, 0] <= w - size) & (start[:, 1] <= h - size)
+    win = jax.vmap(lambda s: jax.lax.dynamic_slice(img, (s[1], s[0]), (size, size)))(start)
+    fx, fy = f[:, 0, None, None], f[:, 1, None, None]
+    v = ((1 - fy) * ((1 - fx) * win[:, :-1, :-1] + fx * win[:, :-1, 1:])
+         + fy * ((1 - fx) * win[:, 1:, :-1] + fx * win[:, 1:, 1:]))
+    return v.reshape(len(centre), -1), inside
+
+
+def _inv2(A):
+    """Inverses of 2 x 2 matrices [..., 2, 2] in closed form (a small graph, no LAPACK call)."""
+    a, b, c, d = A[..., 0, 0], A[..., 0, 1], A[..., 1, 0], A[..., 1, 1]
+    return jnp.stack([jnp.stack([d, -b], -1), jnp.stack([-c, a], -1)], -2) / (a * d - b * c)[..., None, None]
 
 
 def _normalise(p):
@@ -111,6 +137,8 @@ def _normalise(p):
 def lucas_kanade(iq, ir, kq, kr, J, valid, *, half: int, iters: int):
     """Inverse-compositional Lucas-Kanade of query keypoints (translation; fixed local affine).
 
+    The query patch is the (2 half + 1)^2 pixel grid around kq + shift; the template is the
+    reference warped onto it by the local affine map (sampled once, at kr + offset @ J^-1).
     iq [hq, wq], ir [hr, wr]: float32 grey images; kq, kr [M, 2] keypoints in their pixels
     (integer = pixel centre); J [M, 2, 2] local affine maps (query offset = reference offset @ J);
     valid [M] bool (padding: its output is unused and changes nothing else).
@@ -119,37 +147,36 @@ def lucas_kanade(iq, ir, kq, kr, J, valid, *, half: int, iters: int):
     """
     r = jnp.arange(-half, half + 1, dtype=jnp.float32)
     d = jnp.stack(jnp.meshgrid(r, r, indexing="xy"), -1).reshape(-1, 2)              # [P, 2]
-    # Sobel / 8: the image gradient per pixel, then sampled like the intensities
+    # Sobel / 8: the image gradient per pixel, sampled with the intensities (one gather of 3)
     pad = jnp.pad(ir, 1, mode="edge")
     sx = (pad[:-2, 2:] + 2 * pad[1:-1, 2:] + pad[2:, 2:] - pad[:-2, :-2] - 2 * pad[1:-1, :-2] - pad[2:, :-2]) / 8
     sy = (pad[2:, :-2] + 2 * pad[2:, 1:-1] + pad[2:, 2:] - pad[:-2, :-2] - 2 * pad[:-2, 1:-1] - pad[:-2, 2:]) / 8
-    tpos = kr[:, None, :] + d[None]                                                  # [M, P, 2]
-    t, t_in = _bilinear(ir, tpos)
-    gx, _ = _bilinear(sx, tpos)
-    gy, _ = _bilinear(sy, tpos)
-    tn, inv = _normalise(t)
-    g = jnp.stack([gx, gy], -1)
+    Jinv = _inv2(jnp.where(valid[:, None, None], J, jnp.eye(2)[None]))
+    tpos = kr[:, None, :] + jnp.einsum("pj,mji->mpi", d, Jinv)                         # [M, P, 2]
+    tg, t_in = _bilinear(jnp.stack([ir, sx, sy], -1), tpos)
+    tn, inv = _normalise(tg[..., 0])
     # the patches are zero-mean: so is what a shift changes in them (else H is too big, steps short)
+    g = tg[..., 1:]
     g = (g - g.mean(1, keepdims=True)) * inv[..., None]                              # [M, P, 2]
-    # the template moved by delta in the query is moved by delta @ J^-1 in the reference
-    Jinv = jnp.linalg.inv(jnp.where(valid[:, None, None], J, jnp.eye(2)[None]))
+    # d/d(query offset) of the reference at kr + offset @ J^-1
     sd = jnp.einsum("mij,mpj->mpi", Jinv, g)                                          # [M, P, 2]
-    H = jnp.einsum("mpi,mpj->mij", sd, sd) + 1e-9 * jnp.eye(2)[None]
-    qoff = jnp.einsum("pj,mji->mpi", d, J)                                            # [M, P, 2]
+    Hinv = _inv2(jnp.einsum("mpi,mpj->mij", sd, sd) + 1e-9 * jnp.eye(2)[None])
 
     def step(u, _):
-        s, _ = _bilinear(iq, kq[:, None, :] + u[:, None, :] + qoff)
+        s, _ = _patches(iq, kq + u, half)
         sn, _ = _normalise(s)
-        delta = jnp.linalg.solve(H, jnp.einsum("mpi,mp->mi", sd, sn - tn)[..., None])[..., 0]
+        delta = jnp.einsum("mij,mj->mi", Hinv, jnp.einsum("mpi,mp->mi", sd, sn - tn))
         norm = jnp.linalg.norm(delta, axis=-1, keepdims=True)
         return u - delta * jnp.minimum(1.0, 1.0 / jnp.maximum(norm, 1e-12)), None
 
     u, _ = jax.lax.scan(step, jnp.zeros_like(kq), None, length=iters)
-    s, q_in = _bilinear(iq, kq[:, None, :] + u[:, None, :] + qoff)
+    ok = valid & jnp.all(jnp.isfinite(u), -1)
+    u = jnp.where(ok[:, None], u, 0.0)
+    s, q_in = _patches(iq, kq + u, half)
     sn, _ = _normalise(s)
     zncc = (sn * tn).mean(-1)
-    ok = valid & jnp.all(jnp.isfinite(u), -1)
-    return jnp.where(ok[:, None], u, 0.0), jnp.where(ok, zncc, -1.0), ok & t_in.all(-1) & q_in.all(-1)
+    ok &= jnp.isfinite(zncc)
+    return jnp.where(ok[:, None], u, 0.0), jnp.where(ok, zncc, -1.0), ok & t_in.all(-1) & q_in
 
 
 class SubpixelRefiner:
@@ -176,10 +203,13 @@ class SubpixelRefiner:
         kr = (np.asarray(m.kr, np.float64)[idx] + 0.5) / sr - 0.5
         J = local_affine(kr, kq, self.cfg.neighbours)
         n = len(m.valid)
-        M = min(n, max(256, 1 << (len(idx) - 1).bit_length()))        # few shapes: one compile each
-        pad = lambda a: np.concatenate([a, np.zeros((M - len(a),) + a.shape[1:], a.dtype)]).astype(np.float32)
-        shift, zncc, inside = (np.asarray(x)[:len(idx)] for x in lucas_kanade(
-            iq, ir, pad(kq), pad(kr), pad(J), np.arange(M) < len(idx), half=self.cfg.half, iters=self.cfg.iters))
+        C = min(n, CHUNK)           # one shape per image pair shape: one compile
+        chunks = -(-len(idx) // C)
+        pad = lambda a: np.concatenate([a, np.zeros((chunks * C - len(a),) + a.shape[1:], a.dtype)]).astype(np.float32)
+        kq_, kr_, J_ = pad(kq), pad(kr), pad(J)
+        out = [lucas_kanade(iq, ir, kq_[i:i + C], kr_[i:i + C], J_[i:i + C], np.arange(i, i + C) < len(idx),
+                            half=self.cfg.half, iters=self.cfg.iters) for i in range(0, chunks * C, C)]
+        shift, zncc, inside = (np.concatenate([np.asarray(o[j]) for o in out])[:len(idx)] for j in range(3))
         keep = inside & (zncc > self.cfg.min_zncc) & (np.linalg.norm(shift, axis=-1) < self.cfg.max_shift_px)
         sel = idx[keep]
         out_q = np.zeros_like(np.asarray(m.kq))

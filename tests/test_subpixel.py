@@ -107,6 +107,29 @@ def test_padding_changes_nothing_and_shapes_compile_once():
     assert not np.asarray(b[2])[40:].any() and lucas_kanade._cache_size() == 1
 
 
+def test_refiner_chunks_change_nothing_and_compile_once(monkeypatch):
+    import deviloc_jax.subpixel as sp
+
+    iq, ir, kr, true_q = _pair(np.array([0.2, 0.3]), n=1500)
+    kq = true_q + np.random.default_rng(5).uniform(-0.5, 0.5, true_q.shape)
+    g = lambda im: (im, np.ones(2, np.float32))
+    N = 2048
+    outs = {}
+    lucas_kanade._clear_cache()
+    for chunk in (512, 4096):                  # 3 chunks, the last padded / one call
+        monkeypatch.setattr(sp, "CHUNK", chunk)
+        for k in (300, 1500):
+            m = MatchSet(np.zeros((N, 2), np.float32), np.zeros((N, 2), np.float32), np.ones(N, np.float32),
+                         np.arange(N) < k)
+            m.kq[:k], m.kr[:k] = kq[:k], kr[:k]
+            outs[chunk, k] = SubpixelRefiner(SubpixelConfig(), None)(g(iq), g(ir), m)
+            assert outs[chunk, k].valid.sum() > 0.8 * k
+    for k in (300, 1500):
+        for a, b in zip(outs[512, k], outs[4096, k]):
+            np.testing.assert_array_equal(a, b)
+    assert lucas_kanade._cache_size() == 2           # one shape per chunk size, whatever the match count
+
+
 def test_few_matches_come_back_unchanged_and_config_checks():
     m = MatchSet(np.ones((8, 2), np.float32), np.ones((8, 2), np.float32), np.ones(8, np.float32), np.ones(8, bool))
     img = (np.zeros((10, 10), np.float32), np.ones(2, np.float32))
