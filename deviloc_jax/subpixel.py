@@ -2,10 +2,9 @@
 
 A semi-dense matcher's query keypoints sit about half a pixel (Sampson distance under the true
 pose) from where their reference keypoints really are; every 3D point lifted from them inherits
-that. For each match, the reference patch around kr is the template; the query image is sampled
-around kq through the local affine map of the pair (from the match's neighbours), and an
-inverse-compositional Lucas-Kanade moves kq (translation only) until the zero-mean, unit-variance
-patches agree. Matches whose patches still disagree (ZNCC <= min_zncc) or that moved too far are
+that. For each match, the template is the reference around kr warped onto the query's pixel grid
+by the local affine map of the pair (from the match's neighbours), and an inverse-compositional
+Lucas-Kanade moves kq (translation only) until the zero-mean, unit-variance patches agree. Matches whose patches still disagree (ZNCC <= min_zncc) or that moved too far are
 dropped: they are the ones whose keypoints the matcher placed worst (docs/results.md).
 
     refiner = SubpixelRefiner(SubpixelConfig(), image_size=1536)
