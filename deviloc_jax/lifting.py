@@ -25,7 +25,7 @@ Methods built from them (`METHODS`; `lift_query` runs one on a query's stacked v
   "triangulation"  triangulated points only, pooled by CPA;
   "baseline"       observed assignment only (hloc-style, paper Model-A);
   "sparse"         hloc's pipeline on a map triangulated from the matcher's own keypoints:
-                   observed assignment by keypoint identity (`sparse.lift_by_identity`).
+                   observed assignment by keypoint identity (`lift_by_identity`).
 
     views = lift_views(pin_params, pin_cfg, kr, kr_feats, valid, obs_pts2d, obs_pts3d,
                        obs_feats, obs_valid, K, T, qt_size=2.0)           # [V, N] per view
@@ -485,6 +485,29 @@ def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: Triangulat
     return out
 
 
+# A matched reference keypoint coincides with its map observation up to float32 rounding (the
+# COLMAP model stores xy + 0.5); distinct keypoints lie >= 1 px apart.
+KEYPOINT_IDENTITY_PX = 1e-3
+
+def lift_by_identity(kq, obs3d, is_obs):
+    """The 2D-3D matches of method "sparse": each matched reference keypoint that is a map
+    observation takes its point, and each (query keypoint, 3D point) pair counts once (a query
+    keypoint matched into several views of one point is one correspondence, as in hloc).
+
+    kq: [V, N, 2] query keypoints; obs3d: [V, N, 3], is_obs: [V, N] bool (`observed_points`
+    at radius KEYPOINT_IDENTITY_PX). Returns Lifted (confidence 1, kind OBSERVED), in
+    first-seen order.
+    """
+    keep = np.flatnonzero(np.asarray(is_obs).reshape(-1))
+    kq = np.asarray(kq, np.float32).reshape(-1, 2)
+    obs3d = np.asarray(obs3d, np.float32).reshape(-1, 3)
+    rows = np.concatenate([kq[keep], obs3d[keep]], axis=1)
+    keep = keep[np.sort(np.unique(rows, axis=0, return_index=True)[1])]
+    ones = np.ones(len(keep), np.float32)
+    raw = LiftedMatches(kq[keep], obs3d[keep], ones, np.full(len(keep), OBSERVED, np.int8))
+    return Lifted(raw.kq, raw.pts3d, raw.conf, raw)
+
+
 METHODS = ("deviloc", "pin-cpa", "pin-only", "triangulation", "baseline", "sparse")
 # "deviloc" runs PIN below this many observed + triangulated matches per query (the default of
 # LocalizeConfig.pin_below and --pin-below; docs/results.md)
@@ -538,7 +561,7 @@ def lift_query(method: str, kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, came
     poses: [V', 4, 4] world-to-camera.
     pin: mask [V, N] bool -> (pts3d [V, N, 3], conf [V, N]), PIN's points for the masked
       keypoints (only called by the methods in USES_PIN).
-    qt_size: observed radius ("sparse": sparse.KEYPOINT_IDENTITY_PX) and CPA cell (px); conf_thr:
+    qt_size: observed radius ("sparse": KEYPOINT_IDENTITY_PX) and CPA cell (px); conf_thr:
       PIN points with conf <= it are dropped.
     pin_below: "deviloc" calls PIN only when observed + triangulated matches number fewer (0: always).
     timings: optional dict that gets the seconds of each step added (observed, triangulate, cpa;
@@ -568,8 +591,6 @@ def lift_query(method: str, kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, came
     kq = np.asarray(kq, np.float32)
     valid = np.asarray(valid, bool)
     if method == "sparse":
-        from deviloc_jax.sparse import KEYPOINT_IDENTITY_PX, lift_by_identity
-
         obs3d, is_obs = timed("observed", observed_points, kr, valid, obs_pts2d, obs_pts3d, obs_valid,
                               KEYPOINT_IDENTITY_PX)
         return lift_by_identity(kq, obs3d, is_obs)

@@ -182,6 +182,63 @@ def build_sift_map(image_dir: str | os.PathLike, names: list[str], cameras: dict
     return smap
 
 
+# pycolmap verifies a pair only with >= 15 inliers (TwoViewGeometryOptions.min_num_inliers)
+MIN_KEYPOINTS = 15
+
+
+def sparse_features(matcher, image_dir: Path, names: list[str], progress: bool = False) -> dict:
+    """XFeat sparse features of every image: name -> (keypoints [n, 2] float32 in original pixels
+    (matcher convention), the matcher's features). Raises MapError for an image with fewer than
+    MIN_KEYPOINTS keypoints (no pair of it could be verified)."""
+    from tqdm import tqdm
+
+    from .io import read_rgb
+
+    out = {}
+    for n in tqdm(names, desc="features", disable=not progress, unit="image"):
+        f = matcher.extract(read_rgb(image_dir / n))
+        kpts = np.asarray(f.original_keypoints())[np.asarray(f.valid)]
+        if len(kpts) < MIN_KEYPOINTS:
+            raise MapError(f"{image_dir / n}: XFeat finds {len(kpts)} keypoints, fewer than the {MIN_KEYPOINTS} needed "
+                           "to verify a pair (a blank, tiny or textureless image?)")
+        out[n] = (kpts, f)
+    return out
+
+
+def import_sparse(db_path: Path, work: Path, image_dir: Path, feats: dict, pairs: list[tuple[str, str]], matcher,
+                  camera_model: str, single_camera: bool, progress: bool = False) -> dict:
+    """A new database with the images, their keypoints (`sparse_features`) and the matcher's matches of
+    `pairs`, geometrically verified by pycolmap (hloc's import). Returns {name: database image}."""
+    import pycolmap
+    from tqdm import tqdm
+
+    from .retrieval import write_pairs
+
+    names = list(feats)
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = camera_model
+    mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.PER_IMAGE
+    pycolmap.Database.open(db_path).close()          # creates it
+    pycolmap.import_images(db_path, image_dir, camera_mode=mode, image_names=names, options=reader)
+    with pycolmap.Database.open(db_path) as db:
+        db_images = {img.name: img for img in db.read_all_images()}
+        for n in names:
+            db.write_keypoints(db_images[n].image_id, (feats[n][0] + 0.5).astype(np.float32))   # COLMAP pixels
+        for a, b in tqdm(pairs, desc="matches", disable=not progress, unit="pair"):
+            idx, _ = matcher.match_indices(feats[a][1], feats[b][1])
+            idx = np.asarray(idx)[: len(feats[a][0])]
+            rows = np.flatnonzero(idx >= 0)
+            db.write_matches(db_images[a].image_id, db_images[b].image_id,
+                             np.stack([rows, idx[rows]], axis=1).astype(np.uint32))
+    pairs_file = work / "pairs.txt"
+    by_first: dict[str, list[str]] = {}
+    for a, b in pairs:
+        by_first.setdefault(a, []).append(b)
+    write_pairs(pairs_file, by_first)
+    pycolmap.verify_matches(db_path, pairs_file)
+    return db_images
+
+
 @dataclass(frozen=True)
 class SfmOptions:
     """Options of `build_sfm_map`.
@@ -255,8 +312,6 @@ def build_sfm_map(image_dir: str | os.PathLike, names: list[str], out_dir: str |
             _match(db_path, work, options.num_threads, pairs)
         else:
             from .matchers import make_matcher
-            from .sparse import import_sparse, sparse_features
-
             matcher = make_matcher("xfeat-lg")
             feats = sparse_features(matcher, image_dir, names)
             bar.update(1)

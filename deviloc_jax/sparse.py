@@ -1,14 +1,15 @@
 """hloc's sparse pipeline in the harness (lifting method "sparse"): XFeat sparse keypoints matched
 by LighterGlue (`models.lighterglue.XFeatLGMatcher`), a map triangulated from those keypoints with
-the known poses held fixed (`build_sparse_map`, through pycolmap, as hloc's triangulation), and
-lifting by keypoint identity (`lift_by_identity`).
+the known poses held fixed (`build_sparse_map`, through pycolmap, as hloc's triangulation; the
+database import is `sfm.import_sparse`), and lifting by keypoint identity
+(`lifting.lift_by_identity`).
 
     smap = sparse_map_like(smap, make_matcher("xfeat-lg"), cache_dir)   # same images and poses
-    lifted = lift_by_identity(kq, obs3d, is_obs)          # from `lifting.observed_points`
+    lifted = lifting.lift_by_identity(kq, obs3d, is_obs)  # from `lifting.observed_points`
 
 The map's observations are the extracted keypoints themselves (matcher convention), so a
 query-to-reference match lands on an observation exactly, up to the float32 rounding of the
-COLMAP round trip (`KEYPOINT_IDENTITY_PX`).
+COLMAP round trip (`lifting.KEYPOINT_IDENTITY_PX`).
 """
 from __future__ import annotations
 
@@ -27,35 +28,6 @@ from .errors import MapError
 from .io import default_cache_dir
 from .maps import SceneMap
 
-# A matched reference keypoint coincides with its map observation up to float32 rounding (the
-# COLMAP model stores xy + 0.5); distinct keypoints lie >= 1 px apart.
-KEYPOINT_IDENTITY_PX = 1e-3
-
-# pycolmap verifies a pair only with >= 15 inliers (TwoViewGeometryOptions.min_num_inliers)
-MIN_KEYPOINTS = 15
-
-
-def lift_by_identity(kq, obs3d, is_obs):
-    """The 2D-3D matches of method "sparse": each matched reference keypoint that is a map
-    observation takes its point, and each (query keypoint, 3D point) pair counts once (a query
-    keypoint matched into several views of one point is one correspondence, as in hloc).
-
-    kq: [V, N, 2] query keypoints; obs3d: [V, N, 3], is_obs: [V, N] bool (`lifting.observed_points`
-    at radius KEYPOINT_IDENTITY_PX). Returns lifting.Lifted (confidence 1, kind OBSERVED), in
-    first-seen order.
-    """
-    from .lifting import OBSERVED, Lifted, LiftedMatches
-
-    keep = np.flatnonzero(np.asarray(is_obs).reshape(-1))
-    kq = np.asarray(kq, np.float32).reshape(-1, 2)
-    obs3d = np.asarray(obs3d, np.float32).reshape(-1, 3)
-    rows = np.concatenate([kq[keep], obs3d[keep]], axis=1)
-    keep = keep[np.sort(np.unique(rows, axis=0, return_index=True)[1])]
-    ones = np.ones(len(keep), np.float32)
-    raw = LiftedMatches(kq[keep], obs3d[keep], ones, np.full(len(keep), OBSERVED, np.int8))
-    return Lifted(raw.kq, raw.pts3d, raw.conf, raw)
-
-
 @dataclass(frozen=True)
 class SparseMapOptions:
     """Options of `build_sparse_map` (all key its cache, with the matcher's settings and weights).
@@ -69,59 +41,6 @@ class SparseMapOptions:
     pairs_per_image: int = 20
     min_track_length: int = 2
     num_threads: int = -1
-
-
-def sparse_features(matcher, image_dir: Path, names: list[str], progress: bool = False) -> dict:
-    """XFeat sparse features of every image: name -> (keypoints [n, 2] float32 in original pixels
-    (matcher convention), the matcher's features). Raises MapError for an image with fewer than
-    MIN_KEYPOINTS keypoints (no pair of it could be verified)."""
-    from tqdm import tqdm
-
-    from .io import read_rgb
-
-    out = {}
-    for n in tqdm(names, desc="features", disable=not progress, unit="image"):
-        f = matcher.extract(read_rgb(image_dir / n))
-        kpts = np.asarray(f.original_keypoints())[np.asarray(f.valid)]
-        if len(kpts) < MIN_KEYPOINTS:
-            raise MapError(f"{image_dir / n}: XFeat finds {len(kpts)} keypoints, fewer than the {MIN_KEYPOINTS} needed "
-                           "to verify a pair (a blank, tiny or textureless image?)")
-        out[n] = (kpts, f)
-    return out
-
-
-def import_sparse(db_path: Path, work: Path, image_dir: Path, feats: dict, pairs: list[tuple[str, str]], matcher,
-                  camera_model: str, single_camera: bool, progress: bool = False) -> dict:
-    """A new database with the images, their keypoints (`sparse_features`) and the matcher's matches of
-    `pairs`, geometrically verified by pycolmap (hloc's import). Returns {name: database image}."""
-    import pycolmap
-    from tqdm import tqdm
-
-    from .retrieval import write_pairs
-
-    names = list(feats)
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = camera_model
-    mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.PER_IMAGE
-    pycolmap.Database.open(db_path).close()          # creates it
-    pycolmap.import_images(db_path, image_dir, camera_mode=mode, image_names=names, options=reader)
-    with pycolmap.Database.open(db_path) as db:
-        db_images = {img.name: img for img in db.read_all_images()}
-        for n in names:
-            db.write_keypoints(db_images[n].image_id, (feats[n][0] + 0.5).astype(np.float32))   # COLMAP pixels
-        for a, b in tqdm(pairs, desc="matches", disable=not progress, unit="pair"):
-            idx, _ = matcher.match_indices(feats[a][1], feats[b][1])
-            idx = np.asarray(idx)[: len(feats[a][0])]
-            rows = np.flatnonzero(idx >= 0)
-            db.write_matches(db_images[a].image_id, db_images[b].image_id,
-                             np.stack([rows, idx[rows]], axis=1).astype(np.uint32))
-    pairs_file = work / "pairs.txt"
-    by_first: dict[str, list[str]] = {}
-    for a, b in pairs:
-        by_first.setdefault(a, []).append(b)
-    write_pairs(pairs_file, by_first)
-    pycolmap.verify_matches(db_path, pairs_file)
-    return db_images
 
 
 def _pose_pairs(names: list[str], poses: dict, options: SparseMapOptions) -> list[tuple[str, str]]:
@@ -162,7 +81,7 @@ def build_sparse_map(image_dir: str | os.PathLike, names: list[str], cameras: di
     """
     import pycolmap
 
-    from .sfm import set_known_cameras, triangulate_known
+    from .sfm import import_sparse, set_known_cameras, sparse_features, triangulate_known
 
     image_dir = Path(image_dir)
     missing = [n for n in names if not (image_dir / n).is_file()]

@@ -5,7 +5,7 @@ import sys
 import numpy as np
 import pytest
 
-from deviloc_jax.bench import gpu_check, torch_original
+from deviloc_jax.bench import gpu_check, original, torch_original
 from deviloc_jax.cli import main
 
 
@@ -42,7 +42,7 @@ def test_originals_say_why_they_did_not_run(monkeypatch, tmp_path):
     bad = tmp_path / "python"
     bad.write_text("#!/bin/sh\necho 'no torch here' >&2\nexit 3\n")
     bad.chmod(0o755)
-    res = gpu_check.original_records(str(bad), None, 1, ["pin_2048x1000"])
+    res = original.original_records(str(bad), None, 1, ["pin_2048x1000"])
     assert res["records"] == [] and "failed: no torch here" in res["skipped"]["all"]
 
 

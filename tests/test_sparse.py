@@ -10,7 +10,7 @@ import pytest
 from deviloc_jax.cli import main
 from deviloc_jax.errors import MapError
 from deviloc_jax.lifting import lift_query
-from deviloc_jax.sparse import KEYPOINT_IDENTITY_PX
+from deviloc_jax.lifting import KEYPOINT_IDENTITY_PX
 
 
 @pytest.fixture(scope="module")

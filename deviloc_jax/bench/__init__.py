@@ -158,7 +158,7 @@ def run(args) -> int:
     originals = []
 
     def original():
-        from deviloc_jax.bench.gpu_check import original_records
+        from deviloc_jax.bench.original import original_records
 
         res = original_records(args.original, args.upstream, args.runs, names, args.topicfm)
         originals.append(res)

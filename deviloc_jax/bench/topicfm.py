@@ -58,7 +58,6 @@ def _fine_flops(m, fq, fr, k: int) -> float | None:
 
 def _stage_times(m, g0, g1, scale, bucket: int, runs: int) -> dict[str, float]:
     """Median ms of each stage of one pair match, each jitted and timed alone."""
-    import jax
     import jax.numpy as jnp
 
     from deviloc_jax.models.topicfm import TopicFM, coarse_matching
