@@ -21,10 +21,13 @@ class PnPError(DevilocError, RuntimeError):
 
 @dataclass(frozen=True)
 class PnPOptions:
-    """RANSAC settings (upstream: 10000 trials, confidence 0.99999, the threshold by dataset)."""
+    """RANSAC settings: those upstream's evaluate.py runs (at most 10000 trials, confidence
+    0.99999, the threshold by dataset) on the defaults of its pycolmap 0.4 (at least 1000 trials,
+    min inlier ratio 0.01; today's pycolmap has 100 and 0.1)."""
 
     ransac: float = 12.0         # inlier threshold in pixels (pycolmap's ransac.max_error)
     max_num_trials: int = 10000
+    min_num_trials: int = 1000
     confidence: float = 0.99999
     min_inlier_ratio: float = 0.01
     random_seed: int = 0         # fixed seed: reproducible poses
@@ -58,6 +61,7 @@ def estimate_pose(pts2d, pts3d, camera: Camera, options: PnPOptions = PnPOptions
     est = pycolmap.AbsolutePoseEstimationOptions()
     est.ransac.max_error = float(options.ransac)
     est.ransac.max_num_trials = int(options.max_num_trials)
+    est.ransac.min_num_trials = int(options.min_num_trials)
     est.ransac.confidence = float(options.confidence)
     est.ransac.min_inlier_ratio = float(options.min_inlier_ratio)
     est.ransac.random_seed = int(options.random_seed)

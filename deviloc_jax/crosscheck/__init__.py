@@ -106,6 +106,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "into the cache and check this project's loaders query by query against the files and, with "
                         "--live, against the original's dataset classes (docs/crosscheck.md)")
     p.add_argument("--layouts", default=None, help="with --loaders: comma-separated layouts (default: all five)")
+    p.add_argument("--eval-path", action="store_true",
+                   help="with --live, --topicfm and --ckpt (a DeViLoc checkpoint): the whole evaluation path on the mini "
+                        "Cambridge scene, the original's evaluate.py against `deviloc-jax evaluate cambridge` query "
+                        "by query (docs/crosscheck.md)")
     p.add_argument("--cache-dir", default=None, help="with --loaders: cache for the mini scenes (default $DEVILOC_CACHE "
                                                      "or ~/.cache/deviloc_jax)")
     p.set_defaults(func=run)
@@ -119,6 +123,8 @@ def run(args) -> int:
         return _run_loaders(args)
     if args.write_lighterglue_fixture:
         return _write_lighterglue_fixture(args)
+    if args.eval_path:
+        return _run_eval_path(args)
     if args.live and not args.ckpt:
         print("--live needs --ckpt FILE (the weights to run both implementations with)", file=sys.stderr)
         return 2
@@ -202,6 +208,24 @@ def _run_loaders(args) -> int:
     return _report(results, args.json)
 
 
+def _run_eval_path(args) -> int:
+    from deviloc_jax.io import default_cache_dir, default_datasets_dir
+
+    from .eval_path import run_eval_path
+    from .live import LiveUnavailable
+
+    if not (args.live and args.ckpt):
+        print("--eval-path needs --live DEVILOC_DIR and --ckpt FILE (a DeViLoc checkpoint)", file=sys.stderr)
+        return 2
+    try:
+        results = run_eval_path(args.datasets or default_datasets_dir(), args.cache_dir or default_cache_dir(),
+                                args.live, args.ckpt, topicfm_dir=args.topicfm)
+    except LiveUnavailable as e:
+        print(f"--live: {e}", file=sys.stderr)
+        return 2
+    return _report(results, args.json)
+
+
 def _write_border_fixture(args) -> int:
     from deviloc_jax.io import atomic_savez
 
@@ -224,6 +248,8 @@ def _write_border_fixture(args) -> int:
 
 
 def _write_lighterglue_fixture(args) -> int:
+    import numpy as np
+
     from .lighterglue import write_fixture
     from .live import LiveUnavailable
 

@@ -334,8 +334,6 @@ def build_robotcar(datasets: Path, root: Path) -> MiniScene:
     """The RobotCar Seasons layout: 1024x1024 crops, two of the 49 locations with three reference
     views each (the rest empty, as the original opens all), a night query per location (left:
     view 03; rear: view 00 shifted), intrinsics/extrinsics per camera; no ground truth."""
-    import cv2
-
     smap, images = _maupertuis(datasets)
     x0, y0 = 447, 27
     locs = {"001": {"overcast-reference/rear/1417176000.png": "00.jpg", "overcast-reference/rear/1417177000.png": "01.jpg",
