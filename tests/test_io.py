@@ -70,6 +70,9 @@ def test_resize_scales_are_x_then_y_and_the_interpolation_follows_the_direction(
     np.testing.assert_array_equal(near, cv2.resize(img, (200, 120), interpolation=cv2.INTER_NEAREST))
     thin, _ = io.resize_long_side(np.zeros((2, 1000), np.uint8), 10, min_side=2)
     assert thin.shape == (2, 10)
+    line, s_line = io.resize_long_side(np.zeros((1000, 3), np.uint8), 10)      # 0.03 px wide: 1 px
+    assert line.shape == (10, 1)
+    np.testing.assert_array_equal(s_line, np.float32([3, 100]))
 
 
 def test_colour_order_and_grey_decoding(tmp_path):
@@ -90,16 +93,17 @@ def test_truncation_is_judged_by_the_end_marker_near_the_end(tmp_path):
     img = np.random.default_rng(1).integers(0, 255, (64, 96, 3), np.uint8)
     _, jpg = cv2.imencode(".jpg", img)
     _, png = cv2.imencode(".png", img)
-    # a JPEG with 1000 bytes of trailing padding after its end marker is whole
-    (tmp_path / "pad.jpg").write_bytes(jpg.tobytes() + b"\0" * 1000)
+    # the JPEG end marker (2 bytes) must lie within the last 1024 bytes: 1022 bytes after it at most
+    (tmp_path / "pad.jpg").write_bytes(jpg.tobytes() + b"\0" * 1022)
     assert io.read_rgb(tmp_path / "pad.jpg").shape == (64, 96, 3)
-    (tmp_path / "far.jpg").write_bytes(jpg.tobytes() + b"\0" * 1030)   # marker beyond the last 1024 bytes
+    (tmp_path / "far.jpg").write_bytes(jpg.tobytes() + b"\0" * 1023)
     with pytest.raises(io.ImageReadError, match="truncated"):
         io.read_rgb(tmp_path / "far.jpg")
-    (tmp_path / "pad.png").write_bytes(png.tobytes() + b"\0" * 50)
+    # PNG's IEND (4 bytes and a 4-byte CRC) within the last 64 bytes: 56 bytes after it at most
+    (tmp_path / "pad.png").write_bytes(png.tobytes() + b"\0" * 56)
     assert io.read_rgb(tmp_path / "pad.png").shape == (64, 96, 3)
-    (tmp_path / "far.png").write_bytes(png.tobytes() + b"\0" * 60)
-    with pytest.raises(io.ImageReadError, match=r"truncated \(\d+ bytes"):
+    (tmp_path / "far.png").write_bytes(png.tobytes() + b"\0" * 57)
+    with pytest.raises(io.ImageReadError, match=r"far.png is truncated \(\d+ bytes"):
         io.read_rgb(tmp_path / "far.png")
     # a file that is neither JPEG nor PNG is never called truncated
     (tmp_path / "x.bmp").write_bytes(cv2.imencode(".bmp", img)[1].tobytes())
@@ -122,6 +126,15 @@ class Mapping(dict):
     pass
 
 
+class Both(Plain):
+    """Pickles its state as (dict, slots)."""
+    __slots__ = ("x",)
+
+    def __init__(self):
+        super().__init__()
+        self.x = 7
+
+
 def _npy_bytes(obj, version=None) -> bytes:
     buf = pyio.BytesIO()
     arr = np.empty((), dtype=object)
@@ -141,7 +154,10 @@ def test_object_npy_loads_data_never_code(tmp_path):
     assert repr(got["o"]) == f"Record({__name__}.Plain)"
     assert got["d"].k == 1                                   # a dict subclass: its items as attributes
     (tmp_path / "s.npy").write_bytes(_npy_bytes(Slotted()))
-    assert io.load_pickled_npy(tmp_path / "s.npy").x == 5     # (dict, slots) state
+    assert io.load_pickled_npy(tmp_path / "s.npy").x == 5     # (None, slots) state
+    (tmp_path / "b.npy").write_bytes(_npy_bytes(Both()))
+    both = io.load_pickled_npy(tmp_path / "b.npy")            # (dict, slots) state: both parts kept
+    assert (both.a, both.b, both.x) == (1, [2, 3], 7)
     v2 = io.load_pickled_npy(pyio.BytesIO(_npy_bytes([1, 2], version=(2, 0))), "v2")
     assert v2 == [1, 2]
     objs = np.array([np.arange(2), "x"], dtype=object)
@@ -162,15 +178,51 @@ def test_object_npy_loads_data_never_code(tmp_path):
         io.load_pickled_npy(pyio.BytesIO(bytes(bad)), "b.npy")
 
 
-def test_numpy_1_pickles_load_on_numpy_2():
-    """numpy 1.x writes numpy.core.multiarray (np.save pickles with protocol 3); numpy 2 has numpy._core."""
+def test_numpy_1_pickles_load_on_numpy_2(monkeypatch):
+    """numpy 1.x writes numpy.core.multiarray (np.save pickles with protocol 3); numpy 2 has numpy._core,
+    which the unpickler asks for (numpy.core is numpy 2's deprecated alias)."""
     arr = np.arange(4.0)
     raw = pickle.dumps(arr, protocol=3).replace(b"numpy._core.multiarray", b"numpy.core.multiarray")
     assert b"numpy.core.multiarray" in raw
+    asked = []
+    real = io.importlib.import_module
+    monkeypatch.setattr(io.importlib, "import_module", lambda name: asked.append(name) or real(name))
     got = io._DataUnpickler(pyio.BytesIO(raw)).load()
     np.testing.assert_array_equal(got, arr)
+    assert set(asked) == {"numpy._core.multiarray", "numpy"}
     scalar = pickle.dumps(np.float64(2.5), protocol=3).replace(b"numpy._core.multiarray", b"numpy.core.multiarray")
     assert io._DataUnpickler(pyio.BytesIO(scalar)).load() == 2.5
+
+
+def _global(module: str, name: str) -> bytes:
+    """A protocol-3 pickle of `module.name()` (GLOBAL, EMPTY_TUPLE, NEWOBJ)."""
+    return b"\x80\x03c" + module.encode() + b"\n" + name.encode() + b"\n)\x81."
+
+
+def test_only_data_classes_resolve():
+    """The builtin containers and OrderedDict resolve to themselves; the same names elsewhere, and
+    any other builtin (eval, ...), become inert Records."""
+    load = lambda raw: io._DataUnpickler(pyio.BytesIO(raw)).load()
+    import collections
+
+    assert type(load(_global("builtins", "set"))) is set
+    assert type(load(_global("builtins", "complex"))) is complex
+    assert type(load(_global("collections", "OrderedDict"))) is collections.OrderedDict
+    for module, name in (("builtins", "eval"), ("builtins", "object"), ("evil", "list"), ("evil", "OrderedDict"),
+                         ("collections", "deque"), ("os", "system")):
+        rec = load(_global(module, name))
+        assert isinstance(rec, io.Record) and rec._class == f"{module}.{name}", (module, name)
+    data = {"c": complex(1, 2), "o": collections.OrderedDict(a=1), "s": {3}}
+    assert load(pickle.dumps(data, protocol=3)) == data          # reduce through builtins / collections
+
+
+def test_python_2_strings_are_latin1(tmp_path):
+    """numpy 1 under Python 2 pickled str as bytes: read as latin-1 (as np.load does)."""
+    buf = pyio.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": "|O", "fortran_order": False, "shape": ()})
+    buf.write(b"\x80\x02U\x02\xe9\xffq\x00.")                       # SHORT_BINSTRING of two non-ASCII bytes
+    (tmp_path / "py2.npy").write_bytes(buf.getvalue())
+    assert io.load_pickled_npy(tmp_path / "py2.npy") == "\xe9\xff"
 
 
 def test_npz_and_npy_reading(tmp_path):
@@ -186,7 +238,8 @@ def test_npz_and_npy_reading(tmp_path):
         io.load_npz(tmp_path / "o.npy")
     np.savez(tmp_path / "o.npz", names=np.array(["a", 1], dtype=object))
     assert list(io.load_npz(tmp_path / "o.npz", objects=True)["names"]) == ["a", 1]
-    with pytest.raises(io.UnsafeFileError, match="array 'names.npy' holds pickled"):
+    with pytest.raises(io.UnsafeFileError, match=r"o.npz: array 'names.npy' holds pickled Python objects; "
+                                                 r"refusing to unpickle them \(they can run code\)"):
         io.load_npz(tmp_path / "o.npz")
     with pytest.raises(FileNotFoundError, match="not found"):
         io.load_npz(tmp_path / "none.npz")
@@ -197,13 +250,22 @@ def test_npz_and_npy_reading(tmp_path):
 
     with zipfile.ZipFile(tmp_path / "j.npz", "w") as z:
         z.writestr("junk.npy", b"junk")
-    with pytest.raises(io.UnsafeFileError, match="entry 'junk.npy' is not a readable .npy array"):
+    with pytest.raises(io.UnsafeFileError, match="j.npz: entry 'junk.npy' is not a readable .npy array"):
         io.load_npz(tmp_path / "j.npz")
+    bad = bytearray(_npy_bytes([1]))
+    bad[-3:] = b"\xff\xff\xff"
+    with zipfile.ZipFile(tmp_path / "p.npz", "w") as z:
+        z.writestr("bad.npy", bytes(bad))
+    with pytest.raises(io.UnsafeFileError, match=r"could not unpickle .*p.npz:bad.npy"):
+        io.load_npz(tmp_path / "p.npz", objects=True)
     buf = pyio.BytesIO()
     np.lib.format.write_array(buf, np.arange(3), version=(2, 0))
     with zipfile.ZipFile(tmp_path / "v2.npz", "w") as z:
         z.writestr("v.npy", buf.getvalue())
-    np.testing.assert_array_equal(io.load_npz(tmp_path / "v2.npz")["v"], np.arange(3))
+        z.writestr("plain", buf.getvalue())                  # an entry not named .npy keeps its name
+    got = io.load_npz(tmp_path / "v2.npz")
+    assert sorted(got) == ["plain", "v"]
+    np.testing.assert_array_equal(got["v"], np.arange(3))
 
 
 def test_atomic_writes_leave_no_half_file(tmp_path):
