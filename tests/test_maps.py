@@ -179,3 +179,103 @@ def test_broken_inputs_are_named(datasets, tmp_path):
     q.write_text("a.jpg SIMPLE_PINHOLE 640 480 -5 320 240\n")
     with pytest.raises(MapError, match="non-positive focal"):
         read_query_list(q)
+
+
+def _tiny(tmp_path):
+    """Three images, four points: a sees 0, 1; b sees 1, 2; c sees 3 (its own cluster)."""
+    cam = Camera("PINHOLE", 64, 48, (50, 50, 32, 24))
+    poses = {}
+    for i, n in enumerate("abc"):
+        T = np.eye(4)
+        T[:3, 3] = [i, 0, 0]
+        poses[n] = T
+    return SceneMap(list("abc"), {n: cam for n in "abc"}, poses, np.arange(12.0).reshape(4, 3),
+                    {"a": np.array([[1.0, 2], [3, 4]]), "b": np.array([[5.0, 6], [7, 8]]), "c": np.array([[9.0, 9]])},
+                    {"a": np.array([0, 1]), "b": np.array([2, 1]), "c": np.array([3])}, tmp_path)
+
+
+def test_tracks_group_observations_by_point(tmp_path):
+    m = _tiny(tmp_path)
+    tr = m.tracks()
+    np.testing.assert_array_equal(tr.start, [0, 1, 3, 4, 5])
+    np.testing.assert_array_equal(tr.image, [0, 0, 1, 1, 2])           # point 1: a then b (stable)
+    np.testing.assert_array_equal(tr.xy, [[1, 2], [3, 4], [7, 8], [5, 6], [9, 9]])
+    assert tr.xy.dtype == np.float64 and m.tracks() is tr                # built once
+    assert m.covisibility_clusters(["c", "b", "a"]) == [["b", "a"], ["c"]]   # largest first, order of names
+    assert m.covisibility_clusters(["a", "c"]) == [["a"], ["c"]]          # b is not asked for: no bridge
+    assert m.covisibility_clusters(["a"]) == [["a"]]
+    np.testing.assert_array_equal(m.center("b"), [-1, 0, 0])
+    assert m.image_path("b") == tmp_path / "b"
+
+
+def test_observed_keeps_the_files_order_and_types(tmp_path):
+    m = _tiny(tmp_path)
+    full = m.observed("b", 2, min_obs=2)                                  # exactly max_obs: no subsampling
+    np.testing.assert_array_equal(full.point_id, [2, 1])
+    assert full.xy.dtype == np.float32 and full.xyz.dtype == np.float32 and full.point_id.dtype == np.int32
+    np.testing.assert_array_equal(full.xyz, [[6, 7, 8], [3, 4, 5]])
+    one = m.observed("b", 1)                                              # subsampled: one of the two
+    assert one.valid.tolist() == [True] and one.point_id[0] in (1, 2)
+    np.testing.assert_array_equal(one.xy[0], m.obs_xy["b"][list(m.obs_ids["b"]).index(one.point_id[0])])
+    rng_pick = m.observed("b", 1, rng=np.random.default_rng(0))
+    np.testing.assert_array_equal(rng_pick.point_id, one.point_id)        # default: seed 0
+    with pytest.raises(MapError, match="reference 'c' observes 1 points, fewer than 2"):
+        m.observed("c", 4, min_obs=2)
+
+
+def test_subsampled_observations_stay_in_file_order(maupertuis):
+    ids = maupertuis.obs_ids["00.jpg"]
+    obs = maupertuis.observed("00.jpg", 200)
+    pos = [int(np.flatnonzero(ids == p)[0]) for p in obs.point_id]
+    assert pos == sorted(pos)
+    np.testing.assert_array_equal(obs.xy, maupertuis.obs_xy["00.jpg"][pos].astype(np.float32))
+
+
+def test_maps_refuse_what_they_cannot_hold(tmp_path, datasets):
+    m = _tiny(tmp_path)
+    with pytest.raises(MapError, match=r"1 map images lack a camera or pose, e.g. \['d'\]"):
+        SceneMap(list("abcd"), m.cameras, m.poses, m.points3d, m.obs_xy, m.obs_ids, tmp_path)
+    with pytest.raises(MapError, match=r"2 names are not in the map, e.g. \['x', 'y'\]"):
+        m.subset(["a", "x", "y"])
+    sub = m.subset(["c"])
+    np.testing.assert_array_equal(sub.points3d, [[9, 10, 11]])
+    np.testing.assert_array_equal(sub.obs_ids["c"], [0])
+    assert len(m.subset([]).points3d) == 0
+    d = datasets / "maupertuis_colmap"
+    part = SceneMap.from_colmap(d / "reconstruction", d / "images", names=["02.jpg", "00.jpg"])
+    assert part.names == ["00.jpg", "02.jpg"]                            # sorted
+    seen = np.unique(np.concatenate([part.obs_ids[n] for n in part.names]))
+    np.testing.assert_array_equal(seen, np.arange(len(part.points3d)))  # only their points
+    with pytest.raises(MapError, match=r"1 images are not registered in the model, e.g. \['zz.jpg'\]"):
+        SceneMap.from_colmap(d / "reconstruction", d / "images", names=["00.jpg", "zz.jpg"])
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for f in ("cameras.txt", "images.txt", "points3D.txt"):
+        (bad / f).write_text("# header\n1 2\n")
+    with pytest.raises(MapError, match="cannot read the COLMAP model in .*bad"):
+        SceneMap.from_colmap(bad, tmp_path)
+
+
+def test_saved_and_colmap_maps_hold_everything(tmp_path):
+    m = _tiny(tmp_path)
+    m.save(tmp_path / "deep" / "er" / "m.npz")
+    back = SceneMap.load(tmp_path / "deep" / "er" / "m.npz")
+    assert back.names == m.names and back.cameras == m.cameras and back.image_dir == tmp_path
+    for n in m.names:
+        np.testing.assert_array_equal(back.poses[n], m.poses[n])
+        np.testing.assert_array_equal(back.obs_xy[n], m.obs_xy[n])
+        np.testing.assert_array_equal(back.obs_ids[n], m.obs_ids[n])
+    np.testing.assert_array_equal(back.points3d, m.points3d)
+    rec = m.to_reconstruction()
+    assert sorted(rec.images) == [1, 2, 3] and sorted(rec.cameras) == [1, 2, 3]
+    assert [rec.images[i].name for i in (1, 2, 3)] == ["a", "b", "c"]
+    assert all(rec.images[i].camera_id == i for i in (1, 2, 3))
+    np.testing.assert_allclose(rec.images[2].points2D[0].xy, [5.5, 6.5])      # COLMAP pixels: + 0.5
+    np.testing.assert_allclose(rec.images[2].cam_from_world().matrix(), m.poses["b"][:3])
+    tracks = {tuple(np.round(p.xyz).astype(int)): sorted((e.image_id, e.point2D_idx) for e in p.track.elements)
+              for p in rec.points3D.values()}
+    assert tracks == {(0, 1, 2): [(1, 0)], (3, 4, 5): [(1, 1), (2, 1)], (6, 7, 8): [(2, 0)], (9, 10, 11): [(3, 0)]}
+    m.to_colmap(tmp_path / "new" / "model")
+    again = SceneMap.from_colmap(tmp_path / "new" / "model", tmp_path)
+    assert again.names == m.names
+    np.testing.assert_allclose(again.obs_xy["b"], m.obs_xy["b"])

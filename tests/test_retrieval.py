@@ -64,3 +64,64 @@ def test_pairs_from_matcher_pools_dense_maps(tmp_path):
     assert dense_map({"fine": maps["a"]}).shape == (6, 8, 16)
     with pytest.raises(TypeError, match="no dense descriptor map"):
         dense_map(np.zeros(3))
+
+
+def test_pairs_from_poses_boundaries():
+    refs = {"r60": _pose(60, [1, 0, 0]), "r61": _pose(61, [0.5, 0, 0]), "tie_b": _pose(0, [0, 2, 0]),
+            "tie_a": _pose(0, [2, 0, 0]), "q": _pose(0, [0, 0, 0])}
+    q = {"q": refs["q"]}
+    # an axis exactly at max_angle_deg counts; equal distances keep the references' order
+    assert pairs_from_poses(q, refs, k=10, max_angle_deg=60.0 + 1e-9) == {"q": ["r60", "tie_b", "tie_a"]}
+    assert pairs_from_poses(q, refs, k=10, exclude_self=False, max_angle_deg=61 + 1e-9) == {
+        "q": ["q", "r61", "r60", "tie_b", "tie_a"]}
+    assert pairs_from_poses(q, refs, k=1) == {"q": ["r60"]}
+    assert pairs_from_poses({"r60": refs["r60"]}, {"r60": refs["r60"]}, k=3) == {"r60": []}
+    with pytest.raises(ValueError, match="no reference poses"):
+        pairs_from_poses(q, {}, k=3)
+    behind = pairs_from_poses(q, {"b": _pose(180, [0.1, 0, 0])}, k=1, max_angle_deg=180)
+    assert behind == {"q": ["b"]}                        # arccos clipped: exactly opposite axes are 180 deg
+
+
+def test_global_descriptor_is_a_signed_cubic_mean():
+    g = global_descriptor(np.array([[2.0, 0], [3.0, 0], [0, 0.5]]))        # rows normalised first
+    np.testing.assert_allclose(g[0] / g[1], 2 ** (1 / 3), rtol=1e-6)       # means 2/3 and 1/3, cube roots
+    np.testing.assert_allclose(np.linalg.norm(g), 1, rtol=1e-6)
+    signed = global_descriptor(np.array([[-1.0, 0], [0, 2.0]]))
+    np.testing.assert_allclose(signed, [-np.sqrt(0.5), np.sqrt(0.5)], rtol=1e-6)
+    grid = np.random.default_rng(3).normal(size=(4, 5, 8))
+    np.testing.assert_allclose(global_descriptor(grid), global_descriptor(grid.reshape(20, 8)), rtol=1e-6)
+    zero = global_descriptor(np.zeros((3, 4)))                               # no division by zero
+    assert np.all(np.isfinite(zero)) and np.all(zero == 0)
+
+
+def test_descriptor_pairs_exclude_self_and_keep_ties_in_order():
+    d = {"a": np.array([1.0, 0]), "b": np.array([1.0, 0]), "c": np.array([0.0, 1])}
+    assert pairs_from_descriptors({"a": d["a"]}, d, k=2) == {"a": ["b", "c"]}
+    assert pairs_from_descriptors({"a": d["a"]}, d, k=2, exclude_self=False) == {"a": ["a", "b"]}
+    assert pairs_from_descriptors({"q": np.array([0.0, 1])}, d, k=3) == {"q": ["c", "a", "b"]}
+
+
+def test_retrieval_recall_counts_each_query_once():
+    assert retrieval_recall({"q": ["a", "a", "b"]}, {"q": ["a", "c"], "empty": []}) == 0.5
+    assert retrieval_recall({}, {"q": ["a"]}) == 0.0
+    with pytest.raises(ValueError, match="empty ground-truth pairs"):
+        retrieval_recall({"q": ["a"]}, {"q": []})
+
+
+def test_pairs_from_matcher_reads_with_the_matchers_reader():
+    from deviloc_jax.retrieval import pairs_from_matcher
+
+    rng = np.random.default_rng(2)
+    maps = {"a.png": rng.normal(size=(4, 4, 8)), "b.png": rng.normal(size=(4, 4, 8))}
+    read = []
+
+    class M:
+        def read_image(self, path):
+            read.append(path)
+            return path
+
+        def extract(self, image):
+            return {"fine": maps[image]}
+
+    assert pairs_from_matcher(M(), {"q": "a.png"}, {"ra": "a.png", "rb": "b.png"}, 2) == {"q": ["ra", "rb"]}
+    assert read == ["a.png", "a.png", "b.png"]
