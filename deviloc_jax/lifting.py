@@ -485,6 +485,30 @@ def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: Triangulat
     return out
 
 
+# A matched reference keypoint coincides with its map observation up to float32 rounding (the
+# COLMAP model stores xy + 0.5); distinct keypoints lie >= 1 px apart.
+KEYPOINT_IDENTITY_PX = 1e-3
+
+
+def lift_by_identity(kq, obs3d, is_obs):
+    """The 2D-3D matches of method "sparse": each matched reference keypoint that is a map
+    observation takes its point, and each (query keypoint, 3D point) pair counts once (a query
+    keypoint matched into several views of one point is one correspondence, as in hloc).
+
+    kq: [V, N, 2] query keypoints; obs3d: [V, N, 3], is_obs: [V, N] bool (`observed_points`
+    at radius KEYPOINT_IDENTITY_PX). Returns Lifted (confidence 1, kind OBSERVED), in
+    first-seen order.
+    """
+    keep = np.flatnonzero(np.asarray(is_obs).reshape(-1))
+    kq = np.asarray(kq, np.float32).reshape(-1, 2)
+    obs3d = np.asarray(obs3d, np.float32).reshape(-1, 3)
+    rows = np.concatenate([kq[keep], obs3d[keep]], axis=1)
+    keep = keep[np.sort(np.unique(rows, axis=0, return_index=True)[1])]
+    ones = np.ones(len(keep), np.float32)
+    raw = LiftedMatches(kq[keep], obs3d[keep], ones, np.full(len(keep), OBSERVED, np.int8))
+    return Lifted(raw.kq, raw.pts3d, raw.conf, raw)
+
+
 METHODS = ("deviloc", "pin-cpa", "pin-only", "triangulation", "baseline", "sparse")
 # "deviloc" runs PIN below this many observed + triangulated matches per query (the default of
 # LocalizeConfig.pin_below and --pin-below; docs/results.md)
@@ -525,29 +549,6 @@ class Lifted(NamedTuple):
     pts3d: np.ndarray
     conf: np.ndarray
     matches: LiftedMatches
-
-
-# A matched reference keypoint coincides with its map observation up to float32 rounding (the
-# COLMAP model stores xy + 0.5); distinct keypoints lie >= 1 px apart.
-KEYPOINT_IDENTITY_PX = 1e-3
-
-def lift_by_identity(kq, obs3d, is_obs):
-    """The 2D-3D matches of method "sparse": each matched reference keypoint that is a map
-    observation takes its point, and each (query keypoint, 3D point) pair counts once (a query
-    keypoint matched into several views of one point is one correspondence, as in hloc).
-
-    kq: [V, N, 2] query keypoints; obs3d: [V, N, 3], is_obs: [V, N] bool (`lifting.observed_points`
-    at radius KEYPOINT_IDENTITY_PX). Returns lifting.Lifted (confidence 1, kind OBSERVED), in
-    first-seen order.
-    """
-    keep = np.flatnonzero(np.asarray(is_obs).reshape(-1))
-    kq = np.asarray(kq, np.float32).reshape(-1, 2)
-    obs3d = np.asarray(obs3d, np.float32).reshape(-1, 3)
-    rows = np.concatenate([kq[keep], obs3d[keep]], axis=1)
-    keep = keep[np.sort(np.unique(rows, axis=0, return_index=True)[1])]
-    ones = np.ones(len(keep), np.float32)
-    raw = LiftedMatches(kq[keep], obs3d[keep], ones, np.full(len(keep), OBSERVED, np.int8))
-    return Lifted(raw.kq, raw.pts3d, raw.conf, raw)
 
 
 def lift_query(method: str, kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, cameras: Sequence, poses, *,

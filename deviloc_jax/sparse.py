@@ -1,14 +1,15 @@
 """hloc's sparse pipeline in the harness (lifting method "sparse"): XFeat sparse keypoints matched
 by LighterGlue (`models.lighterglue.XFeatLGMatcher`), a map triangulated from those keypoints with
-the known poses held fixed (`build_sparse_map`, through pycolmap, as hloc's triangulation), and
-lifting by keypoint identity (`lifting.lift_by_identity`).
+the known poses held fixed (`build_sparse_map`, through pycolmap, as hloc's triangulation; the
+database import is `sfm.import_sparse`), and lifting by keypoint identity
+(`lifting.lift_by_identity`).
 
     smap = sparse_map_like(smap, make_matcher("xfeat-lg"), cache_dir)   # same images and poses
-    lifted = lift_by_identity(kq, obs3d, is_obs)          # from `lifting.observed_points`
+    lifted = lifting.lift_by_identity(kq, obs3d, is_obs)  # from `lifting.observed_points`
 
 The map's observations are the extracted keypoints themselves (matcher convention), so a
 query-to-reference match lands on an observation exactly, up to the float32 rounding of the
-COLMAP round trip (`KEYPOINT_IDENTITY_PX`).
+COLMAP round trip (`lifting.KEYPOINT_IDENTITY_PX`).
 """
 from __future__ import annotations
 
@@ -26,8 +27,6 @@ from .cameras import Camera
 from .errors import MapError
 from .io import default_cache_dir
 from .maps import SceneMap
-
-
 
 @dataclass(frozen=True)
 class SparseMapOptions:

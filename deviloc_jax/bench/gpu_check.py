@@ -28,6 +28,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
+from deviloc_jax.bench.original import original_records
 from deviloc_jax.errors import positive_int
 from deviloc_jax.io import atomic_write_text
 
@@ -108,8 +109,6 @@ def run(args) -> int:
         from deviloc_jax.bench.topicfm import bf16_drift
 
         accuracy["topicfm_640x480_bf16"] = bf16_drift(runs=min(args.runs, 3))
-    from deviloc_jax.bench.original import original_records
-
     orig = original_records(args.torch_python, args.upstream, args.runs, names)
     records += orig["records"]
     for r in orig["records"]:

@@ -1,5 +1,6 @@
-"""The PyTorch originals' bench records, run in another Python (`bench.torch_original` in the
-interpreter that has torch), for `bench --original` and `gpu-check`."""
+"""The PyTorch originals' bench records, timed by `bench.torch_original` in another interpreter
+(a separate PyTorch environment works), for `bench --original` and `gpu-check`. Imports nothing
+of `bench`, so that the bench package and gpu-check both use it without a circle."""
 from __future__ import annotations
 
 import json
