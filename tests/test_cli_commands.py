@@ -65,6 +65,23 @@ def test_map_density_runs_every_fraction(strecha, tmp_path):
     assert (out / "map_density.png").stat().st_size > 1000
 
 
+def test_map_density_sparse_thins_its_own_map(strecha, tmp_path):
+    """--methods sparse: the map triangulated from XFeat keypoints (at --n-features per image) is the
+    one thinned; the matcher's settings are the run's."""
+    out = tmp_path / "density"
+    assert main(["map-density", "strecha", "--scene", str(strecha), "--methods", "sparse", "--fractions", "1,0.5",
+                 "--topk", "2", "--n-features", "512", "--out", str(out), "--cache-dir", str(tmp_path / "cache"),
+                 "--no-progress"]) == 0
+    rows = json.loads((out / "map_density.json").read_text())
+    assert [(r["method"], r["fraction"]) for r in rows] == [("sparse", 1.0), ("sparse", 0.5)]
+    # measured: 115 points, 4.1 cm / 0.28 deg at the full map (384x256 images, 512 keypoints)
+    assert rows[0]["points"] >= 50 and rows[1]["points"] == round(0.5 * rows[0]["points"])
+    assert rows[0]["median_t_cm"] < 50 and rows[0]["median_R_deg"] < 2, rows
+    run = json.loads((out / "fountain-P11" / "sparse-1" / "run.json").read_text())
+    assert run["matcher"]["name"] == "xfeat-lg" and "top_k=512," in run["matcher"]["config"]
+    assert len(list((tmp_path / "cache" / "sparse_maps").glob("*.npz"))) == 1
+
+
 def test_relpose_runs_and_writes_json(strecha, tmp_path, capsys):
     out = tmp_path / "relpose.json"
     assert main(["relpose", "--strecha", str(strecha.parent), "--scenes", "fountain-P11", "--image-size", "384",
