@@ -30,6 +30,7 @@ def test_opencv_form_of_colmap_cameras():
     from deviloc_jax.cameras import Camera
 
     K1, d1 = Camera("SIMPLE_RADIAL", 640, 480, (500, 320, 240, -0.1)).opencv()
+    assert K1.dtype == np.float32 and d1.dtype == np.float32 and d1.shape == (8,)
     np.testing.assert_array_equal(K1, [[500, 0, 320], [0, 500, 240], [0, 0, 1]])
     np.testing.assert_allclose(d1, [-0.1, 0, 0, 0, 0, 0, 0, 0])
     K2, d2 = Camera("OPENCV", 640, 480, (500, 510, 320, 240, -0.1, 0.01, 1e-3, 2e-3)).opencv()
@@ -66,6 +67,8 @@ def test_camera_validation_names_the_problem():
         Camera("PINHOLE", 10, 10, (100, 0, 5, 5))           # fy only
     with pytest.raises(MapError, match="non-positive focal length"):
         Camera("PINHOLE", 10, 10, (-1, 100, 5, 5))
+    with pytest.raises(MapError, match="non-positive focal length"):
+        Camera("PINHOLE", 10, 10, (0, 100, 5, 5))
     with pytest.raises(MapError, match="camera size must be positive, got 0x10"):
         Camera("PINHOLE", 0, 10, (100, 100, 5, 5))
     with pytest.raises(MapError, match="camera size must be positive, got 10x0"):
@@ -98,6 +101,8 @@ def test_intrinsics_of_every_model_and_both_pixel_conventions():
     Kc = cam.K_center()
     Camera.from_K_center(Kc, 640, 480)
     assert Kc[0, 2] == 319.5                                   # the caller's K is not changed
+    ints = Camera.from_K_center([[500, 0, 319], [0, 510, 239], [0, 0, 1]], 640, 480)   # an integer K
+    assert ints.params == (500, 510, 319.5, 239.5)
     assert Camera.pinhole([[1, 0, 2], [0, 3, 4], [0, 0, 1]], 5.0, 6.0) == Camera("PINHOLE", 5, 6, (1, 3, 2, 4))
 
 
@@ -143,9 +148,10 @@ def test_pose_checks_and_centres():
     T = np.eye(4)
     T[:3, :3] = qvec_to_rotmat([0.9, 0.1, -0.3, 0.2])
     T[:3, 3] = [1, 2, 3]
-    out = check_pose(T.astype(np.float32).tolist(), "x")
+    out = check_pose(T.astype(np.float32), "x")
     assert out.dtype == np.float64 and out.shape == (4, 4)
     np.testing.assert_allclose(camera_center(T), -T[:3, :3].T @ [1, 2, 3])
+    assert camera_center(T.astype(np.float32)).dtype == np.float64
     np.testing.assert_allclose(T[:3, :3] @ camera_center(T) + T[:3, 3], 0, atol=1e-12)
     with pytest.raises(MapError, match=r"pose.txt: a pose is 4x4, got shape \(3, 4\)"):
         check_pose(T[:3], "pose.txt")
@@ -159,7 +165,11 @@ def test_pose_checks_and_centres():
         check_pose(mirrored, "p")
     sheared = T.copy()
     sheared[0, 1] += 2e-3
-    with pytest.raises(MapError, match="not a rotation"):
+    R = sheared[:3, :3]
+    off = f"{np.abs(R @ R.T - np.eye(3)).max():.2g}"
+    assert off.startswith("0.00")
+    det = f"{np.linalg.det(R):.3g}"
+    with pytest.raises(MapError, match=rf"not a rotation \(R R\^T - I up to {off}, det {det}\)"):
         check_pose(sheared, "p")
     slightly = T.copy()
     slightly[0, 1] += 4e-4                                      # within 1e-3: accepted (ground truth rounding)
@@ -187,3 +197,45 @@ def test_quaternion_conventions_of_results_files():
     half = np.sqrt(0.5)                                          # 90 deg about x: (w, x, y, z) not (x, y, z, w)
     np.testing.assert_allclose(rotmat_to_qvec([[1, 0, 0], [0, 0, -1], [0, 1, 0]]), [half, half, 0, 0], atol=1e-12)
     np.testing.assert_allclose(rotmat_to_qvec(np.eye(3)), [1, 0, 0, 0], atol=1e-12)
+
+
+def test_undistort_inverts_all_eight_coefficients():
+    """Every coefficient of OpenCV's rational model (k1, k2, p1, p2, k3, k4, k5, k6), one at a time
+    and all together: distorting by the model's definition, then undistorting, gives the points
+    back; the default is kornia's 5 iterations."""
+    rng = np.random.default_rng(5)
+    und = rng.uniform([40, 30], [280, 210], (40, 2))
+    full = np.array([-0.2, 0.05, 1e-3, -2e-3, 0.03, 0.1, -0.05, 0.02])
+
+    def distort(p, d):
+        k1, k2, p1, p2, k3, k4, k5, k6 = d
+        x, y = (p[:, 0] - K[0, 2]) / K[0, 0], (p[:, 1] - K[1, 2]) / K[1, 1]
+        r2 = x * x + y * y
+        rad = (1 + k1 * r2 + k2 * r2 ** 2 + k3 * r2 ** 3) / (1 + k4 * r2 + k5 * r2 ** 2 + k6 * r2 ** 3)
+        xd = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        return np.stack([xd * K[0, 0] + K[0, 2], yd * K[1, 1] + K[1, 2]], -1)
+
+    for i in range(9):
+        d = full if i == 8 else full * np.eye(8)[i] * (30 if i >= 4 else 1)
+        dist_pts = distort(und, d)
+        assert np.abs(dist_pts - und).max() > 0.05, i
+        got = np.asarray(undistort_points(jnp.asarray(dist_pts, jnp.float32), K, d.astype(np.float32), num_iters=40))
+        assert got.shape == (40, 2)
+        np.testing.assert_allclose(got, und, atol=2e-3, err_msg=f"coefficient {i}")
+    strong = distort(und, 3 * full).astype(np.float32)
+    five = np.asarray(undistort_points(jnp.asarray(strong), K, (3 * full).astype(np.float32)))
+    np.testing.assert_array_equal(five, np.asarray(undistort_points(jnp.asarray(strong), K, (3 * full).astype(np.float32),
+                                                                    num_iters=5)))
+    six = np.asarray(undistort_points(jnp.asarray(strong), K, (3 * full).astype(np.float32), num_iters=6))
+    assert np.abs(five - six).max() > 1e-4
+
+
+def test_half_turns_keep_pycolmaps_quaternion():
+    """w = 0 exactly (a half turn): the quaternion is pycolmap's, not flipped."""
+    import pycolmap
+
+    for R in (np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])):
+        xyzw = pycolmap.Rotation3d(R).quat
+        np.testing.assert_array_equal(rotmat_to_qvec(R), [xyzw[3], xyzw[0], xyzw[1], xyzw[2]])
+        assert rotmat_to_qvec(R)[0] == 0
