@@ -82,7 +82,7 @@ def test_pycolmap_gets_every_option_and_the_finite_matches_in_colmap_pixels(monk
             est["min_inlier_ratio"], est["random_seed"]) == (7.5, 321, 12, 0.875, 0.03, 4)
     assert not seen["ref"].refine_focal_length and not seen["ref"].refine_extra_params
     assert Camera.from_pycolmap(seen["camera"]) == cam
-    assert res.inliers.shape == (60,) and not res.inliers[5] and not res.inliers[9]
+    assert res.inliers.shape == (60,) and res.inliers.dtype == bool and not res.inliers[5] and not res.inliers[9]
     assert res.inliers[keep].all() and res.num_inliers == 58
     np.testing.assert_allclose(res.T, T, atol=1e-5)
     assert res.T.shape == (4, 4) and res.T[3].tolist() == [0, 0, 0, 1]
