@@ -279,3 +279,50 @@ def test_saved_and_colmap_maps_hold_everything(tmp_path):
     again = SceneMap.from_colmap(tmp_path / "new" / "model", tmp_path)
     assert again.names == m.names
     np.testing.assert_allclose(again.obs_xy["b"], m.obs_xy["b"])
+
+
+def test_map_details_that_users_see(tmp_path, maupertuis, datasets):
+    m = _tiny(tmp_path)
+    with pytest.raises(MapError, match=r"^1 map images lack a camera or pose, e.g. \['d'\]$"):
+        SceneMap(list("abcd"), {**m.cameras, "d": m.cameras["a"]}, m.poses, m.points3d, m.obs_xy, m.obs_ids, tmp_path)
+    with pytest.raises(MapError, match=r"^4 names are not in the map, e.g. \['w', 'x', 'y'\]$"):
+        m.subset(["a", "w", "x", "y", "z"])
+    with pytest.raises(MapError, match=r"^4 map images lack a camera or pose, e.g. \['d', 'e', 'f'\]$"):
+        SceneMap(list("abcdefg"), m.cameras, m.poses, m.points3d, m.obs_xy, m.obs_ids, tmp_path)
+    d = datasets / "maupertuis_colmap"
+    with pytest.raises(MapError, match=r"^4 images are not registered in the model, e.g. \['w', 'x', 'y'\]$"):
+        SceneMap.from_colmap(d / "reconstruction", d / "images", names=["00.jpg", "w", "x", "y", "z"])
+    assert SceneMap.from_colmap(d / "reconstruction", d / "images").image_dir == d / "images"
+    # a binary model reads like a text one
+    maupertuis.to_reconstruction().write_binary(str(tmp_path))
+    assert (tmp_path / "images.bin").is_file() and not (tmp_path / "images.txt").exists()
+    binary = SceneMap.from_colmap(tmp_path, maupertuis.image_dir)
+    np.testing.assert_allclose(binary.points3d, maupertuis.points3d)
+    # seeds: thinned's default is 0, observed's rng is the one given
+    np.testing.assert_array_equal(maupertuis.thinned(0.5).points3d, maupertuis.thinned(0.5, seed=0).points3d)
+    assert maupertuis.thinned(0.5).image_dir == maupertuis.image_dir
+    mine = maupertuis.observed("00.jpg", 100, rng=np.random.default_rng(1))
+    assert not np.array_equal(mine.point_id, maupertuis.observed("00.jpg", 100).point_id)
+    assert mine.valid.dtype == bool
+    # an image observing nothing: all padding, by default no minimum
+    empty = SceneMap(["e"], {"e": m.cameras["a"]}, {"e": np.eye(4)}, np.zeros((0, 3)), {"e": np.zeros((0, 2))},
+                     {"e": np.zeros(0, np.int64)}, tmp_path)
+    assert not empty.observed("e", 4).valid.any()
+
+
+def test_tracks_list_each_points_images_in_map_order(maupertuis):
+    tr = maupertuis.tracks()
+    for p in range(0, len(maupertuis.points3d), 7):
+        imgs = tr.image[tr.start[p]:tr.start[p + 1]]
+        assert list(imgs) == sorted(imgs) and len(imgs) >= 2
+    assert tr.start[-1] == sum(len(v) for v in maupertuis.obs_ids.values())
+
+
+def test_clusters_visit_every_name_and_colmap_points_are_grey(tmp_path):
+    m = _tiny(tmp_path)
+    assert m.covisibility_clusters(["a", "b", "c"]) == [["a", "b"], ["c"]]
+    rec = m.to_reconstruction()
+    assert all(np.asarray(p.color).tolist() == [128, 128, 128] for p in rec.points3D.values())
+    m.to_colmap(tmp_path / "out")
+    m.to_colmap(tmp_path / "out")                          # writing again into the same folder
+    assert SceneMap.from_colmap(tmp_path / "out", tmp_path).names == m.names

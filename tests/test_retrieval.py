@@ -148,8 +148,8 @@ def test_axis_cosines_are_clipped_and_centres_compared_as_they_are():
     # distances between centres, not to their mirror image; the axis is R's third row only
     I = np.eye(3)
     yaw70 = qvec_to_rotmat([np.cos(np.radians(35)), 0, np.sin(np.radians(35)), 0])
-    refs = {"far": _posed(I, [0, 0, -5]), "near": _posed(I, [0, 0, 0.5]), "turned": _posed(yaw70, [0, 0, -1.5])}
-    assert pairs_from_poses({"q": _posed(I, [0, 0, -1])}, refs, k=3) == {"q": ["near", "far"]}
+    refs = {"ahead": _posed(I, [0, 0, 1]), "behind": _posed(I, [0, 0, -2.5]), "turned": _posed(yaw70, [0, 0, -1.5])}
+    assert pairs_from_poses({"q": _posed(I, [0, 0, -1])}, refs, k=3) == {"q": ["behind", "ahead"]}   # 1.5 and 2 m
 
 
 def test_many_equal_distances_keep_the_reference_order():
