@@ -312,11 +312,17 @@ def _local_jacobian(src, dst, w=None):
     weighted. A tiny ridge keeps collinear neighbourhoods finite.
     """
     w = np.ones(src.shape[:2]) if w is None else w
-    w = w[..., None] / np.maximum(w.sum(1), 1e-12)[:, None, None]
-    x = src - (w * src).sum(axis=1, keepdims=True)
-    y = dst - (w * dst).sum(axis=1, keepdims=True)
-    A = np.einsum("akc,akd->acd", w * x, x) + 1e-6 / src.shape[1] * np.eye(2)[None]
-    return np.linalg.solve(A, np.einsum("akc,akd->acd", w * x, y))
+    w = w / np.maximum(w.sum(1), 1e-12)[:, None]                                   # [A, k]
+    x = src - (w[..., None] * src).sum(axis=1, keepdims=True)
+    y = dst - (w[..., None] * dst).sum(axis=1, keepdims=True)
+    # the 2 x 2 normal equations entry by entry (numpy's batched einsum / solve are ~5x slower here)
+    wx0, wx1 = w * x[..., 0], w * x[..., 1]
+    ridge = 1e-6 / src.shape[1]
+    a, b, d = (wx0 * x[..., 0]).sum(1) + ridge, (wx0 * x[..., 1]).sum(1), (wx1 * x[..., 1]).sum(1) + ridge
+    B = np.stack([np.stack([(wx0 * y[..., 0]).sum(1), (wx0 * y[..., 1]).sum(1)], -1),
+                  np.stack([(wx1 * y[..., 0]).sum(1), (wx1 * y[..., 1]).sum(1)], -1)], -2)  # [A, 2, 2]
+    inv = np.stack([np.stack([d, -b], -1), np.stack([-b, a], -1)], -2) / (a * d - b * b)[:, None, None]
+    return inv @ B
 
 
 def _triangulate(rays, P, use, refine_iters: int):

@@ -83,7 +83,8 @@ def local_affine(kr: np.ndarray, kq: np.ndarray, k: int) -> np.ndarray:
         J = _local_jacobian(src, dst, w)
         c_src = (w[..., None] * src).sum(1, keepdims=True) / w.sum(1)[:, None, None]
         c_dst = (w[..., None] * dst).sum(1, keepdims=True) / w.sum(1)[:, None, None]
-        res = np.linalg.norm(dst - c_dst - np.einsum("akc,acd->akd", src - c_src, J), axis=-1)
+        off = src - c_src
+        res = np.linalg.norm(dst - c_dst - off[..., :1] * J[:, None, 0] - off[..., 1:] * J[:, None, 1], axis=-1)
         w = (res <= np.maximum(1.0, 3 * np.median(res, axis=1, keepdims=True))).astype(np.float64)
     return _local_jacobian(src, dst, w)
 
