@@ -77,6 +77,14 @@ def test_relpose_runs_and_writes_json(strecha, tmp_path, capsys):
     assert "AUC@5" in capsys.readouterr().out
 
 
+def _commit(repo):
+    """A git repository of the files under repo, in one commit."""
+    git = ["git", "-C", str(repo), "-c", "user.name=t", "-c", "user.email=t@t"]
+    subprocess.run(["git", "init", "-q", str(repo)], check=True)
+    subprocess.run(git + ["add", "."], check=True)
+    subprocess.run(git + ["commit", "-q", "-m", "scene"], check=True)
+
+
 def test_fetch_data_from_a_local_git_repository(tmp_path, capsys):
     from deviloc_jax.datasets.posed import read_posed
     from deviloc_jax.train.public_data import SCENES
@@ -93,10 +101,7 @@ def test_fetch_data_from_a_local_git_repository(tmp_path, capsys):
         frames.append({"file_path": f"images/{i:04d}.jpg", "transform_matrix": c2w.tolist()})
     (scene / "transforms.json").write_text(json.dumps({"w": 32, "h": 24, "fl_x": 30.0, "fl_y": 30.0, "cx": 16.0,
                                                        "cy": 12.0, "frames": frames}))
-    git = ["git", "-C", str(repo), "-c", "user.name=t", "-c", "user.email=t@t"]
-    subprocess.run(["git", "init", "-q", str(repo)], check=True)
-    subprocess.run(git + ["add", "."], check=True)
-    subprocess.run(git + ["commit", "-q", "-m", "scene"], check=True)
+    _commit(repo)
     assert main(["fetch-data", "fox", "--from-git", str(repo), "--cache", str(tmp_path / "cache")]) == 0
     got = tmp_path / "cache" / "public_data" / "fox"
     assert f"fox: {got}" in capsys.readouterr().out
@@ -106,6 +111,44 @@ def test_fetch_data_from_a_local_git_repository(tmp_path, capsys):
                                [1, 0, 0], atol=1e-12)       # camera centre, back from OpenGL axes
     with pytest.raises(SystemExit, match="unknown scenes"):
         main(["fetch-data", "nope", "--cache", str(tmp_path / "cache")])
+
+
+def test_fetch_data_llff_scene_and_the_posed_reader(tmp_path):
+    """horns' path offline: a stand-in of its repository folder (LLFF poses_bounds.npy with the
+    full-size h, w, focal and images at half that size), fetched from a local clone, read by
+    the reader `evaluate posed` calls: cameras at the images' size, poses back from LLFF's axes."""
+    from deviloc_jax.datasets.posed import detect_layout, read_posed
+    from deviloc_jax.errors import MapError
+    from deviloc_jax.train.public_data import SCENES
+
+    spec = SCENES["horns"]
+    repo = tmp_path / "repo"
+    scene = repo / spec.path
+    (scene / "images").mkdir(parents=True)
+    rows = []
+    for i in range(3):
+        cv2.imwrite(str(scene / "images" / f"IMG_{i}.png"), np.full((24, 32, 3), 40 * i, np.uint8))
+        # OpenCV camera looking down world +z from (i, 0, -5); LLFF columns: down, right, back
+        R_cv, centre = np.eye(3), np.array([i, 0.0, -5.0])
+        m = np.column_stack([R_cv[:, 1], R_cv[:, 0], -R_cv[:, 2], centre, [48.0, 64.0, 60.0]])
+        rows.append(np.concatenate([m.ravel(), [1.0, 10.0]]))
+    np.save(scene / "poses_bounds.npy", np.array(rows))
+    _commit(repo)
+    assert main(["fetch-data", "horns", "--from-git", str(repo), "--cache", str(tmp_path / "cache")]) == 0
+    got = tmp_path / "cache" / "public_data" / "horns"
+    assert detect_layout(got) == spec.layout == "llff"
+    posed = read_posed(got)
+    assert posed.names == ["IMG_0.png", "IMG_1.png", "IMG_2.png"] and posed.image_dir == got / "images"
+    cam = posed.cameras["IMG_2.png"]
+    assert (cam.width, cam.height) == (32, 24) and cam.params == pytest.approx((30.0, 30.0, 16.0, 12.0))
+    T = posed.poses["IMG_2.png"]
+    np.testing.assert_allclose(T[:3, :3], np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(T[:3, :3] @ [2.0, 0.0, 0.0] + T[:3, 3], [0, 0, 5], atol=1e-12)  # 5 in front
+    x = T[:3, :3] @ [3.0, 1.0, 0.0] + T[:3, 3]
+    assert x[0] > 0 and x[1] > 0              # world +x right, +y down in the image, as OpenCV
+    np.save(got / "poses_bounds.npy", np.array(rows[:2]))
+    with pytest.raises(MapError, match="3 images in images/ but 2 poses"):
+        read_posed(got)
 
 
 def test_bench_writes_the_chosen_record(tmp_path, capsys):

@@ -1,11 +1,13 @@
-"""Public posed-image scenes PIN trains on, and the command that fetches them into the cache.
+"""Public posed-image scenes PIN trains and validates on, the scenes that are not facades it is
+evaluated on (docs/results.md), and the command that fetches them into the cache.
 
     deviloc-jax fetch-data [NAME ...] [--from-git DIR] [--cache DIR]
 
 Each scene is a folder of a public GitHub repository, fetched with git (a shallow, sparse
 clone of just that folder, or `git archive` of a local clone given with --from-git) into
 $DEVILOC_CACHE/public_data/NAME. Nothing is committed to this repository; the training
-preset "real" reads the folders from there. Licences are the sources' own (listed below).
+preset "real" reads the folders from there, `deviloc-jax evaluate posed --scene` reads any of
+them. Licences are the sources' own (listed below).
 """
 from __future__ import annotations
 
@@ -22,13 +24,15 @@ from deviloc_jax.io import default_cache_dir
 @dataclass(frozen=True)
 class PublicScene:
     """repo: GitHub owner/name; path: the scene folder in it; layout: `datasets.posed` layout;
-    every: keep every n-th image (long video sequences); licence: as the source states it."""
+    every: keep every n-th image (long video sequences); licence: as the source states it;
+    use: what this project does with it (train, val: PIN's training validation, eval)."""
 
     repo: str
     path: str
     layout: str
     licence: str
     every: int = 1
+    use: str = "train"
 
 
 SCENES: dict[str, PublicScene] = {
@@ -38,7 +42,13 @@ SCENES: dict[str, PublicScene] = {
     # DTU scan 65 (49 calibrated views, 1600x1200) in the IDR / NeuS layout
     "dtu-scan65": PublicScene("jingz666/NeuF", "data/DTU/dtu_scan65", "idr", "DTU MVS terms (research use)"),
     # instant-ngp's fox: 50 phone frames with COLMAP poses (NeRF transforms.json)
-    "fox": PublicScene("NVlabs/instant-ngp", "data/nerf/fox", "nerf", "NVIDIA Source Code License (data: see repo)"),
+    "fox": PublicScene("NVlabs/instant-ngp", "data/nerf/fox", "nerf", "NVIDIA Source Code License (data: see repo)",
+                       use="val, eval"),
+    # LLFF's "horns" (NeRF's forward-facing scenes): 62 phone photos in a museum lobby, COLMAP
+    # poses, at 1/8 size (504x378), as a NeRF project committed it
+    "horns": PublicScene("Bussler/CustomNeRF", "data/horns", "llff",
+                         "LLFF / NeRF real forward-facing data (Mildenhall et al.); the repository states none",
+                         use="eval"),
 }
 
 
@@ -88,10 +98,13 @@ def _git_dir(path: Path) -> Path:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("fetch-data", help="fetch the public posed-image scenes PIN trains on into the cache",
+    p = sub.add_parser("fetch-data", help="fetch the public posed-image scenes PIN trains on and is evaluated on "
+                                          "into the cache",
                        description="Fetches public scenes (images, cameras, poses, depth where measured) from "
-                                   "GitHub with a sparse git clone into $DEVILOC_CACHE/public_data. Scenes: "
-                                   + "; ".join(f"{k}: {v.repo}/{v.path} ({v.licence})" for k, v in SCENES.items()),
+                                   "GitHub with a sparse git clone into $DEVILOC_CACHE/public_data; "
+                                   "`evaluate posed --scene $DEVILOC_CACHE/public_data/NAME` localizes in any. Scenes: "
+                                   + "; ".join(f"{k} ({v.use}): {v.repo}/{v.path} ({v.licence})"
+                                               for k, v in SCENES.items()),
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("names", nargs="*", help="scenes to fetch (default: all)")
     p.add_argument("--from-git", help="a local clone of the scene's repository to read instead of GitHub "

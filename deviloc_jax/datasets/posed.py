@@ -12,6 +12,9 @@ measured, read from the layouts public data comes in. Every reader returns `Pose
            (IDR / NeuS DTU scans)
   nerf     transforms.json (camera-to-world, OpenGL axes; fl_x, fl_y,  -
            cx, cy, optional k1 k2 p1 p2) + the images it names
+  llff     poses_bounds.npy (per image a camera-to-world 3x4 in LLFF   -
+           axes and h, w, focal of the full-size images) + images/ or
+           images_N/ (LLFF / NeRF forward-facing scenes)
 
 Poses and intrinsics are checked on reading (`maps.check_pose`, `Camera`): a non-finite or
 non-rotation pose names its file.
@@ -129,6 +132,47 @@ def read_nerf(scene_dir) -> PosedImages:
     return PosedImages(scene, names, {n: cam for n in names}, poses)
 
 
+def read_llff(scene_dir) -> PosedImages:
+    """LLFF layout (NeRF's forward-facing scenes): poses_bounds.npy, one row of 17 numbers per
+    image in sorted name order: a 3x5 matrix [R | centre | (h, w, focal)] whose rotation columns
+    are the camera's down, right and backward axes in the world (COLMAP's), for the full-size
+    images, then the near and far depth bounds. Images: images/, else the images_N/ folder with
+    the smallest N (sizes downscaled by N; the intrinsics follow each image's own size). The
+    principal point is the image centre and the lens undistorted, as LLFF assumes."""
+    import cv2
+
+    scene = Path(scene_dir)
+    path = scene / "poses_bounds.npy"
+    try:
+        rows = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise MapError(f"cannot read {path}: {e}") from e
+    if rows.ndim != 2 or rows.shape[1] != 17:
+        raise MapError(f"{path}: expected one row of 17 numbers per image, got shape {rows.shape}")
+    folders = sorted((p for p in scene.glob("images_*") if p.name[7:].isdigit()), key=lambda p: int(p.name[7:]))
+    image_dir = scene / "images" if (scene / "images").is_dir() else (folders[0] if folders else scene / "images")
+    names = sorted(p.name for p in image_dir.glob("*") if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
+    if len(names) != len(rows):
+        raise MapError(f"{scene}: {len(names)} images in {image_dir.name}/ but {len(rows)} poses in {path.name}")
+    cameras, poses = {}, {}
+    for i, (n, row) in enumerate(zip(names, rows.astype(np.float64))):
+        m = row[:15].reshape(3, 5)
+        full_h, full_w, focal = m[:, 4]
+        img = cv2.imread(str(image_dir / n), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise MapError(f"cannot decode {image_dir / n}")
+        h, w = img.shape[:2]
+        scale = w / full_w
+        if not np.isfinite(scale) or abs(h / full_h - scale) > 0.01 * scale:
+            raise MapError(f"{image_dir / n}: {w}x{h} is not the {full_w:g}x{full_h:g} of {path.name} row {i} scaled")
+        c2w = np.eye(4)
+        c2w[:3, :3] = np.stack([m[:, 1], m[:, 0], -m[:, 2]], axis=1)     # (down, right, back) -> OpenCV
+        c2w[:3, 3] = m[:, 3]
+        cameras[n] = Camera("PINHOLE", w, h, (focal * scale, focal * scale, w / 2, h / 2))
+        poses[n] = check_pose(np.linalg.inv(c2w), f"{path} row {i}")
+    return PosedImages(image_dir, names, cameras, poses)
+
+
 def read_colmap(model_dir, image_dir) -> PosedImages:
     """The registered images of a COLMAP model with their cameras and poses."""
     from ..maps import SceneMap
@@ -141,7 +185,7 @@ def detect_layout(path) -> str:
     """The layout of a folder (see the module docstring), or MapError naming what was looked for."""
     p = Path(path)
     checks = (("dvmvs", ("K.txt", "poses.txt", "images")), ("idr", ("cameras.npz", "image")),
-              ("nerf", ("transforms.json",)), ("strecha", ("gt_dense_cameras", "images")))
+              ("nerf", ("transforms.json",)), ("llff", ("poses_bounds.npy",)), ("strecha", ("gt_dense_cameras", "images")))
     for layout, files in checks:
         if all((p / f).exists() for f in files):
             return layout
@@ -160,7 +204,8 @@ def read_posed(path, layout: str | None = None, image_dir=None) -> PosedImages:
         if image_dir is None:
             raise MapError(f"{path}: a COLMAP model needs its image folder")
         return read_colmap(path, image_dir)
-    readers = {"dvmvs": read_dvmvs, "idr": read_idr, "nerf": read_nerf, "strecha": load_scene}
+    readers = {"dvmvs": read_dvmvs, "idr": read_idr, "nerf": read_nerf, "llff": read_llff,
+               "strecha": load_scene}
     if layout not in readers:
         raise MapError(f"unknown layout {layout!r}; known: {sorted(readers) + ['colmap']}")
     return readers[layout](path)
