@@ -209,7 +209,8 @@ def build_sparse_map(image_dir: str | os.PathLike, names: list[str], cameras: di
     return smap
 
 
-def sparse_map_like(smap: SceneMap, matcher, cache_dir=None, progress: bool = False) -> SceneMap:
+def sparse_map_like(smap: SceneMap, matcher, cache_dir=None, progress: bool = False,
+                    options: SparseMapOptions = SparseMapOptions()) -> SceneMap:
     """`build_sparse_map` of the images, cameras and poses of another map (its points are not used)."""
-    return build_sparse_map(smap.image_dir, smap.names, smap.cameras, smap.poses, matcher, cache_dir=cache_dir,
-                            progress=progress)
+    return build_sparse_map(smap.image_dir, smap.names, smap.cameras, smap.poses, matcher, options,
+                            cache_dir=cache_dir, progress=progress)

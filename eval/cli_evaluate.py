@@ -37,6 +37,9 @@ def register(sub) -> None:
     for opt, (kind, metavar) in OPTIONS.items():
         helps = "; ".join(f"{n}: {d.options[opt]}" for n, d in datasets.items() if opt in d.options)
         p.add_argument("--" + opt.replace("_", "-"), type=kind, metavar=metavar, help=helps)
+    p.add_argument("--sparse-pairs", type=positive_int, metavar="N",
+                   help="--method sparse: its map matches each map image with its N pose-nearest ones "
+                        "(default: every pair up to 60 images; LighterGlue's pairs dominate its cost on a CPU)")
     p.add_argument("--json", help="metrics JSON path (default OUT_DIR/metrics.json)")
     p.add_argument("--out-dir", help="run folder (default outputs/DATASET-SCENE-METHOD-MATCHER[-mapF])")
     add_run_arguments(p)
@@ -54,6 +57,8 @@ def _check_args(args, ds) -> None:
     unused = sorted(given - set(ds.options))
     if unused:
         raise UsageError(f"{ds.name} takes no --{unused[0].replace('_', '-')}")
+    if args.sparse_pairs is not None and args.method != "sparse":
+        raise UsageError("--sparse-pairs sets the map of --method sparse only")
     if args.matcher == "topicfm" and not args.matcher_weights:
         raise UsageError("--matcher topicfm needs --matcher-weights (topicfm_fast.ckpt or the DeViLoc .ckpt)")
     for flag in ("matcher_weights", "weights", "sfm", "pairs", "query_model"):
@@ -82,9 +87,11 @@ def run(args) -> int:
     if not evset.queries:
         raise UsageError(f"{args.scene}: the {args.dataset} scene has no queries")
     if args.method == "sparse":    # hloc's map: the same images and poses, points from the matcher's keypoints
-        from deviloc_jax.sparse import sparse_map_like
+        from deviloc_jax.sparse import SparseMapOptions, sparse_map_like
 
-        evset.smap = sparse_map_like(evset.smap, matcher, cache, progress=not args.no_progress)
+        options = (SparseMapOptions() if args.sparse_pairs is None
+                   else SparseMapOptions(exhaustive_max=0, pairs_per_image=args.sparse_pairs))
+        evset.smap = sparse_map_like(evset.smap, matcher, cache, progress=not args.no_progress, options=options)
     if args.map_fraction != 1.0:
         evset.smap = evset.smap.thinned(args.map_fraction, args.map_seed)
     thin = "" if args.map_fraction == 1.0 else f"-map{args.map_fraction:g}"

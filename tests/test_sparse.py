@@ -127,6 +127,25 @@ def test_sparse_needs_its_matcher_and_xfeat_lg_no_pin(tmp_path, capsys, datasets
     assert "--matcher xfeat-lg" in capsys.readouterr().err
     assert main(["evaluate", "strecha", "--scene", scene, "--method", "deviloc", "--matcher", "xfeat-lg"]) == 2
     assert "no features for it" in capsys.readouterr().err
+    assert main(["evaluate", "strecha", "--scene", scene, "--method", "deviloc", "--sparse-pairs", "3"]) == 2
+    assert "--sparse-pairs sets the map of --method sparse only" in capsys.readouterr().err
+
+
+def test_sparse_map_of_pose_nearest_pairs(demo, matcher, tmp_path, monkeypatch):
+    """`evaluate --sparse-pairs N`'s options: each map image with its N pose-nearest, not every pair;
+    cached apart from the exhaustive map."""
+    from deviloc_jax import sparse
+
+    seen = []
+    pose_pairs = sparse._pose_pairs
+    monkeypatch.setattr(sparse, "_pose_pairs", lambda *a: seen.append(pose_pairs(*a)) or seen[-1])
+    smap = sparse.sparse_map_like(demo.smap, matcher, tmp_path,
+                                  options=sparse.SparseMapOptions(exhaustive_max=0, pairs_per_image=2))
+    sparse.sparse_map_like(demo.smap, matcher, tmp_path)
+    n = len(demo.smap.names)
+    assert len(seen[1]) == n * (n - 1) // 2 and len(seen[0]) < len(seen[1])
+    assert {a for p in seen[0] for a in p} == set(demo.smap.names)
+    assert len(smap.points3d) >= 50 and len(list((tmp_path / "sparse_maps").glob("*.npz"))) == 2
 
 
 def test_map_with_xfeat_lg_features_then_localize(datasets, tmp_path, capsys):
