@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
 from zlib import error as zlib_error
 
-import ml_dtypes  # shipped with jax
 import numpy as np
 
 from .errors import DevilocError
@@ -36,7 +35,7 @@ class ModelNotInCheckpoint(CheckpointError):
     """The checkpoint holds no tensors of the requested model (no key has its prefix)."""
 
 
-_BF16 = np.dtype(ml_dtypes.bfloat16)
+_BF16 = "bfloat16"   # ml_dtypes' bfloat16, imported on first use (`_np_dtype`)
 # torch's legacy storage classes and its dtypes (torch >= 2 pickles UntypedStorage with a dtype).
 _STORAGE_DTYPES = {
     "DoubleStorage": np.float64, "FloatStorage": np.float32, "HalfStorage": np.float16,
@@ -49,6 +48,16 @@ _TORCH_DTYPES = {
     "long": np.int64, "int32": np.int32, "int": np.int32, "int16": np.int16, "int8": np.int8,
     "uint8": np.uint8, "bool": np.bool_,
 }
+
+
+def _np_dtype(t) -> np.dtype:
+    """numpy dtype of a table entry; ml_dtypes (shipped with jax) only for bfloat16, so reading
+    float32 checkpoints also works in a torch-only environment (`bench.torch_original`)."""
+    if t == _BF16:
+        import ml_dtypes
+
+        return np.dtype(ml_dtypes.bfloat16)
+    return np.dtype(t)
 
 
 class Placeholder:
@@ -169,9 +178,9 @@ class _RestrictedUnpickler(pickle.Unpickler):
             return _SAFE_GLOBALS[(module, name)]
         if module == "torch":
             if name in _STORAGE_DTYPES:
-                return _TorchDtype(np.dtype(_STORAGE_DTYPES[name]))
+                return _TorchDtype(_np_dtype(_STORAGE_DTYPES[name]))
             if name in _TORCH_DTYPES:
-                return _TorchDtype(np.dtype(_TORCH_DTYPES[name]))
+                return _TorchDtype(_np_dtype(_TORCH_DTYPES[name]))
             if name == "Size":
                 return tuple
         return _placeholder(module, name)

@@ -2,6 +2,8 @@
 import json
 import os
 import pickle
+import subprocess
+import sys
 import zipfile
 
 import ml_dtypes
@@ -440,6 +442,20 @@ def test_storage_layouts(tmp_path):
     np.testing.assert_array_equal(sd["w"], vals.reshape(2, 3))
     assert sd["e"].shape == (0, 3) and sd["e"].dtype == np.int64
     assert sd["b"].shape == () and str(sd["b"].dtype) == "bfloat16" and float(sd["b"]) == -3.0
+
+
+def test_float32_archives_load_without_ml_dtypes(tmp_path):
+    # bench.torch_original reads the reference TopicFM weights in a torch-only environment
+    vals = np.arange(6, dtype=np.float32)
+    path = _zip(tmp_path / "a.ckpt", {"archive/data.pkl": _sd_pickle(w=_tensor(_storage(6), 0, (2, 3), (3, 1))),
+                                      "archive/data/0": vals.tobytes()})
+    code = ("import sys; sys.modules['ml_dtypes'] = None\n"
+            "from deviloc_jax.checkpoint import load_torch_checkpoint\n"
+            f"print(load_torch_checkpoint({str(path)!r})['state_dict']['w'].sum())")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "15.0"
 
 
 def test_tensors_are_writeable_copies(tmp_path):
