@@ -28,6 +28,9 @@ BENCHES: dict[str, str] = {
     "topicfm_864x640": "deviloc_jax.bench.topicfm:topicfm_864x640",
     "pin_2048x1000": "deviloc_jax.bench.core:pin_2048x1000",
     "pin_4096x2000": "deviloc_jax.bench.core:pin_4096x2000",
+    # the same with XLA's attention: what the fused kernel gains on this CPU
+    "pin_2048x1000_xla": "deviloc_jax.bench.core:pin_2048x1000_xla",
+    "pin_4096x2000_xla": "deviloc_jax.bench.core:pin_4096x2000_xla",
     "cpa_3x2048": "deviloc_jax.bench.core:cpa_3x2048",
     "cpa_10x2048": "deviloc_jax.bench.core:cpa_10x2048",
     "xfeat_star_768x512": "deviloc_jax.bench.xfeat:xfeat_star_768x512",

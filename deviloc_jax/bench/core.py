@@ -9,22 +9,26 @@ from deviloc_jax.bench import Record, flops_of, pin_inputs, time_call
 from deviloc_jax.xla_options import jit as xla_jit
 
 
-def _pin(nk: int, no: int, runs: int) -> Record:
+def _pin(nk: int, no: int, runs: int, attention_impl: str = "auto") -> Record:
+    """attention_impl: PIN's ("auto": the fused kernel where it runs; "xla": XLA's attention,
+    the `_xla` records, to show what the kernel gains on this CPU)."""
     from deviloc_jax.models import fused_attention
     from deviloc_jax.models.pin import PIN, PRESETS, init_params
 
     cfg = PRESETS["topicfm"]
     params = init_params(cfg)
     args = tuple(jnp.asarray(a) for a in pin_inputs(nk, no, cfg.dim_feat))
-    fn = xla_jit(lambda p, *a: PIN(cfg).apply({"params": p}, *a), preset="attention")
+    fn = xla_jit(lambda p, *a: PIN(cfg, attention_impl=attention_impl).apply({"params": p}, *a), preset="attention")
+    kernel = attention_impl == "auto" and fused_attention.runs_by_default()
     # XLA counts a while loop's body once and a custom call not at all: take the FLOPs of the same
     # graph with XLA's attention and no query blocks
     unblocked = jax.jit(lambda p, *a: PIN(cfg, attn_block_bytes=None, attention_impl="xla").apply(
         {"params": p}, *a))
-    return time_call(f"pin_{nk}x{no}", lambda: fn(params, *args), runs=runs,
+    suffix = "_xla" if attention_impl == "xla" else ""
+    return time_call(f"pin_{nk}x{no}{suffix}", lambda: fn(params, *args), runs=runs,
                      flops=flops_of(unblocked, params, *args),
                      note=f"PIN forward, {nk} keypoints, {no} observed points, dim_feat {cfg.dim_feat}, attention "
-                          + ("fused C++ kernel" if fused_attention.runs_by_default() else "XLA"))
+                          + (f"fused C++ kernel ({fused_attention.chosen_isa()})" if kernel else "XLA"))
 
 
 def pin_2048x1000(runs: int = 10) -> Record:
@@ -33,6 +37,14 @@ def pin_2048x1000(runs: int = 10) -> Record:
 
 def pin_4096x2000(runs: int = 10) -> Record:
     return _pin(4096, 2000, runs)
+
+
+def pin_2048x1000_xla(runs: int = 10) -> Record:
+    return _pin(2048, 1000, runs, "xla")
+
+
+def pin_4096x2000_xla(runs: int = 10) -> Record:
+    return _pin(4096, 2000, runs, "xla")
 
 
 def _cpa(views: int, n: int, runs: int) -> Record:
