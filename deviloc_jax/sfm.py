@@ -119,6 +119,24 @@ def triangulate_known(db_path: Path, image_dir: Path, names: list[str], cameras:
     return pycolmap.triangulate_points(rec, db_path, image_dir, out_dir)
 
 
+def cached_map(image_dir: Path, names: list[str], kind: str, cache_dir, folder: str, key):
+    """The checks and the cache of a map built with known poses: raises MapError for missing
+    images or fewer than 2; returns (cache path cache_dir/folder/<key()>.npz, the cached SceneMap
+    or None). kind names the map in errors ("SIFT", "sparse")."""
+    missing = [n for n in names if not (image_dir / n).is_file()]
+    if missing:
+        raise MapError(f"{len(missing)} map images not found in {image_dir}, e.g. {missing[:3]}")
+    if len(names) < 2:
+        raise MapError(f"a {kind} map needs at least 2 images, got {len(names)}")
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    path = cache / folder / f"{key()}.npz"
+    if not path.exists():
+        return path, None
+    smap = SceneMap.load(path)
+    smap.image_dir = image_dir
+    return path, smap
+
+
 def build_sift_map(image_dir: str | os.PathLike, names: list[str], cameras: dict[str, Camera],
                    poses: dict[str, np.ndarray], options: SiftMapOptions = SiftMapOptions(),
                    cache_dir: str | os.PathLike | None = None, verbose: bool = False) -> SceneMap:
@@ -134,16 +152,9 @@ def build_sift_map(image_dir: str | os.PathLike, names: list[str], cameras: dict
     import pycolmap
 
     image_dir = Path(image_dir)
-    missing = [n for n in names if not (image_dir / n).is_file()]
-    if missing:
-        raise MapError(f"{len(missing)} map images not found in {image_dir}, e.g. {missing[:3]}")
-    if len(names) < 2:
-        raise MapError(f"a SIFT map needs at least 2 images, got {len(names)}")
-    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    path = cache / "sift_maps" / f"{_cache_key(image_dir, names, cameras, poses, options)}.npz"
-    if path.exists():
-        smap = SceneMap.load(path)
-        smap.image_dir = image_dir
+    path, smap = cached_map(image_dir, names, "SIFT", cache_dir, "sift_maps",
+                            lambda: _cache_key(image_dir, names, cameras, poses, options))
+    if smap is not None:
         return smap
 
     from .io import read_rgb

@@ -25,7 +25,6 @@ import numpy as np
 
 from .cameras import Camera
 from .errors import MapError
-from .io import default_cache_dir
 from .maps import SceneMap
 
 @dataclass(frozen=True)
@@ -81,19 +80,12 @@ def build_sparse_map(image_dir: str | os.PathLike, names: list[str], cameras: di
     """
     import pycolmap
 
-    from .sfm import import_sparse, set_known_cameras, sparse_features, triangulate_known
+    from .sfm import cached_map, import_sparse, set_known_cameras, sparse_features, triangulate_known
 
     image_dir = Path(image_dir)
-    missing = [n for n in names if not (image_dir / n).is_file()]
-    if missing:
-        raise MapError(f"{len(missing)} map images not found in {image_dir}, e.g. {missing[:3]}")
-    if len(names) < 2:
-        raise MapError(f"a sparse map needs at least 2 images, got {len(names)}")
-    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    path = cache / "sparse_maps" / f"{_sparse_cache_key(image_dir, names, cameras, poses, options, matcher)}.npz"
-    if path.exists():
-        smap = SceneMap.load(path)
-        smap.image_dir = image_dir
+    path, smap = cached_map(image_dir, names, "sparse", cache_dir, "sparse_maps",
+                            lambda: _sparse_cache_key(image_dir, names, cameras, poses, options, matcher))
+    if smap is not None:
         return smap
     feats = sparse_features(matcher, image_dir, names, progress)
     verbose_level = pycolmap.logging.minloglevel if hasattr(pycolmap, "logging") else None
