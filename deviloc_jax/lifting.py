@@ -243,9 +243,9 @@ def cells_without_geometry(kq, kind, qt_size: float):
 def combine(valid, obs_pts3d, is_obs, tri: "Triangulated", pin_pts3d, pin_conf):
     """DeViLoc's per-match choice: a triangulated point, else an observed one, else PIN's.
 
-    Triangulated first: under the true pose they are ~0.8 px from their query keypoints, the
-    observed snaps (a map point within qt_size of the reference keypoint) ~2.9 px
-    (docs/results.md).
+    Triangulated first: under the true pose they are ~0.8 px from their query keypoints as
+    matched, ~0.25 px sub-pixel refined; the observed snaps (a map point within qt_size of the
+    reference keypoint) ~2.7-3.5 px (docs/results.md).
 
     valid: [V, N]; obs_pts3d, is_obs: `observed_points`; tri: `triangulate_matches`;
     pin_pts3d: [V, N, 3], pin_conf: [V, N] PIN's output (read only where neither applies).

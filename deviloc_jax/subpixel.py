@@ -133,27 +133,34 @@ def _normalise(p):
     return p * inv, inv
 
 
+@jax.jit
+def reference_texture(ir):
+    """What Lucas-Kanade's templates are sampled from: the reference grey image ir [h, w] with
+    its Sobel / 8 gradients, [h, w, 3] (intensity, d/dx, d/dy; one gather reads all three)."""
+    pad = jnp.pad(ir, 1, mode="edge")
+    sx = (pad[:-2, 2:] + 2 * pad[1:-1, 2:] + pad[2:, 2:] - pad[:-2, :-2] - 2 * pad[1:-1, :-2] - pad[2:, :-2]) / 8
+    sy = (pad[2:, :-2] + 2 * pad[2:, 1:-1] + pad[2:, 2:] - pad[:-2, :-2] - 2 * pad[:-2, 1:-1] - pad[:-2, 2:]) / 8
+    return jnp.stack([ir, sx, sy], -1)
+
+
 @partial(jax.jit, static_argnames=("half", "iters"))
-def lucas_kanade(iq, ir, kq, kr, J, valid, *, half: int, iters: int):
+def lucas_kanade(iq, tex, kq, kr, J, valid, *, half: int, iters: int):
     """Inverse-compositional Lucas-Kanade of query keypoints (translation; fixed local affine).
 
     The query patch is the (2 half + 1)^2 pixel grid around kq + shift; the template is the
     reference warped onto it by the local affine map (sampled once, at kr + offset @ J^-1).
-    iq [hq, wq], ir [hr, wr]: float32 grey images; kq, kr [M, 2] keypoints in their pixels
-    (integer = pixel centre); J [M, 2, 2] local affine maps (query offset = reference offset @ J);
-    valid [M] bool (padding: its output is unused and changes nothing else).
+    iq [hq, wq]: float32 grey query image; tex [hr, wr, 3]: `reference_texture` of the
+    reference's (computed once per pair, not per chunk of matches); kq, kr [M, 2] keypoints in
+    their pixels (integer = pixel centre); J [M, 2, 2] local affine maps (query offset =
+    reference offset @ J); valid [M] bool (padding: its output is unused and changes nothing else).
     Returns shift [M, 2] (add to kq), zncc [M] (patch agreement at the end, in [-1, 1]) and
     inside [M] bool (every sample of both patches fell inside the images).
     """
     r = jnp.arange(-half, half + 1, dtype=jnp.float32)
     d = jnp.stack(jnp.meshgrid(r, r, indexing="xy"), -1).reshape(-1, 2)              # [P, 2]
-    # Sobel / 8: the image gradient per pixel, sampled with the intensities (one gather of 3)
-    pad = jnp.pad(ir, 1, mode="edge")
-    sx = (pad[:-2, 2:] + 2 * pad[1:-1, 2:] + pad[2:, 2:] - pad[:-2, :-2] - 2 * pad[1:-1, :-2] - pad[2:, :-2]) / 8
-    sy = (pad[2:, :-2] + 2 * pad[2:, 1:-1] + pad[2:, 2:] - pad[:-2, :-2] - 2 * pad[:-2, 1:-1] - pad[:-2, 2:]) / 8
     Jinv = _inv2(jnp.where(valid[:, None, None], J, jnp.eye(2)[None]))
     tpos = kr[:, None, :] + jnp.einsum("pj,mji->mpi", d, Jinv)                         # [M, P, 2]
-    tg, t_in = _bilinear(jnp.stack([ir, sx, sy], -1), tpos)
+    tg, t_in = _bilinear(tex, tpos)
     tn, inv = _normalise(tg[..., 0])
     # the patches are zero-mean: so is what a shift changes in them (else H is too big, steps short)
     g = tg[..., 1:]
@@ -207,7 +214,8 @@ class SubpixelRefiner:
         chunks = -(-len(idx) // C)
         pad = lambda a: np.concatenate([a, np.zeros((chunks * C - len(a),) + a.shape[1:], a.dtype)]).astype(np.float32)
         kq_, kr_, J_ = pad(kq), pad(kr), pad(J)
-        out = [lucas_kanade(iq, ir, kq_[i:i + C], kr_[i:i + C], J_[i:i + C], np.arange(i, i + C) < len(idx),
+        tex = reference_texture(ir)
+        out = [lucas_kanade(iq, tex, kq_[i:i + C], kr_[i:i + C], J_[i:i + C], np.arange(i, i + C) < len(idx),
                             half=self.cfg.half, iters=self.cfg.iters) for i in range(0, chunks * C, C)]
         shift, zncc, inside = (np.concatenate([np.asarray(o[j]) for o in out])[:len(idx)] for j in range(3))
         keep = inside & (zncc > self.cfg.min_zncc) & (np.linalg.norm(shift, axis=-1) < self.cfg.max_shift_px)

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from deviloc_jax.matching import MatchSet
-from deviloc_jax.subpixel import SubpixelConfig, SubpixelRefiner, grey, local_affine, lucas_kanade
+from deviloc_jax.subpixel import SubpixelConfig, SubpixelRefiner, grey, local_affine, lucas_kanade, reference_texture
 
 
 def _texture(h, w, seed=0):
@@ -41,7 +41,7 @@ def test_lucas_kanade_recovers_sub_pixel_offsets(A):
     J = local_affine(kr, kq, 16)
     np.testing.assert_allclose(J, np.broadcast_to(A, J.shape), atol=0.05)                   # A up to the keypoints' noise
     shift, zncc, inside = (np.asarray(x) for x in lucas_kanade(
-        iq, ir, kq.astype(np.float32), kr.astype(np.float32), np.broadcast_to(A, J.shape).astype(np.float32),
+        iq, reference_texture(ir), kq.astype(np.float32), kr.astype(np.float32), np.broadcast_to(A, J.shape).astype(np.float32),
         np.ones(len(kq), bool), half=4, iters=8))
     assert inside.all() and (zncc > 0.99).all()
     err_before = np.linalg.norm(kq - true_q, axis=1)
@@ -100,8 +100,8 @@ def test_padding_changes_nothing_and_shapes_compile_once():
     args = lambda n, fill: [np.concatenate([a, np.full((n - 40,) + a.shape[1:], fill, a.dtype)])
                             for a in (kq, kr.astype(np.float32), J)]
     lucas_kanade._clear_cache()
-    a = lucas_kanade(iq, ir, *args(64, 0), np.arange(64) < 40, half=4, iters=5)
-    b = lucas_kanade(iq, ir, *args(64, 1e6), np.arange(64) < 40, half=4, iters=5)   # garbage padding
+    a = lucas_kanade(iq, reference_texture(ir), *args(64, 0), np.arange(64) < 40, half=4, iters=5)
+    b = lucas_kanade(iq, reference_texture(ir), *args(64, 1e6), np.arange(64) < 40, half=4, iters=5)   # garbage padding
     for x, y in zip(a, b):
         np.testing.assert_array_equal(np.asarray(x)[:40], np.asarray(y)[:40])
     assert not np.asarray(b[2])[40:].any() and lucas_kanade._cache_size() == 1
