@@ -70,12 +70,18 @@ def enter_packages(folders: dict[str, Path]) -> None:
             sys.modules[pkg] = mod
 
 
-def import_upstream(upstream_dir: str | Path):
-    """Imports torch and the original modules. Returns (torch, Pts3DInfer, DevilocLoss)."""
+def require_torch():
+    """torch, or LiveUnavailable saying how to install it (every --live comparison needs it)."""
     try:
         import torch
     except ImportError as e:
         raise LiveUnavailable("--live needs torch installed (pip install torch), to run the original code") from e
+    return torch
+
+
+def import_upstream(upstream_dir: str | Path):
+    """Imports torch and the original modules. Returns (torch, Pts3DInfer, DevilocLoss)."""
+    torch = require_torch()
     upstream = Path(upstream_dir).resolve()
     if not (upstream / "deviloc" / "models" / "modules.py").is_file():
         raise LiveUnavailable(f"{upstream} is not a DeViLoc checkout (no deviloc/models/modules.py)")

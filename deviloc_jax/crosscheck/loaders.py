@@ -160,12 +160,9 @@ def import_upstream_datasets(upstream_dir, topicfm_dir=None) -> dict[str, type]:
     are not run; third_party.feat_matcher.TopicFM is the TopicFM checkout (`upstream_topicfm`)."""
     import importlib
 
-    from .live import LiveUnavailable, _stand_in_optional_modules, enter_packages
+    from .live import LiveUnavailable, _stand_in_optional_modules, enter_packages, require_torch
 
-    try:
-        import torch  # noqa: F401
-    except ImportError as e:
-        raise LiveUnavailable("--live needs torch installed (pip install torch), to run the original code") from e
+    require_torch()
     up = Path(upstream_dir).resolve()
     if not (up / "deviloc" / "datasets" / "cambridge.py").is_file():
         raise LiveUnavailable(f"{up} is not a DeViLoc checkout (no deviloc/datasets/cambridge.py)")
