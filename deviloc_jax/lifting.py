@@ -304,25 +304,27 @@ class Triangulated(NamedTuple):
         return cls(np.zeros(tuple(shape) + (3,)), np.zeros(shape, bool), np.zeros(shape, np.int64), np.full(shape, np.inf))
 
 
-def _local_jacobian(src, dst, w=None):
-    """Linear part of the least-squares affine map src -> dst of each row's neighbourhood.
+def _local_jacobian(src, dst, w=None, xp=np, axis=1):
+    """Linear part of the least-squares affine map src -> dst of each neighbourhood.
 
-    src, dst: [A, k, 2] neighbour positions (query, reference); w: optional [A, k] weights
-    (default 1). Returns J [A, 2, 2] with dst - mean(dst) ~ (src - mean(src)) @ J, means
-    weighted. A tiny ridge keeps collinear neighbourhoods finite.
+    src, dst: [..., 2] neighbour positions (e.g. [A, k, 2]), the neighbours along `axis`;
+    w: optional weights, their shape without the last axis (default 1); xp: the array module
+    (numpy, or jax.numpy inside a jitted function). Returns J (the shape without `axis` and
+    the last axis, then [2, 2], e.g. [A, 2, 2]) with dst - mean(dst) ~ (src - mean(src)) @ J,
+    means weighted. A tiny ridge keeps collinear neighbourhoods finite.
     """
-    w = np.ones(src.shape[:2]) if w is None else w
-    w = w / np.maximum(w.sum(1), 1e-12)[:, None]                                   # [A, k]
-    x = src - (w[..., None] * src).sum(axis=1, keepdims=True)
-    y = dst - (w[..., None] * dst).sum(axis=1, keepdims=True)
-    # the 2 x 2 normal equations entry by entry (numpy's batched einsum / solve are ~5x slower here)
-    wx0, wx1 = w * x[..., 0], w * x[..., 1]
-    ridge = 1e-6 / src.shape[1]
-    a, b, d = (wx0 * x[..., 0]).sum(1) + ridge, (wx0 * x[..., 1]).sum(1), (wx1 * x[..., 1]).sum(1) + ridge
-    B = np.stack([np.stack([(wx0 * y[..., 0]).sum(1), (wx0 * y[..., 1]).sum(1)], -1),
-                  np.stack([(wx1 * y[..., 0]).sum(1), (wx1 * y[..., 1]).sum(1)], -1)], -2)  # [A, 2, 2]
-    inv = np.stack([np.stack([d, -b], -1), np.stack([-b, a], -1)], -2) / (a * d - b * b)[:, None, None]
-    return inv @ B
+    w = xp.ones(src.shape[:-1], src.dtype) if w is None else w
+    w = w / xp.maximum(w.sum(axis, keepdims=True), 1e-12)
+    x0, x1, y0, y1 = (t - (w * t).sum(axis, keepdims=True) for t in (src[..., 0], src[..., 1], dst[..., 0], dst[..., 1]))
+    # the 2 x 2 normal equations and their solution entry by entry (numpy's batched einsum and
+    # solve, and XLA's batched dots, are several times slower at this size)
+    wx0, wx1 = w * x0, w * x1
+    ridge = 1e-6 / src.shape[axis]
+    a, b, d = (wx0 * x0).sum(axis) + ridge, (wx0 * x1).sum(axis), (wx1 * x1).sum(axis) + ridge
+    b00, b01, b10, b11 = ((wx * y).sum(axis) for wx in (wx0, wx1) for y in (y0, y1))
+    det = a * d - b * b                        # J = [[d, -b], [-b, a]] / det @ [[b00, b01], [b10, b11]]
+    return xp.stack([xp.stack([d * b00 - b * b10, d * b01 - b * b11], -1),
+                     xp.stack([a * b10 - b * b00, a * b11 - b * b01], -1)], -2) / det[..., None, None]
 
 
 def _triangulate(rays, P, use, refine_iters: int):

@@ -64,29 +64,45 @@ def grey(image: np.ndarray, image_size: int | None) -> tuple[np.ndarray, np.ndar
     return np.asarray(g, np.float32) / 255.0, scale
 
 
-def local_affine(kr: np.ndarray, kq: np.ndarray, k: int) -> np.ndarray:
-    """Linear part J [M, 2, 2] of each match's local affine map reference -> query, fitted to
-    its k nearest matches in the reference (itself included): (q - q0) ~ (r - r0) @ J, the
-    neighbours off the fit by more than max(1 px, 3 x the median) left out.
-
-    kr, kq: [M, 2] the matches' reference and query keypoints (M >= 3).
-    """
+def neighbours(kr: np.ndarray, k: int) -> np.ndarray:
+    """Indices [M, min(k, M)] of each match's k nearest matches in the reference (itself
+    included). kr: [M, 2] reference keypoints."""
     from scipy.spatial import cKDTree
 
+    return cKDTree(kr).query(kr, k=min(k, len(kr)), workers=-1)[1]
+
+
+def _median0(x):
+    """Median over axis 0 of x [k, M], from ranks (XLA sorts many short columns slowly)."""
+    k, i = x.shape[0], jnp.arange(x.shape[0])
+    # before[a, b]: x[b] comes before x[a] (ties by index, so the ranks are a permutation)
+    before = (x[None] < x[:, None]) | ((x[None] == x[:, None]) & (i[None, :, None] < i[:, None, None]))
+    rank = before.sum(1)
+    mid = (rank == (k - 1) // 2) | (rank == k // 2)
+    return (x * mid).sum(0) / mid.sum(0)
+
+
+def local_affine(src, dst):
+    """Linear part J [M, 2, 2] of each match's local affine map reference -> query, fitted to
+    its neighbours: (q - q0) ~ (r - r0) @ J, the neighbours off the fit by more than
+    max(1 px, 3 x the median) left out. In jax.numpy (jit it).
+
+    src, dst: [k, M, 2] the neighbours' reference and query keypoints, neighbour-major
+    (`neighbours` transposed; k >= 3).
+    """
     from .lifting import _local_jacobian
 
-    k = min(k, len(kr))
-    _, nb = cKDTree(kr).query(kr, k=k)
-    src, dst = kr[nb], kq[nb]
-    w = np.ones(nb.shape)
+    # about each match's first neighbour: small numbers, so float32 keeps the fit's precision
+    src, dst = src - src[:1], dst - dst[:1]
+    w = jnp.ones(src.shape[:2], src.dtype)
     for _ in range(2):          # refits without the neighbours the map does not explain (wrong matches)
-        J = _local_jacobian(src, dst, w)
-        c_src = (w[..., None] * src).sum(1, keepdims=True) / w.sum(1)[:, None, None]
-        c_dst = (w[..., None] * dst).sum(1, keepdims=True) / w.sum(1)[:, None, None]
+        J = _local_jacobian(src, dst, w, jnp, axis=0)                                # [M, 2, 2]
+        c_src = (w[..., None] * src).sum(0, keepdims=True) / w.sum(0)[None, :, None]
+        c_dst = (w[..., None] * dst).sum(0, keepdims=True) / w.sum(0)[None, :, None]
         off = src - c_src
-        res = np.linalg.norm(dst - c_dst - off[..., :1] * J[:, None, 0] - off[..., 1:] * J[:, None, 1], axis=-1)
-        w = (res <= np.maximum(1.0, 3 * np.median(res, axis=1, keepdims=True))).astype(np.float64)
-    return _local_jacobian(src, dst, w)
+        res = jnp.linalg.norm(dst - c_dst - off[..., :1] * J[None, :, 0] - off[..., 1:] * J[None, :, 1], axis=-1)
+        w = (res <= jnp.maximum(1.0, 3 * _median0(res)[None])).astype(src.dtype)
+    return _local_jacobian(src, dst, w, jnp, axis=0)
 
 
 def _bilinear(img, xy):
@@ -97,9 +113,10 @@ def _bilinear(img, xy):
     x0 = jnp.clip(jnp.floor(x), 0, w - 2)
     y0 = jnp.clip(jnp.floor(y), 0, h - 2)
     fx, fy = (x - x0)[..., None], (y - y0)[..., None]
-    i, j = y0.astype(jnp.int32), x0.astype(jnp.int32)
-    v = ((1 - fy) * ((1 - fx) * img[i, j] + fx * img[i, j + 1])
-         + fy * ((1 - fx) * img[i + 1, j] + fx * img[i + 1, j + 1]))
+    flat = img.reshape(h * w, -1)
+    i = y0.astype(jnp.int32) * w + x0.astype(jnp.int32)           # flat: a 1-D gather is faster in XLA
+    v = ((1 - fy) * ((1 - fx) * flat[i] + fx * flat[i + 1])
+         + fy * ((1 - fx) * flat[i + w] + fx * flat[i + w + 1]))
     return v, inside
 
 
@@ -156,23 +173,29 @@ def lucas_kanade(iq, tex, kq, kr, J, valid, *, half: int, iters: int):
     Returns shift [M, 2] (add to kq), zncc [M] (patch agreement at the end, in [-1, 1]) and
     inside [M] bool (every sample of both patches fell inside the images).
     """
+    # (products of tiny matrices written out entry by entry: XLA's batched dots of 2 x 2 are slow on CPUs)
     r = jnp.arange(-half, half + 1, dtype=jnp.float32)
     d = jnp.stack(jnp.meshgrid(r, r, indexing="xy"), -1).reshape(-1, 2)              # [P, 2]
     Jinv = _inv2(jnp.where(valid[:, None, None], J, jnp.eye(2)[None]))
-    tpos = kr[:, None, :] + jnp.einsum("pj,mji->mpi", d, Jinv)                         # [M, P, 2]
+    tpos = kr[:, None, :] + d[None, :, :1] * Jinv[:, None, 0] + d[None, :, 1:] * Jinv[:, None, 1]   # [M, P, 2]
     tg, t_in = _bilinear(tex, tpos)
     tn, inv = _normalise(tg[..., 0])
     # the patches are zero-mean: so is what a shift changes in them (else H is too big, steps short)
     g = tg[..., 1:]
     g = (g - g.mean(1, keepdims=True)) * inv[..., None]                              # [M, P, 2]
     # d/d(query offset) of the reference at kr + offset @ J^-1
-    sd = jnp.einsum("mij,mpj->mpi", Jinv, g)                                          # [M, P, 2]
-    Hinv = _inv2(jnp.einsum("mpi,mpj->mij", sd, sd) + 1e-9 * jnp.eye(2)[None])
+    sd = Jinv[:, None, :, 0] * g[..., :1] + Jinv[:, None, :, 1] * g[..., 1:]          # [M, P, 2]
+    sxx, sxy, syy = ((sd[..., 0] * sd[..., 0]).sum(1), (sd[..., 0] * sd[..., 1]).sum(1),
+                     (sd[..., 1] * sd[..., 1]).sum(1))
+    det = (sxx + 1e-9) * (syy + 1e-9) - sxy * sxy
+    hxx, hxy, hyy = (syy + 1e-9) / det, -sxy / det, (sxx + 1e-9) / det               # H^-1, symmetric
 
     def step(u, _):
         s, _ = _patches(iq, kq + u, half)
         sn, _ = _normalise(s)
-        delta = jnp.einsum("mij,mj->mi", Hinv, jnp.einsum("mpi,mp->mi", sd, sn - tn))
+        e = sn - tn
+        bx, by = (sd[..., 0] * e).sum(1), (sd[..., 1] * e).sum(1)
+        delta = jnp.stack([hxx * bx + hxy * by, hxy * bx + hyy * by], -1)
         norm = jnp.linalg.norm(delta, axis=-1, keepdims=True)
         return u - delta * jnp.minimum(1.0, 1.0 / jnp.maximum(norm, 1e-12)), None
 
@@ -184,6 +207,20 @@ def lucas_kanade(iq, tex, kq, kr, J, valid, *, half: int, iters: int):
     zncc = (sn * tn).mean(-1)
     ok &= jnp.isfinite(zncc)
     return jnp.where(ok[:, None], u, 0.0), jnp.where(ok, zncc, -1.0), ok & t_in.all(-1) & q_in
+
+
+@partial(jax.jit, static_argnames=("half", "iters"))
+def refine_chunk(iq, tex, kq, kr, start, nb, valid, *, half: int, iters: int):
+    """`lucas_kanade` of a chunk of a pair's matches, their local affine maps fitted on the way.
+
+    kq, kr [N, 2]: all the pair's matches (query / reference keypoints); start: the chunk's
+    first row; nb [C, k] int: the chunk's `neighbours` (rows of kq, kr); valid [C] bool.
+    iq, tex, half, iters as in `lucas_kanade`. Returns its (shift, zncc, inside), [C] each.
+    """
+    C = nb.shape[0]
+    J = local_affine(kr[nb.T], kq[nb.T])
+    return lucas_kanade(iq, tex, jax.lax.dynamic_slice_in_dim(kq, start, C), jax.lax.dynamic_slice_in_dim(kr, start, C),
+                        J, valid, half=half, iters=iters)
 
 
 class SubpixelRefiner:
@@ -208,14 +245,16 @@ class SubpixelRefiner:
         # full-resolution pixel centres -> the refinement images' pixel centres
         kq = (np.asarray(m.kq, np.float64)[idx] + 0.5) / sq - 0.5
         kr = (np.asarray(m.kr, np.float64)[idx] + 0.5) / sr - 0.5
-        J = local_affine(kr, kq, self.cfg.neighbours)
-        n = len(m.valid)
-        C = min(n, CHUNK)           # one shape per image pair shape: one compile
+        nb = neighbours(kr, self.cfg.neighbours)
+        # shapes depend on the MatchSet's size only: one compile per pair of image shapes
+        C = min(len(m.valid), CHUNK)
+        n = -(-len(m.valid) // C) * C
         chunks = -(-len(idx) // C)
-        pad = lambda a: np.concatenate([a, np.zeros((chunks * C - len(a),) + a.shape[1:], a.dtype)]).astype(np.float32)
-        kq_, kr_, J_ = pad(kq), pad(kr), pad(J)
+        nb = np.concatenate([nb, np.zeros((chunks * C - len(nb), nb.shape[1]), nb.dtype)]).astype(np.int32)
+        full = lambda a: np.concatenate([a, np.zeros((n - len(a), 2))]).astype(np.float32)  # noqa: E731
+        kq_, kr_, iq = full(kq), full(kr), jnp.asarray(iq)
         tex = reference_texture(ir)
-        out = [lucas_kanade(iq, tex, kq_[i:i + C], kr_[i:i + C], J_[i:i + C], np.arange(i, i + C) < len(idx),
+        out = [refine_chunk(iq, tex, kq_, kr_, i, nb[i:i + C], np.arange(i, i + C) < len(idx),
                             half=self.cfg.half, iters=self.cfg.iters) for i in range(0, chunks * C, C)]
         shift, zncc, inside = (np.concatenate([np.asarray(o[j]) for o in out])[:len(idx)] for j in range(3))
         keep = inside & (zncc > self.cfg.min_zncc) & (np.linalg.norm(shift, axis=-1) < self.cfg.max_shift_px)

@@ -1,9 +1,11 @@
 """Lucas-Kanade refinement of query keypoints (deviloc_jax/subpixel.py)."""
+import jax
 import numpy as np
 import pytest
 
 from deviloc_jax.matching import MatchSet
-from deviloc_jax.subpixel import SubpixelConfig, SubpixelRefiner, grey, local_affine, lucas_kanade, reference_texture
+from deviloc_jax.subpixel import (SubpixelConfig, SubpixelRefiner, grey, local_affine, lucas_kanade, neighbours,
+                                  reference_texture, refine_chunk)
 
 
 def _texture(h, w, seed=0):
@@ -38,7 +40,8 @@ def test_lucas_kanade_recovers_sub_pixel_offsets(A):
     iq, ir, kr, true_q = _pair(np.array([0.37, -0.61]), A)
     rng = np.random.default_rng(2)
     kq = true_q + rng.uniform(-0.8, 0.8, true_q.shape)              # the matcher's error
-    J = local_affine(kr, kq, 16)
+    nb = neighbours(kr, 16).T
+    J = np.asarray(jax.jit(local_affine)(kr[nb].astype(np.float32), kq[nb].astype(np.float32)))
     np.testing.assert_allclose(J, np.broadcast_to(A, J.shape), atol=0.05)                   # A up to the keypoints' noise
     shift, zncc, inside = (np.asarray(x) for x in lucas_kanade(
         iq, reference_texture(ir), kq.astype(np.float32), kr.astype(np.float32), np.broadcast_to(A, J.shape).astype(np.float32),
@@ -48,6 +51,21 @@ def test_lucas_kanade_recovers_sub_pixel_offsets(A):
     err_after = np.linalg.norm(kq + shift - true_q, axis=1)
     # what is left is bilinear interpolation's bias on this texture (~0.01 px)
     assert np.median(err_before) > 0.6 and np.median(err_after) < 0.03 and err_after.max() < 0.2
+
+
+def test_local_affine_leaves_out_neighbours_off_the_map():
+    from deviloc_jax.subpixel import _median0
+
+    rng = np.random.default_rng(4)
+    A = np.array([[1.05, 0.1], [-0.2, 0.9]])
+    src = rng.uniform(-10, 10, (16, 50, 2)) + rng.uniform(0, 1500, (1, 50, 2))   # [k, M, 2] about each match
+    dst = src @ A + 7.0
+    dst[[3, 9]] += 5.0                                                           # two wrong neighbours
+    J = np.asarray(jax.jit(local_affine)(src.astype(np.float32), dst.astype(np.float32)))
+    np.testing.assert_allclose(J, np.broadcast_to(A, J.shape), atol=1e-3)
+    x = rng.integers(0, 4, (16, 200)).astype(np.float32)                         # ties
+    for k in (16, 15, 3):
+        np.testing.assert_allclose(np.asarray(_median0(x[:k])), np.median(x[:k], axis=0))
 
 
 def test_refiner_keeps_good_matches_first_and_drops_bad_ones():
@@ -115,7 +133,7 @@ def test_refiner_chunks_change_nothing_and_compile_once(monkeypatch):
     g = lambda im: (im, np.ones(2, np.float32))
     N = 2048
     outs = {}
-    lucas_kanade._clear_cache()
+    refine_chunk._clear_cache()
     for chunk in (512, 4096):                  # 3 chunks, the last padded / one call
         monkeypatch.setattr(sp, "CHUNK", chunk)
         for k in (300, 1500):
@@ -125,9 +143,12 @@ def test_refiner_chunks_change_nothing_and_compile_once(monkeypatch):
             outs[chunk, k] = SubpixelRefiner(SubpixelConfig(), None)(g(iq), g(ir), m)
             assert outs[chunk, k].valid.sum() > 0.8 * k
     for k in (300, 1500):
-        for a, b in zip(outs[512, k], outs[4096, k]):
-            np.testing.assert_array_equal(a, b)
-    assert lucas_kanade._cache_size() == 2           # one shape per chunk size, whatever the match count
+        a, b = outs[512, k], outs[4096, k]
+        for x, y in zip(a[1:], b[1:]):                  # the same matches kept, in the same order
+            np.testing.assert_array_equal(x, y)
+        # other shapes compile to other summation orders: float32 rounding only
+        np.testing.assert_allclose(a.kq, b.kq, rtol=0, atol=1e-4)
+    assert refine_chunk._cache_size() == 2           # one shape per chunk size, whatever the match count
 
 
 def test_few_matches_come_back_unchanged_and_config_checks():
