@@ -328,7 +328,7 @@ def _local_jacobian(src, dst, w=None, xp=np, axis=1):
 
 
 def _triangulate(rays, P, use, refine_iters: int):
-    """Multi-view DLT + Gauss-Newton on normalised-plane residuals.
+    """Multi-view linear triangulation + Gauss-Newton on normalised-plane residuals.
 
     rays: [A, V, 2] normalised image coordinates; P: [V, 3, 4] world-to-camera [R | t];
     use: [A, V] bool, at least 2 views per row. Returns X [A, 3].
@@ -338,29 +338,30 @@ def _triangulate(rays, P, use, refine_iters: int):
     w = np.concatenate([use, use], axis=1)[..., None]
     rows = rows * w                                                               # [A, 2V, 4]
     rows /= np.linalg.norm(rows, axis=-1, keepdims=True) + 1e-300
-    _, _, vt = np.linalg.svd(rows)
-    Xh = vt[:, -1, :]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        X = Xh[:, :3] / Xh[:, 3:4]
-    return _gauss_newton(X, rays, P, use, refine_iters)
+    # rows . (X, 1) = 0 in least squares: 3 x 3 normal equations in closed form (a batched
+    # SVD of [2V, 4] took ~60 % of the triangulation); Gauss-Newton then minimises the true error
+    a, c = rows[..., :3], rows[..., 3]
+    H = (a[..., :, None] * a[..., None, :]).sum(1)
+    return _gauss_newton(damped_solve(H, -(a * c[..., None]).sum(1)), rays, P, use, refine_iters)
 
 
 def damped_solve(H, b):
-    """H^-1 b for symmetric positive semi-definite H [..., n, n] and b [..., n, k], never raising.
+    """H^-1 b for symmetric positive semi-definite H [..., 3, 3] and b [..., 3], never raising.
 
     Levenberg's damping of 1e-9 of the mean eigenvalue (plus 1e-12) keeps exactly singular
     systems, e.g. the Gauss-Newton matrix of parallel rays, solvable: the step along their null
-    direction is then ~0 instead of a LinAlgError. Rows with non-finite entries get 0.
+    direction is then ~0 instead of a LinAlgError. Rows with non-finite entries get 0. In
+    closed form (the adjugate; numpy's batched solve of 3 x 3 costs ~10x more).
     """
-    n = H.shape[-1]
-    with np.errstate(over="ignore", invalid="ignore"):
-        lam = 1e-9 * np.trace(H, axis1=-2, axis2=-1) / n + 1e-12
-        Hd = H + lam[..., None, None] * np.eye(n)
-    ok = np.isfinite(Hd).all((-2, -1)) & np.isfinite(b).all((-2, -1))
-    x = np.zeros(np.broadcast_shapes(Hd.shape[:-2], b.shape[:-2]) + b.shape[-2:])
-    if ok.any():
-        x[ok] = np.linalg.solve(Hd[ok], b[ok])
-    return np.where(np.isfinite(x), x, 0.0)
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        lam = 1e-9 * np.trace(H, axis1=-2, axis2=-1) / 3 + 1e-12
+        Hd = H + lam[..., None, None] * np.eye(3)
+        c0, c1, c2 = (np.cross(Hd[..., (i + 1) % 3, :], Hd[..., (i + 2) % 3, :]) for i in range(3))
+        adj = np.stack([c0, c1, c2], -1)                     # adj(Hd): columns are row cross products
+        det = (Hd[..., 0, :] * c0).sum(-1)
+        x = (adj * b[..., None, :]).sum(-1) / det[..., None]
+    ok = np.isfinite(x).all(-1, keepdims=True)
+    return np.where(ok, x, 0.0)
 
 
 def _gauss_newton(X, rays, P, use, iters: int):
@@ -379,7 +380,7 @@ def _gauss_newton(X, rays, P, use, iters: int):
             res = np.where(m[..., 0], res, 0.0)
             H = np.einsum("avki,avkj->aij", J, J)
             g = np.einsum("avki,avk->ai", J, res)
-        X = X - damped_solve(H, g[..., None])[..., 0]
+        X = X - damped_solve(H, g)
     return X
 
 
@@ -449,13 +450,12 @@ def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: Triangulat
         for u in range(nv):
             if u == v or trees[u] is None:
                 continue
-            k = min(cfg.affine_k, len(idx[u]))
-            dist, nb = trees[u].query(anchors, k=k)
-            linked = dist[:, 0] < cfg.link_px
+            linked = trees[u].query(anchors, k=1)[0] < cfg.link_px
             if not linked.any():
                 continue
             # move the linked keypoint to the anchor's query position along the local affine map
-            sel = idx[u][nb[linked]]                                               # [L, k], nearest first
+            nb = trees[u].query(anchors[linked], k=min(cfg.affine_k, len(idx[u])))[1]
+            sel = idx[u][nb]                                                       # [L, k], nearest first
             J = _local_jacobian(kq[u, sel], kr[u, sel])
             near = sel[:, 0]
             ref_xy[linked, u] = kr[u, near] + np.einsum("ac,acd->ad", anchors[linked] - kq[u, near], J)

@@ -621,10 +621,11 @@ def test_triangulation_refines_to_the_least_squares_point():
             ml = _least_squares_point(rays, P[used], X[i])
             assert np.abs(tri.pts3d[v, i] - ml).max() < 1e-9 * 8
             assert np.abs(dlt.pts3d[v, i] - ml).max() > 1e-5 * 8       # the steps matter
-            # the DLT itself: unit-normalised rows of the linear system, its null vector
+            # the linear start: unit-normalised rows of the system rows . (X, 1) = 0, least squares
             rows = np.concatenate([rays[:, :1] * P[used, 2] - P[used, 0], rays[:, 1:] * P[used, 2] - P[used, 1]])
-            Xh = np.linalg.svd(rows / np.linalg.norm(rows, axis=1, keepdims=True))[2][-1]
-            np.testing.assert_allclose(dlt.pts3d[v, i], Xh[:3] / Xh[3], rtol=1e-9)
+            rows /= np.linalg.norm(rows, axis=1, keepdims=True)
+            # (up to damped_solve's damping: 1e-9 of the mean eigenvalue over the least one)
+            np.testing.assert_allclose(dlt.pts3d[v, i], np.linalg.lstsq(rows[:, :3], -rows[:, 3])[0], rtol=1e-6)
             cam_pts = P[used, :, :3] @ ml + P[used, :, 3]
             err = np.linalg.norm(cam_pts[:, :2] / cam_pts[:, 2:] - rays, axis=1) * 500.0
             assert tri.reproj_px[v, i] == pytest.approx(err.max(), rel=1e-6)
@@ -891,8 +892,8 @@ def test_damped_solve_never_raises():
     from deviloc_jax.lifting import damped_solve
 
     H = np.stack([np.zeros((3, 3)), np.diag([1.0, 1.0, 0.0]), np.diag([np.nan, 1, 1]), np.diag([2.0, 4, 8])])
-    b = np.array([[0.0, 0, 0], [1, 1, 0], [1, 1, 1], [1, 1, 1]])[..., None]
-    x = damped_solve(H, b)[..., 0]
+    b = np.array([[0.0, 0, 0], [1, 1, 0], [1, 1, 1], [1, 1, 1]])
+    x = damped_solve(H, b)
     np.testing.assert_array_equal(x[0], 0.0)
     np.testing.assert_allclose(x[1], [1, 1, 0], rtol=1e-8)
     np.testing.assert_array_equal(x[2], 0.0)                   # non-finite rows: no step
