@@ -30,9 +30,8 @@ def state_dict(glue_params, tmp_path_factory):
     return pt, dict(load_torch_checkpoint(pt))
 
 
-@pytest.fixture(scope="module")
-def glue():
-    return jax.jit(lambda p, *a: L.LighterGlue().apply({"params": p}, *a))
+def glue(params, *args, **kwargs):
+    return jax.device_get(L.lighterglue(params, *args, log_assignment=True, **kwargs))
 
 
 def test_fixture_of_the_original(glue_params):
@@ -100,15 +99,17 @@ def _inputs(seed, n, hw=(240, 320)):
     return k, d / np.linalg.norm(d, axis=1, keepdims=True), np.array([hw[1], hw[0]], np.float32)
 
 
-def test_padding_never_changes_a_valid_output_and_no_recompiles(glue, glue_params):
+def test_padding_never_changes_a_valid_output_and_no_recompiles(glue_params):
     """Padded keypoints (junk, masked) leave the valid ones' outputs as they are, up to the summation
     order: within 2x the port's own float32 error against float64 on the fixture (scores 7.5e-5,
-    log assignment 2e-3, docs/crosscheck.md); decisions identical."""
+    log assignment 2e-3, docs/crosscheck.md); decisions identical. Both inputs run in the same
+    buckets, so the padded ones compile nothing new for the layers."""
     (k0, d0, s0), (k1, d1, s1) = _inputs(0, 90), _inputs(1, 100)
     d1[:60] = d0[:60] + 0.05 * np.random.default_rng(2).normal(size=(60, 64)).astype(np.float32)
     k1[:60] = k0[:60] + 1.5                                 # 60 true correspondences
     exact = glue(glue_params, k0, d0, np.ones(90, bool), s0, k1, d1, np.ones(100, bool), s1)
     assert np.sum(np.asarray(exact.matches0) >= 0) >= 10
+    layer_compiles, begin_compiles, assign_compiles = (f._cache_size() for f in (L._layer, L._begin, L._assign))
 
     def padded(seed):
         rng = np.random.default_rng(seed)
@@ -127,22 +128,40 @@ def test_padding_never_changes_a_valid_output_and_no_recompiles(glue, glue_param
         np.testing.assert_allclose(la[:90, :100], lb[:90, :100], atol=4e-3)
         np.testing.assert_allclose(la[:90, -1], lb[:90, -1], atol=4e-3)
         assert np.all(np.isneginf(la[90:-1, :]))
-    assert glue._cache_size() == 2                        # (90, 100) and (128, 128): one compile each
+    # the layers ran on bucket(100) = 112 rows, then on the smaller buckets pruning led to, all
+    # compiled for the unpadded pair; _begin and _assign once more each for the padded inputs
+    assert L._layer._cache_size() == layer_compiles
+    assert L._begin._cache_size() == begin_compiles + 1 and L._assign._cache_size() == assign_compiles + 1
 
 
-def test_pruning_is_a_mask(glue_params):
+def test_buckets_are_few_and_close():
+    """Pruning compacts into sizes of 3 significant bits: at most 4 per octave (so at most 4 layer
+    compiles per octave of kept keypoints), never under the count, at most 25% over it."""
+    sizes = {L.bucket(n) for n in range(1, 8193)}
+    assert min(sizes) == L.MIN_BUCKET and {2048, 2560, 3072, 3584, 4096} <= sizes
+    assert all(len([b for b in sizes if 2 ** j < b <= 2 ** (j + 1)]) == 4 for j in range(6, 13))
+    assert all(n <= L.bucket(n) <= max(L.MIN_BUCKET, 1.25 * n) for n in range(1, 8193))
+
+
+def test_pruning_drops_keypoints(glue_params, monkeypatch):
     """width_confidence -1 disables pruning: every keypoint takes part in all 6 layers; with pruning a
-    pruned keypoint is never matched."""
+    pruned keypoint is never matched, and the later layers run on fewer rows."""
     (k0, d0, s0), (k1, d1, s1) = _inputs(5, 120), _inputs(6, 120)
     d1[:60], k1[:60] = d0[:60], k0[:60] + 2.0
     v = np.ones(120, bool)
-    off = L.LighterGlue(dataclasses.replace(L.LighterGlueConfig(), width_confidence=-1)).apply(
-        {"params": glue_params}, k0, d0, v, s0, k1, d1, v, s1)
+    off = glue(glue_params, k0, d0, v, s0, k1, d1, v, s1,
+               cfg=dataclasses.replace(L.LighterGlueConfig(), width_confidence=-1))
     assert np.all(np.asarray(off.layers0) == 6) and np.all(np.asarray(off.layers1) == 6)
-    on = L.LighterGlue().apply({"params": glue_params}, k0, d0, v, s0, k1, d1, v, s1)
+    rows, layer = [], L._layer
+    monkeypatch.setattr(L, "_layer", lambda params, p0, p1, *a, **k: rows.append(len(p0.x)) or layer(
+        params, p0, p1, *a, **k))
+    on = glue(glue_params, k0, d0, v, s0, k1, d1, v, s1)
     pruned = np.asarray(on.layers0) < 6
     assert pruned.any() and np.all(np.asarray(on.matches0)[pruned] == -1)
     assert np.all(np.isneginf(np.asarray(on.log_assignment)[:-1][pruned]))
+    # layer i runs on the bucket of the keypoints either image still has (the input ones for i = 0)
+    kept = [max(np.sum(on.layers0 > i), np.sum(on.layers1 > i)) for i in range(6)]
+    assert rows == [min(L.bucket(k) for k in kept[:i + 1]) for i in range(6)] and rows[-1] < rows[0]
 
 
 @pytest.mark.skipif(not os.environ.get("DEVILOC_LIGHTERGLUE_ORIGINAL"),

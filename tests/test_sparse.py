@@ -120,6 +120,20 @@ def test_bad_input_gives_one_line(demo, matcher, tmp_path, capsys):
         cv2.imwrite(str(apart / n), cv2.GaussianBlur(rng.integers(0, 255, (240, 320, 3), np.uint8), (3, 3), 0))
     with pytest.raises(MapError, match="found no 3D points"):
         build_sparse_map(apart, demo.smap.names[:2], demo.smap.cameras, demo.smap.poses, matcher, cache_dir=tmp_path)
+    # and through the command (the CLI's main path): one line naming the problem, no traceback
+    capsys.readouterr()
+    assert main(["map", "--images", str(apart), "--out", str(tmp_path / "m2"), "--poses", str(tmp_path / "poses.txt"),
+                 "--cameras", str(tmp_path / "cams.txt"), "--features", "xfeat-lg", "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("deviloc-jax: error: triangulation of the XFeat + LighterGlue "
+                                               "matches of 2 images") and "found no 3D points" in err[0], err
+    assert not (tmp_path / "m2").exists()
+    # the SIFT default with known poses says the same of its own triangulation
+    assert main(["map", "--images", str(apart), "--out", str(tmp_path / "m3"), "--poses", str(tmp_path / "poses.txt"),
+                 "--cameras", str(tmp_path / "cams.txt"), "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("deviloc-jax: error: triangulation produced no 3D points from 2 "
+                                               "images") and not (tmp_path / "m3").exists(), err
 
 
 def test_sparse_needs_its_matcher_and_xfeat_lg_no_pin(tmp_path, capsys, datasets):

@@ -91,12 +91,12 @@ def port_outputs(params, inputs: dict) -> dict:
     """The port (float32) on the same inputs. Returns OUTPUTS as numpy."""
     import jax
 
-    from deviloc_jax.models.lighterglue import LighterGlue
+    from deviloc_jax.models.lighterglue import lighterglue
 
     k0, k1 = (np.asarray(inputs[f"kpts{i}"], np.float32) for i in (0, 1))
     args = [(k, np.asarray(inputs[f"desc{i}"], np.float32), np.ones(len(k), bool), np.asarray(inputs[f"size{i}"],
              np.float32)) for i, k in enumerate((k0, k1))]
-    out = jax.jit(lambda p, *a: LighterGlue().apply({"params": p}, *a))(params, *args[0], *args[1])
+    out = jax.device_get(lighterglue(params, *args[0], *args[1], log_assignment=True))
     return {k: np.asarray(v) for k, v in out._asdict().items()}
 
 
