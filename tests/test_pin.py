@@ -202,15 +202,17 @@ def test_pin_with_zero_distortion_equals_plain(small):
     np.testing.assert_allclose(a[1], b[1], atol=1e-5)
 
 
+@pytest.mark.parametrize("row_sums", ["ones", "reduce"])
 @pytest.mark.parametrize("softmax_shift", ["bound", "max"])
-def test_query_blocks_equal_one_block_with_gradients(softmax_shift):
-    """Blocked attention (per head, padded last block) gives the values and gradients of one block."""
+def test_query_blocks_equal_one_block_with_gradients(softmax_shift, row_sums):
+    """Blocked attention (per head, padded last block) gives the values and gradients of one block,
+    with the row sums from a ones column or a reduction."""
     rng = np.random.default_rng(6)
     qh, kh, vh = (jnp.asarray(rng.normal(size=(2, n, 8)).astype(np.float32)) for n in (40, 24, 24))
     kv_valid = np.arange(24) < 17
 
     def f(q, k, v, block_bytes):
-        out = attention(q, k, v, kv_valid, block_bytes, softmax_shift)
+        out = attention(q, k, v, kv_valid, block_bytes, softmax_shift, row_sums)
         return jnp.sum(out * jnp.cos(jnp.arange(8.0))[None, None, :]), out
 
     grads = jax.jit(jax.value_and_grad(f, argnums=(0, 1, 2), has_aux=True), static_argnums=3)
@@ -236,12 +238,15 @@ def test_bound_shift_falls_back_to_the_row_max_where_the_bound_is_loose():
     assert float(jnp.max(jnp.exp(qh[0, :5] @ kh[0].T - shift[:, None]))) == 0.0   # the fast path alone fails
     for kv_valid in (np.ones(24, bool), np.arange(24) < 9, np.zeros(24, bool)):
         want = attention(qh, kh, vh, kv_valid, None)
-        got = jax.jit(lambda q, k, v, m: attention(q, k, v, m, 16 * 24 * 4, "bound"))(qh, kh, vh, kv_valid)
-        assert np.all(np.isfinite(np.asarray(got)))
-        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+        for sums in ("ones", "reduce"):
+            got = jax.jit(lambda q, k, v, m: attention(q, k, v, m, 16 * 24 * 4, "bound", sums))(qh, kh, vh, kv_valid)
+            assert np.all(np.isfinite(np.asarray(got)))
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(want[0], np.broadcast_to(np.asarray(vh[0]).mean(0), (40, 8)), rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="softmax_shift"):
         attention(qh, kh, vh, np.ones(24, bool), softmax_shift="exact")
+    with pytest.raises(ValueError, match="row_sums"):
+        attention(qh, kh, vh, np.ones(24, bool), row_sums="ones column")
 
 
 def test_pin_softmax_shifts_agree(small):

@@ -21,30 +21,38 @@ _BOUND_MIN_BLOCK_BYTES = 1 << 23      # "auto": "bound" from logit blocks of 8 M
 _SHIFTS = ("auto", "bound", "max")
 
 
-def _block_max(qh, kh, vh1, bias):
-    """qh [..., n, D]; kh [..., Nk, D]; vh1 [..., Nk, D + 1] (values, then ones); bias [Nk].
-    Returns [..., n, D]: softmax(qh kh^T + bias) vh, shifted by each row's maximum (as torch);
-    the denominators come from the ones column."""
-    logits = jnp.einsum("...qd,...kd->...qk", qh, kh) + bias.reshape((1,) * (qh.ndim - 1) + (-1,))
-    e = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
+def _weighted(e, vh1, ones: bool):
+    """e [..., n, Nk] exponentials; vh1 [..., Nk, D + 1] (values, then ones) if `ones`, else
+    [..., Nk, D] -> [..., n, D] e vh over the row sums (from the ones column, or a reduction)."""
     out = jnp.einsum("...qk,...kd->...qd", e, vh1)
-    return out[..., :-1] / out[..., -1:]
+    return (out[..., :-1], out[..., -1:]) if ones else (out, jnp.sum(e, axis=-1, keepdims=True))
 
 
-def _block_bound(qh, kh, vh1, bias, shift):
+def _block_max(qh, kh, vh1, bias, ones: bool = True):
+    """qh [..., n, D]; kh [..., Nk, D]; vh1 [..., Nk, D + 1] (values, then ones; `ones` False:
+    values only, [..., Nk, D]); bias [Nk]. Returns [..., n, D]: softmax(qh kh^T + bias) vh,
+    shifted by each row's maximum (as torch)."""
+    logits = jnp.einsum("...qd,...kd->...qk", qh, kh) + bias.reshape((1,) * (qh.ndim - 1) + (-1,))
+    out, total = _weighted(jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True)), vh1, ones)
+    return out / total
+
+
+def _block_bound(qh, kh, vh1, bias, shift, ones: bool = True):
     """`_block_max` for 2D blocks with a given shift instead of a pass over the logits for the max.
 
-    qh [n, D]; kh [Nk, D]; vh1 [Nk, D + 1]; bias [Nk]; shift [n]: an upper bound of each row's
-    maximum logit minus _SHIFT_MARGIN. Each row sum is then >= exp(max - bound + margin); when one
-    is below _MIN_ROW_SUM (or anything is not finite) the block is recomputed by `_block_max`,
-    else terms the shift pushes below float32's range weigh < 1e-11 of the row. Returns [n, D].
+    qh [n, D]; kh [Nk, D]; vh1 [Nk, D + 1] (or [Nk, D], `ones`: as `_block_max`); bias [Nk];
+    shift [n]: an upper bound of each row's maximum logit minus _SHIFT_MARGIN. Each row sum is
+    then >= exp(max - bound + margin); when one is below _MIN_ROW_SUM (or anything is not finite)
+    the block is recomputed by `_block_max`, else terms the shift pushes below float32's range
+    weigh < 1e-11 of the row. Returns [n, D].
     """
-    out = jnp.exp(qh @ kh.T + (bias[None, :] - shift[:, None])) @ vh1
-    ok = jnp.all(jnp.isfinite(out)) & (jnp.min(out[:, -1]) >= _MIN_ROW_SUM)
-    return jax.lax.cond(ok, lambda: out[:, :-1] / out[:, -1:], lambda: _block_max(qh, kh, vh1, bias))
+    out, total = _weighted(jnp.exp(qh @ kh.T + (bias[None, :] - shift[:, None])), vh1, ones)
+    ok = jnp.all(jnp.isfinite(out)) & jnp.all(jnp.isfinite(total)) & (jnp.min(total) >= _MIN_ROW_SUM)
+    return jax.lax.cond(ok, lambda: out / total, lambda: _block_max(qh, kh, vh1, bias, ones))
 
 
-def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 24, softmax_shift: str = "auto"):
+def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 24, softmax_shift: str = "auto",
+              row_sums: str = "ones"):
     """Softmax attention, one head and one block of queries at a time.
 
     qh: [H, Nq, D] scaled queries; kh, vh: [H, Nk, D]; kv_valid: [Nk] bool (False = masked key).
@@ -58,6 +66,10 @@ def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 24, softmax_s
       "auto": "bound" for blocks of >= 8 MiB of logits, where it is faster on CPU (PIN 4096/2000
       ~10%), else "max" (its extra checks cost more on small blocks). Under `vmap` the
       recompute's `lax.cond` runs both branches: use "max" there.
+    row_sums: the softmax denominators. "ones": from a ones column appended to the values (no
+      separate pass over the logits; best at head widths 32 and 64, PIN). "reduce": a reduction
+      of the exponentials (at width 96, LighterGlue, the 97-column product costs more: 2048 x
+      2048 keys ~30% slower, docs/benchmarks.md).
     Returns [H, Nq, D].
     Each block is a pair of plain 2D matmuls (lax.map over head x query block), which XLA:CPU
     runs faster than head-batched blocks; the row sums come from a ones column appended to the
@@ -69,9 +81,12 @@ def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 24, softmax_s
     nk = kh.shape[1]
     kv_valid = kv_valid.astype(bool)
     bias = jnp.where(kv_valid, 0.0, _NEG).astype(qh.dtype)
-    vh1 = jnp.concatenate([vh, jnp.ones((h, nk, 1), vh.dtype)], axis=-1)   # [H, Nk, D + 1]
+    if row_sums not in ("ones", "reduce"):
+        raise ValueError(f"row_sums must be 'ones' or 'reduce', got {row_sums!r}")
+    ones = row_sums == "ones"
+    vh1 = jnp.concatenate([vh, jnp.ones((h, nk, 1), vh.dtype)], axis=-1) if ones else vh   # [H, Nk, D (+ 1)]
     if block_bytes is None:
-        return _block_max(qh, kh, vh1, bias)
+        return _block_max(qh, kh, vh1, bias, ones)
     rows = min(nq, max(16, 1 << int(np.log2(max(1, block_bytes // (4 * nk))))))
     nb = -(-nq // rows)
     blocks = jnp.pad(qh, ((0, 0), (0, nb * rows - nq), (0, 0))).reshape(h * nb, rows, d)
@@ -79,12 +94,13 @@ def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 24, softmax_s
     if softmax_shift == "auto":
         softmax_shift = "bound" if rows * nk * qh.dtype.itemsize >= _BOUND_MIN_BLOCK_BYTES else "max"
     if softmax_shift == "max":
-        out = jax.lax.map(lambda x: _block_max(x[0], kh[x[1]], vh1[x[1]], bias), (blocks, head))
+        out = jax.lax.map(lambda x: _block_max(x[0], kh[x[1]], vh1[x[1]], bias, ones), (blocks, head))
     else:
         k2max = jnp.max(jnp.where(kv_valid[None, :], jnp.sum(kh * kh, axis=-1), 0.0), axis=-1)   # [H]
         shift = jax.lax.stop_gradient(
             jnp.sqrt(jnp.sum(blocks * blocks, axis=-1) * k2max[head][:, None]) - _SHIFT_MARGIN)  # [H*nb, rows]
-        out = jax.lax.map(lambda x: _block_bound(x[0], kh[x[1]], vh1[x[1]], bias, x[2]), (blocks, head, shift))
+        out = jax.lax.map(lambda x: _block_bound(x[0], kh[x[1]], vh1[x[1]], bias, x[2], ones),
+                          (blocks, head, shift))
     return out.reshape(h, nb * rows, d)[:, :nq]
 
 
