@@ -56,8 +56,10 @@ def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 24, softmax_s
     """Softmax attention, one head and one block of queries at a time.
 
     qh: [H, Nq, D] scaled queries; kh, vh: [H, Nk, D]; kv_valid: [Nk] bool (False = masked key).
-    block_bytes: target size of one block of logits [rows, Nk] (16 <= rows <= Nq, a power of two
-      unless all of Nq); None = all heads and queries at once, shifted by the row maximum
+    block_bytes: target size of one block of logits [rows, Nk]: Nq in the fewest blocks of at
+      most a power of two (>= 16) rows that fit, evened out to a multiple of 8 rows (LighterGlue's
+      3584 queries: 4 x 896, not 4 x 1024 with 512 padded); None = all heads and queries at once,
+      shifted by the row maximum
       (XLA's cost analysis then counts every FLOP, see bench/core.py).
     softmax_shift: what the logits are shifted by before exp (the result is the same to float32
       rounding). "max": each row's maximum, as torch. "bound": the Cauchy-Schwarz bound
@@ -89,6 +91,7 @@ def attention(qh, kh, vh, kv_valid, block_bytes: int | None = 1 << 24, softmax_s
         return _block_max(qh, kh, vh1, bias, ones)
     rows = min(nq, max(16, 1 << int(np.log2(max(1, block_bytes // (4 * nk))))))
     nb = -(-nq // rows)
+    rows = min(rows, -(-nq // (8 * nb)) * 8)        # the fewest blocks, evened out: little padding
     blocks = jnp.pad(qh, ((0, 0), (0, nb * rows - nq), (0, 0))).reshape(h * nb, rows, d)
     head = jnp.arange(h * nb) // nb
     if softmax_shift == "auto":
