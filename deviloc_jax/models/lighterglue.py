@@ -205,31 +205,37 @@ class GlueOutput(NamedTuple):
     layers1: Any
 
 
-def _log_double_softmax(sim, z0, z1, valid0, valid1):
-    """sim [N0, N1], z0 [N0], z1 [N1] matchability logits -> log assignment [N0 + 1, N1 + 1]
-    (sigmoid_log_double_softmax of the original) over the valid rows and columns only."""
+def _assignment(sim, z0, z1, valid0, valid1, threshold: float, log_assignment: bool):
+    """The original's sigmoid_log_double_softmax and filter_matches in one pass of reductions.
+
+    sim [N0, N1] similarity, z0 [N0], z1 [N1] matchability logits, over the valid rows and columns
+    only. The log assignment of a pair is log_softmax(sim, 1) + log_softmax(sim, 0) + the log
+    sigmoids = 2 sim + r0_i + r1_j (r: log sigmoid(z) - logsumexp), so the mutual maxima come from
+    two argmaxes over sim without building it (first index on ties). Returns (matches0, scores0,
+    matches1, scores1, the log assignment [N0 + 1, N1 + 1] with its dustbins, -inf on invalid
+    rows and columns, or None unless `log_assignment`).
+    """
     pair = valid0[:, None] & valid1[None, :]
     masked = jnp.where(pair, sim, -1e30)          # finite: an image without valid keypoints stays NaN-free
-    scores = (jax.nn.log_softmax(masked, axis=1) + jax.nn.log_softmax(masked, axis=0)
-              + jax.nn.log_sigmoid(z0)[:, None] + jax.nn.log_sigmoid(z1)[None, :])
-    scores = jnp.where(pair, scores, -jnp.inf)
-    out = jnp.concatenate([scores, jnp.where(valid0, jax.nn.log_sigmoid(-z0), -jnp.inf)[:, None]], axis=1)
-    last = jnp.concatenate([jnp.where(valid1, jax.nn.log_sigmoid(-z1), -jnp.inf), jnp.zeros(1, sim.dtype)])
-    return jnp.concatenate([out, last[None]], axis=0)
-
-
-def _filter_matches(scores, threshold: float):
-    """Mutual maxima of the log assignment's [N0, N1] block above `threshold` (the original's
-    filter_matches; first index on ties). Returns (matches0, scores0, matches1, scores1)."""
-    s = scores[:-1, :-1]
-    m0, m1 = jnp.argmax(s, axis=1), jnp.argmax(s, axis=0)
-    mutual0 = m1[m0] == jnp.arange(s.shape[0])
-    mutual1 = m0[m1] == jnp.arange(s.shape[1])
-    ms0 = jnp.where(mutual0, jnp.exp(jnp.max(s, axis=1)), 0.0)
+    r0 = jax.nn.log_sigmoid(z0) - jax.nn.logsumexp(masked, axis=1)
+    r1 = jax.nn.log_sigmoid(z1) - jax.nn.logsumexp(masked, axis=0)
+    m0 = jnp.argmax(jnp.where(pair, 2 * sim + r1[None, :], -jnp.inf), axis=1)
+    m1 = jnp.argmax(jnp.where(pair, 2 * sim + r0[:, None], -jnp.inf), axis=0)
+    rows = jnp.arange(sim.shape[0])
+    best0 = jnp.where(pair[rows, m0], 2 * sim[rows, m0] + r0 + r1[m0], -jnp.inf)
+    mutual0 = m1[m0] == rows
+    mutual1 = m0[m1] == jnp.arange(sim.shape[1])
+    ms0 = jnp.where(mutual0, jnp.exp(best0), 0.0)
     ms1 = jnp.where(mutual1, ms0[m1], 0.0)
-    valid0 = mutual0 & (ms0 > threshold)
-    valid1 = mutual1 & valid0[m1]
-    return (jnp.where(valid0, m0, -1).astype(jnp.int32), ms0, jnp.where(valid1, m1, -1).astype(jnp.int32), ms1)
+    ok0 = mutual0 & (ms0 > threshold)
+    ok1 = mutual1 & ok0[m1]
+    full = None
+    if log_assignment:
+        scores = jnp.where(pair, 2 * sim + r0[:, None] + r1[None, :], -jnp.inf)
+        out = jnp.concatenate([scores, jnp.where(valid0, jax.nn.log_sigmoid(-z0), -jnp.inf)[:, None]], axis=1)
+        last = jnp.concatenate([jnp.where(valid1, jax.nn.log_sigmoid(-z1), -jnp.inf), jnp.zeros(1, sim.dtype)])
+        full = jnp.concatenate([out, last[None]], axis=0)
+    return (jnp.where(ok0, m0, -1).astype(jnp.int32), ms0, jnp.where(ok1, m1, -1).astype(jnp.int32), ms1, full)
 
 
 # ----------------------------------------------------------------------------- point pruning
@@ -324,8 +330,8 @@ def _assign(params, p0: _Points, p1: _Points, layers0, layers1, n0: int, n1: int
     proj = lambda x: nn.Dense(dim).apply({"params": params["final_proj"]}, x) * dim ** -0.25   # noqa: E731
     logit = lambda x: nn.Dense(1).apply({"params": params["match_logit"]}, x)[:, 0]           # noqa: E731
     sim = jnp.einsum("md,nd->mn", proj(p0.x), proj(p1.x))
-    scores = _log_double_softmax(sim, logit(p0.x), logit(p1.x), p0.valid, p1.valid)
-    m0, s0, m1, s1 = _filter_matches(scores, cfg.filter_threshold)
+    m0, s0, m1, s1, scores = _assignment(sim, logit(p0.x), logit(p1.x), p0.valid, p1.valid, cfg.filter_threshold,
+                                         log_assignment)
 
     def scatter(n, index, value, fill):
         return jnp.full(n, fill, value.dtype).at[index].set(value, mode="drop")
