@@ -133,10 +133,12 @@ class _FFN(nn.Module):
         return nn.Dense(self.dim, name="fc1")(x)
 
 
-# XLA's blocked attention as LighterGlue runs fastest on the CPU (docs/benchmarks.md, "LighterGlue"):
-# row sums by a reduction (a 97-wide value product is slow), shifted by the row maximum (the
-# Cauchy-Schwarz bound is loose here from the third layer on, so its blocks were recomputed)
-_ATTENTION = {"softmax_shift": "max", "row_sums": "reduce"}
+def _attend(q, k, v, valid):
+    """`attention` as LighterGlue runs fastest on the CPU (docs/benchmarks.md, "LighterGlue"):
+    blocks of ~1024 queries, row sums by a reduction (a 97-wide value product is slow), shifted
+    by the row maximum (the Cauchy-Schwarz bound is loose from the third layer on, so its blocks
+    were recomputed). q [H, Nq, d] scaled; k, v [H, Nk, d]; valid [Nk]. Returns [H, Nq, d]."""
+    return attention(q, k, v, valid, block_bytes=4 * 1024 * k.shape[1], softmax_shift="max", row_sums="reduce")
 
 
 class SelfBlock(nn.Module):
@@ -153,7 +155,7 @@ class SelfBlock(nn.Module):
         n, d = x.shape[0], self.dim // self.heads
         qkv = nn.Dense(3 * self.dim, name="Wqkv")(x).reshape(n, self.heads, d, 3).transpose(3, 1, 0, 2)
         q, k = _rotary(enc, qkv[0]), _rotary(enc, qkv[1])                           # [H, N, d]
-        context = attention(q * d ** -0.5, k, qkv[2], valid, **_ATTENTION)          # [H, N, d]
+        context = _attend(q * d ** -0.5, k, qkv[2], valid)                          # [H, N, d]
         message = nn.Dense(self.dim, name="out_proj")(context.transpose(1, 0, 2).reshape(n, self.dim))
         return x + _FFN(self.dim, name="ffn")(jnp.concatenate([x, message], axis=-1))
 
@@ -175,8 +177,8 @@ class CrossBlock(nn.Module):
         merge = lambda t: t.transpose(1, 0, 2).reshape(t.shape[1], self.dim)         # noqa: E731
         qk0, qk1, v0, v1 = split(to_qk(x0)), split(to_qk(x1)), split(to_v(x0)), split(to_v(x1))
         # the original's sim = (qk0 d^-1/4)(qk1 d^-1/4)^T, softmaxed along each axis
-        m0 = attention(qk0 * d ** -0.5, qk1, v1, valid1, **_ATTENTION)
-        m1 = attention(qk1 * d ** -0.5, qk0, v0, valid0, **_ATTENTION)
+        m0 = _attend(qk0 * d ** -0.5, qk1, v1, valid1)
+        m1 = _attend(qk1 * d ** -0.5, qk0, v0, valid0)
         to_out, ffn = nn.Dense(self.dim, name="to_out"), _FFN(self.dim, name="ffn")
         x0 = x0 + ffn(jnp.concatenate([x0, to_out(merge(m0))], axis=-1))
         x1 = x1 + ffn(jnp.concatenate([x1, to_out(merge(m1))], axis=-1))
