@@ -351,7 +351,7 @@ def damped_solve(H, b):
     Levenberg's damping of 1e-9 of the mean eigenvalue (plus 1e-12) keeps exactly singular
     systems, e.g. the Gauss-Newton matrix of parallel rays, solvable: the step along their null
     direction is then ~0 instead of a LinAlgError. Rows with non-finite entries get 0. In
-    closed form (the adjugate; numpy's batched solve of 3 x 3 costs ~10x more).
+    closed form (the adjugate; numpy's batched solve of 3 x 3 took 1.5x as long).
     """
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         lam = 1e-9 * np.trace(H, axis1=-2, axis2=-1) / 3 + 1e-12

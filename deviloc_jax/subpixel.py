@@ -187,15 +187,14 @@ def lucas_kanade(iq, tex, kq, kr, J, valid, *, half: int, iters: int):
     sd = Jinv[:, None, :, 0] * g[..., :1] + Jinv[:, None, :, 1] * g[..., 1:]          # [M, P, 2]
     sxx, sxy, syy = ((sd[..., 0] * sd[..., 0]).sum(1), (sd[..., 0] * sd[..., 1]).sum(1),
                      (sd[..., 1] * sd[..., 1]).sum(1))
-    det = (sxx + 1e-9) * (syy + 1e-9) - sxy * sxy
-    hxx, hxy, hyy = (syy + 1e-9) / det, -sxy / det, (sxx + 1e-9) / det               # H^-1, symmetric
+    Hinv = _inv2(jnp.stack([jnp.stack([sxx, sxy], -1), jnp.stack([sxy, syy], -1)], -2) + 1e-9 * jnp.eye(2)[None])
 
     def step(u, _):
         s, _ = _patches(iq, kq + u, half)
         sn, _ = _normalise(s)
         e = sn - tn
         bx, by = (sd[..., 0] * e).sum(1), (sd[..., 1] * e).sum(1)
-        delta = jnp.stack([hxx * bx + hxy * by, hxy * bx + hyy * by], -1)
+        delta = Hinv[..., 0] * bx[:, None] + Hinv[..., 1] * by[:, None]
         norm = jnp.linalg.norm(delta, axis=-1, keepdims=True)
         return u - delta * jnp.minimum(1.0, 1.0 / jnp.maximum(norm, 1e-12)), None
 

@@ -94,6 +94,15 @@ def test_relpose_runs_and_writes_json(strecha, tmp_path, capsys):
     assert "AUC@5" in capsys.readouterr().out
 
 
+def _stand_in(tmp_path, spec):
+    """(repository, scene folder) of an empty stand-in for a public scene's repository, its
+    images/ folder made."""
+    repo = tmp_path / "repo"
+    scene = repo / spec.path
+    (scene / "images").mkdir(parents=True)
+    return repo, scene
+
+
 def _commit(repo):
     """A git repository of the files under repo, in one commit."""
     git = ["git", "-C", str(repo), "-c", "user.name=t", "-c", "user.email=t@t"]
@@ -106,10 +115,7 @@ def test_fetch_data_from_a_local_git_repository(tmp_path, capsys):
     from deviloc_jax.datasets.posed import read_posed
     from deviloc_jax.train.public_data import SCENES
 
-    spec = SCENES["fox"]
-    repo = tmp_path / "repo"
-    scene = repo / spec.path
-    (scene / "images").mkdir(parents=True)
+    repo, scene = _stand_in(tmp_path, SCENES["fox"])
     frames = []
     for i in range(2):
         cv2.imwrite(str(scene / "images" / f"{i:04d}.jpg"), np.full((24, 32, 3), 40 * i, np.uint8))
@@ -139,9 +145,7 @@ def test_fetch_data_llff_scene_and_the_posed_reader(tmp_path):
     from deviloc_jax.train.public_data import SCENES
 
     spec = SCENES["horns"]
-    repo = tmp_path / "repo"
-    scene = repo / spec.path
-    (scene / "images").mkdir(parents=True)
+    repo, scene = _stand_in(tmp_path, spec)
     rows = []
     for i in range(3):
         cv2.imwrite(str(scene / "images" / f"IMG_{i}.png"), np.full((24, 32, 3), 40 * i, np.uint8))
