@@ -206,3 +206,36 @@ def test_matcher_returns_the_keypoints_themselves(matcher):
     assert np.sum(idx >= 0) == n and np.all(score[idx >= 0] > 0.1)
     with pytest.raises(ValueError, match="no dense features for PIN"):
         matcher.sample(fb, m.kr)
+
+
+def test_bench_flop_count_is_what_xla_counts(glue_params, monkeypatch):
+    """The GFLOP/s of the LighterGlue bench records (`bench.lighterglue.glue_flops`): one layer's count
+    is XLA's cost analysis of the port's layer with its attention unblocked (so XLA sees every
+    product), up to the elementwise work XLA also counts (< 3%); the original's count differs only
+    by the shared similarity of its cross-attention (6 d n0 n1 instead of 8)."""
+    import jax.numpy as jnp
+
+    from deviloc_jax.bench import flops_of
+    from deviloc_jax.bench.lighterglue import glue_flops
+    from deviloc_jax.models.attention import attention
+
+    monkeypatch.setattr(L, "_attend", lambda q, k, v, valid: attention(q, k, v, valid, block_bytes=None))
+    n, c = 256, L.LighterGlueConfig().descriptor_dim
+    rng = np.random.default_rng(0)
+    x0, x1 = (jnp.asarray(rng.standard_normal((n, c)), jnp.float32) for _ in range(2))
+    enc, valid = jnp.asarray(rng.standard_normal((2, n, c)), jnp.float32), jnp.ones(n, bool)
+    p = jax.tree_util.tree_map(jnp.asarray, glue_params)
+
+    def layer(x0, x1):
+        self_attn = L.SelfBlock(c, 1)
+        x0 = self_attn.apply({"params": p["self_attn_0"]}, x0, enc, valid)
+        x1 = self_attn.apply({"params": p["self_attn_0"]}, x1, enc, valid)
+        return L.CrossBlock(c, 1).apply({"params": p["cross_attn_0"]}, x0, x1, valid, valid)
+
+    def count(layers, port):
+        cfg = dataclasses.replace(L.LighterGlueConfig(), n_layers=layers)
+        return glue_flops(np.full(n, layers), np.full(n, layers), port=port, cfg=cfg)
+
+    per_layer = count(2, True) - count(1, True)
+    assert 1.0 <= flops_of(jax.jit(layer), x0, x1) / per_layer < 1.03
+    assert count(2, True) - count(2, False) == 2 * 2 * c * n * n       # 256 is a bucket: only the similarity
