@@ -40,7 +40,7 @@ def _inputs(top_k: int) -> dict:
 
 
 def glue_flops(layers0, layers1, port: bool, cfg=None) -> float:
-    """FLOPs of one LighterGlue pass (matrix products only; the softmax and the norms add < 1%).
+    """FLOPs of one LighterGlue pass (matrix products only; the softmax and the norms add 1-2%).
 
     layers0 [N0], layers1 [N1]: the layers each keypoint took part in (GlueOutput.layers0/1, the
     original's prune0/prune1; 0 on padding). port: count what the port runs, every layer on
