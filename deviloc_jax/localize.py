@@ -3,7 +3,7 @@
 Per query: top-k references -> matcher (query vs each reference) -> observed points of
 each reference -> 2D-3D matches by one of the lifting methods -> pycolmap PnP-RANSAC (PIN's
 points gated by the pose of the geometric ones, `gated_pose`) -> the pose's trust (`trust`);
-a weak or missing pose gets a second pass (`SecondPass`: sparse matches pooled in).
+a weak or missing pose (far references included) gets a second pass (`SecondPass`: sparse matches pooled in).
 The methods (`lifting.METHODS`) are described in deviloc_jax/lifting.py: "deviloc"
 (observed + triangulated + PIN, CPA; the default), "pin-cpa" (the paper's), "pin-only",
 "triangulation" and the hloc-style "baseline".
@@ -31,6 +31,7 @@ from .datasets import Query
 from .errors import DevilocError
 from .io import ImageReadError, atomic_savez, atomic_write_text, read_rgb
 from .lifting import METHODS, PIN_BELOW, TRIANGULATES, USES_PIN, TriangulationConfig
+from .cameras import camera_center
 from .maps import SceneMap
 from .matching import MatchSet
 from .pnp import PnPError, PnPOptions, estimate_pose
@@ -480,7 +481,8 @@ class Localizer:
         kw = dict(pts2d=pts2d, pts3d=pts3d, conf=conf, lifted=matches, inferred=inferred)
         try:
             pnp = gated_pose(pts2d, pts3d, inferred if self.cfg.gate_inferred else None, query.camera, self.cfg.pnp)
-            trust = assess(pnp.T, pts2d, pts3d, query.camera, pnp.inliers, self.cfg.trust)
+            trust = assess(pnp.T, pts2d, pts3d, query.camera, pnp.inliers, self.cfg.trust,
+                           [camera_center(self.smap.poses[r]) for r in group])
             res = QueryResult(query.name, pnp.T, group, n_matches, len(pts2d), pnp.num_inliers, timings,
                               matches.counts(), inliers=pnp.inliers, trust=trust.record(), **kw)
         except PnPError as e:

@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .cameras import Camera
+from .cameras import Camera, camera_center
 
 
 @dataclass(frozen=True)
@@ -31,12 +31,17 @@ class TrustConfig:
     max_rotation_sigma_deg: largest rotation sigma (degrees).
     weak_centre_sigma: above this fraction of the depth a pose is weak, though not uncertain: where the
       localizer's second pass still pays (docs/results.md, "Hard queries").
+    weak_baseline: a pose is also weak when its nearest reference lies farther than this fraction of
+      the depth (about 23 deg of parallax): there the semi-dense matches' triangulated points are
+      biased by up to half a pixel towards the references' side while the pose's sigma stays small
+      (docs/results.md, "Hard queries").
     """
 
     min_inliers: int = 60
     max_centre_sigma: float = 0.002
     max_rotation_sigma_deg: float = 0.15
     weak_centre_sigma: float = 1e-3
+    weak_baseline: float = 0.4
 
 
 class Trust(NamedTuple):
@@ -46,7 +51,9 @@ class Trust(NamedTuple):
     rotation_sigma_deg: square roots of the largest eigenvalues of the centre and rotation blocks of
     the covariance (inf when the inliers do not fix the pose); depth: the inliers' median distance
     from the camera centre; uncertain: the rule of TrustConfig failed; reason: which part ("" if none);
-    weak: uncertain, or the centre sigma above TrustConfig.weak_centre_sigma of the depth.
+    weak: uncertain, or the centre sigma above TrustConfig.weak_centre_sigma of the depth, or the
+    nearest reference beyond TrustConfig.weak_baseline of it; baseline: the nearest reference's
+    distance from the camera centre over the depth (nan when no reference was given).
     """
 
     n_inliers: int
@@ -57,6 +64,7 @@ class Trust(NamedTuple):
     uncertain: bool
     reason: str
     weak: bool
+    baseline: float = float("nan")
 
     def record(self) -> dict:
         """JSON-safe fields (non-finite numbers as None)."""
@@ -64,7 +72,8 @@ class Trust(NamedTuple):
             return float(x) if np.isfinite(x) else None
         return {"n_inliers": self.n_inliers, "inlier_ratio": num(self.inlier_ratio),
                 "centre_sigma": num(self.centre_sigma), "rotation_sigma_deg": num(self.rotation_sigma_deg),
-                "depth": num(self.depth), "uncertain": self.uncertain, "reason": self.reason, "weak": self.weak}
+                "depth": num(self.depth), "uncertain": self.uncertain, "reason": self.reason, "weak": self.weak,
+                "baseline": num(self.baseline)}
 
 
 def residual_jacobian(T, pts3d, focal: float):
@@ -119,11 +128,12 @@ def pose_covariance(T, pts2d, pts3d, camera: Camera):
     return sigma2 * np.linalg.inv(H), float(np.sqrt(sigma2))
 
 
-def assess(T, pts2d, pts3d, camera: Camera, inliers, cfg: TrustConfig = TrustConfig()) -> Trust:
+def assess(T, pts2d, pts3d, camera: Camera, inliers, cfg: TrustConfig = TrustConfig(), ref_centres=None) -> Trust:
     """The Trust of a pose estimated from 2D-3D matches.
 
     T: [4, 4] world-to-camera; pts2d: [M, 2], pts3d: [M, 3] every match given to PnP; inliers: [M]
-    bool, PnP's inlier mask; camera: the query's Camera.
+    bool, PnP's inlier mask; camera: the query's Camera; ref_centres: optional [R, 3] camera centres
+    of the references the matches came from (for `Trust.baseline`).
     """
     inliers = np.asarray(inliers, bool)
     pts2d = np.asarray(pts2d, np.float64).reshape(-1, 2)[inliers]
@@ -135,7 +145,7 @@ def assess(T, pts2d, pts3d, camera: Camera, inliers, cfg: TrustConfig = TrustCon
         centre = float(np.sqrt(max(np.linalg.eigvalsh(cov[3:, 3:]).max(), 0.0)))
     else:
         rot = centre = float("inf")
-    c = -T[:3, :3].T @ T[:3, 3]
+    c = camera_center(T)
     depth = float(np.median(np.linalg.norm(pts3d - c, axis=1))) if n else float("nan")
     reasons = []
     if n < cfg.min_inliers:
@@ -144,5 +154,7 @@ def assess(T, pts2d, pts3d, camera: Camera, inliers, cfg: TrustConfig = TrustCon
         reasons.append(f"centre sigma {centre:.3g}")
     if not rot <= cfg.max_rotation_sigma_deg:
         reasons.append(f"rotation sigma {rot:.2g} deg")
-    weak = bool(reasons) or not centre <= cfg.weak_centre_sigma * depth
-    return Trust(n, n / m if m else 0.0, centre, rot, depth, bool(reasons), ", ".join(reasons), weak)
+    baseline = (float(np.linalg.norm(np.asarray(ref_centres, np.float64).reshape(-1, 3) - c, axis=1).min()) / depth
+                if ref_centres is not None and len(ref_centres) and n else float("nan"))
+    weak = bool(reasons) or not centre <= cfg.weak_centre_sigma * depth or baseline > cfg.weak_baseline
+    return Trust(n, n / m if m else 0.0, centre, rot, depth, bool(reasons), ", ".join(reasons), weak, baseline)

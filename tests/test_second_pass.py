@@ -92,6 +92,15 @@ def test_second_pass_runs_only_for_uncertain_poses_and_rescues_them(world):
                        read_image=world.read_image, second=_second(world, made))
     r = strong.localize(world.queries()[0])
     assert made == [] and r.second == {} and not r.uncertain
+    assert 0 < r.trust["baseline"] < TrustConfig().weak_baseline
+    # ... unless its nearest reference is far (wide baseline): then the sparse matches join as well
+    wide = Localizer(world.smap, ExactMatcher(world), _cfg("baseline", trust=TrustConfig(
+        min_inliers=40, weak_baseline=0.5 * r.trust["baseline"])), read_image=world.read_image,
+        second=_second(world, made))
+    w = wide.localize(world.queries()[0])
+    assert made == [1] and not w.uncertain and w.second["first_trust"]["weak"], w.second
+    assert pose_error(w.T, world.poses[w.name])[0] < 1e-6
+    made.clear()
     # switched off: the uncertain pose is kept and said to be so
     off = Localizer(world.smap, FewMatcher(world, 12), _cfg("baseline", trust=TrustConfig(min_inliers=40),
                                                             second_pass=False),

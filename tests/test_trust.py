@@ -94,6 +94,25 @@ def test_the_rule_names_what_failed():
     assert assess(T, obs, X, CAM, half).inlier_ratio == 0.5
 
 
+def test_a_far_nearest_reference_makes_the_pose_weak():
+    """The nearest reference's distance over the depth is the baseline; beyond weak_baseline the pose is
+    weak (the second pass runs) though not uncertain; no references given, no baseline."""
+    from deviloc_jax.cameras import camera_center
+
+    T, X, uv = _scene(300)
+    obs = uv + np.random.default_rng(3).normal(0, 1.0, uv.shape)
+    inl = np.ones(len(X), bool)
+    c = camera_center(T)
+    depth = assess(T, obs, X, CAM, inl).depth
+    refs = c + np.array([[0.3 * depth, 0, 0], [0, -0.5 * depth, 0]])
+    near = assess(T, obs, X, CAM, inl, ref_centres=refs)
+    assert near.baseline == pytest.approx(0.3) and not near.weak
+    far = assess(T, obs, X, CAM, inl, TrustConfig(weak_baseline=0.25), ref_centres=refs)
+    assert far.weak and not far.uncertain and far.reason == ""
+    assert np.isnan(assess(T, obs, X, CAM, inl).baseline)
+    assert json.loads(json.dumps(far.record()))["baseline"] == pytest.approx(0.3)
+
+
 def test_record_is_json_with_null_for_infinite_sigmas():
     T, X, uv = _scene(10)
     t = assess(T, uv[:3], X[:3], CAM, np.ones(3, bool))
