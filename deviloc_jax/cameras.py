@@ -1,9 +1,9 @@
 """Cameras and poses: COLMAP camera models (one table), pixel conventions, pose checks.
 
 `Camera` holds a COLMAP camera (model name, size, parameters) in COLMAP's pixel
-convention (pixel centre at +0.5). Matchers and maps use integer = pixel centre, so
-`Camera.K_center()` is the intrinsic matrix in that convention (principal point - 0.5) and
-`Camera.cam_from_img` takes such pixels. Poses are [4, 4] world-to-camera matrices;
+convention; `Camera.K_center()` is its intrinsic matrix in the matcher convention that matchers
+and maps use, and `Camera.cam_from_img` takes such pixels (conventions: `deviloc_jax.pixels`).
+Poses are [4, 4] world-to-camera matrices;
 `check_pose` validates one read from a file, `camera_center` gives its centre; `refuse_fisheye`
 stops a map or query list with a fisheye camera when it is read.
 `undistort_points` is the JAX form of OpenCV's undistortion that PIN applies to keypoints.
@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import MapError
+from .pixels import from_colmap, to_colmap
 
 
 class CameraModel(NamedTuple):
@@ -83,10 +84,9 @@ class Camera:
 
     @classmethod
     def from_K_center(cls, K: np.ndarray, width: int, height: int) -> "Camera":
-        """A PINHOLE camera from a 3x3 K in the matcher convention (integer = pixel centre):
-        the inverse of `K_center`, principal point + 0.5."""
+        """A PINHOLE camera from a 3x3 K in the matcher convention: the inverse of `K_center`."""
         K = np.array(K, np.float64)
-        K[:2, 2] += 0.5
+        K[:2, 2] = to_colmap(K[:2, 2])
         return cls.pinhole(K, width, height)
 
     @classmethod
@@ -112,7 +112,7 @@ class Camera:
         """Pixels [n, 2] in the matcher convention (integer = pixel centre) -> normalised,
         undistorted camera coordinates [n, 2] (x / z, y / z), distortion removed by pycolmap."""
         xy = np.asarray(xy, np.float64).reshape(-1, 2)
-        return np.asarray(self.to_pycolmap().cam_from_img(xy + 0.5), np.float64).reshape(-1, 2)
+        return np.asarray(self.to_pycolmap().cam_from_img(to_colmap(xy)), np.float64).reshape(-1, 2)
 
     def opencv(self) -> tuple[np.ndarray, np.ndarray]:
         """(K [3, 3], dist [8]) float32 in COLMAP's pixel convention with OpenCV's distortion
@@ -127,9 +127,9 @@ class Camera:
         return self.K().astype(np.float32), dist
 
     def K_center(self) -> np.ndarray:
-        """[3,3] intrinsics for pixel coordinates with integer = pixel centre (matcher convention)."""
+        """[3,3] intrinsics in the matcher convention (`pixels`): the principal point `from_colmap`."""
         K = self.K()
-        K[:2, 2] -= 0.5
+        K[:2, 2] = from_colmap(K[:2, 2])
         return K
 
     def scaled(self, sx: float, sy: float | None = None) -> "Camera":

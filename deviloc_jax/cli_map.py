@@ -154,7 +154,7 @@ def _from_poses(images: Path, names: list[str], poses_file: Path, poses_format: 
     from deviloc_jax.datasets.evalset import read_query_list
     from deviloc_jax.errors import UsageError
     from deviloc_jax.mapformats import read_poses
-    from deviloc_jax.metrics import reprojection_errors
+    from deviloc_jax.pose_errors import reprojection_errors
     from deviloc_jax.sfm import build_sift_map
 
     poses, cams = read_poses(poses_file, images, poses_format)

@@ -516,7 +516,7 @@ class Localizer:
         every candidate of both (inliers at the RANSAC threshold): the first stays only when it explains
         SECOND_MARGIN times as many."""
         from .lifting import Lifted, LiftedMatches
-        from .metrics import reprojection_errors
+        from .pose_errors import reprojection_errors
 
         sub: dict[str, float] = {}
         try:
@@ -568,7 +568,7 @@ def gated_pose(pts2d, pts3d, inferred, camera, options: PnPOptions = PnPOptions(
     PIN's points that reproject within the RANSAC threshold under it join them, and PnP runs on both.
     Returns pnp.PnPResult, its inlier mask over all M matches.
     """
-    from .metrics import reprojection_errors
+    from .pose_errors import reprojection_errors
 
     geo = None if inferred is None else ~np.asarray(inferred, bool)
     if geo is None or geo.all() or geo.sum() < MIN_GATE:
@@ -750,11 +750,12 @@ def localize_and_merge(localizer: Localizer, queries: list[Query], log_dir, resu
                        on_result: Callable[[QueryResult], None] | None = None, restart: bool = False,
                        result_names: dict[str, str] | None = None) -> dict[str, dict] | None:
     """`run_queries` for this shard into log_dir; once every shard is done, the merged poses go to
-    results_path (`metrics.write_results`; result_names renames queries for benchmarks).
+    results_path (`results.write_results`; result_names renames queries for benchmarks).
 
     Returns name -> log record of every query, or None while other shards are unfinished.
     """
-    from .metrics import failure_counts, write_results
+    from .metrics import failure_counts
+    from .results import write_results
 
     run_queries(localizer, queries, log_dir, shard=shard, progress=progress, on_result=on_result, restart=restart)
     try:

@@ -12,9 +12,9 @@
 | opensfm  | reconstruction.json | `_read_opensfm` |
 
 Conventions. Poses become world-to-camera [4, 4] in the computer-vision camera frame (x right, y down,
-z forward). Each reader turns its format's image coordinates into COLMAP's (the top-left image corner
-at (0, 0), pixel centres at +0.5, so the image centre is (w/2, h/2)), and `_scene_map` takes 0.5 off,
-as `SceneMap.from_colmap` does, into the matcher convention SceneMap stores. Cameras become COLMAP
+z forward). Each reader turns its format's image coordinates into COLMAP's, and `_scene_map` takes them
+`from_colmap`, as `SceneMap.from_colmap` does, into the matcher convention SceneMap stores
+(conventions: `deviloc_jax.pixels`). Cameras become COLMAP
 models (`cameras.MODELS`); a fisheye one is refused when the map is read (`cameras.refuse_fisheye`).
 
 A map without per-image observations (OpenSfM's reconstruction.json has none; a kapture without
@@ -32,6 +32,7 @@ import numpy as np
 from .cameras import Camera, check_pose, qvec_to_rotmat, refuse_fisheye, rotmat_to_qvec
 from .errors import MapError
 from .maps import SceneMap
+from .pixels import from_colmap
 
 FORMATS = ("colmap", "scenemap", "kapture", "nvm", "bundler", "openmvg", "opensfm")
 FORMATS_HELP = ("colmap (a folder with images.bin or images.txt), scenemap (.npz), kapture (a folder with sensors/), "
@@ -178,10 +179,10 @@ def _reader_path(fmt: str, p: Path) -> Path:
 
 
 def _read_results(p: Path) -> dict[str, np.ndarray]:
-    """metrics.read_results (quaternions within QUATERNION_TOL of unit); a line that is not
+    """results.read_results (quaternions within QUATERNION_TOL of unit); a line that is not
     `name qw qx qy qz tx ty tz` (the file may be of another format) raises one MapError line that names
     the other formats, a bad quaternion its own."""
-    from .metrics import RESULTS_LINE, read_results
+    from .results import RESULTS_LINE, read_results
 
     try:
         return read_results(p, unit_tol=QUATERNION_TOL)
@@ -222,10 +223,10 @@ def _scene_map(cameras: dict[str, Camera], poses: dict[str, np.ndarray], points3
 
     points3d: [P, 3] world points. obs: name -> (xy list [n] of (x, y) in COLMAP's pixel convention,
       point index list [n]); a name without obs observes nothing.
-    Observations are stored in the matcher convention (COLMAP xy - 0.5), as `SceneMap.from_colmap` does.
+    Observations are stored in the matcher convention (`pixels.from_colmap`), as `SceneMap.from_colmap` does.
     """
     names = sorted(poses)
-    obs_xy = {n: np.array(obs.get(n, ([], []))[0], np.float64).reshape(-1, 2) - 0.5 for n in names}
+    obs_xy = {n: from_colmap(np.array(obs.get(n, ([], []))[0], np.float64).reshape(-1, 2)) for n in names}
     obs_ids = {n: np.array(obs.get(n, ([], []))[1], np.int64) for n in names}
     return SceneMap(names, {n: cameras[n] for n in names}, {n: poses[n] for n in names},
                     np.asarray(points3d, np.float64).reshape(-1, 3), obs_xy, obs_ids, image_dir)
@@ -254,12 +255,12 @@ def _is_number(token: str) -> bool:
     return True
 
 
-def _image_size(image_dir: Path, name: str, fmt: str) -> tuple[int, int]:
+def _image_dimensions(image_dir: Path, name: str, fmt: str) -> tuple[int, int]:
     """(w, h) of a map image: NVM and Bundler do not store it."""
-    from .io import ImageReadError, image_size
+    from .io import ImageReadError, image_dimensions
 
     try:
-        return image_size(image_dir / name)
+        return image_dimensions(image_dir / name)
     except ImageReadError as e:
         raise MapError(f"{e}: {fmt} stores no image sizes, so they are read from the images; --images must be "
                        "the folder the map's image names are relative to") from None
@@ -414,7 +415,7 @@ def _read_nvm(path: Path, image_dir: Path) -> SceneMap:
         if len(elems) < 10:
             raise MapError(f"{where}: expected 'name focal qw qx qy qz cx cy cz d 0', got {line!r}")
         name, (f, qw, qx, qy, qz, cx, cy, cz, d) = elems[0], _numbers(elems[1:10], where)
-        w, h = _image_size(image_dir, name, "NVM")
+        w, h = _image_dimensions(image_dir, name, "NVM")
         R = _pose([qw, qx, qy, qz], np.zeros(3), where)[:3, :3]
         poses[name] = _rt_pose(R, -R @ np.array([cx, cy, cz]), where)     # NVM stores the centre C: t = -R C
         if d == 0:
@@ -489,7 +490,7 @@ def _read_bundler(path: Path, image_dir: Path) -> SceneMap:
         if c[0] == 0:
             continue
         where = f"{path}: camera {i} ({name})"
-        w, h = _image_size(image_dir, name, "Bundler")
+        w, h = _image_dimensions(image_dir, name, "Bundler")
         cameras[name] = _camera("RADIAL", w, h, (c[0], w / 2, h / 2, c[1], c[2]), where)
         poses[name] = _rt_pose(flip @ c[3:12].reshape(3, 3), flip @ c[12:15], where)
         sizes[name] = (w, h)

@@ -6,10 +6,9 @@ conversion cached by the files' content in cache_dir/maps), saved and loaded as 
 (`save`, `load`, `deviloc-jax convert-map`), or built from images with known poses by
 `sfm.build_sift_map`.
 
-Pixel conventions (`cameras`): the map stores observations in the MATCHER convention
-(integer = pixel centre), i.e. COLMAP xy - 0.5, so they compare directly with matcher
-keypoints; `Camera.K_center()` is the intrinsic matrix in that convention. `pnp.py`
-converts back.
+Pixel conventions (`pixels`): the map stores observations in the MATCHER convention
+(`from_colmap` of a COLMAP model's), so they compare directly with matcher keypoints;
+`Camera.K_center()` is the intrinsic matrix in that convention.
 """
 from __future__ import annotations
 
@@ -28,6 +27,7 @@ import numpy as np
 from .cameras import Camera, camera_center
 from .errors import MapError
 from .io import atomic_savez
+from .pixels import from_colmap, to_colmap
 
 class ObservedPoints(NamedTuple):
     """The 3D points one reference view sees, padded to a static count (a pytree).
@@ -62,7 +62,7 @@ class SceneMap:
     cameras: name -> Camera (COLMAP convention).
     poses: name -> [4,4] float64 world-to-camera.
     points3d: [P,3] float64 world points.
-    obs_xy: name -> [n,2] float64 observations, matcher convention (COLMAP xy - 0.5).
+    obs_xy: name -> [n,2] float64 observations, matcher convention (`pixels`).
     obs_ids: name -> [n] int64 indices into points3d, aligned with obs_xy.
     image_dir: where the reference images are.
     """
@@ -128,7 +128,7 @@ class SceneMap:
             T[:3] = img.cam_from_world().matrix()
             poses[n] = T
             pts = [(p.xy, pid_to_idx[p.point3D_id]) for p in img.points2D if p.has_point3D()]
-            obs_xy[n] = np.array([p[0] for p in pts], np.float64).reshape(-1, 2) - 0.5
+            obs_xy[n] = from_colmap(np.array([p[0] for p in pts], np.float64).reshape(-1, 2))
             obs_ids[n] = np.array([p[1] for p in pts], np.int64)
         smap = cls(every, cameras, poses, points3d, obs_xy, obs_ids, Path(image_dir)).subset(every)
         return smap if names is None else smap.with_images(names)
@@ -285,7 +285,7 @@ class SceneMap:
             cam = self.cameras[n].to_pycolmap()
             cam.camera_id = i
             rec.add_camera_with_trivial_rig(cam)
-            xy = np.asarray(self.obs_xy[n], np.float64) + 0.5
+            xy = to_colmap(np.asarray(self.obs_xy[n], np.float64))
             img = pycolmap.Image(name=n, camera_id=i, image_id=i,
                                  points2D=pycolmap.Point2DList([pycolmap.Point2D(p) for p in xy]))
             T = self.poses[n]
@@ -395,7 +395,7 @@ def _assemble(model_dir: Path, cams: dict, images: dict[str, _ColmapImage], poin
     obs_xy = np.empty((start[-1], 2))
     file_ids = np.empty(start[-1], np.int64)
     for i, n in enumerate(names):
-        np.subtract(images[n].xy[valid[i]], 0.5, out=obs_xy[start[i]:start[i + 1]])
+        obs_xy[start[i]:start[i + 1]] = from_colmap(images[n].xy[valid[i]])
         file_ids[start[i]:start[i + 1]] = images[n].point_ids[valid[i]]
     order = np.argsort(point_ids, kind="stable")
     sorted_ids = point_ids[order]

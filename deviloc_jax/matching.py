@@ -5,9 +5,8 @@
     m = matcher.match(feats_q, feats_r)         # MatchSet, static size n_matches
     desc = matcher.sample(feats_r, xy)          # [M, dim_feat] visual features for PIN
 
-All keypoints are in ORIGINAL image pixels (x, y), in the convention of the
-matcher's reference implementation (integer = pixel centre for both TopicFM
-and XFeat); add 0.5 for COLMAP's convention.
+All keypoints are in ORIGINAL image pixels (x, y), in the matcher convention
+(`deviloc_jax.pixels`: integer = pixel centre, as TopicFM and XFeat place them).
 """
 from __future__ import annotations
 

@@ -1,8 +1,7 @@
-"""Pose results files and localization metrics.
+"""Localization metrics and reports: per-query errors summarised at THRESHOLDS, the metrics JSON of a
+run, failure counts, stage timings, the lifting diagnostics and markdown tables.
 
-Results file: one line per query, `name qw qx qy qz tx ty tz`, world-to-camera (the
-format of visuallocalization.net and hloc). Failed queries are absent (written files) or
-`name failed` (accepted when reading) and count as infinitely wrong.
+Results files are `results`; the pose maths is `pose_errors`.
 """
 from __future__ import annotations
 
@@ -12,122 +11,11 @@ from pathlib import Path
 import numpy as np
 
 from .io import atomic_write_text
-from .cameras import camera_center, qvec_to_rotmat, rotmat_to_qvec
-from .errors import MapError
+from .pose_errors import pose_error
 
 # (name, metres, degrees), in the order tables print them.
 THRESHOLDS = (("5cm_1deg", 0.05, 1.0), ("10cm_2deg", 0.10, 2.0), ("5cm_5deg", 0.05, 5.0),
               ("0.25m_2deg", 0.25, 2.0), ("0.5m_5deg", 0.5, 5.0), ("5m_10deg", 5.0, 10.0))
-
-
-def write_results(path, poses: dict[str, np.ndarray]) -> None:
-    """poses: name -> [4,4] world-to-camera. Written atomically, in the given order."""
-    lines = []
-    for name, T in poses.items():
-        q, t = rotmat_to_qvec(np.asarray(T)[:3, :3]), np.asarray(T)[:3, 3]
-        lines.append(" ".join([name] + [f"{v:.10g}" for v in q] + [f"{v:.10g}" for v in t]))
-    atomic_write_text(Path(path), "\n".join(lines) + ("\n" if lines else ""))
-
-
-# one line of a results file (visuallocalization.net): world-to-camera, unit quaternion first
-RESULTS_LINE = "name qw qx qy qz tx ty tz"
-
-
-def read_results(path, unit_tol: float | None = None) -> dict[str, np.ndarray]:
-    """Results file -> name -> [4,4] world-to-camera (lines that do not parse raise MapError; `name
-    failed` lines are failures, left out). The quaternion is normalised; a zero one, and with
-    unit_tol one whose norm is off 1 by more (in given poses, the sign of another column order),
-    raise MapError naming the line."""
-    poses = {}
-    for k, line in enumerate(Path(path).read_text().splitlines(), 1):
-        elems = line.split()
-        if not elems or elems[0].startswith("#") or (len(elems) == 2 and elems[1] == "failed"):
-            continue
-        try:
-            if len(elems) != 8:
-                raise ValueError
-            vals = np.array(elems[1:], np.float64)
-        except ValueError:
-            raise MapError(f"{path}:{k}: expected {RESULTS_LINE!r}, got {line!r}") from None
-        norm = float(np.linalg.norm(vals[:4]))
-        if not norm > 0 or (unit_tol is not None and not abs(norm - 1.0) <= unit_tol):
-            within = f" (within {unit_tol:g})" if unit_tol is not None else ""
-            raise MapError(f"{path}:{k}: the quaternion qw qx qy qz of {elems[0]} has norm {norm:.6g}, not 1{within}: "
-                           f"expected {RESULTS_LINE!r}, a unit quaternion first")
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = qvec_to_rotmat(vals[:4]), vals[4:]
-        poses[elems[0]] = T
-    return poses
-
-
-def nearest_rotation(R) -> np.ndarray:
-    """The rotation matrix closest to R [3,3] (Frobenius; SVD projection onto SO(3))."""
-    U, _, Vt = np.linalg.svd(np.asarray(R, np.float64))
-    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-
-
-def rotation_error_deg(R_est, R_gt) -> float:
-    """Angle in degrees of the rotation taking R_gt to R_est ([3,3] each).
-
-    Both are first projected onto SO(3) (ground truth is often orthonormal only to ~1e-6), and
-    the angle is atan2(|skew part|, (trace - 1) / 2): exact near 0 and 180 deg, where arccos of
-    the trace loses half the digits (it returns 0 or ~0.06 deg for 0.02 deg)."""
-    R = nearest_rotation(R_gt).T @ nearest_rotation(R_est)
-    s = 0.5 * np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    return float(np.degrees(np.arctan2(s, 0.5 * (np.trace(R) - 1.0))))
-
-
-def direction_error_deg(a, b) -> float:
-    """Angle in degrees between vectors a and b ([3] each), atan2 form (exact near 0 and 180)."""
-    a, b = np.asarray([a, b], np.float64)
-    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), a @ b)))
-
-
-def pose_error(T_est, T_gt) -> tuple[float, float]:
-    """(camera-centre error in map units, rotation error in degrees) of world-to-camera poses."""
-    return (float(np.linalg.norm(camera_center(T_est) - camera_center(T_gt))),
-            rotation_error_deg(np.asarray(T_est)[:3, :3], np.asarray(T_gt)[:3, :3]))
-
-
-def similarity_from_centres(src, dst) -> tuple[float, np.ndarray, np.ndarray]:
-    """The similarity x -> s R x + t that best maps camera centres src [n, 3] onto dst [n, 3]
-    (least squares, Umeyama; n >= 3 not all on a line). Returns (s, R [3, 3], t [3])."""
-    src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)
-    if len(src) < 3 or src.shape != dst.shape:
-        raise ValueError(f"a similarity needs >= 3 matching centres, got {src.shape} and {dst.shape}")
-    ms, md = src.mean(0), dst.mean(0)
-    a, b = src - ms, dst - md
-    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = U @ D @ Vt
-    s = float(np.trace(np.diag(S) @ D) / np.mean(np.sum(a * a, axis=1)))
-    return s, R, md - s * R @ ms
-
-
-def transform_pose(T, s: float, R, t) -> np.ndarray:
-    """A world-to-camera pose [4, 4] expressed in the frame x' = s R x + t."""
-    T = np.asarray(T)        # float64 from the products below
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3] @ R.T
-    out[:3, 3] = -out[:3, :3] @ (s * R @ camera_center(T) + t)
-    return out
-
-
-def pose_auc(errors, thresholds) -> dict[str, float]:
-    """Area under the recall curve of pose errors (deg, inf = failure) up to each threshold,
-    normalised to [0, 1] (trapezoids, as LoFTR / upstream DeViLoc) -> {"auc@<t>": value}."""
-    e = np.sort(errors)
-    if len(e) == 0:
-        raise ValueError("pose_auc of no errors")
-    e = np.concatenate([[0.0], e])   # float64 from here
-    recall = np.linspace(0, 1, len(e))
-    out = {}
-    for t in thresholds:
-        last = int(np.searchsorted(e, t))
-        x = np.concatenate([e[:last], [t]])
-        y = np.concatenate([recall[:last], [recall[last - 1]]])
-        out[f"auc@{t:g}"] = float(np.trapezoid(y, x) / t)
-    return out
 
 
 def summarize(errors_t_m, errors_R_deg) -> dict:
@@ -210,20 +98,6 @@ def stage_seconds(records) -> dict[str, float]:
 
 
 CONF_BINS = (0.0, 0.1, 0.3, 0.5, 0.7, 0.9, 1.0)
-
-
-def reprojection_errors(pts2d, pts3d, camera, T) -> np.ndarray:
-    """Pixel distance of each 2D-3D match under a (ground-truth) pose: pts2d [M, 2] in the
-    matcher convention, pts3d [M, 3], camera a maps.Camera (distortion applied), T [4, 4]
-    world-to-camera. Points behind the camera get inf. Returns [M] float64."""
-    T = np.asarray(T, np.float64)          # the rest promotes to float64 from here
-    cam = np.reshape(pts3d, (-1, 3)) @ T[:3, :3].T + T[:3, 3]
-    err = np.full(len(cam), np.inf)
-    front = cam[:, 2] > 1e-9
-    if front.any():
-        uv = camera.to_pycolmap().img_from_cam(cam[front]) - 0.5
-        err[front] = np.linalg.norm(uv - np.reshape(pts2d, (-1, 2))[front], axis=1)
-    return err
 
 
 def rank_correlation(a, b) -> float | None:

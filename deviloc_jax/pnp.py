@@ -1,7 +1,7 @@
 """Absolute pose from 2D-3D matches: pycolmap LO-RANSAC + non-linear refinement.
 
-Input keypoints are in the matcher convention (integer = pixel centre); COLMAP puts the
-pixel centre at +0.5, so 0.5 is added before calling pycolmap.
+Input keypoints are in the matcher convention; they go `to_colmap` (`deviloc_jax.pixels`) before
+pycolmap sees them.
 """
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import numpy as np
 
 from .errors import DevilocError
 from .cameras import Camera
+from .pixels import to_colmap
 
 MIN_POINTS = 4
 
@@ -68,7 +69,7 @@ def estimate_pose(pts2d, pts3d, camera: Camera, options: PnPOptions = PnPOptions
     ref = pycolmap.AbsolutePoseRefinementOptions()
     ref.refine_focal_length = False
     ref.refine_extra_params = False
-    ret = pycolmap.estimate_and_refine_absolute_pose(pts2d[finite] + 0.5, pts3d[finite],
+    ret = pycolmap.estimate_and_refine_absolute_pose(to_colmap(pts2d[finite]), pts3d[finite],
                                                      camera.to_pycolmap(), est, ref)
     if ret is None:
         raise PnPError(f"RANSAC found no pose from {int(finite.sum())} matches "

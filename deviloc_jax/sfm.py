@@ -24,6 +24,7 @@ from .cameras import Camera
 from .errors import MapError
 from .io import default_cache_dir
 from .maps import SceneMap
+from .pixels import to_colmap
 
 
 @dataclass(frozen=True)
@@ -245,7 +246,7 @@ def import_sparse(db_path: Path, work: Path, image_dir: Path, feats: dict, pairs
     with pycolmap.Database.open(db_path) as db:
         db_images = {img.name: img for img in db.read_all_images()}
         for n in names:
-            db.write_keypoints(db_images[n].image_id, (feats[n][0] + 0.5).astype(np.float32))   # COLMAP pixels
+            db.write_keypoints(db_images[n].image_id, to_colmap(feats[n][0]).astype(np.float32))
         for a, b in tqdm(pairs, desc="matches", disable=not progress, unit="pair"):
             idx, _ = matcher.match_indices(feats[a][1], feats[b][1])
             idx = np.asarray(idx)[: len(feats[a][0])]

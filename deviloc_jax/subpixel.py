@@ -10,8 +10,8 @@ dropped: they are the ones whose keypoints the matcher placed worst (docs/result
     refiner = SubpixelRefiner(SubpixelConfig(), image_size=1536)
     m = refiner(query_grey, ref_grey, matchset)       # MatchSet, refined and compacted
 
-Images are refined at the matcher's resolution (`image_size`, long side) and keypoints map back
-to the full-resolution pixel grid (matcher convention: integer = pixel centre).
+Images are refined at the matcher's resolution (`image_size`, long side; `pixels.resize_long_side`)
+and keypoints map back to the full-resolution pixel grid (`pixels.to_original`).
 """
 from __future__ import annotations
 
@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .matching import MatchSet
+from .pixels import resize_long_side, to_original, to_resized
 
 # matches per Lucas-Kanade call: every pair of image shapes compiles once, whatever its match count
 CHUNK = 1024
@@ -59,8 +60,6 @@ def grey(image: np.ndarray, image_size: int | None) -> tuple[np.ndarray, np.ndar
     """The float32 grey image [h, w] Lucas-Kanade works on (long side image_size, None: as is)
     and scale [2] (x, y) = full-resolution / its pixels."""
     import cv2
-
-    from .io import resize_long_side
 
     g = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
     scale = np.ones(2, np.float32)
@@ -247,8 +246,8 @@ class SubpixelRefiner:
         if len(idx) < self.cfg.neighbours:
             return m
         # full-resolution pixel centres -> the refinement images' pixel centres
-        kq = (np.asarray(m.kq, np.float64)[idx] + 0.5) / sq - 0.5
-        kr = (np.asarray(m.kr, np.float64)[idx] + 0.5) / sr - 0.5
+        kq = to_resized(np.asarray(m.kq, np.float64)[idx], sq)
+        kr = to_resized(np.asarray(m.kr, np.float64)[idx], sr)
         nb = neighbours(kr, self.cfg.neighbours)
         # shapes depend on the MatchSet's size only: one compile per pair of image shapes
         C = min(len(m.valid), CHUNK)
@@ -268,7 +267,7 @@ class SubpixelRefiner:
         out_c = np.zeros_like(np.asarray(m.conf))
         out_v = np.zeros_like(np.asarray(m.valid))
         k = len(sel)
-        out_q[:k] = (kq[keep] + shift[keep] + 0.5) * sq - 0.5
+        out_q[:k] = to_original(kq[keep] + shift[keep], sq)
         out_r[:k], out_c[:k], out_v[:k] = np.asarray(m.kr)[sel], np.asarray(m.conf)[sel], True
         if k < self.cfg.min_kept:       # a hard pair: the rest stay as matched
             rest = idx[~keep]

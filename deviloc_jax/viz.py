@@ -74,7 +74,7 @@ def plot_camera_positions(gt: dict[str, np.ndarray], est: dict[str, np.ndarray],
 
     gt, est: name -> [4,4] world-to-camera. Returns the written path.
     """
-    from .metrics import pose_error
+    from .pose_errors import pose_error
 
     plt = pyplot()
 

@@ -123,7 +123,7 @@ def run(args) -> int:
     from deviloc_jax.errors import UsageError
     from deviloc_jax.io import default_cache_dir
     from deviloc_jax.mapformats import read_map, write_kapture
-    from deviloc_jax.metrics import read_results
+    from deviloc_jax.results import read_results
     from deviloc_jax.retrieval import read_pairs
     from deviloc_jax.weights import load_pin
 

@@ -16,7 +16,7 @@ query keypoint moved by +1 network pixel per axis ("query+1", the offset an imag
 matched with itself shows); and "geometric" = models.xfeat.GEOMETRIC_SHIFT: the
 reference (coarse) keypoint +3 (near the centre of its 8x8 cell) and the refined query
 keypoint +4 (refinement offsets read as 0..7 inside the cell instead of -4..3), which is
-what both measurements below find. Keypoints go to the cameras' COLMAP convention by +0.5.
+what both measurements below find. Keypoints go to the cameras' COLMAP convention (`pixels.to_colmap`).
 `fit_offsets` fits, by robust least squares on the Sampson distance to the
 ground-truth epipolar geometry, a constant shift (in network pixels of each match's
 scale) of the query keypoints (a) and of the reference keypoints (b). `warp_offsets`
@@ -37,7 +37,8 @@ from deviloc_jax.errors import positive_int
 import numpy as np
 
 from deviloc_jax.io import atomic_write_text, read_rgb
-from deviloc_jax.metrics import direction_error_deg, pose_auc, rotation_error_deg
+from deviloc_jax.pixels import to_colmap, to_original
+from deviloc_jax.pose_errors import angular_errors, pose_auc
 
 SCENES = ("fountain-P11", "Herz-Jesus-P8")
 THRESHOLDS = (5.0, 10.0, 20.0)
@@ -53,12 +54,7 @@ def relative_pose(T_q: np.ndarray, T_r: np.ndarray) -> tuple[np.ndarray, np.ndar
     return T[:3, :3], T[:3, 3]
 
 
-def angle_errors(R_gt, t_gt, R, t) -> tuple[float, float]:
-    """(rotation error, translation-direction error) in degrees."""
-    return rotation_error_deg(R, R_gt), direction_error_deg(t, t_gt)
-
-
-def estimate_pose(kq, kr, Kq, Kr, thr_px: float = 0.5):
+def estimate_relative_pose(kq, kr, Kq, Kr, thr_px: float = 0.5):
     """Essential-matrix RANSAC. kq, kr [N, 2] in the K's pixel convention.
 
     Returns (R [3,3], t [3], n_inliers) or None when fewer than 5 matches or no solution.
@@ -212,15 +208,15 @@ def evaluate(strecha_dir: Path, matcher, scenes=SCENES) -> dict:
             fq, fr = feats[q], feats[r]
             m = jax.device_get(star(matcher.params, fq, fr))
             v = m.valid
-            kq, kr = m.kpts0[v] + 0.5, m.kpts1[v] + 0.5  # pixel centre at integer -> COLMAP
+            kq, kr = to_colmap(m.kpts0[v]), to_colmap(m.kpts1[v])
             sq, sr = np.asarray(fq.scales)[m.idx0[v]], np.asarray(fr.scales)[m.idx1[v]]
             Kq, Kr = scene.cameras[q].K(), scene.cameras[r].K()
             R_gt, t_gt = relative_pose(scene.poses[q], scene.poses[r])
             F = fundamental(Kq, Kr, R_gt, t_gt)
             rec = {"scene": scene_name, "query": q, "ref": r, "n_matches": int(v.sum())}
             for name, (a, b) in VARIANTS.items():
-                est = estimate_pose(kq + a * sq, kr + b * sr, Kq, Kr)
-                err_r, err_t = (180.0, 180.0) if est is None else angle_errors(R_gt, t_gt, est[0], est[1])
+                est = estimate_relative_pose(kq + a * sq, kr + b * sr, Kq, Kr)
+                err_r, err_t = (180.0, 180.0) if est is None else angular_errors(est[0], est[1], R_gt, t_gt)
                 d = np.abs(sampson(F, kq + a * sq, kr + b * sr))
                 rec[name] = {"err_R": err_r, "err_t": err_t, "err": max(err_r, err_t),
                              "inliers": 0 if est is None else est[2],
@@ -229,9 +225,9 @@ def evaluate(strecha_dir: Path, matcher, scenes=SCENES) -> dict:
             fit_pairs.append({"F": F, "kq": kq, "kr": kr, "sq": sq, "sr": sr})
             (sp_q, rat_q), (sp_r, rat_r) = sparse[q], sparse[r]
             m01, _, ok = jax.device_get(sparse_mnn(sp_q.descriptors, sp_r.descriptors, sp_q.valid, sp_r.valid))
-            # network pixels -> original pixels (pixel centres) -> COLMAP
-            skq = (sp_q.keypoints[ok] + 0.5) * rat_q[None] - 0.5 + 0.5
-            skr = (sp_r.keypoints[m01[ok]] + 0.5) * rat_r[None] - 0.5 + 0.5
+            # network pixels -> original pixels -> COLMAP
+            skq = to_colmap(to_original(sp_q.keypoints[ok], rat_q[None]))
+            skr = to_colmap(to_original(sp_r.keypoints[m01[ok]], rat_r[None]))
             sparse_pairs.append({"F": F, "kq": skq, "kr": skr, "sq": np.ones_like(skq), "sr": np.ones_like(skr)})
             print(f"{scene_name} {q}->{r}: {rec['n_matches']} matches, "
                   + ", ".join(f"{k} {rec[k]['err']:.2f} deg" for k in VARIANTS), flush=True)

@@ -15,7 +15,8 @@ from deviloc_jax.datasets.evalset import Preset
 from deviloc_jax.io import atomic_savez
 from deviloc_jax.localize import Localizer, SecondPass, localize_and_merge, uncertain_names
 from deviloc_jax.metrics import (build_report, evaluate, format_lifting, format_table, lifting_report,
-                                 reprojection_errors, stage_seconds, write_report)
+                                 stage_seconds, write_report)
+from deviloc_jax.pose_errors import reprojection_errors
 
 
 def _diag_name(query: str) -> str:

@@ -4,7 +4,7 @@ import math
 
 from deviloc_jax.cli import main
 from deviloc_jax.demo import run_demo
-from deviloc_jax.metrics import read_results
+from deviloc_jax.results import read_results
 
 
 def test_demo_small(tmp_path, capsys):

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from deviloc_jax import io
+from deviloc_jax import io, pixels
 
 
 def test_cache_and_datasets_folders(monkeypatch, tmp_path):
@@ -35,42 +35,42 @@ def test_cache_and_datasets_folders(monkeypatch, tmp_path):
     ((1, 1000), 10, (1, 10)),               # 0.01 rounds to 0: min_side 1
 ])
 def test_long_side_rule(hw, size, want):
-    assert io.long_side_size(*hw, size) == want
+    assert pixels.long_side_size(*hw, size) == want
 
 
 def test_long_side_enlarge_none_and_min_side():
-    assert io.long_side_size(300, 400, 800, enlarge=True) == (600, 800)
-    assert io.long_side_size(300, 400, 800) == (300, 400)
-    assert io.long_side_size(300, 400, None, enlarge=True) == (300, 400)
-    assert io.long_side_size(1, 1000, 10, min_side=3) == (3, 10)
-    assert io.long_side_size(2, 2, None, min_side=3) == (3, 3)
-    h, w = io.long_side_size(1000, 10, 100)
+    assert pixels.long_side_size(300, 400, 800, enlarge=True) == (600, 800)
+    assert pixels.long_side_size(300, 400, 800) == (300, 400)
+    assert pixels.long_side_size(300, 400, None, enlarge=True) == (300, 400)
+    assert pixels.long_side_size(1, 1000, 10, min_side=3) == (3, 10)
+    assert pixels.long_side_size(2, 2, None, min_side=3) == (3, 3)
+    h, w = pixels.long_side_size(1000, 10, 100)
     assert (h, w) == (100, 1) and isinstance(h, int) and isinstance(w, int)
 
 
 def test_resize_scales_are_x_then_y_and_the_interpolation_follows_the_direction():
     rng = np.random.default_rng(0)
     img = rng.integers(0, 255, (300, 500, 3), np.uint8)
-    out, scale = io.resize_long_side(img, 200)
+    out, scale = pixels.resize_long_side(img, 200)
     assert out.shape == (120, 200, 3) and scale.dtype == np.float32
     np.testing.assert_array_equal(scale, np.float32([500 / 200, 300 / 120]))
     np.testing.assert_array_equal(out, cv2.resize(img, (200, 120), interpolation=cv2.INTER_AREA))
     odd = rng.integers(0, 255, (301, 500), np.uint8)      # x and y scales differ after rounding
-    out, scale = io.resize_long_side(odd, 200)
+    out, scale = pixels.resize_long_side(odd, 200)
     assert out.shape == (120, 200)
     np.testing.assert_array_equal(scale, np.float32([2.5, 301 / 120]))
-    up, s_up = io.resize_long_side(img, 1000)
+    up, s_up = pixels.resize_long_side(img, 1000)
     assert up.shape == (600, 1000, 3)
     np.testing.assert_array_equal(up, cv2.resize(img, (1000, 600), interpolation=cv2.INTER_LINEAR))
     np.testing.assert_array_equal(s_up, np.float32([0.5, 0.5]))
-    kept, s_kept = io.resize_long_side(img, 1000, enlarge=False)
+    kept, s_kept = pixels.resize_long_side(img, 1000, enlarge=False)
     assert kept is img and s_kept.dtype == np.float32
     np.testing.assert_array_equal(s_kept, [1, 1])
-    near, _ = io.resize_long_side(img, 200, interpolation=cv2.INTER_NEAREST)
+    near, _ = pixels.resize_long_side(img, 200, interpolation=cv2.INTER_NEAREST)
     np.testing.assert_array_equal(near, cv2.resize(img, (200, 120), interpolation=cv2.INTER_NEAREST))
-    thin, _ = io.resize_long_side(np.zeros((2, 1000), np.uint8), 10, min_side=2)
+    thin, _ = pixels.resize_long_side(np.zeros((2, 1000), np.uint8), 10, min_side=2)
     assert thin.shape == (2, 10)
-    line, s_line = io.resize_long_side(np.zeros((1000, 3), np.uint8), 10)      # 0.03 px wide: 1 px
+    line, s_line = pixels.resize_long_side(np.zeros((1000, 3), np.uint8), 10)      # 0.03 px wide: 1 px
     assert line.shape == (10, 1)
     np.testing.assert_array_equal(s_line, np.float32([3, 100]))
 

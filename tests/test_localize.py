@@ -12,7 +12,7 @@ from deviloc_jax.localize import (LocalizeConfig, Localizer, merge_shards,
 from deviloc_jax.cameras import Camera, qvec_to_rotmat
 from deviloc_jax.maps import SceneMap
 from deviloc_jax.matching import MatchSet
-from deviloc_jax.metrics import pose_error
+from deviloc_jax.pose_errors import pose_error
 from deviloc_jax.pnp import PnPOptions
 
 CAM = Camera("PINHOLE", 320, 240, (260.0, 260.0, 160.0, 120.0))
@@ -261,7 +261,8 @@ def test_covisibility_clustering_keeps_best_cluster(world):
 
 def test_run_evaluation_writes_results_metrics_pictures(world, tmp_path):
     from deviloc_jax.datasets.evalset import EvalSet
-    from deviloc_jax.metrics import read_report, read_results
+    from deviloc_jax.metrics import read_report
+    from deviloc_jax.results import read_results
     from deviloc_jax.datasets.evalset import Preset
     from deviloc_jax.eval.runner import run_evaluation
 

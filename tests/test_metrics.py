@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from deviloc_jax.cameras import qvec_to_rotmat
-from deviloc_jax.metrics import (THRESHOLDS, build_report, direction_error_deg, evaluate, format_table, pose_error,
-                                 read_report, read_results, rotation_error_deg, summarize, write_report,
-                                 write_results)
+from deviloc_jax.metrics import THRESHOLDS, build_report, evaluate, format_table, read_report, summarize, write_report
+from deviloc_jax.pose_errors import direction_error_deg, pose_error, rotation_error_deg
+from deviloc_jax.results import read_results, write_results
 
 
 def _pose(q, c):
@@ -112,7 +112,7 @@ def test_summary_with_failures_and_report_keys(tmp_path):
 
 
 def test_similarity_alignment_recovers_a_known_transform():
-    from deviloc_jax.metrics import similarity_from_centres, transform_pose
+    from deviloc_jax.pose_errors import similarity_from_centres, transform_pose
 
     rng = np.random.default_rng(0)
     R = _axis_angle([0.3, 1, -0.2], 35)
@@ -133,7 +133,8 @@ def test_similarity_alignment_recovers_a_known_transform():
 def test_lifting_report_and_reprojection_errors():
     from deviloc_jax.cameras import Camera
     from deviloc_jax.lifting import INFERRED, OBSERVED, TRIANGULATED
-    from deviloc_jax.metrics import format_lifting, lifting_report, reprojection_errors
+    from deviloc_jax.metrics import format_lifting, lifting_report
+    from deviloc_jax.pose_errors import reprojection_errors
 
     cam = Camera("SIMPLE_RADIAL", 200, 100, (100.0, 100.0, 50.0, 0.1))
     T = _pose([1, 0, 0, 0], [0, 0, -2])                           # camera 2 m behind the origin
@@ -185,7 +186,7 @@ def test_stage_seconds_and_report_timings():
 def test_alignment_from_three_float32_centres_is_computed_in_float64():
     """Three centres are enough; float32 inputs (poses read from files) are promoted, so the
     results agree with the float64 computation on the same values to float64 precision."""
-    from deviloc_jax.metrics import direction_error_deg, similarity_from_centres, transform_pose
+    from deviloc_jax.pose_errors import direction_error_deg, similarity_from_centres, transform_pose
 
     rng = np.random.default_rng(3)
     R = _axis_angle([0.1, -0.4, 1.0], 20)
@@ -204,7 +205,7 @@ def test_alignment_from_three_float32_centres_is_computed_in_float64():
 
 
 def test_pose_auc():
-    from deviloc_jax.metrics import pose_auc
+    from deviloc_jax.pose_errors import pose_auc
 
     auc = pose_auc([3.0, np.inf, 1.0], (2, 5, 10, 1.5))
     assert list(auc) == ["auc@2", "auc@5", "auc@10", "auc@1.5"]
@@ -291,7 +292,8 @@ def test_float32_inputs_are_evaluated_in_float64():
     """Poses, points and errors often arrive as float32 (features, caches): every metric gives
     exactly what it gives for the same values in float64."""
     from deviloc_jax.cameras import Camera
-    from deviloc_jax.metrics import lifting_report, nearest_rotation, pose_auc, reprojection_errors
+    from deviloc_jax.metrics import lifting_report
+    from deviloc_jax.pose_errors import nearest_rotation, pose_auc, reprojection_errors
 
     rng = np.random.default_rng(5)
     t, R = rng.uniform(0, 0.3, 6).astype(np.float32), rng.uniform(0, 3, 6).astype(np.float32)
@@ -317,7 +319,7 @@ def test_float32_inputs_are_evaluated_in_float64():
 
 def test_reprojection_errors_at_the_camera_plane():
     from deviloc_jax.cameras import Camera
-    from deviloc_jax.metrics import reprojection_errors
+    from deviloc_jax.pose_errors import reprojection_errors
 
     cam = Camera("PINHOLE", 100, 100, (100.0, 100.0, 50.0, 50.0))
     T = np.eye(4)

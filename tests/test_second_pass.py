@@ -4,7 +4,7 @@ summary that names uncertain poses."""
 import numpy as np
 
 from deviloc_jax.localize import LocalizeConfig, Localizer, SecondPass, gated_pose, summary_line, uncertain_names
-from deviloc_jax.metrics import pose_error
+from deviloc_jax.pose_errors import pose_error
 from deviloc_jax.pnp import PnPOptions
 from deviloc_jax.trust import TrustConfig
 from test_localize import CAM, N_MATCHES, ExactMatcher, World, _pose, _project

@@ -30,7 +30,8 @@ def test_map_then_localize_a_held_back_photo(photos, datasets, tmp_path, capfd):
     from deviloc_jax.cameras import camera_center
     from deviloc_jax.datasets.strecha import load_scene
     from deviloc_jax.maps import SceneMap
-    from deviloc_jax.metrics import pose_error, read_results, similarity_from_centres, transform_pose
+    from deviloc_jax.pose_errors import pose_error, similarity_from_centres, transform_pose
+    from deviloc_jax.results import read_results
 
     model = tmp_path / "model"
     assert main(["map", "--images", str(photos / "map"), "--out", str(model), "--no-progress"]) == 0
@@ -109,7 +110,7 @@ def _posed_photos(datasets, out, scale, ids):
     """fountain-P11 photos `ids` at `scale` with their ground-truth poses and cameras (map --poses files)."""
     from deviloc_jax.cameras import Camera
     from deviloc_jax.datasets.strecha import load_scene
-    from deviloc_jax.metrics import write_results
+    from deviloc_jax.results import write_results
 
     scene = load_scene(datasets / "strecha" / "fountain-P11")
     lines = []
@@ -172,7 +173,7 @@ def test_map_refuses_poses_that_are_not_unit_quaternions(tmp_path, capsys):
                        "expected 'name qw qx qy qz tx ty tz', a unit quaternion first\n")
     # within the tolerance (4 decimals), accepted and normalised
     (tmp_path / "poses.txt").write_text("a.jpg 0.7071 0.7071 0 0 0 0 1\n")
-    from deviloc_jax.metrics import read_results
+    from deviloc_jax.results import read_results
 
     R = read_results(tmp_path / "poses.txt", unit_tol=1e-3)["a.jpg"][:3, :3]
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)

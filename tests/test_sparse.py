@@ -69,7 +69,7 @@ def test_sparse_map_observations_are_the_keypoints(sparse_map, demo, matcher):
     # the known poses are kept, and the points reproject onto their keypoints within pycolmap's
     # triangulation bound (4 px); XFeat keypoints on these 320 px renders: median 1.2 px (measured)
     np.testing.assert_array_equal(smap.poses[n], demo.smap.poses[n])
-    from deviloc_jax.metrics import reprojection_errors
+    from deviloc_jax.pose_errors import reprojection_errors
 
     err = reprojection_errors(smap.obs_xy[n], smap.points3d[smap.obs_ids[n]], smap.cameras[n], smap.poses[n])
     assert np.median(err) < 2.0 and err.max() < 4.5
@@ -96,7 +96,7 @@ def test_sparse_method_end_to_end_on_the_demo_scene(demo, sparse_map, matcher, t
 
 
 def test_bad_input_gives_one_line(demo, matcher, tmp_path, capsys):
-    from deviloc_jax.metrics import write_results
+    from deviloc_jax.results import write_results
     from deviloc_jax.sparse import build_sparse_map
 
     blank = tmp_path / "blank"
@@ -169,7 +169,8 @@ def test_map_with_xfeat_lg_features_then_localize(datasets, tmp_path, capsys):
     from deviloc_jax.cameras import camera_center
     from deviloc_jax.datasets.strecha import load_scene
     from deviloc_jax.maps import SceneMap
-    from deviloc_jax.metrics import pose_error, read_results, similarity_from_centres, transform_pose
+    from deviloc_jax.pose_errors import pose_error, similarity_from_centres, transform_pose
+    from deviloc_jax.results import read_results
 
     src = datasets / "strecha" / "fountain-P11" / "images"
     for i in range(7):                          # the layout of test_sfm_map: 0, 2, 4, 6 map, 3 query

@@ -235,8 +235,8 @@ def test_blocked_mutual_nn_equals_full_argmax():
 
 
 def test_relpose_auc_and_offset_fit_recover_known_values():
-    from deviloc_jax.metrics import pose_auc
-    from deviloc_jax.eval.relpose import THRESHOLDS, angle_errors, fit_offsets, fundamental, relative_pose, sampson
+    from deviloc_jax.eval.relpose import THRESHOLDS, fit_offsets, fundamental, relative_pose, sampson
+    from deviloc_jax.pose_errors import angular_errors, pose_auc
 
     def auc(errors):
         return list(pose_auc(errors, THRESHOLDS).values())
@@ -252,8 +252,8 @@ def test_relpose_auc_and_offset_fit_recover_known_values():
     T_r[:3, :3] = [[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]]
     T_r[:3, 3] = [-1.0, 0.2, 0.1]
     R, t = relative_pose(T_q, T_r)
-    assert angle_errors(R, t, R, 2 * t) == pytest.approx((0.0, 0.0), abs=1e-3)
-    assert angle_errors(R, t, np.eye(3), t)[0] == pytest.approx(5.0, abs=1e-6)
+    assert angular_errors(R, t, R, 2 * t) == pytest.approx((0.0, 0.0), abs=1e-3)
+    assert angular_errors(R, t, np.eye(3), t)[0] == pytest.approx(5.0, abs=1e-6)
     pairs = []
     for _ in range(3):
         X3 = np.c_[rng.uniform(-3, 3, (400, 2)), rng.uniform(6, 12, 400)]

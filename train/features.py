@@ -27,8 +27,9 @@ import cv2
 import numpy as np
 
 from deviloc_jax.datasets import QuerySample, pad_points
-from deviloc_jax.io import atomic_savez, atomic_write_text, resize_long_side
+from deviloc_jax.io import atomic_savez, atomic_write_text
 from deviloc_jax.cameras import Camera
+from deviloc_jax.pixels import resize_long_side, to_original, to_resized
 
 from .config import TrainConfig
 
@@ -104,9 +105,7 @@ def featurize(sample: QuerySample, matcher, cfg: TrainConfig, rng: np.random.Gen
     def extract(image, name):
         if memo is not None and name and name in memo:
             return memo[name]
-        scale = np.ones(2, np.float32)
-        if max(image.shape[:2]) > cfg.image_size:
-            image, scale = resize_long_side(image, cfg.image_size)
+        image, scale = resize_long_side(image, cfg.image_size, enlarge=False)
         out = matcher.extract(image), scale
         if memo is not None and name:
             while len(memo) >= 64:
@@ -120,12 +119,12 @@ def featurize(sample: QuerySample, matcher, cfg: TrainConfig, rng: np.random.Gen
         fr, sr = extract(ref.image, ref.name)
         m = matcher.match(fq, fr)
         valid = np.asarray(m.valid, bool)
-        kq = _to_original(np.asarray(m.kq, np.float32), sq)
+        kq = to_original(np.asarray(m.kq, np.float32), sq)
         kr_net = np.asarray(m.kr, np.float32)
         o2, o3, ov = pad_points(ref.obs_pts2d, ref.obs_pts3d, cfg.max_obs, rng)
-        feats = np.asarray(matcher.sample(fr, np.concatenate([kr_net, (o2 + 0.5) / sr - 0.5])), np.float16)
+        feats = np.asarray(matcher.sample(fr, np.concatenate([kr_net, to_resized(o2, sr)])), np.float16)
         n = len(kr_net)
-        vals = {"kq": np.where(valid[:, None], kq, 0), "kr": np.where(valid[:, None], _to_original(kr_net, sr), 0),
+        vals = {"kq": np.where(valid[:, None], kq, 0), "kr": np.where(valid[:, None], to_original(kr_net, sr), 0),
                 "kr_feats": feats[:n], "valid": valid, "obs_pts2d": o2, "obs_pts3d": o3,
                 "obs_feats": np.where(ov[:, None], feats[n:], 0).astype(np.float16), "obs_valid": ov,
                 "K": np.asarray(ref.K, np.float32), "T": np.asarray(ref.T, np.float32)}
@@ -134,11 +133,6 @@ def featurize(sample: QuerySample, matcher, cfg: TrainConfig, rng: np.random.Gen
     out = {k: np.stack(v) for k, v in per_ref.items()}
     labels = None if sample.depth is not None else triangulated_depth(sample, out["kq"], out["kr"], out["valid"])
     return out | _query_arrays(sample, cfg, labels)
-
-
-def _to_original(xy: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """Resized-image pixels -> original pixels (integer = pixel centre in both)."""
-    return ((xy + 0.5) * scale - 0.5).astype(np.float32)
 
 
 def _patch_projection(dim: int) -> np.ndarray:

@@ -23,9 +23,10 @@ import numpy as np
 
 from deviloc_jax.datasets import QuerySample, RefView
 from deviloc_jax.datasets.posed import PosedImages
-from deviloc_jax.io import atomic_save_npy, atomic_write_text, read_rgb, resize_long_side
+from deviloc_jax.io import atomic_save_npy, atomic_write_text, read_rgb
 from deviloc_jax.cameras import Camera
 from deviloc_jax.maps import SceneMap
+from deviloc_jax.pixels import resize_long_side
 from deviloc_jax.sfm import SiftMapOptions, build_sift_map
 
 PREPARE_FORMAT = 1
@@ -86,18 +87,16 @@ def _rectify(array: np.ndarray, cam: Camera, image_size: int, nearest: bool = Fa
     """
     H, W = array.shape[:2]
     K, dist = cam.opencv()
-    K = np.asarray(K, np.float64)
+    pinhole = Camera.pinhole(K, W, H)
     if np.any(dist):
-        shift = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1]])   # COLMAP -> OpenCV pixel centres
-        maps = cv2.initUndistortRectifyMap(shift @ K, np.asarray(dist, np.float64), None, shift @ K, (W, H),
-                                           cv2.CV_32FC1)
+        Kc = pinhole.K_center()                          # OpenCV's pixel centres are the matcher's
+        maps = cv2.initUndistortRectifyMap(Kc, np.asarray(dist, np.float64), None, Kc, (W, H), cv2.CV_32FC1)
         array = cv2.remap(array, *maps, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     array, _ = resize_long_side(array, image_size, enlarge=False,
                                 interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
     h, w = array.shape[:2]
-    sx, sy = w / W, h / H
-    return array, Camera("PINHOLE", w, h, (K[0, 0] * sx, K[1, 1] * sy, K[0, 2] * sx, K[1, 2] * sy))
+    return array, pinhole.scaled(w / W, h / H)
 
 
 def scene_map(posed: PosedImages, cache_dir: Path, pairs_per_image: int = 20) -> SceneMap:

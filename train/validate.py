@@ -15,8 +15,8 @@ import numpy as np
 from deviloc_jax.cpa import valid_cells
 from deviloc_jax.cameras import Camera
 from deviloc_jax.loss import UNSUPERVISED_CONF
-from deviloc_jax.metrics import (direction_error_deg, pose_auc, pose_error, rank_correlation, reprojection_errors,
-                                 rotation_error_deg)
+from deviloc_jax.metrics import rank_correlation
+from deviloc_jax.pose_errors import angular_errors, pose_auc, pose_error, reprojection_errors
 from deviloc_jax.lifting import infer_2d3d
 from deviloc_jax.pnp import PnPError, PnPOptions, estimate_pose
 from deviloc_jax.xla_options import jit as xla_jit
@@ -26,12 +26,6 @@ from .data import load_sample, select_refs
 from .step import batch_loss, pin_config
 
 AUC_THRESHOLDS = (2, 5, 10)
-
-
-def angular_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
-    """(translation-direction error, rotation error) in degrees, upstream `absolute_pose_error`."""
-    t_err = direction_error_deg(T_est[:3, 3], T_gt[:3, 3])
-    return min(t_err, 180 - t_err), rotation_error_deg(T_est[:3, :3], T_gt[:3, :3])
 
 
 @xla_jit(preset="attention", static_argnames=("pin_cfg", "qt_size", "conf_thr"))
@@ -66,10 +60,8 @@ def validate(params, cfg: TrainConfig, files: list[Path]) -> dict:
                                   label_px=cfg.conf_label_px)))
         p2, p3, conf = valid_cells(_infer(params, b, pin_cfg=pin_cfg, qt_size=cfg.qt_size, conf_thr=cfg.conf_thr))
         n_matches.append(len(p2))
-        K = s["q_K"].astype(np.float64).copy()
-        K[:2, 2] += 0.5                                   # matcher pixels -> COLMAP convention
         H, W = s["q_depth"].shape
-        camera = Camera.pinhole(K, W, H)
+        camera = Camera.from_K_center(s["q_K"].astype(np.float64), W, H)
         T_gt = s["q_T"].astype(np.float64)
         inferred = conf < UNSUPERVISED_CONF               # observed points carry confidence 1
         inf_conf.append(conf[inferred])
@@ -80,7 +72,7 @@ def validate(params, cfg: TrainConfig, files: list[Path]) -> dict:
             fails += 1
             errs.append(np.inf), rot.append(np.inf), trans.append(np.inf), centre.append(np.inf)
             continue
-        t_err, R_err = angular_errors(T, T_gt)
+        R_err, t_err = angular_errors(T[:3, :3], T[:3, 3], T_gt[:3, :3], T_gt[:3, 3], up_to_sign=True)
         errs.append(max(t_err, R_err)), rot.append(R_err), trans.append(t_err)
         centre.append(pose_error(T, T_gt)[0])
     return {"loss": float(np.mean(losses)), **pose_auc(errs, AUC_THRESHOLDS), "median_R_deg": float(np.median(rot)),

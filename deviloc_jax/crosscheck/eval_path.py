@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from deviloc_jax.pixels import from_colmap, to_colmap
+
 from .compare import Check, compare
 from .mini_scenes import MiniScene, build
 
@@ -135,7 +137,7 @@ def original_outputs(upstream_dir, ckpt, scene: MiniScene, work: Path, mapped: b
 
     def pnp(self, matches, camera):
         if mapped:
-            matches = (matches[0][0].unsqueeze(0) + 0.5,) + tuple(matches[1:])
+            matches = (to_colmap(matches[0][0].unsqueeze(0)),) + tuple(matches[1:])
         qvec, tvec, n = forward(self, matches, camera)
         inliers.setdefault(len(inliers), n)
         return qvec, tvec, n
@@ -144,7 +146,7 @@ def original_outputs(upstream_dir, ckpt, scene: MiniScene, work: Path, mapped: b
         for b in loader:
             if mapped:
                 b = dict(b)
-                b["db_pts2d"] = [p - 0.5 for p in b["db_pts2d"]]
+                b["db_pts2d"] = [from_colmap(p) for p in b["db_pts2d"]]
                 b["db_Ks"] = [K - torch.tensor([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]]) for K in b["db_Ks"]]
             yield b
 

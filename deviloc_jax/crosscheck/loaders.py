@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from deviloc_jax.cameras import Camera
+from deviloc_jax.pixels import to_colmap
 
 from .compare import Check, compare, compare_exact
 from .mini_scenes import LAYOUTS, MiniScene, build
@@ -137,7 +138,7 @@ def project_records(scene: MiniScene, cache_dir, max_obs: int | None = None,
             rec.ref_K.append(K)
             rec.ref_dist.append(dist)
             rec.ref_T.append(evset.smap.poses[r])
-            rec.obs_xy.append(obs.xy[obs.valid].astype(np.float64) + 0.5)      # to COLMAP's convention
+            rec.obs_xy.append(to_colmap(obs.xy[obs.valid].astype(np.float64)))
             rec.obs_xyz.append(obs.xyz[obs.valid])
             if images:
                 g, s = preprocess(read(evset.smap.image_path(r)), preset.image_size)

@@ -39,6 +39,7 @@ import numpy as np
 from deviloc_jax.cameras import Camera, camera_center, qvec_to_rotmat, rotmat_to_qvec
 from deviloc_jax.io import atomic_write_text
 from deviloc_jax.maps import SceneMap
+from deviloc_jax.pixels import from_colmap, to_colmap
 
 # bump when a builder changes: the cache folder is keyed by it
 VERSION = 1
@@ -129,7 +130,7 @@ def _write_model(path: Path, names, cameras, poses, obs: dict, points3d: np.ndar
     """A COLMAP model of `names` (obs: name -> (xy [n, 2] COLMAP convention, point ids [n]))."""
     empty = (np.zeros((0, 2)), np.zeros(0, np.int64))
     smap = SceneMap(list(names), cameras, poses, np.asarray(points3d, np.float64).reshape(-1, 3),
-                    {n: np.asarray(obs.get(n, empty)[0], np.float64).reshape(-1, 2) - 0.5 for n in names},
+                    {n: from_colmap(np.asarray(obs.get(n, empty)[0], np.float64).reshape(-1, 2)) for n in names},
                     {n: np.asarray(obs.get(n, empty)[1], np.int64) for n in names}, path)
     rec = smap.to_reconstruction()
     path.mkdir(parents=True, exist_ok=True)
@@ -199,7 +200,7 @@ def build_cambridge(datasets: Path, root: Path) -> MiniScene:
         full_cam[n] = Camera("SIMPLE_RADIAL", 1920, 1080, (f, cx + dx, cy + dy, -0.002))
         cams_1024[n] = Camera("SIMPLE_RADIAL", 1024, 576, (f * s, (cx + dx) * s, (cy + dy) * s, -0.002))
         poses[n] = smap.poses[src]
-    obs_full = {n: (smap.obs_xy[src] + 0.5, smap.obs_ids[src]) for n, src in train.items()}
+    obs_full = {n: (to_colmap(smap.obs_xy[src]), smap.obs_ids[src]) for n, src in train.items()}
     obs_full = _thin(obs_full, "seq1/frame00003.png")
     _write_model(colmap / "model_train", train, {n: cams_1024[n] for n in train}, poses,
                  {n: (xy * s, ids) for n, (xy, ids) in obs_full.items()}, smap.points3d, binary=True)
@@ -307,7 +308,7 @@ def build_aachen(datasets: Path, root: Path) -> MiniScene:
     cams = {n: _with_model(smap.cameras[s], "SIMPLE_RADIAL", (0.0,)) for n, s in db.items()}
     for n, s in db.items():
         _write_image(image_dir / n, images[s])
-    obs = _thin({n: (smap.obs_xy[s] + 0.5, smap.obs_ids[s]) for n, s in db.items()}, "db/1000.jpg")
+    obs = _thin({n: (to_colmap(smap.obs_xy[s]), smap.obs_ids[s]) for n, s in db.items()}, "db/1000.jpg")
     _write_model(root / "3D-models" / "aachen_v_1_0", db, cams, {n: smap.poses[s] for n, s in db.items()}, obs,
                  smap.points3d, binary=True)
     qcams = {}
@@ -349,7 +350,8 @@ def build_robotcar(datasets: Path, root: Path) -> MiniScene:
         loc = f"{k:03d}"
         names, cams, poses, obs = [], {}, {}, {}
         for n, s in locs.get(loc, {}).items():
-            cam, img, xy, ids = _crop(smap.cameras[s], images[s], smap.obs_xy[s] + 0.5, smap.obs_ids[s], x0, y0, 1024, 1024)
+            cam, img, xy, ids = _crop(smap.cameras[s], images[s], to_colmap(smap.obs_xy[s]), smap.obs_ids[s], x0, y0,
+                                      1024, 1024)
             cams[n], poses[n], obs[n] = _with_model(cam, "SIMPLE_RADIAL", (0.0,)), smap.poses[s], (xy, ids)
             _write_image(root / "images" / n.replace(".png", ".jpg"), img)
             names.append(n)
@@ -396,7 +398,8 @@ def build_cmu(datasets: Path, root: Path) -> MiniScene:
                "img_01001_c0_1287503835101229us.jpg": ("01.jpg", SHIFT)}
     cams, poses, obs = {}, {}, {}
     for n, s in db.items():
-        cam, img, xy, ids = _crop(smap.cameras[s], images[s], smap.obs_xy[s] + 0.5, smap.obs_ids[s], x0, y0, 1024, 768)
+        cam, img, xy, ids = _crop(smap.cameras[s], images[s], to_colmap(smap.obs_xy[s]), smap.obs_ids[s], x0, y0,
+                                  1024, 768)
         cams[n], poses[n], obs[n] = _with_model(cam, "OPENCV", dist), smap.poses[s], (xy, ids)
         _write_image(sdir / "database" / n, img)
     obs = _thin(obs, list(db)[1])

@@ -11,8 +11,9 @@ import numpy as np
 
 from ..cameras import qvec_to_rotmat
 from ..errors import MapError
-from ..io import image_size
+from ..io import image_dimensions
 from ..maps import SceneMap
+from ..pixels import to_original
 from .evalset import EvalDataset, Preset
 
 
@@ -40,14 +41,14 @@ def rescale_to_images(smap: SceneMap) -> SceneMap:
     """Cameras and observations rescaled so that they match each image's real resolution."""
     for n in smap.names:
         cam = smap.cameras[n]
-        w, h = image_size(smap.image_path(n))
+        w, h = image_dimensions(smap.image_path(n))
         if (w, h) == (cam.width, cam.height):
             continue
         sx, sy = w / cam.width, h / cam.height
         if abs(sx - sy) > 1e-3:
             raise MapError(f"{n}: image {w}x{h} is not a uniform rescale of the model's {cam.width}x{cam.height}")
         smap.cameras[n] = cam.scaled(sx, sx)
-        smap.obs_xy[n] = (smap.obs_xy[n] + 0.5) * sx - 0.5
+        smap.obs_xy[n] = to_original(smap.obs_xy[n], sx)        # the model's image is this one resized by 1 / sx
     return smap
 
 

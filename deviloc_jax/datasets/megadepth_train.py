@@ -20,7 +20,7 @@ images that observe more than n_pts[0] points (repeated when fewer than topk rem
 a random topk of them when random_topk), and each reference keeps at most n_pts[1]
 observed points (a random subset when it has more). `observed_arrays` pads them to
 n_pts[1] with a mask. Images are returned at original size with original K; resize
-for the matcher with `io.resize_long_side` (upstream img_size 864) and scale keypoints back.
+for the matcher with `pixels.resize_long_side` (upstream img_size 864) and scale keypoints back.
 """
 from __future__ import annotations
 

@@ -38,6 +38,7 @@ import numpy as np
 from deviloc_jax.datasets import QuerySample, RefView
 from deviloc_jax.io import atomic_save_npy, atomic_write_bytes, atomic_write_text
 from deviloc_jax.cameras import Camera, rotmat_to_qvec
+from deviloc_jax.pixels import to_colmap
 
 _GLYPHS = "ABCDEFGHKLMNPRSTUVWXYZ0123456789#@&%"
 _FONTS = (cv2.FONT_HERSHEY_SIMPLEX, cv2.FONT_HERSHEY_DUPLEX, cv2.FONT_HERSHEY_COMPLEX,
@@ -325,8 +326,8 @@ class SyntheticScene:
         """Writes the scene for the localization pipeline and demo.
 
         Layout: images/<name>.png (mapping and query views), sfm/{cameras,images,points3D}.txt
-        (COLMAP text model of the mapping views, PINHOLE cameras, pixel centre at +0.5 as
-        COLMAP expects), queries.json (per query: image, K, T world-to-camera, width, height),
+        (COLMAP text model of the mapping views, PINHOLE cameras, COLMAP's pixel convention),
+        queries.json (per query: image, K, T world-to-camera, width, height),
         depth/<name>.npy (float32 camera z). Files are written atomically. Returns out_dir.
         """
         out = Path(out_dir)
@@ -349,8 +350,8 @@ class SyntheticScene:
             tvec = m.T[:3, 3]
             line = f"{i + 1} " + " ".join(f"{x:.12g}" for x in (*qvec, *tvec)) + f" {i + 1} {m.name}.png"
             obs = []
-            for k, (pid, xy) in enumerate(zip(self.obs_ids[i], self.obs_xy[i])):
-                obs.append(f"{xy[0] + 0.5:.6f} {xy[1] + 0.5:.6f} {int(pid) + 1}")
+            for k, (pid, xy) in enumerate(zip(self.obs_ids[i], to_colmap(self.obs_xy[i]))):
+                obs.append(f"{xy[0]:.6f} {xy[1]:.6f} {int(pid) + 1}")
                 point_tracks.setdefault(int(pid), []).append((i + 1, k))
             imgs.append(line + "\n" + " ".join(obs))
         pts = []

@@ -48,6 +48,7 @@ from deviloc_jax.checkpoint import (ModelNotInCheckpoint, convert_state_dict, id
 from deviloc_jax.matching import MatchSet, params_digest
 from deviloc_jax.models.attention import attention
 from deviloc_jax.models.layers import TORCH_LN_EPS, gelu
+from deviloc_jax.pixels import to_original
 from deviloc_jax.weights import WheelWeights, wheel_params
 from deviloc_jax.xla_options import jit as xla_jit
 
@@ -485,7 +486,7 @@ class SparseImage(NamedTuple):
 
     keypoints [K, 2] (x, y) pixels of the image the network saw; descriptors [K, 64] unit
     length; valid [K] bool (padding last, sorted by score); size [2] (W, H) of that image;
-    ratio [2] original / network image size (x, y): original = (k + 0.5) ratio - 0.5.
+    ratio [2] original / network image size (x, y), for `pixels.to_original`.
     """
 
     keypoints: Any
@@ -495,8 +496,8 @@ class SparseImage(NamedTuple):
     ratio: Any
 
     def original_keypoints(self):
-        """[K, 2] keypoints in original-image pixels (pixel-centre rule)."""
-        return (self.keypoints + 0.5) * self.ratio[None] - 0.5
+        """[K, 2] keypoints in original-image pixels (`pixels.to_original`)."""
+        return to_original(self.keypoints, self.ratio[None])
 
 
 class XFeatLGMatcher:
@@ -536,21 +537,10 @@ class XFeatLGMatcher:
         self._match = xla_jit(functools.partial(_match_set, n_matches=self.n_matches), preset="attention")
 
     def fit_image(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """image [H, W, 3] uint8 RGB -> (the image the network sees, [2] original / resized ratio (x, y))."""
-        from deviloc_jax.io import long_side_size
+        """`xfeat.fit_image` with config.image_size."""
+        from deviloc_jax.models.xfeat import fit_image
 
-        image = np.asarray(image)
-        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-            raise ValueError(f"XFeatLGMatcher.extract wants an [H, W, 3] uint8 RGB image, got {image.shape} "
-                             f"{image.dtype}")
-        H, W = image.shape[:2]
-        h, w = long_side_size(H, W, self.config.image_size)
-        h, w = max(32, h), max(32, w)
-        if (h, w) != (H, W):
-            import cv2
-
-            image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
-        return image, np.array([W / w, H / h], np.float32)
+        return fit_image(image, self.config.image_size, "XFeatLGMatcher")
 
     def extract(self, image: np.ndarray) -> SparseImage:
         image, ratio = self.fit_image(image)

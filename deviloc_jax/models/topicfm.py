@@ -25,9 +25,10 @@ import numpy as np
 
 from deviloc_jax.checkpoint import (ModelNotInCheckpoint, conv_kernel, convert_state_dict, identity,
                                     linear_kernel, state_dict_from_checkpoint)
-from deviloc_jax.io import long_side_size, read_grey
+from deviloc_jax.io import read_grey
 from deviloc_jax.matching import MatchSet, params_digest, row_block
 from deviloc_jax.models.layers import TORCH_LN_EPS, FrozenBatchNorm, gelu
+from deviloc_jax.pixels import long_side_size, resize
 from deviloc_jax.xla_options import jit as xla_jit
 
 INF = 1e9  # the original's masking constant
@@ -828,7 +829,7 @@ def resized_size(w: int, h: int, long_side: int | None, df: int = 16) -> tuple[i
 def preprocess(image: np.ndarray, long_side: int | None) -> tuple[np.ndarray, np.ndarray]:
     """RGB uint8 [H, W, 3] (or grey [H, W]) -> (grey float32 [h, w, 1] in [0, 1], scale [2] = (W/w, H/h)).
 
-    Grey conversion cv2 RGB2GRAY, bilinear cv2.resize, as DeViLoc's read_img_gray (which reads
+    Grey conversion cv2 RGB2GRAY, bilinear `pixels.resize`, as DeViLoc's read_img_gray (which reads
     grey straight from the file with cv2.IMREAD_GRAYSCALE; for JPEGs that decode can differ from
     RGB2GRAY of the colour decode by about one grey level)."""
     import cv2
@@ -841,8 +842,7 @@ def preprocess(image: np.ndarray, long_side: int | None) -> tuple[np.ndarray, np
     w_new, h_new = resized_size(w, h, long_side)
     if w_new < 16 or h_new < 16:
         raise ValueError(f"image {w}x{h} is too small for TopicFM (needs >= 16 px per side)")
-    grey = cv2.resize(grey, (w_new, h_new))
-    scale = np.array([w / w_new, h / h_new], np.float32)
+    grey, scale = resize(grey, (h_new, w_new), cv2.INTER_LINEAR)
     return (grey.astype(np.float32) / 255)[..., None], scale
 
 

@@ -23,11 +23,11 @@ keep the original's numbers (the cross-check needs them); `XFeatStarMatcher` add
 GEOMETRIC_SHIFT by default (preset "xfeat_star"; "xfeat_star_original" keeps the
 original's coordinates).
 Network pixels go back to the input by a plain ratio (x * W / W') as in the original;
-`XFeatStarMatcher` resizes large images itself and maps back with the pixel-centre rule
-(x + 0.5) * r - 0.5. Add 0.5 for COLMAP's convention.
+`XFeatStarMatcher` resizes large images itself (`fit_image`) and maps back with
+`pixels.to_original` (conventions: `deviloc_jax.pixels`).
 
 Resampling follows torch exactly where the result depends on it: `F.interpolate`
-bilinear without antialiasing (source index (dst + 0.5) * scale - 0.5 with the scale
+bilinear without antialiasing (source index `pixels.to_original` of the output index with the scale
 torch uses, 1 / scale_factor when a factor is given) and `grid_sample` with the
 original's normalisation x / (W - 1) under align_corners=False.
 """
@@ -46,9 +46,10 @@ import numpy as np
 from deviloc_jax.checkpoint import (ModelNotInCheckpoint, conv_kernel, convert_state_dict, identity, linear_kernel,
                                     state_dict_from_checkpoint)
 from deviloc_jax.geometry import bilinear_sample
-from deviloc_jax.io import read_rgb, resize_long_side
+from deviloc_jax.io import read_rgb
 from deviloc_jax.matching import MatchSet, params_digest, row_block
 from deviloc_jax.models.layers import FrozenBatchNorm
+from deviloc_jax.pixels import resize_long_side, to_original
 from deviloc_jax.weights import WheelWeights, wheel_params
 from deviloc_jax.xla_options import jit as xla_jit
 
@@ -168,7 +169,7 @@ def _resize_taps(n_in: int, n_out: int, scale: float):
     Returns (i0, i1 [n_out] int32, l0, l1 [n_out] float32): out = l0 * x[i0] + l1 * x[i1].
     """
     dst = np.arange(n_out, dtype=np.float32)
-    src = np.maximum(np.float32(scale) * (dst + np.float32(0.5)) - np.float32(0.5), np.float32(0))
+    src = np.maximum(to_original(dst, np.float32(scale)), np.float32(0))    # torch's pixel-centre rule
     i0 = np.minimum(src.astype(np.int64), n_in - 1)
     i1 = np.where(i0 < n_in - 1, i0 + 1, i0)
     l1 = (src - i0.astype(np.float32)).astype(np.float32)
@@ -683,15 +684,8 @@ class XFeatStarMatcher:
         self._sample = jax.jit(functools.partial(_sample_map, ref_shift=c.keypoint_shift[1]))
 
     def fit_image(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """image [H, W, 3] uint8 RGB -> (the image the network sees: resized with INTER_AREA
-        when a side exceeds config.image_size, [2] original / resized ratio (x, y))."""
-        image = np.asarray(image)
-        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-            raise ValueError(f"XFeatStarMatcher.extract wants an [H, W, 3] uint8 RGB image, "
-                             f"got {image.shape} {image.dtype}")
-        import cv2
-
-        return resize_long_side(image, self.config.image_size, enlarge=False, interpolation=cv2.INTER_AREA, min_side=32)
+        """`fit_image` with config.image_size."""
+        return fit_image(image, self.config.image_size, "XFeatStarMatcher")
 
     def extract(self, image: np.ndarray) -> DenseFeatures:
         image, ratio = self.fit_image(image)
@@ -705,11 +699,26 @@ class XFeatStarMatcher:
         return self._sample(ref, jnp.asarray(xy, jnp.float32))
 
 
+def fit_image(image: np.ndarray, image_size: int | None, who: str) -> tuple[np.ndarray, np.ndarray]:
+    """The image an XFeat network sees (XFeatStarMatcher, XFeatLGMatcher).
+
+    image: [H, W, 3] uint8 RGB (else ValueError naming `who`); image_size: long side, None: as is.
+    Returns (the image, resized with cv2.INTER_AREA when a side exceeds image_size, each side at least
+    32 px; [2] float32 original / resized ratio (x, y), see `pixels.resize`).
+    """
+    import cv2
+
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"{who}.extract wants an [H, W, 3] uint8 RGB image, got {image.shape} {image.dtype}")
+    return resize_long_side(image, image_size, enlarge=False, interpolation=cv2.INTER_AREA, min_side=32)
+
+
 @jax.jit
 def _to_original(d: DenseFeatures, ratio) -> DenseFeatures:
-    """Network-input pixels -> original pixels (pixel centres: (x + 0.5) * ratio - 0.5)."""
-    return DenseFeatures((d.keypoints + 0.5) * ratio[None] - 0.5, d.descriptors, d.scales * ratio[None],
-                         d.desc_map, d.map_scale * ratio, (d.map_origin + 0.5) * ratio - 0.5)
+    """Network-input pixels -> original pixels (`pixels.to_original`)."""
+    return DenseFeatures(to_original(d.keypoints, ratio[None]), d.descriptors, d.scales * ratio[None],
+                         d.desc_map, d.map_scale * ratio, to_original(d.map_origin, ratio))
 
 
 def _match_pair(params, q: DenseFeatures, r: DenseFeatures, fine_conf: float, n_matches: int,
