@@ -9,13 +9,14 @@ import importlib
 import sys
 
 # (command, module defining `register(subparsers)`, or "module:function" naming another register
-# function), in the order `--help` lists them.
+# function), in the order `--help` lists them. This module is the one place of the library that
+# names the apps (eval/, train/): nothing else in deviloc_jax/ imports them (tests/test_imports.py).
 COMMANDS = [
-    ("demo", "deviloc_jax.demo"),
+    ("demo", "deviloc_jax.eval.demo"),
     ("convert", "deviloc_jax.convert"),
     ("crosscheck", "deviloc_jax.crosscheck"),
-    ("bench", "deviloc_jax.bench"),
-    ("gpu-check", "deviloc_jax.bench.gpu_check"),
+    ("bench", "deviloc_jax.cli:register_bench"),
+    ("gpu-check", "deviloc_jax.cli:register_gpu_check"),
     ("map", "deviloc_jax.cli_map"),
     ("convert-map", "deviloc_jax.cli_map:register_convert"),
     ("localize", "deviloc_jax.eval.cli_localize"),
@@ -26,6 +27,27 @@ COMMANDS = [
     ("train", "deviloc_jax.train.cli"),
     ("fetch-data", "deviloc_jax.train.public_data"),
 ]
+
+# the training app's benchmark records, which `bench` and `gpu-check` run besides the library's own
+APP_BENCHES = {
+    "train_step_f32": "deviloc_jax.train.bench:train_step_f32",
+    "train_step_bf16": "deviloc_jax.train.bench:train_step_bf16",
+}
+
+
+def benches() -> dict[str, str]:
+    """Every benchmark record, name -> "module:function": the apps', then the library's (`bench.BENCHES`)."""
+    return APP_BENCHES | importlib.import_module("deviloc_jax.bench").BENCHES
+
+
+# `bench` and `gpu-check` get the whole registry (loaded by name, as every command is: the
+# crosscheck's eval path runs `main`, and an import statement here would close a circle)
+def register_bench(sub: argparse._SubParsersAction) -> None:
+    importlib.import_module("deviloc_jax.bench").register(sub, benches())
+
+
+def register_gpu_check(sub: argparse._SubParsersAction) -> None:
+    importlib.import_module("deviloc_jax.bench.gpu_check").register(sub, benches())
 
 
 class DefaultsHelpFormatter(argparse.HelpFormatter):

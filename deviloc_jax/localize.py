@@ -27,7 +27,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .datasets import Query
+from .query import Query
 from .errors import DevilocError
 from .io import ImageReadError, atomic_savez, atomic_write_text, read_rgb
 from .lifting import METHODS, PIN_BELOW, TRIANGULATES, USES_PIN, TriangulationConfig

@@ -61,9 +61,9 @@ def test_expected_errors_print_one_line(tmp_path, capsys):
 def test_every_benchmark_resolves_and_the_small_ones_run():
     import importlib
 
-    from deviloc_jax.bench import BENCHES
+    from deviloc_jax.cli import benches
 
-    fns = {n: getattr(importlib.import_module(t.split(":")[0]), t.split(":")[1]) for n, t in BENCHES.items()}
+    fns = {n: getattr(importlib.import_module(t.split(":")[0]), t.split(":")[1]) for n, t in benches().items()}
     assert all(callable(f) for f in fns.values())
     for name in ("pnp_2000", "lift_observed_5x8192", "cpa_3x2048"):
         rec = fns[name](runs=1)

@@ -3,7 +3,7 @@ import json
 import math
 
 from deviloc_jax.cli import main
-from deviloc_jax.demo import run_demo
+from deviloc_jax.eval.demo import run_demo
 from deviloc_jax.metrics import read_results
 
 

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deviloc_jax.datasets.evalset import Query
+from deviloc_jax.query import Query
 from deviloc_jax.localize import (LocalizeConfig, Localizer, merge_shards,
                                   poses_of, run_queries)
 from deviloc_jax.cameras import Camera, qvec_to_rotmat

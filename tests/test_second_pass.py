@@ -119,7 +119,7 @@ def test_second_pass_keeps_a_first_pose_that_explains_more(world):
 def test_references_without_map_points_still_triangulate(world):
     """A reference with no map observations is dropped by methods that need map points, kept by
     triangulation (its camera is enough); unknown references are dropped with a warning."""
-    from deviloc_jax.datasets.evalset import Query
+    from deviloc_jax.query import Query
     from deviloc_jax.maps import SceneMap
 
     sm = world.smap

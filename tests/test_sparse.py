@@ -24,7 +24,7 @@ def matcher():
 def demo(tmp_path_factory):
     """The demo's street-corner scene, small: 5 mapping views, 2 queries at 240x320."""
     from deviloc_jax.datasets.synthetic_eval import load_eval
-    from deviloc_jax.demo import make_demo_scene
+    from deviloc_jax.eval.demo import make_demo_scene
 
     return load_eval(make_demo_scene(tmp_path_factory.mktemp("demo"), 1, 5, 2, (360, 480)), topk=3)
 

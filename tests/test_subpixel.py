@@ -189,7 +189,7 @@ def test_localizer_refines_and_caches_its_matches(tmp_path):
     import cv2
 
     from deviloc_jax.cameras import Camera
-    from deviloc_jax.datasets.evalset import Query
+    from deviloc_jax.query import Query
     from deviloc_jax.localize import LocalizeConfig, Localizer
     from deviloc_jax.maps import SceneMap
 

@@ -1,9 +1,10 @@
 """`deviloc-jax bench`: medians of repeated jitted runs, achieved GFLOP/s, JSON records.
 
 Each benchmark is `fn(runs) -> Record` in a module of this package; BENCHES
-lists them by record name. With --original PY the PyTorch originals of the chosen records
-(`bench.torch_original`, run by that Python) are timed right before and right after the port's,
-and the table gives original / port (the mean of the two original medians): only ratios
+lists them by record name. The command runs the registry `register` is given: the CLI's
+(`cli.benches()`) is the training app's records, then these (the library names no app module).
+With --original PY the PyTorch originals of the chosen records (`bench.torch_original`, run by
+that Python) are timed right before and right after the port's, and the table gives original / port (the mean of the two original medians): only ratios
 within one run mean anything on a shared machine.
 """
 from __future__ import annotations
@@ -21,9 +22,6 @@ import numpy as np
 
 # record name -> "module:function"
 BENCHES: dict[str, str] = {
-    # the training step's records live with the training app
-    "train_step_f32": "deviloc_jax.train.bench:train_step_f32",
-    "train_step_bf16": "deviloc_jax.train.bench:train_step_bf16",
     "topicfm_640x480": "deviloc_jax.bench.topicfm:topicfm_640x480",
     "topicfm_864x640": "deviloc_jax.bench.topicfm:topicfm_864x640",
     "pin_2048x1000": "deviloc_jax.bench.core:pin_2048x1000",
@@ -136,11 +134,12 @@ def sgemm_peak(runs: int = 10, n: int = 2048) -> Record:
     return time_call("sgemm_peak", lambda: f(a), runs=runs, flops=2.0 * n ** 3, note=f"{n}x{n} fp32 matmul")
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction, benches: dict[str, str]) -> None:
+    """The `bench` command over `benches` (record name -> "module:function")."""
     p = sub.add_parser("bench", help="benchmark jitted components (medians, GFLOP/s, JSON)",
                        description="Run benchmarks (median of repeated runs after warm-up) and "
                                    "print a table; --json writes the records.")
-    p.add_argument("--only", default=None, help="comma-separated record names; known: " + ", ".join(BENCHES))
+    p.add_argument("--only", default=None, help="comma-separated record names; known: " + ", ".join(benches))
     p.add_argument("--runs", type=positive_int, default=10, help="timed runs per benchmark (default 10)")
     p.add_argument("--json", default=None, help="write the records as a JSON list to this file")
     p.add_argument("--original", metavar="PY", default=None,
@@ -150,14 +149,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="with --original: a TruongKhang/DeViLoc checkout, for PIN (default $DEVILOC_UPSTREAM)")
     p.add_argument("--topicfm", default=os.environ.get("DEVILOC_TOPICFM"),
                    help="with --original: a TruongKhang/TopicFM checkout, for TopicFM (default $DEVILOC_TOPICFM)")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, benches=benches)
 
 
 def run(args) -> int:
-    names = args.only.split(",") if args.only else list(BENCHES)
-    unknown = [n for n in names if n not in BENCHES and n != "sgemm_peak"]
+    benches = args.benches
+    names = args.only.split(",") if args.only else list(benches)
+    unknown = [n for n in names if n not in benches and n != "sgemm_peak"]
     if unknown:
-        raise SystemExit(f"unknown benchmark(s) {unknown}; known: {', '.join(BENCHES)}")
+        raise SystemExit(f"unknown benchmark(s) {unknown}; known: {', '.join(benches)}")
     originals = []
 
     def original():
@@ -176,7 +176,7 @@ def run(args) -> int:
     for n in names:
         if n == "sgemm_peak":
             continue
-        module, fn = BENCHES[n].split(":")
+        module, fn = benches[n].split(":")
         rec = getattr(importlib.import_module(module), fn)(args.runs)
         records.append(rec)
         print(_fmt(rec), flush=True)

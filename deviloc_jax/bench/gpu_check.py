@@ -69,17 +69,16 @@ def pin_precision_errors(nk: int = 2048, no: int = 1000) -> dict:
     return res
 
 
-def port_records(names, runs: int) -> list[dict]:
-    """The bench records `names` at fp32 and (those in REDUCED) TF32, as dicts with "precision"."""
+def port_records(names, runs: int, benches: dict[str, str]) -> list[dict]:
+    """The bench records `names` (resolved in `benches`, record name -> "module:function") at fp32
+    and (those in REDUCED) TF32, as dicts with "precision"."""
     import importlib
 
     import jax
 
-    from deviloc_jax.bench import BENCHES
-
     out = []
     for name in names:
-        module, fn = BENCHES[name].split(":")
+        module, fn = benches[name].split(":")
         for tag, prec in PRECISIONS.items():
             if tag != "fp32" and name not in REDUCED:
                 continue
@@ -103,7 +102,7 @@ def run(args) -> int:
     device = f"{jax.default_backend()}:{jax.devices()[0].device_kind}"
     print(f"gpu-check on {device}", flush=True)
     records = [asdict(sgemm_peak(args.runs)) | {"precision": "fp32", "side": "port"}]
-    records += port_records(names, args.runs)
+    records += port_records(names, args.runs, args.benches)
     accuracy = {"pin_2048x1000": pin_precision_errors()} if any(n.startswith("pin_") for n in names) else {}
     if "topicfm_640x480" in names:
         from deviloc_jax.bench.topicfm import bf16_drift
@@ -121,7 +120,8 @@ def run(args) -> int:
     return 0
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction, benches: dict[str, str]) -> None:
+    """The `gpu-check` command, its records resolved in `benches` (the CLI's `cli.benches()`)."""
     p = sub.add_parser("gpu-check", help="time the port and the PyTorch original on this accelerator (one JSON)",
                        description="Times PIN, CPA, TopicFM, XFeat*, the lifting of 5 views and a train step "
                                    "at fp32 and TF32/bf16, and the PyTorch originals on the same device; "
@@ -133,4 +133,4 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the Python with torch that runs the originals (default: this one)")
     p.add_argument("--only", default=None, help="comma-separated records; known: " + ", ".join(GPU_RECORDS))
     p.add_argument("--runs", type=positive_int, default=10, help="timed runs per record (default 10)")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, benches=benches)

@@ -1,7 +1,8 @@
 """Data sources for training and demos, all reduced to one sample type.
 
-`Query` is one localization query of a benchmark (`evalset.EvalSet`), `PosedImages` a set
-of images with cameras and poses as every posed-image reader returns it (`posed`).
+A benchmark (`evalset.EvalSet`) holds `query.Query`s (the localizer's input, defined below
+it), `PosedImages` is a set of images with cameras and poses as every posed-image reader
+returns it (`posed`).
 
 A `QuerySample` is what PIN training (and a localization demo) consumes: one
 query image with its ground-truth camera and depth, plus V reference views,
@@ -54,16 +55,6 @@ class QuerySample:
     depth: np.ndarray
     refs: list[RefView] = field(default_factory=list)
     name: str = ""
-
-
-@dataclass
-class Query:
-    """name: result-file name; image_path; camera (COLMAP params); refs: ranked map names."""
-
-    name: str
-    image_path: Path
-    camera: Camera
-    refs: list[str]
 
 
 @dataclass

@@ -18,7 +18,7 @@ import numpy as np
 from ..cameras import Camera, refuse_fisheye
 from ..errors import MapError
 from ..maps import SceneMap
-from . import Query
+from ..query import Query
 
 
 @dataclass(frozen=True)

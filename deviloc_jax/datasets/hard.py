@@ -67,7 +67,7 @@ def load_case(case_dir, topk: int = 5, cache_dir=None) -> EvalSet:
     """The EvalSet of one hard-set case (module docstring)."""
     from ..retrieval import pairs_from_poses
     from ..sfm import SiftMapOptions, build_sift_map
-    from . import Query
+    from ..query import Query
     from .posed import read_posed
 
     case_dir = Path(case_dir)
