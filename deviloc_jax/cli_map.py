@@ -13,7 +13,7 @@ import json
 import sys
 from pathlib import Path
 
-from deviloc_jax.errors import positive_int
+from deviloc_jax.cli_types import positive_int
 from deviloc_jax.mapformats import FORMATS, QUATERNION_TOL
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")

@@ -27,13 +27,14 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .query import Query
+from .atomic import atomic_savez, atomic_write_text
 from .errors import DevilocError
-from .io import ImageReadError, atomic_savez, atomic_write_text, read_rgb
+from .images import ImageReadError, read_rgb
 from .lifting import METHODS, PIN_BELOW, TRIANGULATES, USES_PIN, TriangulationConfig
 from .maps import SceneMap
 from .matching import MatchSet
 from .pnp import PnPError, PnPOptions, estimate_pose
+from .query import Query
 from .subpixel import SubpixelConfig, SubpixelRefiner, grey
 from .trust import TrustConfig, assess
 

@@ -124,7 +124,7 @@ def write_kapture(out_dir, cameras: dict[str, Camera], poses: dict[str, np.ndarr
       sharing a camera share a sensor (cam0, cam1, ...). poses: name -> [4, 4] world-to-camera, for
       the images that have one (the others get a record, no trajectory).
     """
-    from .io import atomic_write_text
+    from .atomic import atomic_write_text
 
     bad = [n for n in cameras if "," in n]
     if bad:
@@ -256,7 +256,7 @@ def _is_number(token: str) -> bool:
 
 def _image_size(image_dir: Path, name: str, fmt: str) -> tuple[int, int]:
     """(w, h) of a map image: NVM and Bundler do not store it."""
-    from .io import ImageReadError, image_size
+    from .images import ImageReadError, image_size
 
     try:
         return image_size(image_dir / name)

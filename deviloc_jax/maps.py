@@ -27,7 +27,7 @@ import numpy as np
 
 from .cameras import Camera, camera_center
 from .errors import MapError
-from .io import atomic_savez
+from .atomic import atomic_savez
 
 class ObservedPoints(NamedTuple):
     """The 3D points one reference view sees, padded to a static count (a pytree).

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import atomic_write_text
+from .atomic import atomic_write_text
 from .cameras import camera_center, qvec_to_rotmat, rotmat_to_qvec
 from .errors import MapError
 

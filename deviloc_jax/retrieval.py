@@ -11,7 +11,7 @@ import numpy as np
 
 from .cameras import camera_center
 
-from .io import atomic_write_text
+from .atomic import atomic_write_text
 
 
 def read_pairs(path) -> dict[str, list[str]]:
@@ -112,7 +112,7 @@ def pairs_from_matcher(matcher, query_images: dict, ref_images: dict, k: int, re
     even ones, XFeat* at 768 px) the top-1 retrieved reference is a pose neighbour of the
     query for every query; see docs/results.md for recalls.
     """
-    from .io import read_rgb
+    from .images import read_rgb
 
     read_image = read_image or getattr(matcher, "read_image", read_rgb)
     desc = lambda imgs: {n: global_descriptor(dense_map(matcher.extract(read_image(p)))) for n, p in imgs.items()}

@@ -22,7 +22,7 @@ import numpy as np
 
 from .cameras import Camera
 from .errors import MapError
-from .io import default_cache_dir
+from .paths import default_cache_dir
 from .maps import SceneMap
 
 
@@ -172,7 +172,7 @@ def build_sift_map(image_dir: str | os.PathLike, names: list[str], cameras: dict
     if smap is not None:
         return smap
 
-    from .io import read_rgb
+    from .images import read_rgb
 
     for n in names:        # a broken image fails here by name, not deep inside pycolmap
         read_rgb(image_dir / n)
@@ -214,7 +214,7 @@ def sparse_features(matcher, image_dir: Path, names: list[str], progress: bool =
     MIN_KEYPOINTS keypoints (no pair of it could be verified)."""
     from tqdm import tqdm
 
-    from .io import read_rgb
+    from .images import read_rgb
 
     out = {}
     for n in tqdm(names, desc="features", disable=not progress, unit="image"):
@@ -331,7 +331,7 @@ def build_sfm_map(image_dir: str | os.PathLike, names: list[str], out_dir: str |
     image_dir, out_dir = Path(image_dir), Path(out_dir)
     if len(names) < 3:
         raise MapError(f"structure-from-motion needs at least 3 images, got {len(names)} in {image_dir}")
-    from .io import read_rgb
+    from .images import read_rgb
 
     for n in names:
         read_rgb(image_dir / n)

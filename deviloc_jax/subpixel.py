@@ -60,7 +60,7 @@ def grey(image: np.ndarray, image_size: int | None) -> tuple[np.ndarray, np.ndar
     and scale [2] (x, y) = full-resolution / its pixels."""
     import cv2
 
-    from .io import resize_long_side
+    from .resize import resize_long_side
 
     g = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
     scale = np.ones(2, np.float32)

@@ -6,7 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from deviloc_jax.datasets.evalset import EVAL_DATASETS, eval_dataset
-from deviloc_jax.errors import UsageError, nonnegative_int, positive_float, positive_int, unit_interval
+from deviloc_jax.cli_types import nonnegative_int, positive_float, positive_int, unit_interval
+from deviloc_jax.errors import UsageError
 from deviloc_jax.lifting import USES_PIN
 
 from .cli_localize import NONE_LOCALIZED, add_run_arguments, resolve_matcher, run_switches
@@ -66,7 +67,7 @@ def _check_args(args, ds) -> None:
 
 
 def run(args) -> int:
-    from deviloc_jax.io import default_cache_dir
+    from deviloc_jax.paths import default_cache_dir
     from deviloc_jax.weights import load_pin
 
     from .runner import run_evaluation

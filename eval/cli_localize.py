@@ -5,7 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from deviloc_jax.errors import fraction, nonnegative_int, positive_float, positive_int, shard, unit_interval
+from deviloc_jax.cli_types import fraction, nonnegative_int, positive_float, positive_int, shard, unit_interval
 from deviloc_jax.lifting import METHODS, METHODS_HELP, PIN_BELOW, TRIANGULATES, USES_PIN
 from deviloc_jax.mapformats import FORMATS
 from deviloc_jax.matchers import MATCHERS
@@ -121,7 +121,7 @@ def run(args) -> int:
     from deviloc_jax.datasets.evalset import (EvalSet, Preset, check_query_images, pair_references, queries_from_pairs,
                                               read_query_list)
     from deviloc_jax.errors import UsageError
-    from deviloc_jax.io import default_cache_dir
+    from deviloc_jax.paths import default_cache_dir
     from deviloc_jax.mapformats import read_map, write_kapture
     from deviloc_jax.metrics import read_results
     from deviloc_jax.retrieval import read_pairs

@@ -13,7 +13,7 @@ import argparse
 import json
 import traceback
 from pathlib import Path
-from deviloc_jax.errors import positive_int
+from deviloc_jax.cli_types import positive_int
 
 import numpy as np
 

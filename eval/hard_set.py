@@ -82,7 +82,8 @@ def cases(strecha: Path) -> dict[str, dict]:
 
 def write_case(out: Path, name: str, case: dict) -> Path:
     """Writes one case folder (relit images first, case.json last: a folder with case.json is complete)."""
-    from deviloc_jax.io import atomic_write_text, read_rgb
+    from deviloc_jax.atomic import atomic_write_text
+    from deviloc_jax.images import read_rgb
 
     folder = out / name
     if case.get("relit"):
@@ -114,7 +115,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from deviloc_jax.errors import UsageError
-    from deviloc_jax.io import default_cache_dir, default_datasets_dir
+    from deviloc_jax.paths import default_cache_dir, default_datasets_dir
 
     strecha = Path(args.strecha) if args.strecha else default_datasets_dir() / "strecha"
     if not strecha.is_dir():

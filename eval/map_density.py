@@ -11,11 +11,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from deviloc_jax.errors import positive_int
+from deviloc_jax.cli_types import positive_int
 
 
 def _fractions(text: str) -> list[float]:
-    from deviloc_jax.errors import fraction
+    from deviloc_jax.cli_types import fraction
 
     return [fraction(t) for t in text.split(",")]
 
@@ -45,7 +45,8 @@ def register(sub) -> None:
 def run(args) -> int:
     from deviloc_jax.datasets.evalset import eval_dataset
     from deviloc_jax.errors import UsageError
-    from deviloc_jax.io import atomic_write_text, default_cache_dir
+    from deviloc_jax.atomic import atomic_write_text
+    from deviloc_jax.paths import default_cache_dir
     from deviloc_jax.lifting import METHODS, USES_PIN
     from deviloc_jax.weights import load_pin
 

@@ -32,11 +32,12 @@ import functools
 import json
 import sys
 from pathlib import Path
-from deviloc_jax.errors import positive_int
+from deviloc_jax.cli_types import positive_int
 
 import numpy as np
 
-from deviloc_jax.io import atomic_write_text, read_rgb
+from deviloc_jax.atomic import atomic_write_text
+from deviloc_jax.images import read_rgb
 from deviloc_jax.metrics import direction_error_deg, pose_auc, rotation_error_deg
 
 SCENES = ("fountain-P11", "Herz-Jesus-P8")
@@ -291,7 +292,7 @@ def run(args) -> int:
     from deviloc_jax.models.xfeat import PRESETS, XFeatStarMatcher
     import dataclasses
 
-    from deviloc_jax.io import default_datasets_dir
+    from deviloc_jax.paths import default_datasets_dir
 
     root = Path(args.strecha) if args.strecha else default_datasets_dir() / "strecha"
     if not root.is_dir():

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from deviloc_jax.datasets.evalset import Preset
-from deviloc_jax.io import atomic_savez
+from deviloc_jax.atomic import atomic_savez
 from deviloc_jax.localize import Localizer, SecondPass, localize_and_merge, uncertain_names
 from deviloc_jax.metrics import (build_report, evaluate, format_lifting, format_table, lifting_report,
                                  reprojection_errors, stage_seconds, write_report)
@@ -73,7 +73,7 @@ def run_evaluation(evset, *, method: str, matcher, matcher_name: str, preset: Pr
         else:
             path.unlink(missing_ok=True)      # none of an earlier run's
         if len(drawn) < pictures and res.pts2d is not None:
-            from deviloc_jax.io import read_rgb
+            from deviloc_jax.images import read_rgb
             from deviloc_jax.viz import plot_query_matches
 
             plot_query_matches(read_rgb(q.image_path), res.pts2d, res.conf, res.inliers,

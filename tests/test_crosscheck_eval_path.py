@@ -134,7 +134,7 @@ def test_eval_path_needs_the_original():
                            "needs a TruongKhang/DeViLoc checkout (and DEVILOC_TOPICFM, its TopicFM submodule)")
 def test_the_whole_evaluation_path_equals_the_original(tmp_path):
     from deviloc_jax.crosscheck import reference_dir
-    from deviloc_jax.io import default_datasets_dir
+    from deviloc_jax.paths import default_datasets_dir
 
     results = run_eval_path(default_datasets_dir(), tmp_path, os.environ["DEVILOC_UPSTREAM"],
                             Path(reference_dir()) / "deviloc_random.ckpt",

@@ -56,7 +56,7 @@ def test_the_reference_rule_is_the_originals(datasets, cache, monkeypatch):
 def test_topicfm_reads_grey_as_the_original(datasets, cache):
     """TopicFM's input is the file decoded to grey (cv2.IMREAD_GRAYSCALE, the original's
     read_img_gray), not RGB2GRAY of the colour decode: on the Cambridge PNGs the two differ."""
-    from deviloc_jax.io import read_rgb
+    from deviloc_jax.images import read_rgb
     from deviloc_jax.models.topicfm import TopicFMMatcher
 
     path = next(iter(build("cambridge", datasets, cache).queries.values())).image

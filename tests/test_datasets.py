@@ -45,7 +45,7 @@ def test_sevenscenes_splits_poses_depth(datasets):
 def test_megadepth_pair_reads_scene_info_without_pickle_code(datasets, tmp_path):
     """The shared scene_info holds object arrays: they load through the data unpickler, and an
     npz whose object array would call os.system when unpickled never runs it."""
-    from deviloc_jax.io import UnsafeFileError, load_npz
+    from deviloc_jax.npfiles import UnsafeFileError, load_npz
     from deviloc_jax.train.sources import megadepth_pair_samples
 
     samples = megadepth_pair_samples(datasets / "megadepth_sample", long_side=320)
@@ -65,7 +65,7 @@ def test_megadepth_pair_reads_scene_info_without_pickle_code(datasets, tmp_path)
     paths[1474] = Evil()
     info["image_paths"] = np.array(paths, dtype=object)
     np.savez(evil / "sample.npz", **info)
-    from deviloc_jax.io import ImageReadError
+    from deviloc_jax.images import ImageReadError
 
     with pytest.raises(ImageReadError, match="Record"):
         megadepth_pair_samples(evil, long_side=320)       # the payload is an inert Record, not a path
@@ -202,7 +202,7 @@ def test_cmu_layout(small_model, tmp_path):
 
 
 def test_io_errors(tmp_path):
-    from deviloc_jax.io import ImageReadError, read_rgb
+    from deviloc_jax.images import ImageReadError, read_rgb
 
     with pytest.raises(ImageReadError, match="image not found"):
         read_rgb(tmp_path / "none.jpg")

@@ -11,7 +11,7 @@ import pytest
 
 from deviloc_jax.checkpoint import CheckpointError, load_torch_checkpoint
 from deviloc_jax.crosscheck import lighterglue as cc
-from deviloc_jax.io import default_cache_dir
+from deviloc_jax.paths import default_cache_dir
 from deviloc_jax.models import lighterglue as L
 
 FIXTURE = Path(__file__).parent / "data" / "lighterglue_pair.npz"

@@ -233,7 +233,7 @@ def test_cache_features_once_resume_and_shards(world, tmp_path):
     assert log[0]["trust"]["n_inliers"] == log[0]["n_inliers"]
     from argparse import ArgumentTypeError
 
-    from deviloc_jax.errors import shard
+    from deviloc_jax.cli_types import shard
 
     assert shard("2/3") == (2, 3)
     with pytest.raises(ArgumentTypeError, match="K/N"):
@@ -275,7 +275,7 @@ def test_run_evaluation_writes_results_metrics_pictures(world, tmp_path):
     runner.Localizer = lambda *a, **k: orig(*a, **k, read_image=world.read_image)
     try:
         with pytest.MonkeyPatch.context() as mp:
-            mp.setattr("deviloc_jax.io.read_rgb", lambda p: np.zeros((240, 320, 3), np.uint8))
+            mp.setattr("deviloc_jax.images.read_rgb", lambda p: np.zeros((240, 320, 3), np.uint8))
             rep = run_evaluation(ev, method="baseline", matcher=m, matcher_name="exact", preset=preset,
                                  out_dir=tmp_path, pictures=1, progress=False)
     finally:

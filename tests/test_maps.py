@@ -147,7 +147,7 @@ def test_broken_inputs_are_named(datasets, tmp_path):
 
     from deviloc_jax.datasets.evalset import read_query_list
     from deviloc_jax.datasets.strecha import read_camera_file
-    from deviloc_jax.io import ImageReadError
+    from deviloc_jax.images import ImageReadError
 
     model = tmp_path / "model"
     shutil.copytree(datasets / "maupertuis_colmap" / "reconstruction", model)

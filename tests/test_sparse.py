@@ -57,7 +57,7 @@ def test_sparse_lifting_takes_points_by_keypoint_identity_once():
 
 
 def test_sparse_map_observations_are_the_keypoints(sparse_map, demo, matcher):
-    from deviloc_jax.io import read_rgb
+    from deviloc_jax.images import read_rgb
 
     smap, cache = sparse_map
     assert smap.names == demo.smap.names and len(smap.points3d) >= 200

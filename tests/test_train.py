@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from deviloc_jax.datasets.megadepth_train import MegaDepth2D3D, MegaDepthError, read_depth_h5
-from deviloc_jax.io import Record
+from deviloc_jax.npfiles import Record
 from deviloc_jax.train import data, features, sources, step
 from deviloc_jax.train.config import TrainConfig, load_config
 from deviloc_jax.train.loop import fit

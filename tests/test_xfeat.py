@@ -9,7 +9,7 @@ import jax.numpy as jnp
 
 from deviloc_jax.checkpoint import CheckpointError, load_torch_checkpoint
 from deviloc_jax.crosscheck.xfeat import check_xfeat_pair
-from deviloc_jax.io import default_cache_dir
+from deviloc_jax.paths import default_cache_dir
 from deviloc_jax.models import xfeat as X
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from deviloc_jax.errors import nonnegative_int
+from deviloc_jax.cli_types import nonnegative_int
 
 
 def register(subparsers) -> None:
@@ -37,7 +37,7 @@ def register(subparsers) -> None:
 
 
 def _datasets_root(arg: str | None) -> Path | None:
-    from deviloc_jax.io import default_datasets_dir
+    from deviloc_jax.paths import default_datasets_dir
 
     if arg == "none":
         return None

@@ -27,7 +27,8 @@ import cv2
 import numpy as np
 
 from deviloc_jax.datasets import QuerySample, pad_points
-from deviloc_jax.io import atomic_savez, atomic_write_text, resize_long_side
+from deviloc_jax.atomic import atomic_savez, atomic_write_text
+from deviloc_jax.resize import resize_long_side
 from deviloc_jax.cameras import Camera
 
 from .config import TrainConfig

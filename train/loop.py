@@ -24,7 +24,7 @@ import jax
 import numpy as np
 
 from deviloc_jax.checkpoint import save_params
-from deviloc_jax.io import atomic_write_text
+from deviloc_jax.atomic import atomic_write_text
 
 from .checkpoints import Checkpoints
 from .config import TrainConfig

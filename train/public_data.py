@@ -17,7 +17,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from deviloc_jax.io import default_cache_dir
+from deviloc_jax.paths import default_cache_dir
 
 
 @dataclass(frozen=True)

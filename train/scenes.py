@@ -23,7 +23,9 @@ import numpy as np
 
 from deviloc_jax.datasets import QuerySample, RefView
 from deviloc_jax.datasets.posed import PosedImages
-from deviloc_jax.io import atomic_save_npy, atomic_write_text, read_rgb, resize_long_side
+from deviloc_jax.atomic import atomic_save_npy, atomic_write_text
+from deviloc_jax.images import read_rgb
+from deviloc_jax.resize import resize_long_side
 from deviloc_jax.cameras import Camera
 from deviloc_jax.maps import SceneMap
 from deviloc_jax.sfm import SiftMapOptions, build_sift_map

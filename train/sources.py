@@ -18,7 +18,9 @@ import numpy as np
 
 from deviloc_jax.datasets import QuerySample, RefView
 from deviloc_jax.datasets.megadepth_train import read_depth_h5
-from deviloc_jax.io import load_npz, read_rgb, resize_long_side
+from deviloc_jax.images import read_rgb
+from deviloc_jax.npfiles import load_npz
+from deviloc_jax.resize import resize_long_side
 from deviloc_jax.cameras import camera_center, check_pose
 
 from .config import TrainConfig

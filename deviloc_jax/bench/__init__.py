@@ -16,7 +16,7 @@ import os
 import time
 from dataclasses import asdict, dataclass
 from typing import Callable
-from deviloc_jax.errors import positive_int
+from deviloc_jax.cli_types import positive_int
 
 import numpy as np
 

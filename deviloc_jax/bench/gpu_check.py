@@ -29,8 +29,8 @@ from dataclasses import asdict
 from pathlib import Path
 
 from deviloc_jax.bench.original import original_records
-from deviloc_jax.errors import positive_int
-from deviloc_jax.io import atomic_write_text
+from deviloc_jax.cli_types import positive_int
+from deviloc_jax.atomic import atomic_write_text
 
 GPU_RECORDS = ("pin_2048x1000", "pin_4096x2000", "cpa_3x2048", "cpa_10x2048", "topicfm_640x480",
                "xfeat_star_1024x683", "infer_2d3d_5x2048x1024", "train_step_f32", "train_step_bf16")

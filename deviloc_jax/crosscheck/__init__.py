@@ -16,7 +16,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 
-from deviloc_jax.errors import positive_int
+from deviloc_jax.cli_types import positive_int
 
 from .compare import Check
 
@@ -133,7 +133,7 @@ def run(args) -> int:
         return 2
     results = run_all(ref, args.only.split(",") if args.only else None) if ref.is_dir() else {}
     if args.lighterglue:
-        from deviloc_jax.io import default_datasets_dir
+        from deviloc_jax.paths import default_datasets_dir
 
         from . import lighterglue
         from .live import LiveUnavailable
@@ -147,7 +147,7 @@ def run(args) -> int:
     if args.live:
         from .live import LiveUnavailable, run_live, run_seeds
 
-        from deviloc_jax.io import default_datasets_dir
+        from deviloc_jax.paths import default_datasets_dir
 
         datasets = args.datasets or default_datasets_dir()
         try:
@@ -186,7 +186,7 @@ def _report(results: dict[str, list[Check]], json_path, summary: str = "") -> in
 
 
 def _run_loaders(args) -> int:
-    from deviloc_jax.io import default_cache_dir, default_datasets_dir
+    from deviloc_jax.paths import default_cache_dir, default_datasets_dir
 
     from .live import LiveUnavailable
     from .loaders import run_loaders
@@ -209,7 +209,7 @@ def _run_loaders(args) -> int:
 
 
 def _run_eval_path(args) -> int:
-    from deviloc_jax.io import default_cache_dir, default_datasets_dir
+    from deviloc_jax.paths import default_cache_dir, default_datasets_dir
 
     from .eval_path import run_eval_path
     from .live import LiveUnavailable
@@ -227,7 +227,7 @@ def _run_eval_path(args) -> int:
 
 
 def _write_border_fixture(args) -> int:
-    from deviloc_jax.io import atomic_savez
+    from deviloc_jax.atomic import atomic_savez
 
     from .live import LiveUnavailable, border_fixture, load_topicfm_original
 

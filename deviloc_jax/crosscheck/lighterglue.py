@@ -148,7 +148,7 @@ def fixture_inputs(xfeat_params) -> dict:
 
 def write_fixture(wheel: str | Path, path: str | Path) -> dict:
     """Writes the fixture: inputs, the original's OUTPUTS in float32 (`<name>`) and float64 (`<name>_64`)."""
-    from deviloc_jax.io import atomic_savez
+    from deviloc_jax.atomic import atomic_savez
     from deviloc_jax.models.xfeat import load_xfeat_params
 
     torch, LighterGlue, weights = import_original(wheel)

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from deviloc_jax.cameras import Camera, camera_center, qvec_to_rotmat, rotmat_to_qvec
-from deviloc_jax.io import atomic_write_text
+from deviloc_jax.atomic import atomic_write_text
 from deviloc_jax.maps import SceneMap
 
 # bump when a builder changes: the cache folder is keyed by it

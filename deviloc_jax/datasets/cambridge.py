@@ -11,7 +11,7 @@ import numpy as np
 
 from ..cameras import qvec_to_rotmat
 from ..errors import MapError
-from ..io import image_size
+from ..images import image_size
 from ..maps import SceneMap
 from .evalset import EvalDataset, Preset
 

@@ -31,7 +31,8 @@ from typing import Any
 import numpy as np
 
 from deviloc_jax.datasets import QuerySample, RefView, pad_points
-from deviloc_jax.io import UnsafeFileError, load_pickled_npy, read_rgb
+from deviloc_jax.images import read_rgb
+from deviloc_jax.npfiles import UnsafeFileError, load_pickled_npy
 
 from ..errors import DevilocError
 

@@ -76,7 +76,7 @@ def read_idr(scene_dir) -> PosedImages:
     image/NNNNNN.png in sorted order."""
     import cv2
 
-    from ..io import load_npz
+    from ..npfiles import load_npz
 
     scene = Path(scene_dir)
     cams = load_npz(scene / "cameras.npz")

@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 
 from deviloc_jax.datasets import QuerySample, RefView
-from deviloc_jax.io import atomic_save_npy, atomic_write_bytes, atomic_write_text
+from deviloc_jax.atomic import atomic_save_npy, atomic_write_bytes, atomic_write_text
 from deviloc_jax.cameras import Camera, rotmat_to_qvec
 
 _GLYPHS = "ABCDEFGHKLMNPRSTUVWXYZ0123456789#@&%"

@@ -32,7 +32,7 @@ from pathlib import Path
 import jax
 import jaxlib
 
-from deviloc_jax.io import default_cache_dir
+from deviloc_jax.paths import default_cache_dir
 
 HEAD_DIMS = (32, 64)
 _SOURCE = Path(__file__).with_suffix(".cc")

@@ -537,7 +537,7 @@ class XFeatLGMatcher:
 
     def fit_image(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """image [H, W, 3] uint8 RGB -> (the image the network sees, [2] original / resized ratio (x, y))."""
-        from deviloc_jax.io import long_side_size
+        from deviloc_jax.resize import long_side_size
 
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:

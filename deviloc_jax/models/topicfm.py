@@ -25,7 +25,8 @@ import numpy as np
 
 from deviloc_jax.checkpoint import (ModelNotInCheckpoint, conv_kernel, convert_state_dict, identity,
                                     linear_kernel, state_dict_from_checkpoint)
-from deviloc_jax.io import long_side_size, read_grey
+from deviloc_jax.images import read_grey
+from deviloc_jax.resize import long_side_size
 from deviloc_jax.matching import MatchSet, params_digest, row_block
 from deviloc_jax.models.layers import TORCH_LN_EPS, FrozenBatchNorm, gelu
 from deviloc_jax.xla_options import jit as xla_jit

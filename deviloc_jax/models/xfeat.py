@@ -46,7 +46,8 @@ import numpy as np
 from deviloc_jax.checkpoint import (ModelNotInCheckpoint, conv_kernel, convert_state_dict, identity, linear_kernel,
                                     state_dict_from_checkpoint)
 from deviloc_jax.geometry import bilinear_sample
-from deviloc_jax.io import read_rgb, resize_long_side
+from deviloc_jax.images import read_rgb
+from deviloc_jax.resize import resize_long_side
 from deviloc_jax.matching import MatchSet, params_digest, row_block
 from deviloc_jax.models.layers import FrozenBatchNorm
 from deviloc_jax.wheels import WheelWeights, wheel_params

@@ -1,4 +1,6 @@
-"""File helpers: image reading with errors that name the problem, atomic writes."""
+"""Reading .npy / .npz files without ever running code from them: plain arrays directly,
+object arrays (pickles) only on request and through an unpickler that calls no function
+from the file."""
 from __future__ import annotations
 
 import builtins
@@ -7,26 +9,13 @@ import importlib
 import io
 import os
 import pickle
-import tempfile
 import zipfile
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from .errors import DevilocError
-
-
-def default_cache_dir() -> Path:
-    """Where converted weights, SIFT maps and match caches go: $DEVILOC_CACHE, else
-    ~/.cache/deviloc_jax (never the read-only datasets folder)."""
-    return Path(os.environ.get("DEVILOC_CACHE") or Path.home() / ".cache" / "deviloc_jax")
-
-
-def default_datasets_dir() -> Path:
-    """The small shared real datasets: $DEVILOC_DATASETS, else ../shared/datasets beside the checkout."""
-    return Path(os.environ.get("DEVILOC_DATASETS") or Path(__file__).resolve().parents[2] / "shared" / "datasets")
 
 
 class UnsafeFileError(DevilocError, ValueError):
@@ -147,121 +136,3 @@ def _read_array(path: Path, raw: bytes, key: str, objects: bool = False):
         raise UnsafeFileError(f"{path}: array {key!r} holds pickled Python objects; refusing to unpickle them "
                               "(they can run code)")
     return load_pickled_npy(io.BytesIO(raw), f"{path}:{key}")
-
-
-def long_side_size(h: int, w: int, size: int | None, enlarge: bool = False, min_side: int = 1) -> tuple[int, int]:
-    """(h, w) scaled so that the long side is `size` (DeViLoc's rule: scale = size / max(h, w),
-    each side rounded half to even, as Python's round); None or a smaller image (unless
-    enlarge) keeps its size. Each side is at least min_side."""
-    if size is not None and (max(h, w) > size or enlarge):
-        s = size / max(h, w)
-        h, w = int(round(h * s)), int(round(w * s))
-    return max(min_side, h), max(min_side, w)
-
-
-def resize_long_side(image: np.ndarray, size: int | None, enlarge: bool = True, interpolation: int | None = None,
-                     min_side: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """`image` [H, W, ...] resized to `long_side_size` (interpolation: default cv2.INTER_AREA
-    down, INTER_LINEAR up).
-
-    Returns (image, scale [2] float32 = original / resized, x then y).
-    """
-    import cv2
-
-    H, W = image.shape[:2]
-    h, w = long_side_size(H, W, size, enlarge, min_side)
-    if (h, w) == (H, W):
-        return image, np.ones(2, np.float32)
-    if interpolation is None:
-        interpolation = cv2.INTER_AREA if h < H else cv2.INTER_LINEAR
-    return cv2.resize(image, (w, h), interpolation=interpolation), np.array([W / w, H / h], np.float32)
-
-
-class ImageReadError(DevilocError, OSError):
-    """An image file is missing or cannot be decoded."""
-
-
-def read_rgb(path) -> np.ndarray:
-    """Reads an image file as [H, W, 3] uint8 RGB (grayscale is replicated to 3 channels).
-
-    Raises ImageReadError for a missing, empty or undecodable file, and for a JPEG or PNG cut
-    short (no end marker), which OpenCV would otherwise decode into a partly grey image."""
-    return np.ascontiguousarray(_decode(path, colour=True)[:, :, ::-1])
-
-
-def read_grey(path) -> np.ndarray:
-    """Reads an image file as [H, W] uint8 grey, decoded as cv2.IMREAD_GRAYSCALE decodes it (what
-    TopicFM's and DeViLoc's read_img_gray read: libpng and libjpeg convert colour to grey
-    themselves, and differ from RGB2GRAY of the colour decode by a grey level in up to half the
-    pixels). Raises ImageReadError as `read_rgb`."""
-    return _decode(path, colour=False)
-
-
-def image_size(path) -> tuple[int, int]:
-    """(width, height) of an image file; ImageReadError if it cannot be read."""
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ImageReadError(f"cannot read image {path}")
-    return img.shape[1], img.shape[0]
-
-
-def _decode(path, colour: bool) -> np.ndarray:
-    import cv2
-
-    path = Path(path)
-    if not path.is_file():
-        raise ImageReadError(f"image not found: {path}")
-    data = path.read_bytes()
-    if not data:
-        raise ImageReadError(f"image {path} is an empty file")
-    truncated = ((data[:2] == b"\xff\xd8" and b"\xff\xd9" not in data[-1024:])
-                 or (data[:8] == b"\x89PNG\r\n\x1a\n" and b"IEND" not in data[-64:]))
-    if truncated:
-        raise ImageReadError(f"image {path} is truncated ({len(data)} bytes, no end-of-image marker): copy it again")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR if colour else cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise ImageReadError(f"cannot decode image {path} ({len(data)} bytes): not an image format OpenCV reads")
-    return img
-
-
-@contextmanager
-def atomic_open(path, mode: str = "w"):
-    """Opens a temporary sibling of `path` for writing; on success it replaces `path`, on an
-    exception it is removed. Readers never see a half-written file. Creates parent folders."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, mode) as f:
-            yield f
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
-def atomic_write_text(path, text: str) -> None:
-    """Writes `text` to `path` atomically."""
-    with atomic_open(path, "w") as f:
-        f.write(text)
-
-
-def atomic_write_bytes(path, data: bytes) -> None:
-    """Writes `data` to `path` atomically."""
-    with atomic_open(path, "wb") as f:
-        f.write(data)
-
-
-def atomic_savez(path, **arrays) -> None:
-    """np.savez to `path` atomically (the name is kept as given)."""
-    with atomic_open(path, "wb") as f:
-        np.savez(f, **arrays)
-
-
-def atomic_save_npy(path, array) -> None:
-    """np.save to `path` atomically."""
-    with atomic_open(path, "wb") as f:
-        np.save(f, array)
