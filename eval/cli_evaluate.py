@@ -1,4 +1,4 @@
-"""`deviloc-jax evaluate DATASET --scene DIR`: localize a benchmark scene with its preset and
+"""`deviloc-jax evaluate DATASET --scene DIR`: localize a benchmark scene with its protocol and
 report accuracy (results file, metrics JSON with a per-stage time breakdown and lifting
 errors, table, pictures). Datasets come from `datasets.evalset.EVAL_DATASETS`."""
 from __future__ import annotations
@@ -19,20 +19,20 @@ OPTIONS = {"sfm": (str, "DIR"), "pairs": (str, "FILE"), "query_model": (str, "DI
 def register(sub) -> None:
     datasets = {n: eval_dataset(n) for n in EVAL_DATASETS}
     p = sub.add_parser(
-        "evaluate", help="evaluate localization on a dataset scene with its preset",
+        "evaluate", help="evaluate localization on a dataset scene with its protocol",
         description="Localize every query of a dataset scene and report median errors and recalls. "
-                    "Datasets (preset: image size, qt size, top-k, RANSAC px): "
-                    + "; ".join(f"{n}: {d.about} ({d.preset.image_size} px, s={d.preset.qt_size:g}, "
-                                f"top-{d.preset.topk}, {d.preset.ransac:g} px)" for n, d in datasets.items()) + ".")
+                    "Datasets (protocol: image size, qt size, top-k, RANSAC px): "
+                    + "; ".join(f"{n}: {d.about} ({d.protocol.image_size} px, s={d.protocol.qt_size:g}, "
+                                f"top-{d.protocol.topk}, {d.protocol.ransac:g} px)" for n, d in datasets.items()) + ".")
     p.add_argument("dataset", choices=sorted(datasets))
     p.add_argument("--scene", required=True, help="scene folder (dataset root for aachen/robotcar/cmu)")
-    p.add_argument("--topk", type=positive_int, help="references per query (default: preset)")
-    p.add_argument("--image-size", type=positive_int, help="matcher long side in px (default: preset)")
-    p.add_argument("--qt-size", type=positive_float, help="observed snap / CPA cell in px (default: preset)")
-    p.add_argument("--ransac", type=positive_float, help="PnP-RANSAC inlier threshold in px (default: preset)")
-    p.add_argument("--n-matches", type=positive_int, help="matches kept per pair (default: preset)")
-    p.add_argument("--n-features", type=positive_int, help="XFeat* features per image (default: preset)")
-    p.add_argument("--match-thr", type=unit_interval, help="TopicFM's coarse-matching threshold (default: preset)")
+    p.add_argument("--topk", type=positive_int, help="references per query (default: protocol)")
+    p.add_argument("--image-size", type=positive_int, help="matcher long side in px (default: protocol)")
+    p.add_argument("--qt-size", type=positive_float, help="observed snap / CPA cell in px (default: protocol)")
+    p.add_argument("--ransac", type=positive_float, help="PnP-RANSAC inlier threshold in px (default: protocol)")
+    p.add_argument("--n-matches", type=positive_int, help="matches kept per pair (default: protocol)")
+    p.add_argument("--n-features", type=positive_int, help="XFeat* features per image (default: protocol)")
+    p.add_argument("--match-thr", type=unit_interval, help="TopicFM's coarse-matching threshold (default: protocol)")
     for opt, (kind, metavar) in OPTIONS.items():
         helps = "; ".join(f"{n}: {d.options[opt]}" for n, d in datasets.items() if opt in d.options)
         p.add_argument("--" + opt.replace("_", "-"), type=kind, metavar=metavar, help=helps)
@@ -75,14 +75,14 @@ def run(args) -> int:
     ds = eval_dataset(args.dataset)
     args.matcher = resolve_matcher(args)
     _check_args(args, ds)
-    preset = ds.preset.replace(topk=args.topk, image_size=args.image_size, qt_size=args.qt_size, ransac=args.ransac,
+    protocol = ds.protocol.replace(topk=args.topk, image_size=args.image_size, qt_size=args.qt_size, ransac=args.ransac,
                                n_matches=args.n_matches, n_features=args.n_features, pin_below=args.pin_below,
                                match_thr=args.match_thr, subpixel=False if args.no_subpixel else None,
                                **run_switches(args))
     cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
     pin = load_pin(args.weights, args.matcher) if args.method in USES_PIN else None
-    matcher = preset.matcher(args.matcher, args.matcher_weights)
-    evset = ds.load(args.scene, preset, cache, **{o: getattr(args, o) for o in ds.options if getattr(args, o)
+    matcher = protocol.matcher(args.matcher, args.matcher_weights)
+    evset = ds.load(args.scene, protocol, cache, **{o: getattr(args, o) for o in ds.options if getattr(args, o)
                                                    is not None})
     if not evset.queries:
         raise UsageError(f"{args.scene}: the {args.dataset} scene has no queries")
@@ -96,7 +96,7 @@ def run(args) -> int:
         evset.smap = evset.smap.thinned(args.map_fraction, args.map_seed)
     thin = "" if args.map_fraction == 1.0 else f"-map{args.map_fraction:g}"
     out = Path(args.out_dir or f"outputs/{args.dataset}-{evset.scene}-{args.method}-{args.matcher}{thin}")
-    report = run_evaluation(evset, method=args.method, matcher=matcher, matcher_name=args.matcher, preset=preset,
+    report = run_evaluation(evset, method=args.method, matcher=matcher, matcher_name=args.matcher, protocol=protocol,
                             out_dir=out, pin=pin, shard=args.shard, cache_dir=cache,
                             covis_clustering=args.covis_clustering, json_path=args.json, pictures=args.pictures,
                             progress=not args.no_progress, restart=args.overwrite)

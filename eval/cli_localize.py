@@ -55,7 +55,7 @@ NONE_LOCALIZED = 3
 
 
 def run_switches(args) -> dict:
-    """The Preset fields of the switches `add_run_arguments` defines (None: the protocol's own)."""
+    """The Protocol fields of the switches `add_run_arguments` defines (None: the protocol's own)."""
     return {"second_pass": False if args.no_second_pass else None,
             "gate_inferred": False if args.no_pin_gate else None, "min_inliers": args.min_inliers}
 
@@ -79,7 +79,7 @@ def register(sub) -> None:
     from deviloc_jax.localize import LocalizeConfig
     from deviloc_jax.pnp import PnPOptions
 
-    d = LocalizeConfig()              # the pipeline's defaults, the ones `evaluate`'s presets start from
+    d = LocalizeConfig()              # the pipeline's defaults, the ones `evaluate`'s protocols start from
     p = sub.add_parser(
         "localize", help="localize query images against a map (COLMAP, kapture, NVM, ...) -> results file",
         description="For each query in an hloc query list (`name MODEL W H params`), match it to its "
@@ -118,7 +118,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from deviloc_jax.datasets.evalset import (EvalSet, Preset, check_query_images, pair_references, queries_from_pairs,
+    from deviloc_jax.datasets.evalset import (EvalSet, Protocol, check_query_images, pair_references, queries_from_pairs,
                                               read_query_list)
     from deviloc_jax.errors import UsageError
     from deviloc_jax.paths import default_cache_dir
@@ -157,11 +157,11 @@ def run(args) -> int:
     if pairs is not None and args.method != "sparse":     # sparse re-triangulates every map image
         smap = pair_references(smap, pairs, cams)
     qdir = Path(args.query_images or args.images)
-    preset = Preset(image_size=args.image_size, qt_size=args.qt_size, topk=args.topk, ransac=args.ransac,
+    protocol = Protocol(image_size=args.image_size, qt_size=args.qt_size, topk=args.topk, ransac=args.ransac,
                     conf_thr=args.conf_thr, max_obs=args.max_obs, min_obs=args.min_obs, n_matches=args.n_matches,
                     n_features=args.n_features, pin_below=args.pin_below,
                     subpixel=False if args.no_subpixel else None, **run_switches(args))
-    matcher = preset.matcher(args.matcher, args.matcher_weights)
+    matcher = protocol.matcher(args.matcher, args.matcher_weights)
     if args.method == "sparse":    # the map's poses, its points triangulated from the matcher's keypoints (cached)
         from deviloc_jax.sparse import sparse_map_like
 
@@ -172,13 +172,13 @@ def run(args) -> int:
         from deviloc_jax.retrieval import pairs_from_matcher
 
         # retrieval by dense XFeat* descriptors (sparse keypoints have none)
-        retrieval = matcher if args.matcher != "xfeat-lg" else preset.matcher("xfeat")
+        retrieval = matcher if args.matcher != "xfeat-lg" else protocol.matcher("xfeat")
         pairs = pairs_from_matcher(retrieval, {n: qdir / n for n in cams},
                                    {n: smap.image_path(n) for n in smap.names}, args.topk)
     evset = EvalSet("localize", m.name, smap, queries_from_pairs(cams, pairs, qdir))
     out = Path(args.out)
     before = out.stat().st_mtime_ns if out.is_file() else None     # a results file of an earlier run
-    run_evaluation(evset, method=args.method, matcher=matcher, matcher_name=args.matcher, preset=preset,
+    run_evaluation(evset, method=args.method, matcher=matcher, matcher_name=args.matcher, protocol=protocol,
                    out_dir=out.with_name(out.stem + "_logs"), pin=pin, shard=args.shard,
                    cache_dir=cache, covis_clustering=args.covis_clustering, pictures=args.pictures, progress=not args.no_progress,
                    restart=args.overwrite, results_path=out, pictures_dir=out.with_name(out.stem + "_pictures"))

@@ -79,7 +79,7 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, *, seed: int = 0, n_mapping: int
              hw: tuple[int, int] = (480, 640), topk: int = 3, methods=METHODS, pictures: int = 2,
              progress: bool = True) -> dict[str, dict]:
     """Runs the demo. Returns {method: metrics report} for the methods that completed."""
-    from deviloc_jax.datasets.evalset import Preset
+    from deviloc_jax.datasets.evalset import Protocol
     from deviloc_jax.datasets.synthetic_eval import load_eval
     from deviloc_jax.eval.runner import run_evaluation
     from deviloc_jax.metrics import format_table
@@ -92,11 +92,11 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, *, seed: int = 0, n_mapping: int
     except OSError as e:
         _fail("creating the output folder", e)
         return {}
-    preset = Preset(image_size=max(hw), qt_size=2, topk=topk, ransac=8.0, min_obs=10)
+    protocol = Protocol(image_size=max(hw), qt_size=2, topk=topk, ransac=8.0, min_obs=10)
 
     print("[demo] loading XFeat* (weights are fetched and converted on first use)", flush=True)
     try:
-        matcher = preset.matcher("xfeat")
+        matcher = protocol.matcher("xfeat")
     except Exception as e:  # no network, no disk, ...
         _fail("loading XFeat* weights", e)
         return {}
@@ -121,7 +121,7 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, *, seed: int = 0, n_mapping: int
     for method in methods:
         print(f"[demo] localizing {len(evset.queries)} queries with {method}", flush=True)
         try:
-            rep = run_evaluation(evset, method=method, matcher=matcher, matcher_name="xfeat", preset=preset,
+            rep = run_evaluation(evset, method=method, matcher=matcher, matcher_name="xfeat", protocol=protocol,
                                  out_dir=out / method, pin=pin if method != "baseline" else None,
                                  cache_dir=out / method / "cache",  # own matches: fair timings
                                  pictures=pictures, progress=progress,

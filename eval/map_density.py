@@ -33,9 +33,9 @@ def register(sub) -> None:
     p.add_argument("--fractions", type=_fractions, default=[1.0, 0.3, 0.1, 0.03], help="comma-separated, in (0, 1]")
     p.add_argument("--map-seed", type=int, default=0)
     p.add_argument("--weights", help="PIN weights (default: the shipped PIN for the matcher)")
-    p.add_argument("--topk", type=positive_int, help="references per query (default: preset)")
+    p.add_argument("--topk", type=positive_int, help="references per query (default: protocol)")
     p.add_argument("--n-features", type=positive_int,
-                   help="XFeat* features (sparse: XFeat keypoints) per image (default: preset)")
+                   help="XFeat* features (sparse: XFeat keypoints) per image (default: protocol)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--cache-dir", help="maps/matches cache (default $DEVILOC_CACHE or ~/.cache/deviloc_jax)")
     p.add_argument("--no-progress", action="store_true")
@@ -60,16 +60,16 @@ def run(args) -> int:
         if not Path(s).is_dir():
             raise UsageError(f"--scene {s}: not a folder")
     ds = eval_dataset(args.dataset)
-    preset = ds.preset.replace(topk=args.topk, n_features=args.n_features)
+    protocol = ds.protocol.replace(topk=args.topk, n_features=args.n_features)
     cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
     pin = load_pin(args.weights) if any(m in USES_PIN for m in methods) else None
-    matchers = {"xfeat": preset.matcher("xfeat")}
+    matchers = {"xfeat": protocol.matcher("xfeat")}
     if "sparse" in methods:         # hloc's pipeline: its own matcher and map (`sparse.build_sparse_map`)
-        matchers["xfeat-lg"] = preset.matcher("xfeat-lg")
+        matchers["xfeat-lg"] = protocol.matcher("xfeat-lg")
     out = Path(args.out)
     rows = []
     for scene in args.scene:
-        full = ds.load(scene, preset, cache)
+        full = ds.load(scene, protocol, cache)
         maps = {"xfeat": full.smap}
         if "sparse" in methods:
             from deviloc_jax.sparse import sparse_map_like
@@ -80,7 +80,7 @@ def run(args) -> int:
                 name = "xfeat-lg" if m == "sparse" else "xfeat"
                 smap = maps[name].thinned(f, args.map_seed) if f < 1 else maps[name]
                 evset = type(full)(full.dataset, full.scene, smap, full.queries, full.gt, full.result_names)
-                rep = run_evaluation(evset, method=m, matcher=matchers[name], matcher_name=name, preset=preset,
+                rep = run_evaluation(evset, method=m, matcher=matchers[name], matcher_name=name, protocol=protocol,
                                      out_dir=out / full.scene / f"{m}-{f:g}", pin=pin if m in USES_PIN else None,
                                      cache_dir=cache, progress=not args.no_progress, restart=True)
                 rows.append({"scene": full.scene, "method": m, "fraction": f, "points": len(smap.points3d),

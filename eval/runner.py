@@ -1,9 +1,9 @@
-"""Runs a localization evaluation: matcher + PIN weights + dataset preset -> results file,
+"""Runs a localization evaluation: matcher + PIN weights + dataset protocol -> results file,
 metrics JSON, table, pictures, and the lifting errors under the true pose.
 
     ds = eval_dataset("strecha")
-    report = run_evaluation(ds.load(scene_dir, ds.preset, cache), method="deviloc", matcher=matcher,
-                            matcher_name="xfeat", preset=ds.preset, out_dir=...)
+    report = run_evaluation(ds.load(scene_dir, ds.protocol, cache), method="deviloc", matcher=matcher,
+                            matcher_name="xfeat", protocol=ds.protocol, out_dir=...)
 """
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deviloc_jax.datasets.evalset import Preset
+from deviloc_jax.datasets.evalset import Protocol
 from deviloc_jax.atomic import atomic_savez
 from deviloc_jax.localize import Localizer, SecondPass, localize_and_merge, uncertain_names
 from deviloc_jax.metrics import (build_report, evaluate, format_lifting, format_table, lifting_report,
@@ -22,22 +22,22 @@ def _diag_name(query: str) -> str:
     return query.replace("/", "__") + ".npz"
 
 
-def second_pass(smap, preset: Preset, cache_dir, progress: bool = True) -> SecondPass:
+def second_pass(smap, protocol: Protocol, cache_dir, progress: bool = True) -> SecondPass:
     """The second pass of "deviloc": XFeat + LighterGlue at the protocol's image size and features, on the
     map of the same images and poses triangulated from its keypoints (`sparse.sparse_map_like`, cached:
     the one `--method sparse` uses), made on first use."""
     def make():
         from deviloc_jax.sparse import sparse_map_like
 
-        lg = preset.matcher("xfeat-lg")
+        lg = protocol.matcher("xfeat-lg")
         print("second pass: the sparse map (XFeat + LighterGlue on the map's pairs, cached)")
-        return Localizer(sparse_map_like(smap, lg, cache_dir, progress=progress), lg, preset.localize_config("sparse"),
+        return Localizer(sparse_map_like(smap, lg, cache_dir, progress=progress), lg, protocol.localize_config("sparse"),
                          cache_dir=cache_dir)
 
-    return SecondPass(f"xfeat-lg {preset.image_size} {preset.n_features} {preset.n_matches}", make)
+    return SecondPass(f"xfeat-lg {protocol.image_size} {protocol.n_features} {protocol.n_matches}", make)
 
 
-def run_evaluation(evset, *, method: str, matcher, matcher_name: str, preset: Preset, out_dir,
+def run_evaluation(evset, *, method: str, matcher, matcher_name: str, protocol: Protocol, out_dir,
                    pin=None, shard=(1, 1), cache_dir=None, covis_clustering: bool = False,
                    json_path=None, pictures: int = 0, progress: bool = True, restart: bool = False,
                    results_path=None, pictures_dir=None) -> dict | None:
@@ -55,8 +55,8 @@ def run_evaluation(evset, *, method: str, matcher, matcher_name: str, preset: Pr
     results_path = Path(results_path) if results_path else out / "results.txt"
     pictures_dir = Path(pictures_dir) if pictures_dir else out / "pictures"
     params, pin_cfg = pin if pin is not None else (None, None)
-    cfg = preset.localize_config(method, covis_clustering)
-    second = (second_pass(evset.smap, preset, cache_dir, progress)
+    cfg = protocol.localize_config(method, covis_clustering)
+    second = (second_pass(evset.smap, protocol, cache_dir, progress)
               if cfg.method == "deviloc" and cfg.second_pass else None)
     loc = Localizer(evset.smap, matcher, cfg, params, pin_cfg, cache_dir=cache_dir, second=second)
     by_name = {q.name: q for q in evset.queries}

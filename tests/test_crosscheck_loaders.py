@@ -87,8 +87,8 @@ def test_loaders_match_the_original(datasets, cache):
         assert QUANTITIES | {"query image pixels", "reference image pixels"} <= original, layout
         assert any(c.quantity.startswith("selection above max_obs") for c in checks), layout
         assert all(c.passed for c in checks), [c for c in checks if not c.passed]
-    presets = results["presets vs original"]
-    assert len(presets) == 3 * len(LAYOUTS) and all(c.passed for c in presets), [c for c in presets if not c.passed]
+    protocols = results["presets vs original"]
+    assert len(protocols) == 3 * len(LAYOUTS) and all(c.passed for c in protocols), [c for c in protocols if not c.passed]
 
 
 @pytest.mark.skipif(not os.environ.get("DEVILOC_UPSTREAM"), reason="set DEVILOC_UPSTREAM to a DeViLoc checkout "
@@ -102,8 +102,8 @@ def test_a_preset_off_the_original_config_fails(monkeypatch):
 
     pytest.importorskip("torch")
     loaders.import_upstream_datasets(os.environ["DEVILOC_UPSTREAM"], os.environ.get("DEVILOC_TOPICFM"))
-    monkeypatch.setattr(aachen, "EVAL", dataclasses.replace(aachen.EVAL, preset=aachen.EVAL.preset.replace(qt_size=4)))
-    monkeypatch.setattr(cmu, "EVAL", dataclasses.replace(cmu.EVAL, preset=cmu.EVAL.preset.replace(ransac=20.0)))
-    bad = [c for c in loaders.preset_checks(os.environ["DEVILOC_UPSTREAM"]) if not c.passed]
+    monkeypatch.setattr(aachen, "EVAL", dataclasses.replace(aachen.EVAL, protocol=aachen.EVAL.protocol.replace(qt_size=4)))
+    monkeypatch.setattr(cmu, "EVAL", dataclasses.replace(cmu.EVAL, protocol=cmu.EVAL.protocol.replace(ransac=20.0)))
+    bad = [c for c in loaders.protocol_checks(os.environ["DEVILOC_UPSTREAM"]) if not c.passed]
     assert [(c.fixture, c.note) for c in bad] == [("presets vs original aachen", "qt_size 4 != 3"),
                                                   ("presets vs original cmu", "ransac 20.0 != 15")]

@@ -238,8 +238,8 @@ def test_posed_dataset_splits_any_layout_like_strecha(datasets, monkeypatch):
     monkeypatch.setattr(sfm, "build_sift_map", stub)
     assert "posed" in EVAL_DATASETS
     ds = eval_dataset("posed")
-    ev = ds.load(datasets / "strecha" / "fountain-P11", ds.preset, None)
+    ev = ds.load(datasets / "strecha" / "fountain-P11", ds.protocol, None)
     assert ev.dataset == "posed" and ev.smap.names == [f"{i:04d}.jpg" for i in range(0, 11, 2)]
     assert [q.name for q in ev.queries] == [f"{i:04d}.jpg" for i in range(1, 11, 2)]
     q3 = next(q for q in ev.queries if q.name == "0003.jpg")
-    assert set(q3.refs[:2]) == {"0002.jpg", "0004.jpg"} and len(q3.refs) == ds.preset.topk
+    assert set(q3.refs[:2]) == {"0002.jpg", "0004.jpg"} and len(q3.refs) == ds.protocol.topk

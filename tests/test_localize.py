@@ -262,11 +262,11 @@ def test_covisibility_clustering_keeps_best_cluster(world):
 def test_run_evaluation_writes_results_metrics_pictures(world, tmp_path):
     from deviloc_jax.datasets.evalset import EvalSet
     from deviloc_jax.metrics import read_report, read_results
-    from deviloc_jax.datasets.evalset import Preset
+    from deviloc_jax.datasets.evalset import Protocol
     from deviloc_jax.eval.runner import run_evaluation
 
     ev = EvalSet("synthetic", "toy", world.smap, world.queries(), {n: world.poses[n] for n in ("q0.png", "q1.png")})
-    preset = Preset(image_size=None, qt_size=0.5, topk=3, ransac=2.0, min_obs=10, max_obs=300, n_matches=N_MATCHES,
+    protocol = Protocol(image_size=None, qt_size=0.5, topk=3, ransac=2.0, min_obs=10, max_obs=300, n_matches=N_MATCHES,
                     subpixel=False)       # 4x4 stand-in images: no patches to refine
     m = ExactMatcher(world)
     import deviloc_jax.eval.runner as runner
@@ -276,7 +276,7 @@ def test_run_evaluation_writes_results_metrics_pictures(world, tmp_path):
     try:
         with pytest.MonkeyPatch.context() as mp:
             mp.setattr("deviloc_jax.images.read_rgb", lambda p: np.zeros((240, 320, 3), np.uint8))
-            rep = run_evaluation(ev, method="baseline", matcher=m, matcher_name="exact", preset=preset,
+            rep = run_evaluation(ev, method="baseline", matcher=m, matcher_name="exact", protocol=protocol,
                                  out_dir=tmp_path, pictures=1, progress=False)
     finally:
         runner.Localizer = orig
@@ -395,18 +395,18 @@ class FailingMatcher(ExactMatcher):
 
 
 def test_one_failing_query_is_recorded_and_the_run_goes_on(world, tmp_path, capsys):
-    from deviloc_jax.datasets.evalset import EvalSet, Preset
+    from deviloc_jax.datasets.evalset import EvalSet, Protocol
     from deviloc_jax.eval.runner import run_evaluation
     import deviloc_jax.eval.runner as runner
 
     ev = EvalSet("synthetic", "toy", world.smap, world.queries(), {n: world.poses[n] for n in ("q0.png", "q1.png")})
-    preset = Preset(image_size=None, qt_size=0.5, topk=3, ransac=2.0, min_obs=10, max_obs=300, n_matches=N_MATCHES,
+    protocol = Protocol(image_size=None, qt_size=0.5, topk=3, ransac=2.0, min_obs=10, max_obs=300, n_matches=N_MATCHES,
                     subpixel=False)       # 4x4 stand-in images: no patches to refine
     orig = runner.Localizer
     runner.Localizer = lambda *a, **k: orig(*a, **k, read_image=world.read_image)
     try:
         rep = run_evaluation(ev, method="triangulation", matcher=FailingMatcher(world, "q0.png"),
-                             matcher_name="exact", preset=preset, out_dir=tmp_path, pictures=0, progress=False)
+                             matcher_name="exact", protocol=protocol, out_dir=tmp_path, pictures=0, progress=False)
     finally:
         runner.Localizer = orig
     out = capsys.readouterr().out

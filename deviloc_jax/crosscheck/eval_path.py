@@ -34,7 +34,7 @@ import numpy as np
 from .compare import Check, compare
 from .mini_scenes import MiniScene, build
 
-# configs/cambridge.yml's matches per pair, which the project's preset does not have
+# configs/cambridge.yml's matches per pair, which the project's protocol does not have
 N_MATCHES = 5000
 # TopicFM's coarse threshold on both sides: with seeded random weights the dual-softmax
 # confidence is ~1 / (cells of one image x cells of the other), 2e-8 at 864 px: cambridge.yml's
@@ -188,10 +188,10 @@ def project_outputs(scene: MiniScene, ckpt, cache_dir, out_dir: Path,
     from deviloc_jax.weights import load_pin
 
     ds = eval_dataset(scene.dataset)
-    preset = ds.preset.replace(n_matches=N_MATCHES, match_thr=match_thr, subpixel=False)
-    matcher = preset.matcher("topicfm", str(ckpt))
-    evset = ds.load(scene.scene, preset, cache_dir, **scene.options)
-    loc = Localizer(evset.smap, matcher, preset.localize_config("pin-cpa"), *load_pin(str(ckpt), "topicfm"),
+    protocol = ds.protocol.replace(n_matches=N_MATCHES, match_thr=match_thr, subpixel=False)
+    matcher = protocol.matcher("topicfm", str(ckpt))
+    evset = ds.load(scene.scene, protocol, cache_dir, **scene.options)
+    loc = Localizer(evset.smap, matcher, protocol.localize_config("pin-cpa"), *load_pin(str(ckpt), "topicfm"),
                     cache_dir=cache_dir)
     out = {}
     for q in evset.queries:
@@ -273,7 +273,7 @@ def run_eval_path(datasets, cache_dir, upstream_dir, ckpt, work: Path | None = N
 
     scene = build("cambridge", datasets, cache_dir)
     work = Path(work or Path(cache_dir) / "crosscheck" / "eval_path")
-    qt = eval_dataset("cambridge").preset.qt_size
+    qt = eval_dataset("cambridge").protocol.qt_size
     mapped = original_outputs(upstream_dir, ckpt, scene, work / "original", mapped=True, topicfm_dir=topicfm_dir)
     as_is = original_outputs(upstream_dir, ckpt, build("cambridge", datasets, cache_dir), work / "original",
                              mapped=False, topicfm_dir=topicfm_dir)

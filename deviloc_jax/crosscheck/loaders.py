@@ -5,7 +5,7 @@ configs/*.yml).
 
 Compared per query (`Loaded`): the name; the camera PnP gets (model, size, parameters), its K
 and distortion as PIN gets them; the matcher's input image (TopicFM's: grey, long side at the
-preset size, sides floored to multiples of 16; shape, pixels and scale); the references kept
+protocol size, sides floored to multiples of 16; shape, pixels and scale); the references kept
 (the pairs file's order, those observing more than n_pts[0] points, the first top-k); per
 reference its K, distortion, pose, image as the matcher gets it, and the observed 2D/3D points
 after selection (count, order, values).
@@ -81,21 +81,21 @@ def _K_dist(cam: Camera) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ------------------------------------------------------------------ the three sides
-def preset_of(scene: MiniScene, max_obs: int | None = None):
-    """The project's preset of the scene's dataset (max_obs: override, to exercise selection)."""
+def protocol_of(scene: MiniScene, max_obs: int | None = None):
+    """The project's protocol of the scene's dataset (max_obs: override, to exercise selection)."""
     from deviloc_jax.datasets.evalset import eval_dataset
 
-    return eval_dataset(scene.dataset).preset.replace(max_obs=max_obs)
+    return eval_dataset(scene.dataset).protocol.replace(max_obs=max_obs)
 
 
 def truth_records(scene: MiniScene, max_obs: int | None = None) -> dict[str, Loaded]:
-    """What the files hold (`MiniScene.queries` / `.refs`), references cut to the preset's top-k."""
-    preset = preset_of(scene, max_obs)
+    """What the files hold (`MiniScene.queries` / `.refs`), references cut to the protocol's top-k."""
+    protocol = protocol_of(scene, max_obs)
     out = {}
     for q in scene.queries.values():
         K, dist = _K_dist(q.camera)
-        rec = Loaded(q.name, q.camera, K, dist, None, None, [scene.refs[r].image.resolve() for r in q.refs[:preset.topk]])
-        for r in q.refs[:preset.topk]:
+        rec = Loaded(q.name, q.camera, K, dist, None, None, [scene.refs[r].image.resolve() for r in q.refs[:protocol.topk]])
+        for r in q.refs[:protocol.topk]:
             t = scene.refs[r]
             K, dist = _K_dist(t.camera)
             rec.ref_K.append(K)
@@ -118,16 +118,16 @@ def project_records(scene: MiniScene, cache_dir, max_obs: int | None = None,
     from deviloc_jax.models.topicfm import TopicFMMatcher, preprocess
 
     ds = eval_dataset(scene.dataset)
-    preset = preset_of(scene, max_obs)
-    evset = ds.load(scene.scene, preset, cache_dir, **scene.options)
+    protocol = protocol_of(scene, max_obs)
+    evset = ds.load(scene.scene, protocol, cache_dir, **scene.options)
     no_matcher = types.SimpleNamespace(name="none", dim_feat=0, n_matches=0, config=None, weights_digest="")
-    loc = Localizer(evset.smap, no_matcher, preset.localize_config("baseline"))
+    loc = Localizer(evset.smap, no_matcher, protocol.localize_config("baseline"))
     read = TopicFMMatcher.read_image
     out = {}
     for q in evset.queries:
         refs, _ = loc.usable_refs(q)
         K, dist = _K_dist(q.camera)
-        img, scale = preprocess(read(q.image_path), preset.image_size) if images else (None, None)
+        img, scale = preprocess(read(q.image_path), protocol.image_size) if images else (None, None)
         rec = Loaded(q.name, q.camera, K, dist, None if img is None else img[..., 0], scale,
                      [evset.smap.image_path(r).resolve() for r in refs])
         P = loc.obs_size(refs) if refs else 0
@@ -140,7 +140,7 @@ def project_records(scene: MiniScene, cache_dir, max_obs: int | None = None,
             rec.obs_xy.append(obs.xy[obs.valid].astype(np.float64) + 0.5)      # to COLMAP's convention
             rec.obs_xyz.append(obs.xyz[obs.valid])
             if images:
-                g, s = preprocess(read(evset.smap.image_path(r)), preset.image_size)
+                g, s = preprocess(read(evset.smap.image_path(r)), protocol.image_size)
                 rec.ref_images.append((g[..., 0], s))
             else:
                 rec.ref_images.append(None)
@@ -329,11 +329,11 @@ UPSTREAM_CONFIG = {"cambridge": "cambridge", "7scenes": "se7scenes", "aachen": "
                    "cmu": "cmu"}
 
 
-def preset_checks(upstream_dir) -> list[Check]:
-    """Each layout's preset against the original's config as its evaluate.py assembles it
+def protocol_checks(upstream_dir) -> list[Check]:
+    """Each layout's protocol against the original's config as its evaluate.py assembles it
     (get_cfg_defaults, then configs/NAME.yml): top-k, image size, n_pts, qt_size, conf_thr,
     ransac_thr, TopicFM's coarse threshold, and UPSTREAM_TEST (what the dataset classes are given
-    here) against the file. Exact. n_matches is the XFeat*-sized preset's (2048) where the file
+    here) against the file. Exact. n_matches is the XFeat*-sized protocol's (2048) where the file
     asks TopicFM for 5000: reported, not failed (`evaluate --matcher topicfm --n-matches 5000`)."""
     from yacs.config import CfgNode
 
@@ -350,7 +350,7 @@ def preset_checks(upstream_dir) -> list[Check]:
         # configs/cmu.yml spells its dataset section `ddataset` (the original's evaluate.py would
         # not find its test settings): read as meant
         data = cfg.dataset if "test" in cfg.dataset else cfg.get("ddataset", cfg.dataset)
-        test, model, pre = data.test, cfg.model, eval_dataset(layout).preset
+        test, model, pre = data.test, cfg.model, eval_dataset(layout).protocol
         want = {"topk": test.topk_retrieval, "image_size": test.img_size, "min_obs": test.n_pts[0],
                 "max_obs": test.n_pts[1], "qt_size": model.qt_size, "conf_thr": model.conf_thr,
                 "ransac": cfg.trainer.ransac_thr, "match_thr": model.matcher.topicfm.match_coarse.thr}
@@ -360,14 +360,14 @@ def preset_checks(upstream_dir) -> list[Check]:
         c = _same(got, want, "" if got == want else
                   "; ".join(f"{k} {got[k]} != {want[k]}" for k in want if got[k] != want[k]))
         checks.append(dataclasses.replace(c, fixture=f"presets vs original {layout}",
-                                          quantity=f"preset = configs/{name}.yml"))
+                                          quantity=f"protocol = configs/{name}.yml"))
         ours = {"topk_retrieval": test.topk_retrieval, "img_size": test.img_size, "n_pts": tuple(test.n_pts)}
         c = _same(UPSTREAM_TEST[layout], ours)
         checks.append(dataclasses.replace(c, fixture=f"presets vs original {layout}",
                                           quantity="UPSTREAM_TEST = the file"))
         n, ours = model.matcher.n_matches, pre.n_matches or 2048       # 2048: both matchers' config default
         checks.append(Check(f"presets vs original {layout}", "n_matches (reported)", abs(ours - n), 0.0,
-                            0, 0, True, f"preset {ours}, TopicFM in the original {n}"))
+                            0, 0, True, f"protocol {ours}, TopicFM in the original {n}"))
     return checks
 
 
@@ -375,7 +375,7 @@ def preset_checks(upstream_dir) -> list[Check]:
 def run_loaders(datasets, cache_dir, upstream_dir=None, topicfm_dir=None, layouts=LAYOUTS,
                 selection_max_obs: int = 40) -> dict[str, list[Check]]:
     """Builds each mini scene anew and checks the project's loader against the files and (with
-    upstream_dir) against the original's class, at the preset's max_obs and again at
+    upstream_dir) against the original's class, at the protocol's max_obs and again at
     selection_max_obs (below every reference's count: the subsampling path). Returns
     {"loaders LAYOUT": checks}."""
     classes = import_upstream_datasets(upstream_dir, topicfm_dir) if upstream_dir else None
@@ -392,6 +392,6 @@ def run_loaders(datasets, cache_dir, upstream_dir=None, topicfm_dir=None, layout
             checks += selection_checks(fx + " vs original", low_g, low_u, got, selection_max_obs)
         results[fx] = checks
     if classes is not None:
-        results["presets vs original"] = preset_checks(upstream_dir)
+        results["presets vs original"] = protocol_checks(upstream_dir)
     return results
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from ..errors import MapError
 from ..maps import SceneMap
-from .evalset import EvalDataset, Preset
+from .evalset import EvalDataset, Protocol
 
 QUERY_LISTS = ("queries/day_time_queries_with_intrinsics.txt", "queries/night_time_queries_with_intrinsics.txt")
 
@@ -42,12 +42,12 @@ def load_eval(root, sfm_dir=None, pairs=None, query_lists=None, cache_dir=None):
     return EvalSet("aachen", root.name, smap, queries, {}, {n: Path(n).name for n in cams})
 
 
-def _load(scene, preset, cache_dir, sfm=None, pairs=None):
+def _load(scene, protocol, cache_dir, sfm=None, pairs=None):
     return load_eval(scene, sfm_dir=sfm, pairs=pairs, cache_dir=cache_dir)
 
 
 EVAL = EvalDataset(
-    "aachen", Preset(image_size=864, qt_size=3, topk=50, ransac=15.0, conf_thr=0.5, max_obs=8000,
+    "aachen", Protocol(image_size=864, qt_size=3, topk=50, ransac=15.0, conf_thr=0.5, max_obs=8000,
                      match_thr=0.25), _load,
     options={"sfm": "the 3D model (default ROOT/3D-models/aachen_v_1_0)",
              "pairs": "hloc pairs file (default ROOT/pairs/pairs-query-netvlad50.txt)"},

@@ -13,7 +13,7 @@ from ..cameras import qvec_to_rotmat
 from ..errors import MapError
 from ..images import image_size
 from ..maps import SceneMap
-from .evalset import EvalDataset, Preset
+from .evalset import EvalDataset, Protocol
 
 
 def read_dataset_file(path) -> dict[str, np.ndarray]:
@@ -82,12 +82,12 @@ def load_eval(scene_dir, sfm_dir, pairs=None, topk: int = 20, query_model_dir=No
     return EvalSet("cambridge", scene.name, smap, queries, test)
 
 
-def _load(scene, preset, cache_dir, sfm=None, pairs=None, query_model=None):
-    return load_eval(scene, sfm, pairs=pairs, topk=preset.topk, query_model_dir=query_model)
+def _load(scene, protocol, cache_dir, sfm=None, pairs=None, query_model=None):
+    return load_eval(scene, sfm, pairs=pairs, topk=protocol.topk, query_model_dir=query_model)
 
 
 EVAL = EvalDataset(
-    "cambridge", Preset(image_size=864, qt_size=4, topk=20, ransac=20.0, max_obs=10000, match_thr=0.25), _load,
+    "cambridge", Protocol(image_size=864, qt_size=4, topk=20, ransac=20.0, max_obs=10000, match_thr=0.25), _load,
     options={"sfm": "the scene's model_train", "pairs": "hloc pairs file (default: pose-based)",
              "query_model": "a model holding the test images (empty_all), for their intrinsics"},
     required=("sfm",), about="one Cambridge Landmarks scene (hloc layout)")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from ..errors import MapError
 from ..maps import SceneMap
-from .evalset import EvalDataset, Preset
+from .evalset import EvalDataset, Protocol
 
 
 def load_eval(root, slice_id: int, pair_type: str = "cosplace10"):
@@ -38,10 +38,10 @@ def load_eval(root, slice_id: int, pair_type: str = "cosplace10"):
     return EvalSet("cmu", sdir.name, smap, queries, {}, {q.name: Path(q.name).name for q in queries})
 
 
-def _load(scene, preset, cache_dir, slice=None):
+def _load(scene, protocol, cache_dir, slice=None):
     return load_eval(scene, slice)
 
 
-EVAL = EvalDataset("cmu", Preset(image_size=864, qt_size=4, topk=10, ransac=15.0, max_obs=10000, match_thr=0.25), _load,
+EVAL = EvalDataset("cmu", Protocol(image_size=864, qt_size=4, topk=10, ransac=15.0, max_obs=10000, match_thr=0.25), _load,
                    options={"slice": "the slice number"}, required=("slice",),
                    about="Extended CMU-Seasons, one slice (no ground truth: submit the results file)")

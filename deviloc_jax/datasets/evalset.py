@@ -1,9 +1,9 @@
 """Localization benchmarks: what every dataset loader returns (`EvalSet` of `Query`s), the
-evaluation preset of each dataset, the registry of datasets `deviloc-jax evaluate` knows,
+evaluation protocol of each dataset, the registry of datasets `deviloc-jax evaluate` knows,
 and the hloc-layout text formats they share (query lists with intrinsics, image lists).
 
-    ds = eval_dataset("strecha")                  # its module's EVAL: preset, loader, options
-    evset = ds.load(scene_dir, ds.preset, cache_dir)
+    ds = eval_dataset("strecha")                  # its module's EVAL: protocol, loader, options
+    evset = ds.load(scene_dir, ds.protocol, cache_dir)
 """
 from __future__ import annotations
 
@@ -22,11 +22,11 @@ from ..query import Query
 
 
 @dataclass(frozen=True)
-class Preset:
+class Protocol:
     """A dataset's evaluation protocol (the paper's supplementary and the upstream configs): the
     settings it fixes, None for the pipeline's own default (each setting has one default, where
     it is used: `localize.LocalizeConfig`, `pnp.PnPOptions`, the matcher's config). `localize`
-    runs on `Preset()`, the defaults.
+    runs on `Protocol()`, the defaults.
 
     image_size: long side the matcher works at (matcher's config). qt_size: observed-assignment
     radius / CPA cell (px). topk: references per query. ransac: PnP-RANSAC inlier threshold (px).
@@ -58,8 +58,8 @@ class Preset:
     gate_inferred: bool | None = None
     min_inliers: int | None = None
 
-    def replace(self, **overrides) -> "Preset":
-        """The preset with the non-None overrides applied."""
+    def replace(self, **overrides) -> "Protocol":
+        """The protocol with the non-None overrides applied."""
         return dataclasses.replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
     def localize_config(self, method: str, covis_clustering: bool = False):
@@ -91,13 +91,13 @@ class Preset:
 class EvalDataset:
     """A benchmark `deviloc-jax evaluate` knows (each dataset module defines one as EVAL).
 
-    name; preset: its Preset; load(scene, preset, cache_dir, **options) -> EvalSet;
+    name; protocol: its Protocol; load(scene, protocol, cache_dir, **options) -> EvalSet;
     options: {option: help} of the command-line options it takes (sfm, pairs, query_model,
     slice); required: the options it cannot do without; about: one line for --help.
     """
 
     name: str
-    preset: Preset
+    protocol: Protocol
     load: Callable[..., "EvalSet"]
     options: dict[str, str] = field(default_factory=dict)
     required: tuple[str, ...] = ()

@@ -10,7 +10,7 @@ posed image set (docs/results.md, "Hard queries").
                       "relit": true (query images are CASE/images/NAME, relit), "seed": int}
     CASE/images/     the relit query images ("relit" cases only)
 
-`evaluate hard --scene CASE` localizes its queries under the Strecha protocol and preset: a SIFT map
+`evaluate hard --scene CASE` localizes its queries under the Strecha protocol: a SIFT map
 triangulated with the known poses of the case's map images, the pose-nearest references
 (optical axes within 60 deg) after the withheld ones, ground truth from the source.
 """
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import MapError
-from .evalset import EvalDataset, EvalSet, Preset
+from .evalset import EvalDataset, EvalSet, Protocol
 
 KINDS = ("light", "extrapolated", "wide", "poor-map")
 
@@ -88,11 +88,11 @@ def load_case(case_dir, topk: int = 5, cache_dir=None) -> EvalSet:
     return EvalSet("hard", case_dir.name, smap, queries, gt)
 
 
-def _load(scene, preset, cache_dir):
-    return load_case(scene, topk=preset.topk, cache_dir=cache_dir)
+def _load(scene, protocol, cache_dir):
+    return load_case(scene, topk=protocol.topk, cache_dir=cache_dir)
 
 
 EVAL = EvalDataset(
-    "hard", Preset(image_size=1536, qt_size=4, topk=5, ransac=12.0, min_obs=10, n_matches=8192, n_features=8000),
+    "hard", Protocol(image_size=1536, qt_size=4, topk=5, ransac=12.0, min_obs=10, n_matches=8192, n_features=8000),
     _load, about="a case of the project's hard-query set (`deviloc-jax hard-set`) under the Strecha protocol and "
-                 "preset")
+                 "protocol")

@@ -29,7 +29,7 @@ import numpy as np
 from ..cameras import Camera, check_pose
 from ..errors import MapError
 from . import PosedImages
-from .evalset import EvalDataset, Preset
+from .evalset import EvalDataset, Protocol
 
 
 def _read_matrix_lines(path: Path, width: int) -> np.ndarray:
@@ -211,13 +211,13 @@ def read_posed(path, layout: str | None = None, image_dir=None) -> PosedImages:
     return readers[layout](path)
 
 
-def _load(scene, preset, cache_dir):
+def _load(scene, protocol, cache_dir):
     from .strecha import posed_eval
 
-    return posed_eval(read_posed(scene), "posed", Path(scene).name, preset.topk, cache_dir)
+    return posed_eval(read_posed(scene), "posed", Path(scene).name, protocol.topk, cache_dir)
 
 
 EVAL = EvalDataset(
-    "posed", Preset(image_size=1536, qt_size=4, topk=5, ransac=12.0, min_obs=10, n_matches=8192, n_features=8000),
-    _load, about="any posed image set (the layouts of datasets/posed.py) under the Strecha protocol and preset: "
+    "posed", Protocol(image_size=1536, qt_size=4, topk=5, ransac=12.0, min_obs=10, n_matches=8192, n_features=8000),
+    _load, about="any posed image set (the layouts of datasets/posed.py) under the Strecha protocol: "
                  "even-numbered images map, odd-numbered ones query")

@@ -21,7 +21,7 @@ import numpy as np
 from ..cameras import Camera
 from ..errors import MapError
 from ..maps import SceneMap
-from .evalset import EvalDataset, Preset
+from .evalset import EvalDataset, Protocol
 
 SIZE = (1024, 1024)
 
@@ -97,11 +97,11 @@ def load_eval(root, pairs=None, locations=None):
                    {q.name: "/".join(q.name.split("/")[-2:]) for q in queries})
 
 
-def _load(scene, preset, cache_dir, pairs=None):
+def _load(scene, protocol, cache_dir, pairs=None):
     return load_eval(scene, pairs=pairs)
 
 
 EVAL = EvalDataset(
-    "robotcar", Preset(image_size=864, qt_size=4, topk=20, ransac=15.0, conf_thr=0.5, max_obs=10000,
+    "robotcar", Protocol(image_size=864, qt_size=4, topk=20, ransac=15.0, conf_thr=0.5, max_obs=10000,
                        match_thr=0.25), _load,
     options={"pairs": "hloc pairs file"}, about="RobotCar Seasons (no ground truth: submit the results file)")

@@ -14,7 +14,7 @@ import numpy as np
 from ..cameras import Camera
 from ..errors import MapError
 from . import PosedImages
-from .evalset import EvalDataset, Preset
+from .evalset import EvalDataset, Protocol
 
 COLOR_CAMERA = Camera("SIMPLE_PINHOLE", 640, 480, (525.0, 320.0, 240.0))
 DEPTH_FOCAL = 585.0
@@ -98,12 +98,12 @@ def load_eval(scene_dir, sfm_dir=None, pairs=None, topk: int = 10, cache_dir=Non
     return EvalSet("7scenes", Path(scene_dir).name, smap, queries, dict(test.poses))
 
 
-def _load(scene, preset, cache_dir, sfm=None, pairs=None):
-    return load_eval(scene, sfm_dir=sfm, pairs=pairs, topk=preset.topk, cache_dir=cache_dir)
+def _load(scene, protocol, cache_dir, sfm=None, pairs=None):
+    return load_eval(scene, sfm_dir=sfm, pairs=pairs, topk=protocol.topk, cache_dir=cache_dir)
 
 
 EVAL = EvalDataset(
-    "7scenes", Preset(image_size=640, qt_size=2, topk=10, ransac=20.0, max_obs=5000, match_thr=0.3), _load,
+    "7scenes", Protocol(image_size=640, qt_size=2, topk=10, ransac=20.0, max_obs=5000, match_thr=0.3), _load,
     options={"sfm": "hloc 7scenes_sfm_triangulated/SCENE/triangulated model (default: a SIFT map of the "
                     "training frames)", "pairs": "hloc pairs file (default: pose-based)"},
     about="one 7-Scenes scene: map from the training sequences, the test sequences are queries")

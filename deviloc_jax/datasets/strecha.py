@@ -16,7 +16,7 @@ import numpy as np
 from ..cameras import Camera, check_pose
 from ..errors import MapError
 from . import PosedImages
-from .evalset import EvalDataset, Preset
+from .evalset import EvalDataset, Protocol
 
 
 def read_camera_file(path: Path) -> tuple[Camera, np.ndarray]:
@@ -95,14 +95,14 @@ def load_eval(scene_dir, topk: int = 5, cache_dir=None, sift_options=None) -> "E
     return posed_eval(load_scene(scene_dir), "strecha", Path(scene_dir).name, topk, cache_dir, sift_options)
 
 
-def _load(scene, preset, cache_dir):
-    return load_eval(scene, topk=preset.topk, cache_dir=cache_dir)
+def _load(scene, protocol, cache_dir):
+    return load_eval(scene, topk=protocol.topk, cache_dir=cache_dir)
 
 
 # This project's protocol: full 1536x1024 images, 5 pose-closest references, a 4 px snap onto
 # the SIFT map, RANSAC 12 px; 8000 XFeat* features (4000 at this size doubles the baseline's
 # error, docs/results.md).
 EVAL = EvalDataset(
-    "strecha", Preset(image_size=1536, qt_size=4, topk=5, ransac=12.0, min_obs=10, n_matches=8192,
+    "strecha", Protocol(image_size=1536, qt_size=4, topk=5, ransac=12.0, min_obs=10, n_matches=8192,
                       n_features=8000), _load,
     about="SIFT map from the even images (ground-truth poses), odd images are queries, 5 pose-closest references")
