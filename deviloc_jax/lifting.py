@@ -177,7 +177,7 @@ class Deviloc2D3D(NamedTuple):
     views: ViewPoints
 
 
-@xla_jit(preset="attention", static_argnames=("pin_cfg", "qt_size", "conf_thr", "max_cells", "view_batching"))
+@xla_jit(options="attention", static_argnames=("pin_cfg", "qt_size", "conf_thr", "max_cells", "view_batching"))
 def infer_2d3d(pin_params, pin_cfg: PINConfig, kq, kr, kr_feats, valid, obs_pts2d, obs_pts3d, obs_feats,
                obs_valid, K, T, dist=None, *, qt_size: float, conf_thr: float | None,
                max_cells: int, view_batching: str | None = None) -> Deviloc2D3D:

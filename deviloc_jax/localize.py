@@ -175,7 +175,7 @@ def _lift_fn(pin_cfg, qt_size: float):
     from .lifting import lift_views
     from .xla_options import jit as xla_jit
 
-    return xla_jit(lambda p, *a, dist=None: lift_views(p, pin_cfg, *a, qt_size=qt_size, dist=dist), preset="attention")
+    return xla_jit(lambda p, *a, dist=None: lift_views(p, pin_cfg, *a, qt_size=qt_size, dist=dist), options="attention")
 
 
 def _add(timings: dict, stage: str, t0: float) -> None:

@@ -21,17 +21,17 @@ def make_matcher(name: str, image_size: int | None = None, n_matches: int | None
     import dataclasses
 
     if name == "xfeat":
-        from deviloc_jax.models.xfeat import PRESETS, XFeatStarMatcher
+        from deviloc_jax.models.xfeat import CONFIGS, XFeatStarMatcher
 
-        cfg = PRESETS["xfeat_star"]
+        cfg = CONFIGS["xfeat_star"]
         return XFeatStarMatcher(config=dataclasses.replace(cfg, n_matches=n_matches or cfg.n_matches,
                                                            image_size=image_size or cfg.image_size,
                                                            top_k=n_features or cfg.top_k))
     if name == "xfeat-lg":
-        from deviloc_jax.models.lighterglue import PRESETS as LG_PRESETS
+        from deviloc_jax.models.lighterglue import CONFIGS as LG_CONFIGS
         from deviloc_jax.models.lighterglue import XFeatLGMatcher
 
-        cfg = LG_PRESETS["xfeat-lg"]
+        cfg = LG_CONFIGS["xfeat-lg"]
         return XFeatLGMatcher(dataclasses.replace(cfg, n_matches=n_matches or cfg.n_matches,
                                                   image_size=image_size or cfg.image_size,
                                                   top_k=n_features or cfg.top_k), weights=weights)

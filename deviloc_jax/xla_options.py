@@ -11,9 +11,9 @@ default (`xla_cpu_experimental_ynn_fusion_type`). Measured on the 2-core benchma
                 (LayerNorm/softmax reductions and what XLA fuses with them, e.g. PIN's
                 attention blocks, run in YNNPACK; other dots in XLA's own matmul).
 
-`jit(fun, preset=..., **jit_kwargs)` is `jax.jit` with the preset's options where this jaxlib
-knows them (older ones do not: plain `jax.jit` then), on every backend (other backends
-ignore CPU options). DEVILOC_XLA_DEFAULTS=1 turns the presets off (XLA's defaults).
+`jit(fun, options=..., **jit_kwargs)` is `jax.jit` with the named compiler options where this
+jaxlib knows them (older ones do not: plain `jax.jit` then), on every backend (other backends
+ignore CPU options). DEVILOC_XLA_DEFAULTS=1 turns them off (XLA's defaults).
 Results agree with XLA's defaults to float32 rounding (~1e-5).
 """
 from __future__ import annotations
@@ -25,7 +25,8 @@ import jax
 
 YNN_FUSION = "xla_cpu_experimental_ynn_fusion_type"
 
-PRESETS: dict[str, dict[str, str]] = {
+# name -> compiler options
+COMPILER_OPTIONS: dict[str, dict[str, str]] = {
     "conv": {YNN_FUSION: ""},
     "attention": {YNN_FUSION: "LIBRARY_FUSION_TYPE_REDUCE"},
 }
@@ -40,17 +41,17 @@ def _known(option: str) -> bool:
     return True
 
 
-def _check(preset: str) -> None:
-    if preset not in PRESETS:
-        raise ValueError(f"unknown XLA options preset {preset!r}; known: {sorted(PRESETS)}")
+def _check(name: str) -> None:
+    if name not in COMPILER_OPTIONS:
+        raise ValueError(f"unknown XLA options preset {name!r}; known: {sorted(COMPILER_OPTIONS)}")
 
 
-def compiler_options(preset: str) -> dict[str, str]:
-    """The options of `preset` ("conv" or "attention") this jaxlib accepts ({} when disabled)."""
-    _check(preset)
+def compiler_options(name: str) -> dict[str, str]:
+    """The compiler options `name` ("conv" or "attention") that this jaxlib accepts ({} when disabled)."""
+    _check(name)
     if os.environ.get("DEVILOC_XLA_DEFAULTS") == "1":
         return {}
-    return {k: v for k, v in PRESETS[preset].items() if _known(k)}
+    return {k: v for k, v in COMPILER_OPTIONS[name].items() if _known(k)}
 
 
 # what a lazily jitted function forwards to its jit (everything else is an AttributeError)
@@ -58,18 +59,18 @@ _JIT_ATTRIBUTES = frozenset({"lower", "trace", "eval_shape", "clear_cache", "_ca
 
 
 class _LazyJit:
-    """jax.jit of `fun` with a preset's options, created at first use (importing a module that
+    """jax.jit of `fun` with the compiler options `options` names, created at first use (importing a module that
     wraps functions does not initialise a backend); attributes pass through to it."""
 
-    def __init__(self, fun, preset: str, jit_kwargs: dict):
-        _check(preset)
-        self._fun, self._preset, self._kwargs = fun, preset, jit_kwargs
+    def __init__(self, fun, options: str, jit_kwargs: dict):
+        _check(options)
+        self._fun, self._options, self._kwargs = fun, options, jit_kwargs
         self._jitted = self._nested = None
         functools.update_wrapper(self, fun)
 
     def _get(self):
         if self._jitted is None:
-            self._jitted = jax.jit(self._fun, compiler_options=compiler_options(self._preset) or None,
+            self._jitted = jax.jit(self._fun, compiler_options=compiler_options(self._options) or None,
                                    **self._kwargs)
         return self._jitted
 
@@ -89,9 +90,9 @@ class _LazyJit:
         return getattr(self._get(), name)
 
 
-def jit(fun=None, *, preset: str, **jit_kwargs):
-    """`jax.jit(fun, **jit_kwargs)` compiled with `compiler_options(preset)`; also a decorator
-    (`@jit(preset="attention", static_argnames=...)`)."""
+def jit(fun=None, *, options: str, **jit_kwargs):
+    """`jax.jit(fun, **jit_kwargs)` compiled with `compiler_options(options)` (a name of
+    COMPILER_OPTIONS); also a decorator (`@jit(options="attention", static_argnames=...)`)."""
     if fun is None:
-        return lambda f: _LazyJit(f, preset, jit_kwargs)
-    return _LazyJit(fun, preset, jit_kwargs)
+        return lambda f: _LazyJit(f, options, jit_kwargs)
+    return _LazyJit(fun, options, jit_kwargs)

@@ -198,7 +198,7 @@ def evaluate(strecha_dir: Path, matcher, scenes=SCENES) -> dict:
     from deviloc_jax.xla_options import jit as xla_jit
 
     star = _star_match(matcher.config.fine_conf)
-    detect = xla_jit(functools.partial(X.detect_and_compute, top_k=4096), preset="conv")  # as the matcher's CNN
+    detect = xla_jit(functools.partial(X.detect_and_compute, top_k=4096), options="conv")  # as the matcher's CNN
     sparse_mnn = jax.jit(functools.partial(X.mutual_nn, min_cossim=0.82))  # the original's match() default
     records, fit_pairs, sparse_pairs = [], [], []
     for scene_name in scenes:
@@ -289,7 +289,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args) -> int:
-    from deviloc_jax.models.xfeat import PRESETS, XFeatStarMatcher
+    from deviloc_jax.models.xfeat import CONFIGS, XFeatStarMatcher
     import dataclasses
 
     from deviloc_jax.paths import default_datasets_dir
@@ -298,7 +298,7 @@ def run(args) -> int:
     if not root.is_dir():
         print(f"Strecha folder not found: {root}", file=sys.stderr)
         return 2
-    matcher = XFeatStarMatcher(config=dataclasses.replace(PRESETS["xfeat_star_original"], image_size=args.image_size))
+    matcher = XFeatStarMatcher(config=dataclasses.replace(CONFIGS["xfeat_star_original"], image_size=args.image_size))
     res = evaluate(root, matcher, args.scenes.split(","))
     print(format_summary(res))
     if args.out:

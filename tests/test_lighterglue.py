@@ -178,7 +178,7 @@ def test_live_seeds_against_float64(datasets):
 
 @pytest.fixture(scope="module")
 def matcher(glue_params):
-    return L.XFeatLGMatcher(dataclasses.replace(L.PRESETS["xfeat-lg"], top_k=512, image_size=320),
+    return L.XFeatLGMatcher(dataclasses.replace(L.CONFIGS["xfeat-lg"], top_k=512, image_size=320),
                             glue_params=glue_params)
 
 

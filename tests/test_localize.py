@@ -374,10 +374,10 @@ def test_match_cache_keys_on_content_and_matcher_settings(world, tmp_path):
     finally:
         (world.dir / "r0.png").write_bytes(bytes([world.ids["r0.png"]]) * 16)
     assert matched(Configured(world)) == 0                                   # the original content again
-    from deviloc_jax.models.xfeat import PRESETS, XFeatStarMatcher
+    from deviloc_jax.models.xfeat import CONFIGS, XFeatStarMatcher
 
     xf = XFeatStarMatcher.__new__(XFeatStarMatcher)
-    xf.config, xf.n_matches, xf.weights_digest = PRESETS["xfeat_star"], 8192, "abc"
+    xf.config, xf.n_matches, xf.weights_digest = CONFIGS["xfeat_star"], 8192, "abc"
     assert match_cache_name(xf).startswith("xfeat-s1024-n8192-")
 
 

@@ -8,7 +8,7 @@ import pytest
 
 from deviloc_jax.crosscheck.core import check_pin
 from deviloc_jax.models.attention import attention
-from deviloc_jax.models.pin import PIN, PINConfig, init_params, pin_key_map
+from deviloc_jax.models.pin import PIN, PINConfig, init_params, key_map
 
 SMALL = PINConfig(dim_point=16, dim_model=32, nhead=2, n_propa_layers=1, n_infer_layers=1, dim_feat=8)
 SMALL_PRIOR = dataclasses.replace(SMALL, depth_prior=3)
@@ -115,13 +115,13 @@ def test_matches_pytorch_reference(reference):
 
 
 def test_key_map_covers_every_param():
-    from deviloc_jax.models.pin import param_shapes
+    from deviloc_jax.models.pin import param_template
 
     flat = {"/".join(str(k.key) for k in path) for path, _ in
-            jax.tree_util.tree_flatten_with_path(param_shapes(SMALL))[0]}
-    mapped = {"/".join(p) for p, _ in pin_key_map(SMALL).values()}
+            jax.tree_util.tree_flatten_with_path(param_template(SMALL))[0]}
+    mapped = {"/".join(p) for p, _ in key_map(SMALL).values()}
     assert mapped == flat
-    assert len(pin_key_map(PINConfig())) == 151  # the tensors of upstream Pts3DInfer
+    assert len(key_map(PINConfig())) == 151  # the tensors of upstream Pts3DInfer
 
 
 def test_padding_does_not_change_valid_outputs(small):

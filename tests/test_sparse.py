@@ -15,9 +15,9 @@ from deviloc_jax.lifting import KEYPOINT_IDENTITY_PX
 
 @pytest.fixture(scope="module")
 def matcher():
-    from deviloc_jax.models.lighterglue import PRESETS, XFeatLGMatcher
+    from deviloc_jax.models.lighterglue import CONFIGS, XFeatLGMatcher
 
-    return XFeatLGMatcher(dataclasses.replace(PRESETS["xfeat-lg"], top_k=1024, image_size=480))
+    return XFeatLGMatcher(dataclasses.replace(CONFIGS["xfeat-lg"], top_k=1024, image_size=480))
 
 
 @pytest.fixture(scope="module")

@@ -363,12 +363,12 @@ def test_config_files_and_presets(tmp_path):
 
 
 def test_shipped_pin_loads_and_fits_its_preset():
-    from deviloc_jax.models.pin import PRESETS, param_shapes
+    from deviloc_jax.models.pin import CONFIGS, param_template
     from deviloc_jax.weights import WEIGHTS_DIR, load_pin
 
     params, cfg = load_pin(matcher="xfeat")
-    assert cfg == PRESETS["xfeat-prior-conf"]
-    want = param_shapes(cfg)
+    assert cfg == CONFIGS["xfeat-prior-conf"]
+    want = param_template(cfg)
     assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(want)
     for g, w in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(want)):
         assert g.shape == w.shape and g.dtype == np.float32 and np.isfinite(g).all()

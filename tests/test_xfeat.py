@@ -28,7 +28,7 @@ def pair(reference):
 @pytest.fixture(scope="session")
 def matcher(xfeat_params):
     # 768x512 fixture images are resized to 384x256: small and exercises the size mapping
-    return X.XFeatStarMatcher(xfeat_params, config=dataclasses.replace(X.PRESETS["xfeat_star"], image_size=384),
+    return X.XFeatStarMatcher(xfeat_params, config=dataclasses.replace(X.CONFIGS["xfeat_star"], image_size=384),
                               n_matches=1024)
 
 
@@ -158,7 +158,7 @@ def test_self_match_offset_and_geometric_shift(matcher, xfeat_params, pair):
 def test_original_preset_reproduces_fixture_matches(xfeat_params, reference, pair):
     from deviloc_jax.crosscheck.xfeat import compare_sets
 
-    cfg = dataclasses.replace(X.PRESETS["xfeat_star_original"], image_size=768)  # no resize
+    cfg = dataclasses.replace(X.CONFIGS["xfeat_star_original"], image_size=768)  # no resize
     mt = X.XFeatStarMatcher(xfeat_params, config=cfg, n_matches=4000)
     m = jax.device_get(mt.match(mt.extract(pair[0]), mt.extract(pair[1])))
     d = np.load(reference / "xfeat_pair.npz")

@@ -1,4 +1,4 @@
-"""XLA:CPU option presets: they take effect, change results only by rounding, and nest."""
+"""XLA:CPU compiler options: they take effect, change results only by rounding, and nest."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,14 +19,14 @@ def args():
             jnp.asarray(rng.normal(size=(64, 32)).astype(np.float32)))
 
 
-@pytest.mark.parametrize("preset", sorted(xo.PRESETS))
+@pytest.mark.parametrize("preset", sorted(xo.COMPILER_OPTIONS))
 def test_preset_compiles_with_its_options_and_matches_plain_jit(preset, args):
-    fn = xo.jit(_layer_norm_mlp, preset=preset)
+    fn = xo.jit(_layer_norm_mlp, options=preset)
     np.testing.assert_allclose(fn(*args), jax.jit(_layer_norm_mlp)(*args), rtol=1e-5, atol=1e-5)
     if not xo._known(xo.YNN_FUSION):  # an older jaxlib: plain jax.jit
         assert xo.compiler_options(preset) == {}
         return
-    assert xo.compiler_options(preset) == xo.PRESETS[preset]
+    assert xo.compiler_options(preset) == xo.COMPILER_OPTIONS[preset]
     hlo = fn.lower(*args).compile().as_text()
     if preset == "conv":
         assert "__ynn_fusion" not in hlo        # the option reached the compiler (jaxlib 0.10's
@@ -35,14 +35,14 @@ def test_preset_compiles_with_its_options_and_matches_plain_jit(preset, args):
 
 
 def test_nested_inside_another_jit_uses_the_outer_options(args):
-    inner = xo.jit(_layer_norm_mlp, preset="conv")
+    inner = xo.jit(_layer_norm_mlp, options="conv")
     outer = jax.jit(lambda x, w: inner(x, w) * 2)
     np.testing.assert_allclose(outer(*args), 2 * jax.jit(_layer_norm_mlp)(*args), rtol=1e-5, atol=1e-5)
 
 
 def test_unknown_preset_and_opt_out(monkeypatch):
     with pytest.raises(ValueError, match="unknown XLA options preset 'fast'"):
-        xo.jit(_layer_norm_mlp, preset="fast")
+        xo.jit(_layer_norm_mlp, options="fast")
     monkeypatch.setenv("DEVILOC_XLA_DEFAULTS", "1")
     assert xo.compiler_options("conv") == {}
 

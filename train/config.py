@@ -46,7 +46,7 @@ class TrainConfig:
       matcher: "xfeat" | "topicfm" | "oracle" (ground-truth matches with patch features;
         for tests and debugging only); matcher_weights: the TopicFM checkpoint (topicfm_fast.ckpt
         or the DeViLoc .ckpt; XFeat* fetches its own weights).
-      pin: PIN preset name (deviloc_jax.models.pin.PRESETS); pin_overrides: (field, value)
+      pin: PIN config name (deviloc_jax.models.pin.CONFIGS); pin_overrides: (field, value)
         pairs of PINConfig replaced on top of it (the tiny preset's small PIN); a JSON
         file may give them as an object.
       n_scenes / n_val_scenes: synthetic training / held-out scenes; scene_views: (mapping,

@@ -159,9 +159,9 @@ def _patch_features(image: np.ndarray, xy: np.ndarray, proj: np.ndarray) -> np.n
 
 def oracle_featurize(sample: QuerySample, cfg: TrainConfig, rng: np.random.Generator) -> dict:
     """Ground-truth matches with patch features (see module docstring); same arrays as `featurize`."""
-    from deviloc_jax.models.pin import PRESETS
+    from deviloc_jax.models.pin import CONFIGS
 
-    dim = PRESETS[cfg.pin].dim_feat
+    dim = CONFIGS[cfg.pin].dim_feat
     proj = _patch_projection(dim)
     H, W = sample.depth.shape
     ys, xs = np.nonzero(sample.depth > 0)

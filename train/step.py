@@ -27,7 +27,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from deviloc_jax.loss import LABEL_PX, query_loss_terms
 from deviloc_jax.lifting import infer_2d3d
-from deviloc_jax.models.pin import PRESETS as PIN_PRESETS, PINConfig, init_params
+from deviloc_jax.models.pin import CONFIGS as PIN_CONFIGS, PINConfig, init_params
 
 from .config import TrainConfig
 
@@ -47,9 +47,9 @@ class TrainState(NamedTuple):
 
 def pin_config(cfg: TrainConfig) -> PINConfig:
     """The PINConfig of a run: the named preset with cfg.pin_overrides applied."""
-    if cfg.pin not in PIN_PRESETS:
-        raise ValueError(f"unknown PIN preset {cfg.pin!r}; known: {sorted(PIN_PRESETS)}")
-    return dataclasses.replace(PIN_PRESETS[cfg.pin], **dict(cfg.pin_overrides))
+    if cfg.pin not in PIN_CONFIGS:
+        raise ValueError(f"unknown PIN preset {cfg.pin!r}; known: {sorted(PIN_CONFIGS)}")
+    return dataclasses.replace(PIN_CONFIGS[cfg.pin], **dict(cfg.pin_overrides))
 
 
 def lr_schedule(cfg: TrainConfig, steps_per_epoch: int) -> optax.Schedule:

@@ -34,7 +34,7 @@ def angular_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
     return min(t_err, 180 - t_err), rotation_error_deg(T_est[:3, :3], T_gt[:3, :3])
 
 
-@xla_jit(preset="attention", static_argnames=("pin_cfg", "qt_size", "conf_thr"))
+@xla_jit(options="attention", static_argnames=("pin_cfg", "qt_size", "conf_thr"))
 def _infer(params, b, *, pin_cfg, qt_size, conf_thr):
     V, N = b["kq"].shape[:2]
     return infer_2d3d(params, pin_cfg, b["kq"], b["kr"], b["kr_feats"].astype(jnp.float32), b["valid"],
@@ -42,7 +42,7 @@ def _infer(params, b, *, pin_cfg, qt_size, conf_thr):
                       b["T"], qt_size=qt_size, conf_thr=conf_thr, max_cells=V * N).merged
 
 
-@xla_jit(preset="attention", static_argnames=("pin_cfg", "qt_size", "label_px"))
+@xla_jit(options="attention", static_argnames=("pin_cfg", "qt_size", "label_px"))
 def _loss(params, batch, *, pin_cfg, qt_size, label_px):
     return batch_loss(params, batch, pin_cfg, qt_size, label_px=label_px)[0]
 

@@ -13,12 +13,12 @@ def _pin(nk: int, no: int, runs: int, attention_impl: str = "auto") -> Record:
     """attention_impl: PIN's ("auto": the fused kernel where it runs; "xla": XLA's attention,
     the `_xla` records, to show what the kernel gains on this CPU)."""
     from deviloc_jax.models import fused_attention
-    from deviloc_jax.models.pin import PIN, PRESETS, init_params
+    from deviloc_jax.models.pin import PIN, CONFIGS, init_params
 
-    cfg = PRESETS["topicfm"]
+    cfg = CONFIGS["topicfm"]
     params = init_params(cfg)
     args = tuple(jnp.asarray(a) for a in pin_inputs(nk, no, cfg.dim_feat))
-    fn = xla_jit(lambda p, *a: PIN(cfg, attention_impl=attention_impl).apply({"params": p}, *a), preset="attention")
+    fn = xla_jit(lambda p, *a: PIN(cfg, attention_impl=attention_impl).apply({"params": p}, *a), options="attention")
     kernel = attention_impl == "auto" and fused_attention.runs_by_default()
     # XLA counts a while loop's body once and a custom call not at all: take the FLOPs of the same
     # graph with XLA's attention and no query blocks

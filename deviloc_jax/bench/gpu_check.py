@@ -41,7 +41,7 @@ KEEP_CONF = 1e-3
 
 
 def pin_precision_errors(nk: int = 2048, no: int = 1000) -> dict:
-    """PIN (TopicFM preset, random init) at TF32 and bf16 matmul precision against fp32.
+    """PIN (TopicFM config, random init) at TF32 and bf16 matmul precision against fp32.
 
     Returns {precision: {"pts_rel": max |d kpts3d| / max |kpts3d|, "conf_abs": max |d conf|,
     "keeps_accuracy": bool}}.
@@ -50,9 +50,9 @@ def pin_precision_errors(nk: int = 2048, no: int = 1000) -> dict:
     import numpy as np
 
     from deviloc_jax.bench import pin_inputs
-    from deviloc_jax.models.pin import PIN, PRESETS, init_params
+    from deviloc_jax.models.pin import PIN, CONFIGS, init_params
 
-    cfg = PRESETS["topicfm"]
+    cfg = CONFIGS["topicfm"]
     params = init_params(cfg)
     args = pin_inputs(nk, no, cfg.dim_feat)
     out = {}

@@ -76,10 +76,10 @@ def _port(top_k: int, runs: int) -> Record:
 
     import jax.numpy as jnp
 
-    from deviloc_jax.models.lighterglue import PRESETS, SparseImage, XFeatLGMatcher
+    from deviloc_jax.models.lighterglue import CONFIGS, SparseImage, XFeatLGMatcher
 
     inputs = _inputs(top_k)
-    matcher = XFeatLGMatcher(dataclasses.replace(PRESETS["xfeat-lg"], top_k=top_k))
+    matcher = XFeatLGMatcher(dataclasses.replace(CONFIGS["xfeat-lg"], top_k=top_k))
 
     def padded(i):          # padded to top-k with a validity mask, as `extract` gives them
         k, d = inputs[f"kpts{i}"], inputs[f"desc{i}"]

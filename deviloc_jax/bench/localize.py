@@ -47,9 +47,9 @@ def infer_2d3d_5x2048x1024(runs: int) -> Record:
     import jax.numpy as jnp
 
     from ..lifting import infer_2d3d
-    from ..models.pin import PRESETS, init_params
+    from ..models.pin import CONFIGS, init_params
 
-    cfg = PRESETS["xfeat"]
+    cfg = CONFIGS["xfeat"]
     params = init_params(cfg)
     V, N, No, C = 5, 2048, 1024, cfg.dim_feat
     k = jax.random.split(jax.random.PRNGKey(0), 5)

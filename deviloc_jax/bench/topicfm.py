@@ -69,9 +69,9 @@ def _stage_times(m, g0, g1, scale, bucket: int, runs: int) -> dict[str, float]:
     flat = [f["coarse"].reshape(1, -1, f["coarse"].shape[-1]) for f in (fq, fr)]
     transformer = xla_jit(lambda p, a, b: m.model.apply({"params": p}, a, b,
                                                         method=lambda mod, a, b: mod.coarse_net(a, b)),
-                          preset="attention")
+                          options="attention")
     f0, f1 = transformer(m.params, *flat)
-    coarse = xla_jit(lambda a, b: coarse_matching(a, b, hw0, hw1, cfg.match_thr, cfg.border_rm), preset="attention")
+    coarse = xla_jit(lambda a, b: coarse_matching(a, b, hw0, hw1, cfg.match_thr, cfg.border_rm), options="attention")
     co = coarse(f0, f1)
     # the best coarse matches, as `TopicFM.match_stages` hands them to the fine stage
     cells = jnp.argsort(-jnp.where(co["valid"], co["conf"], -1.0), axis=1)[:, :bucket]
@@ -79,7 +79,7 @@ def _stage_times(m, g0, g1, scale, bucket: int, runs: int) -> dict[str, float]:
     mk = jnp.zeros((1, bucket, 2), jnp.float32)
     fine = xla_jit(lambda p, c0, c1, a, b: m.model.apply(
         {"params": p}, c0, c1, a, b, hw0, hw1, mk, mk, fq["scale"][None], fr["scale"][None],
-        method=TopicFM._fine_stage), preset="attention")
+        method=TopicFM._fine_stage), options="attention")
     calls = {"backbone": lambda: (m.extract_grey(g0, scale), m.extract_grey(g1, scale)),
              "transformer": lambda: transformer(m.params, *flat),
              "coarse_matching": lambda: coarse(f0, f1),

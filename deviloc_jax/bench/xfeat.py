@@ -49,7 +49,7 @@ def _star_pair(h: int, w: int, runs: int) -> Record:
 
     from deviloc_jax.models import xfeat as X
 
-    matcher = X.XFeatStarMatcher(config=dataclasses.replace(X.PRESETS["xfeat_star"], image_size=max(h, w)))
+    matcher = X.XFeatStarMatcher(config=dataclasses.replace(X.CONFIGS["xfeat_star"], image_size=max(h, w)))
     a, b = ((_texture(h, w, seed) * 255).astype(np.uint8) for seed in (0, 1))
 
     def pair():

@@ -51,7 +51,7 @@ def check_pin(ref: Path) -> list[Check]:
     params, cfg, n_torch = _pin_from_checkpoint(str(ref / "deviloc_random.ckpt"))
     n_jax = sum(int(np.size(x)) for x in jax.tree_util.tree_leaves(params))
     checks = [compare_exact(fx, "PIN params converted from deviloc_random.ckpt (count)", n_jax, n_torch)]
-    fn = xla_jit(lambda p, *a: PIN(cfg).apply({"params": p}, *a), preset="attention")
+    fn = xla_jit(lambda p, *a: PIN(cfg).apply({"params": p}, *a), options="attention")
     no, nk = len(d["obs_pts3d"]), len(d["kpts2d"])
     want3d, wantc = d["kpts3d"], d["conf"][:, 0]
     kpts3d, conf = fn(params, d["obs_pts3d"], d["obs_feats"], np.ones(no, bool), d["kpts2d"],

@@ -157,10 +157,6 @@ def _with_model(cam: Camera, model: str, extra=()) -> Camera:
     return Camera(model, cam.width, cam.height, params + tuple(extra))
 
 
-def _colmap_obs(smap: SceneMap) -> dict:
-    return {n: (smap.obs_xy[n] + 0.5, smap.obs_ids[n]) for n in smap.names}
-
-
 def _ref_truths(image_dir: Path, names, cameras, poses, obs, points3d) -> dict[str, RefTruth]:
     return {n: RefTruth(image_dir / n, cameras[n], np.asarray(poses[n], np.float64), np.asarray(obs[n][0], np.float64),
                         np.asarray(points3d, np.float64)[np.asarray(obs[n][1], np.int64)]) for n in names}

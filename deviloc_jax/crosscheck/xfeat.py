@@ -66,13 +66,13 @@ def check_xfeat_pair(reference_dir: Path) -> list[Check]:
     checks = []
 
     x = jnp.asarray(ref["net_input"]).transpose(0, 2, 3, 1)
-    feats, logits, heat = xla_jit(X._model_apply, preset="conv")(params, x)  # as XFeatStarMatcher runs it
+    feats, logits, heat = xla_jit(X._model_apply, options="conv")(params, x)  # as XFeatStarMatcher runs it
     for name, got in (("net_feats", feats), ("net_keypoint_logits", logits), ("net_heatmap", heat)):
         got = np.asarray(got).transpose(0, 3, 1, 2)
         checks.append(compare_scaled(FIXTURE, name, got, ref[name], NET_MAP_TOL[name]))
 
     # sparse: the fixture ran detectAndCompute(top_k=1024) on 0..255 images
-    detect = xla_jit(functools.partial(X.detect_and_compute, top_k=1024), preset="conv")
+    detect = xla_jit(functools.partial(X.detect_and_compute, top_k=1024), options="conv")
     sparse = []
     for i in (0, 1):
         out = jax.device_get(detect(params, jnp.asarray(ref[f"image{i}"], jnp.float32)))
@@ -90,7 +90,7 @@ def check_xfeat_pair(reference_dir: Path) -> list[Check]:
     checks.append(compare_sets("match_xfeat", pairs, want)[0])
 
     # XFeat*: match_xfeat_star(top_k=4000) on numpy images, i.e. 0..1 after parse_input
-    dense = xla_jit(functools.partial(X.dense_features, top_k=4000), preset="conv")
+    dense = xla_jit(functools.partial(X.dense_features, top_k=4000), options="conv")
     d0, d1 = (dense(params, jnp.asarray(ref[f"image{i}"], jnp.float32) / 255.0) for i in (0, 1))
     m = jax.device_get(jax.jit(X.star_match)(params, d0, d1))
     pairs = np.concatenate([m.kpts0[m.valid], m.kpts1[m.valid]], axis=1)

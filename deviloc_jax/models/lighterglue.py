@@ -95,7 +95,7 @@ class XFeatLGConfig:
     glue: LighterGlueConfig = LighterGlueConfig()
 
 
-PRESETS = {
+CONFIGS = {
     # the original's LighterGlue on XFeat's detectAndCompute defaults (top-k 4096)
     "xfeat-lg": XFeatLGConfig(),
 }
@@ -273,7 +273,7 @@ def _order(valid, size: int):
     return order[:size] if size <= n else jnp.concatenate([order, jnp.full(size - n, n, jnp.int32)])
 
 
-@xla_jit(preset="attention", static_argnames=("size", "cfg"))
+@xla_jit(options="attention", static_argnames=("size", "cfg"))
 def _begin(params, kpts, desc, valid, image_size, size: int, cfg: LighterGlueConfig) -> _Points:
     """Inputs of one image (kpts [N, 2], desc [N, input_dim], valid [N], image_size [2]) -> _Points
     of `size` rows: the input projection and the rotary encoding of the keypoints."""
@@ -290,14 +290,14 @@ def _begin(params, kpts, desc, valid, image_size, size: int, cfg: LighterGlueCon
     return _Points(x, enc, take(jnp.asarray(valid, bool), False), jnp.where(order < n, order, _NONE))
 
 
-@xla_jit(preset="attention", static_argnames=("size",))
+@xla_jit(options="attention", static_argnames=("size",))
 def _compact(p: _Points, size: int) -> _Points:
     """The kept rows of p first, cut to `size` rows (>= the kept ones)."""
     order = _order(p.valid, size)
     return _Points(*(a[order] for a in p))
 
 
-@xla_jit(preset="attention", static_argnames=("cfg",))
+@xla_jit(options="attention", static_argnames=("cfg",))
 def _layer(params, p0: _Points, p1: _Points, prune, cfg: LighterGlueConfig):
     """One transformer layer on both images (B rows each), then, where `prune` (bool []), point
     pruning: a keypoint whose matchability is <= 1 - width_confidence is no longer valid.
@@ -317,13 +317,13 @@ def _layer(params, p0: _Points, p1: _Points, prune, cfg: LighterGlueConfig):
     return p0._replace(x=x0, valid=v0), p1._replace(x=x1, valid=v1), jnp.maximum(v0.sum(), v1.sum())
 
 
-@xla_jit(preset="attention")
+@xla_jit(options="attention")
 def _tally(layers, p: _Points):
     """layers [N] int32 + 1 for every input row still valid in p."""
     return layers.at[p.index].add(p.valid.astype(jnp.int32), mode="drop")
 
 
-@xla_jit(preset="attention", static_argnames=("n0", "n1", "cfg", "log_assignment"))
+@xla_jit(options="attention", static_argnames=("n0", "n1", "cfg", "log_assignment"))
 def _assign(params, p0: _Points, p1: _Points, layers0, layers1, n0: int, n1: int, cfg: LighterGlueConfig,
             log_assignment: bool) -> GlueOutput:
     """The last layer's assignment and mutual matches on the compacted rows, put back into the
@@ -523,7 +523,7 @@ class XFeatLGMatcher:
                  glue_params: dict | None = None, weights: str | os.PathLike | None = None):
         from deviloc_jax.models.xfeat import load_xfeat_params
 
-        self.config = PRESETS[config] if isinstance(config, str) else config
+        self.config = CONFIGS[config] if isinstance(config, str) else config
         self.n_matches = self.config.n_matches or self.config.top_k
         self.xfeat_params = jax.tree_util.tree_map(jnp.asarray, xfeat_params if xfeat_params is not None
                                                    else load_xfeat_params())
@@ -532,8 +532,8 @@ class XFeatLGMatcher:
         self.weights_digest = params_digest({"xfeat": self.xfeat_params, "lighterglue": self.glue_params})
         c = self.config
         self._extract = xla_jit(functools.partial(_extract, top_k=c.top_k, threshold=c.detection_threshold),
-                                preset="conv")
-        self._match = xla_jit(functools.partial(_match_set, n_matches=self.n_matches), preset="attention")
+                                options="conv")
+        self._match = xla_jit(functools.partial(_match_set, n_matches=self.n_matches), options="attention")
 
     def fit_image(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """image [H, W, 3] uint8 RGB -> (the image the network sees, [2] original / resized ratio (x, y))."""

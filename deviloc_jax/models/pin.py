@@ -18,7 +18,7 @@ keys/values, layer-scales gamma1/gamma2, then a GELU MLP. Keypoints are never ke
 padded keypoints cannot influence valid ones; padded observed points are masked out of
 every attention and of the depth min/max.
 
-    cfg = PRESETS["topicfm"]
+    cfg = CONFIGS["topicfm"]
     pin = PIN(cfg)
     kpts3d, conf = pin.apply({"params": params}, obs_pts3d, obs_feats, obs_valid,
                              kpts2d, kpts_feats, kpts_valid, K, T)
@@ -85,7 +85,7 @@ class PINConfig:
         return cls(**{k: int(v) for k, v in d.items()})
 
 
-PRESETS: dict[str, PINConfig] = {
+CONFIGS: dict[str, PINConfig] = {
     "topicfm": PINConfig(dim_feat=128),   # released DeViLoc weights (TopicFM fine features)
     "xfeat": PINConfig(dim_feat=64),      # XFeat* descriptors
     "xfeat-prior": PINConfig(dim_feat=64, depth_prior=4),   # XFeat*, residual on the nearest observed depth
@@ -332,7 +332,7 @@ def init_params(cfg: PINConfig, key=None) -> dict:
             fan_in[names[:-1]] = x.shape[0]
         return names
 
-    shapes = param_shapes(cfg)
+    shapes = param_template(cfg)
     flat = jax.tree_util.tree_flatten_with_path(shapes)[0]
     paths = [leaf(p, x) for p, x in flat]
     out: dict = {}
@@ -363,7 +363,7 @@ def _example_args(cfg: PINConfig, no: int, nk: int):
             jnp.eye(3, dtype=f32), jnp.eye(4, dtype=f32))
 
 
-def param_shapes(cfg: PINConfig) -> dict:
+def param_template(cfg: PINConfig) -> dict:
     """The params tree PIN(cfg) expects, as ShapeDtypeStructs (no compute)."""
     return jax.eval_shape(lambda: PIN(cfg).init(jax.random.PRNGKey(0), *_example_args(cfg, 4, 4)))["params"]
 
@@ -399,7 +399,7 @@ def _mlp_keys(torch_name: str, path: tuple) -> dict:
             **_linear_keys(f"{torch_name}.out.2", path + ("fc2",))}
 
 
-def pin_key_map(cfg: PINConfig) -> KeyMap:
+def key_map(cfg: PINConfig) -> KeyMap:
     """{upstream Pts3DInfer state_dict key: (flax param path, transform)} for PIN(cfg)."""
     m = {"pts2d_scale": (("pts2d_scale",), _flatten_vector),
          "depth_scale": (("depth_scale",), _flatten_vector),
@@ -458,7 +458,7 @@ def params_from_checkpoint(obj: Any, cfg: PINConfig | None = None) -> tuple[dict
                                    f"first keys: {sorted(map(str, sd_all))[:8]}")
     sd = state_dict_from_checkpoint(obj, prefix)
     cfg = cfg or config_from_state_dict(sd)
-    params = convert_state_dict(sd, pin_key_map(cfg), param_shapes(cfg))
+    params = convert_state_dict(sd, key_map(cfg), param_template(cfg))
     return params, cfg.to_dict()
 
 

@@ -724,7 +724,7 @@ def coarse_mask(pixel_mask, stride: int = 8):
 
 # --------------------------------------------------------------------------- weights
 
-def topicfm_key_map(cfg: TopicFMConfig) -> dict:
+def key_map(cfg: TopicFMConfig) -> dict:
     """{torch key: (flax path, transform)} for every weight of the original TopicFM (bare keys)."""
     km: dict = {}
 
@@ -813,7 +813,7 @@ def params_from_checkpoint(obj: Any, cfg: TopicFMConfig | None = None) -> tuple[
     if not any(k.startswith("backbone.") for k in sd):
         raise ModelNotInCheckpoint("no key starts with model.matcher., matcher. or backbone.: "
                                    f"not a TopicFM / DeViLoc checkpoint (first keys: {sorted(sd)[:5]})")
-    params = convert_state_dict(sd, topicfm_key_map(cfg), param_template(cfg))
+    params = convert_state_dict(sd, key_map(cfg), param_template(cfg))
     return params, cfg.to_dict()
 
 
@@ -888,8 +888,8 @@ class TopicFMMatcher:
 
         # the backbone is faster on XLA's own convolutions ("conv"), the rest with YNNPACK
         # reductions ("attention"): docs/benchmarks.md, "Compiler options"
-        self._extract = xla_jit(_extract, preset="conv")
-        self._match, self._sample = (xla_jit(f, preset="attention") for f in (_match, _sample))
+        self._extract = xla_jit(_extract, options="conv")
+        self._match, self._sample = (xla_jit(f, options="attention") for f in (_match, _sample))
 
     @classmethod
     def from_checkpoint(cls, obj: Any, cfg: TopicFMConfig | None = None, **kw) -> "TopicFMMatcher":

@@ -20,7 +20,7 @@ epipolar geometry and with similarity-warped image copies (eval/relpose.py, docs
 centre) and +4 (refined: offsets on 0..7 from the cell's top-left pixel, as the training
 labels define them) network pixels further, per axis. `dense_features` / `star_match`
 keep the original's numbers (the cross-check needs them); `XFeatStarMatcher` adds
-GEOMETRIC_SHIFT by default (preset "xfeat_star"; "xfeat_star_original" keeps the
+GEOMETRIC_SHIFT by default (config "xfeat_star"; "xfeat_star_original" keeps the
 original's coordinates).
 Network pixels go back to the input by a plain ratio (x * W / W') as in the original;
 `XFeatStarMatcher` resizes large images itself and maps back with the pixel-centre rule
@@ -89,7 +89,7 @@ class XFeatConfig:
 # matches at their true positions (measured: see the module docstring)
 GEOMETRIC_SHIFT = (4.0, 3.0)
 
-PRESETS = {
+CONFIGS = {
     # the original's match_xfeat_star settings (top_k 4000), images up to 1024 px,
     # keypoints moved to their true positions
     "xfeat_star": XFeatConfig(keypoint_shift=GEOMETRIC_SHIFT),
@@ -651,7 +651,7 @@ class XFeatStarMatcher:
       conf = max(cosine similarity, 0) x fine confidence, in [0, 1]: the descriptor
       agreement of the pair times the refinement's certainty. The query keypoint is the
       refined one, the reference keypoint XFeat*'s cell position; both moved by
-      config.keypoint_shift (true positions with the default preset).
+      config.keypoint_shift (true positions with the default config).
     sample(fr, xy [M, 2] original pixels) -> [M, 64]: the L2-normalised dense descriptor
       map of the finer XFeat* scale, bilinearly sampled at xy (zero outside the map); a
       map cell sits where the matcher puts a reference keypoint of that cell (its
@@ -667,7 +667,7 @@ class XFeatStarMatcher:
 
     def __init__(self, params: dict | None = None, config: XFeatConfig | str = "xfeat_star",
                  n_matches: int | None = None, weights: str | os.PathLike | None = None):
-        self.config = PRESETS[config] if isinstance(config, str) else config
+        self.config = CONFIGS[config] if isinstance(config, str) else config
         if n_matches is not None:
             self.config = dataclasses.replace(self.config, n_matches=n_matches)
         self.n_matches = self.config.n_matches
@@ -676,9 +676,9 @@ class XFeatStarMatcher:
         self.weights_digest = params_digest(self.params)
         c = self.config
         self._inputs = xla_jit(lambda image: scale_inputs(image.astype(jnp.float32) / 255.0, c.star_scales),
-                               preset="conv")
+                               options="conv")
         self._extract = xla_jit(functools.partial(dense_from_inputs, top_k=c.top_k, scales=c.star_scales,
-                                                  split=c.star_split), preset="conv", static_argnums=2)
+                                                  split=c.star_split), options="conv", static_argnums=2)
         self._match = jax.jit(functools.partial(_match_pair, fine_conf=c.fine_conf, n_matches=c.n_matches,
                                                 keypoint_shift=c.keypoint_shift))  # XLA's defaults: fastest here
         self._sample = jax.jit(functools.partial(_sample_map, ref_shift=c.keypoint_shift[1]))
