@@ -27,14 +27,15 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .datasets import Query
+from .atomic import atomic_savez, atomic_write_text
 from .errors import DevilocError
-from .io import ImageReadError, atomic_savez, atomic_write_text, read_rgb
+from .images import ImageReadError, read_rgb
 from .lifting import METHODS, PIN_BELOW, TRIANGULATES, USES_PIN, TriangulationConfig
 from .cameras import camera_center
 from .maps import SceneMap
 from .matching import MatchSet
 from .pnp import PnPError, PnPOptions, estimate_pose
+from .query import Query
 from .subpixel import SubpixelConfig, SubpixelRefiner, grey
 from .trust import TrustConfig, assess
 
@@ -175,7 +176,7 @@ def _lift_fn(pin_cfg, qt_size: float):
     from .lifting import lift_views
     from .xla_options import jit as xla_jit
 
-    return xla_jit(lambda p, *a, dist=None: lift_views(p, pin_cfg, *a, qt_size=qt_size, dist=dist), preset="attention")
+    return xla_jit(lambda p, *a, dist=None: lift_views(p, pin_cfg, *a, qt_size=qt_size, dist=dist), options="attention")
 
 
 def _add(timings: dict, stage: str, t0: float) -> None:

@@ -26,7 +26,7 @@ import numpy as np
 
 from .cameras import Camera, camera_center
 from .errors import MapError
-from .io import atomic_savez
+from .atomic import atomic_savez
 from .pixels import from_colmap, to_colmap
 
 class ObservedPoints(NamedTuple):

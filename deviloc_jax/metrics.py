@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import atomic_write_text
+from .atomic import atomic_write_text
 from .pose_errors import pose_error
 
 # (name, metres, degrees), in the order tables print them.

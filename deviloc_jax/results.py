@@ -10,7 +10,7 @@ import numpy as np
 
 from .cameras import qvec_to_rotmat, rotmat_to_qvec
 from .errors import MapError
-from .io import atomic_write_text
+from .atomic import atomic_write_text
 
 
 def write_results(path, poses: dict[str, np.ndarray]) -> None:

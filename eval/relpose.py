@@ -32,11 +32,12 @@ import functools
 import json
 import sys
 from pathlib import Path
-from deviloc_jax.errors import positive_int
+from deviloc_jax.cli_types import positive_int
 
 import numpy as np
 
-from deviloc_jax.io import atomic_write_text, read_rgb
+from deviloc_jax.atomic import atomic_write_text
+from deviloc_jax.images import read_rgb
 from deviloc_jax.pixels import to_colmap, to_original
 from deviloc_jax.pose_errors import angular_errors, pose_auc
 
@@ -193,7 +194,7 @@ def evaluate(strecha_dir: Path, matcher, scenes=SCENES) -> dict:
     from deviloc_jax.xla_options import jit as xla_jit
 
     star = _star_match(matcher.config.fine_conf)
-    detect = xla_jit(functools.partial(X.detect_and_compute, top_k=4096), preset="conv")  # as the matcher's CNN
+    detect = xla_jit(functools.partial(X.detect_and_compute, top_k=4096), options="conv")  # as the matcher's CNN
     sparse_mnn = jax.jit(functools.partial(X.mutual_nn, min_cossim=0.82))  # the original's match() default
     records, fit_pairs, sparse_pairs = [], [], []
     for scene_name in scenes:
@@ -284,16 +285,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args) -> int:
-    from deviloc_jax.models.xfeat import PRESETS, XFeatStarMatcher
+    from deviloc_jax.models.xfeat import CONFIGS, XFeatStarMatcher
     import dataclasses
 
-    from deviloc_jax.io import default_datasets_dir
+    from deviloc_jax.paths import default_datasets_dir
 
     root = Path(args.strecha) if args.strecha else default_datasets_dir() / "strecha"
     if not root.is_dir():
         print(f"Strecha folder not found: {root}", file=sys.stderr)
         return 2
-    matcher = XFeatStarMatcher(config=dataclasses.replace(PRESETS["xfeat_star_original"], image_size=args.image_size))
+    matcher = XFeatStarMatcher(config=dataclasses.replace(CONFIGS["xfeat_star_original"], image_size=args.image_size))
     res = evaluate(root, matcher, args.scenes.split(","))
     print(format_summary(res))
     if args.out:

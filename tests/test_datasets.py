@@ -45,7 +45,7 @@ def test_sevenscenes_splits_poses_depth(datasets):
 def test_megadepth_pair_reads_scene_info_without_pickle_code(datasets, tmp_path):
     """The shared scene_info holds object arrays: they load through the data unpickler, and an
     npz whose object array would call os.system when unpickled never runs it."""
-    from deviloc_jax.io import UnsafeFileError, load_npz
+    from deviloc_jax.npfiles import UnsafeFileError, load_npz
     from deviloc_jax.train.sources import megadepth_pair_samples
 
     samples = megadepth_pair_samples(datasets / "megadepth_sample", long_side=320)
@@ -65,7 +65,7 @@ def test_megadepth_pair_reads_scene_info_without_pickle_code(datasets, tmp_path)
     paths[1474] = Evil()
     info["image_paths"] = np.array(paths, dtype=object)
     np.savez(evil / "sample.npz", **info)
-    from deviloc_jax.io import ImageReadError
+    from deviloc_jax.images import ImageReadError
 
     with pytest.raises(ImageReadError, match="Record"):
         megadepth_pair_samples(evil, long_side=320)       # the payload is an inert Record, not a path
@@ -202,7 +202,7 @@ def test_cmu_layout(small_model, tmp_path):
 
 
 def test_io_errors(tmp_path):
-    from deviloc_jax.io import ImageReadError, read_rgb
+    from deviloc_jax.images import ImageReadError, read_rgb
 
     with pytest.raises(ImageReadError, match="image not found"):
         read_rgb(tmp_path / "none.jpg")
@@ -238,8 +238,8 @@ def test_posed_dataset_splits_any_layout_like_strecha(datasets, monkeypatch):
     monkeypatch.setattr(sfm, "build_sift_map", stub)
     assert "posed" in EVAL_DATASETS
     ds = eval_dataset("posed")
-    ev = ds.load(datasets / "strecha" / "fountain-P11", ds.preset, None)
+    ev = ds.load(datasets / "strecha" / "fountain-P11", ds.protocol, None)
     assert ev.dataset == "posed" and ev.smap.names == [f"{i:04d}.jpg" for i in range(0, 11, 2)]
     assert [q.name for q in ev.queries] == [f"{i:04d}.jpg" for i in range(1, 11, 2)]
     q3 = next(q for q in ev.queries if q.name == "0003.jpg")
-    assert set(q3.refs[:2]) == {"0002.jpg", "0004.jpg"} and len(q3.refs) == ds.preset.topk
+    assert set(q3.refs[:2]) == {"0002.jpg", "0004.jpg"} and len(q3.refs) == ds.protocol.topk

@@ -11,7 +11,7 @@ import pytest
 
 from deviloc_jax.checkpoint import CheckpointError, load_torch_checkpoint
 from deviloc_jax.crosscheck import lighterglue as cc
-from deviloc_jax.io import default_cache_dir
+from deviloc_jax.paths import default_cache_dir
 from deviloc_jax.models import lighterglue as L
 
 FIXTURE = Path(__file__).parent / "data" / "lighterglue_pair.npz"
@@ -178,7 +178,7 @@ def test_live_seeds_against_float64(datasets):
 
 @pytest.fixture(scope="module")
 def matcher(glue_params):
-    return L.XFeatLGMatcher(dataclasses.replace(L.PRESETS["xfeat-lg"], top_k=512, image_size=320),
+    return L.XFeatLGMatcher(dataclasses.replace(L.CONFIGS["xfeat-lg"], top_k=512, image_size=320),
                             glue_params=glue_params)
 
 

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deviloc_jax.datasets.evalset import Query
+from deviloc_jax.query import Query
 from deviloc_jax.localize import (LocalizeConfig, Localizer, merge_shards,
                                   poses_of, run_queries)
 from deviloc_jax.cameras import Camera, qvec_to_rotmat
@@ -233,7 +233,7 @@ def test_cache_features_once_resume_and_shards(world, tmp_path):
     assert log[0]["trust"]["n_inliers"] == log[0]["n_inliers"]
     from argparse import ArgumentTypeError
 
-    from deviloc_jax.errors import shard
+    from deviloc_jax.cli_types import shard
 
     assert shard("2/3") == (2, 3)
     with pytest.raises(ArgumentTypeError, match="K/N"):
@@ -263,11 +263,11 @@ def test_run_evaluation_writes_results_metrics_pictures(world, tmp_path):
     from deviloc_jax.datasets.evalset import EvalSet
     from deviloc_jax.metrics import read_report
     from deviloc_jax.results import read_results
-    from deviloc_jax.datasets.evalset import Preset
+    from deviloc_jax.datasets.evalset import Protocol
     from deviloc_jax.eval.runner import run_evaluation
 
     ev = EvalSet("synthetic", "toy", world.smap, world.queries(), {n: world.poses[n] for n in ("q0.png", "q1.png")})
-    preset = Preset(image_size=None, qt_size=0.5, topk=3, ransac=2.0, min_obs=10, max_obs=300, n_matches=N_MATCHES,
+    protocol = Protocol(image_size=None, qt_size=0.5, topk=3, ransac=2.0, min_obs=10, max_obs=300, n_matches=N_MATCHES,
                     subpixel=False)       # 4x4 stand-in images: no patches to refine
     m = ExactMatcher(world)
     import deviloc_jax.eval.runner as runner
@@ -276,8 +276,8 @@ def test_run_evaluation_writes_results_metrics_pictures(world, tmp_path):
     runner.Localizer = lambda *a, **k: orig(*a, **k, read_image=world.read_image)
     try:
         with pytest.MonkeyPatch.context() as mp:
-            mp.setattr("deviloc_jax.io.read_rgb", lambda p: np.zeros((240, 320, 3), np.uint8))
-            rep = run_evaluation(ev, method="baseline", matcher=m, matcher_name="exact", preset=preset,
+            mp.setattr("deviloc_jax.images.read_rgb", lambda p: np.zeros((240, 320, 3), np.uint8))
+            rep = run_evaluation(ev, method="baseline", matcher=m, matcher_name="exact", protocol=protocol,
                                  out_dir=tmp_path, pictures=1, progress=False)
     finally:
         runner.Localizer = orig
@@ -375,10 +375,10 @@ def test_match_cache_keys_on_content_and_matcher_settings(world, tmp_path):
     finally:
         (world.dir / "r0.png").write_bytes(bytes([world.ids["r0.png"]]) * 16)
     assert matched(Configured(world)) == 0                                   # the original content again
-    from deviloc_jax.models.xfeat import PRESETS, XFeatStarMatcher
+    from deviloc_jax.models.xfeat import CONFIGS, XFeatStarMatcher
 
     xf = XFeatStarMatcher.__new__(XFeatStarMatcher)
-    xf.config, xf.n_matches, xf.weights_digest = PRESETS["xfeat_star"], 8192, "abc"
+    xf.config, xf.n_matches, xf.weights_digest = CONFIGS["xfeat_star"], 8192, "abc"
     assert match_cache_name(xf).startswith("xfeat-s1024-n8192-")
 
 
@@ -396,18 +396,18 @@ class FailingMatcher(ExactMatcher):
 
 
 def test_one_failing_query_is_recorded_and_the_run_goes_on(world, tmp_path, capsys):
-    from deviloc_jax.datasets.evalset import EvalSet, Preset
+    from deviloc_jax.datasets.evalset import EvalSet, Protocol
     from deviloc_jax.eval.runner import run_evaluation
     import deviloc_jax.eval.runner as runner
 
     ev = EvalSet("synthetic", "toy", world.smap, world.queries(), {n: world.poses[n] for n in ("q0.png", "q1.png")})
-    preset = Preset(image_size=None, qt_size=0.5, topk=3, ransac=2.0, min_obs=10, max_obs=300, n_matches=N_MATCHES,
+    protocol = Protocol(image_size=None, qt_size=0.5, topk=3, ransac=2.0, min_obs=10, max_obs=300, n_matches=N_MATCHES,
                     subpixel=False)       # 4x4 stand-in images: no patches to refine
     orig = runner.Localizer
     runner.Localizer = lambda *a, **k: orig(*a, **k, read_image=world.read_image)
     try:
         rep = run_evaluation(ev, method="triangulation", matcher=FailingMatcher(world, "q0.png"),
-                             matcher_name="exact", preset=preset, out_dir=tmp_path, pictures=0, progress=False)
+                             matcher_name="exact", protocol=protocol, out_dir=tmp_path, pictures=0, progress=False)
     finally:
         runner.Localizer = orig
     out = capsys.readouterr().out

@@ -15,16 +15,16 @@ from deviloc_jax.lifting import KEYPOINT_IDENTITY_PX
 
 @pytest.fixture(scope="module")
 def matcher():
-    from deviloc_jax.models.lighterglue import PRESETS, XFeatLGMatcher
+    from deviloc_jax.models.lighterglue import CONFIGS, XFeatLGMatcher
 
-    return XFeatLGMatcher(dataclasses.replace(PRESETS["xfeat-lg"], top_k=1024, image_size=480))
+    return XFeatLGMatcher(dataclasses.replace(CONFIGS["xfeat-lg"], top_k=1024, image_size=480))
 
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     """The demo's street-corner scene, small: 5 mapping views, 2 queries at 240x320."""
     from deviloc_jax.datasets.synthetic_eval import load_eval
-    from deviloc_jax.demo import make_demo_scene
+    from deviloc_jax.eval.demo import make_demo_scene
 
     return load_eval(make_demo_scene(tmp_path_factory.mktemp("demo"), 1, 5, 2, (360, 480)), topk=3)
 
@@ -57,7 +57,7 @@ def test_sparse_lifting_takes_points_by_keypoint_identity_once():
 
 
 def test_sparse_map_observations_are_the_keypoints(sparse_map, demo, matcher):
-    from deviloc_jax.io import read_rgb
+    from deviloc_jax.images import read_rgb
 
     smap, cache = sparse_map
     assert smap.names == demo.smap.names and len(smap.points3d) >= 200
@@ -77,14 +77,14 @@ def test_sparse_map_observations_are_the_keypoints(sparse_map, demo, matcher):
 
 
 def test_sparse_method_end_to_end_on_the_demo_scene(demo, sparse_map, matcher, tmp_path):
-    """The same runner, presets, metrics and stage breakdown as every other method."""
-    from deviloc_jax.datasets.evalset import Preset
+    """The same runner, protocols, metrics and stage breakdown as every other method."""
+    from deviloc_jax.datasets.evalset import Protocol
     from deviloc_jax.eval.runner import run_evaluation
 
     smap, cache = sparse_map
     evset = dataclasses.replace(demo, smap=smap)
-    preset = Preset(image_size=480, qt_size=2, topk=3, ransac=8.0, min_obs=10, n_matches=1024)
-    rep = run_evaluation(evset, method="sparse", matcher=matcher, matcher_name="xfeat-lg", preset=preset,
+    protocol = Protocol(image_size=480, qt_size=2, topk=3, ransac=8.0, min_obs=10, n_matches=1024)
+    rep = run_evaluation(evset, method="sparse", matcher=matcher, matcher_name="xfeat-lg", protocol=protocol,
                          out_dir=tmp_path / "run", cache_dir=cache, progress=False)
     assert rep["method"] == "sparse" and rep["n_failed"] == 0
     assert rep["median_t_cm"] < 20 and rep["median_R_deg"] < 1, rep        # the scene spans ~20 m

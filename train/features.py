@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from deviloc_jax.datasets import QuerySample, pad_points
-from deviloc_jax.io import atomic_savez, atomic_write_text
+from deviloc_jax.atomic import atomic_savez, atomic_write_text
 from deviloc_jax.cameras import Camera
 from deviloc_jax.pixels import resize_long_side, to_original, to_resized
 
@@ -152,9 +152,9 @@ def _patch_features(image: np.ndarray, xy: np.ndarray, proj: np.ndarray) -> np.n
 
 def oracle_featurize(sample: QuerySample, cfg: TrainConfig, rng: np.random.Generator) -> dict:
     """Ground-truth matches with patch features (see module docstring); same arrays as `featurize`."""
-    from deviloc_jax.models.pin import PRESETS
+    from deviloc_jax.models.pin import CONFIGS
 
-    dim = PRESETS[cfg.pin].dim_feat
+    dim = CONFIGS[cfg.pin].dim_feat
     proj = _patch_projection(dim)
     H, W = sample.depth.shape
     ys, xs = np.nonzero(sample.depth > 0)

@@ -18,7 +18,8 @@ import numpy as np
 
 from deviloc_jax.datasets import QuerySample, RefView
 from deviloc_jax.datasets.megadepth_train import read_depth_h5
-from deviloc_jax.io import load_npz, read_rgb
+from deviloc_jax.images import read_rgb
+from deviloc_jax.npfiles import load_npz
 from deviloc_jax.cameras import camera_center, check_pose
 from deviloc_jax.pixels import resize_long_side
 

@@ -28,7 +28,7 @@ from .step import batch_loss, pin_config
 AUC_THRESHOLDS = (2, 5, 10)
 
 
-@xla_jit(preset="attention", static_argnames=("pin_cfg", "qt_size", "conf_thr"))
+@xla_jit(options="attention", static_argnames=("pin_cfg", "qt_size", "conf_thr"))
 def _infer(params, b, *, pin_cfg, qt_size, conf_thr):
     V, N = b["kq"].shape[:2]
     return infer_2d3d(params, pin_cfg, b["kq"], b["kr"], b["kr_feats"].astype(jnp.float32), b["valid"],
@@ -36,7 +36,7 @@ def _infer(params, b, *, pin_cfg, qt_size, conf_thr):
                       b["T"], qt_size=qt_size, conf_thr=conf_thr, max_cells=V * N).merged
 
 
-@xla_jit(preset="attention", static_argnames=("pin_cfg", "qt_size", "label_px"))
+@xla_jit(options="attention", static_argnames=("pin_cfg", "qt_size", "label_px"))
 def _loss(params, batch, *, pin_cfg, qt_size, label_px):
     return batch_loss(params, batch, pin_cfg, qt_size, label_px=label_px)[0]
 

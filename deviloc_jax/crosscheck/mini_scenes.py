@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from deviloc_jax.cameras import Camera, camera_center, qvec_to_rotmat, rotmat_to_qvec
-from deviloc_jax.io import atomic_write_text
+from deviloc_jax.atomic import atomic_write_text
 from deviloc_jax.maps import SceneMap
 from deviloc_jax.pixels import from_colmap, to_colmap
 
@@ -156,10 +156,6 @@ def _with_model(cam: Camera, model: str, extra=()) -> Camera:
     f, cx, cy = cam.params[:3]
     params = {"SIMPLE_RADIAL": (f, cx, cy), "OPENCV": (f, f, cx, cy), "PINHOLE": (f, f, cx, cy)}[model]
     return Camera(model, cam.width, cam.height, params + tuple(extra))
-
-
-def _colmap_obs(smap: SceneMap) -> dict:
-    return {n: (smap.obs_xy[n] + 0.5, smap.obs_ids[n]) for n in smap.names}
 
 
 def _ref_truths(image_dir: Path, names, cameras, poses, obs, points3d) -> dict[str, RefTruth]:

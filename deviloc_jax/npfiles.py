@@ -1,4 +1,6 @@
-"""File helpers: image reading with errors that name the problem, atomic writes."""
+"""Reading .npy / .npz files without ever running code from them: plain arrays directly,
+object arrays (pickles) only on request and through an unpickler that calls no function
+from the file."""
 from __future__ import annotations
 
 import builtins
@@ -7,26 +9,13 @@ import importlib
 import io
 import os
 import pickle
-import tempfile
 import zipfile
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from .errors import DevilocError
-
-
-def default_cache_dir() -> Path:
-    """Where converted weights, SIFT maps and match caches go: $DEVILOC_CACHE, else
-    ~/.cache/deviloc_jax (never the read-only datasets folder)."""
-    return Path(os.environ.get("DEVILOC_CACHE") or Path.home() / ".cache" / "deviloc_jax")
-
-
-def default_datasets_dir() -> Path:
-    """The small shared real datasets: $DEVILOC_DATASETS, else ../shared/datasets beside the checkout."""
-    return Path(os.environ.get("DEVILOC_DATASETS") or Path(__file__).resolve().parents[2] / "shared" / "datasets")
 
 
 class UnsafeFileError(DevilocError, ValueError):
@@ -147,93 +136,3 @@ def _read_array(path: Path, raw: bytes, key: str, objects: bool = False):
         raise UnsafeFileError(f"{path}: array {key!r} holds pickled Python objects; refusing to unpickle them "
                               "(they can run code)")
     return load_pickled_npy(io.BytesIO(raw), f"{path}:{key}")
-
-
-class ImageReadError(DevilocError, OSError):
-    """An image file is missing or cannot be decoded."""
-
-
-def read_rgb(path) -> np.ndarray:
-    """Reads an image file as [H, W, 3] uint8 RGB (grayscale is replicated to 3 channels).
-
-    Raises ImageReadError for a missing, empty or undecodable file, and for a JPEG or PNG cut
-    short (no end marker), which OpenCV would otherwise decode into a partly grey image."""
-    return np.ascontiguousarray(_decode(path, colour=True)[:, :, ::-1])
-
-
-def read_grey(path) -> np.ndarray:
-    """Reads an image file as [H, W] uint8 grey, decoded as cv2.IMREAD_GRAYSCALE decodes it (what
-    TopicFM's and DeViLoc's read_img_gray read: libpng and libjpeg convert colour to grey
-    themselves, and differ from RGB2GRAY of the colour decode by a grey level in up to half the
-    pixels). Raises ImageReadError as `read_rgb`."""
-    return _decode(path, colour=False)
-
-
-def image_dimensions(path) -> tuple[int, int]:
-    """(width, height) of an image file; ImageReadError if it cannot be read."""
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ImageReadError(f"cannot read image {path}")
-    return img.shape[1], img.shape[0]
-
-
-def _decode(path, colour: bool) -> np.ndarray:
-    import cv2
-
-    path = Path(path)
-    if not path.is_file():
-        raise ImageReadError(f"image not found: {path}")
-    data = path.read_bytes()
-    if not data:
-        raise ImageReadError(f"image {path} is an empty file")
-    truncated = ((data[:2] == b"\xff\xd8" and b"\xff\xd9" not in data[-1024:])
-                 or (data[:8] == b"\x89PNG\r\n\x1a\n" and b"IEND" not in data[-64:]))
-    if truncated:
-        raise ImageReadError(f"image {path} is truncated ({len(data)} bytes, no end-of-image marker): copy it again")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR if colour else cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise ImageReadError(f"cannot decode image {path} ({len(data)} bytes): not an image format OpenCV reads")
-    return img
-
-
-@contextmanager
-def atomic_open(path, mode: str = "w"):
-    """Opens a temporary sibling of `path` for writing; on success it replaces `path`, on an
-    exception it is removed. Readers never see a half-written file. Creates parent folders."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, mode) as f:
-            yield f
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
-def atomic_write_text(path, text: str) -> None:
-    """Writes `text` to `path` atomically."""
-    with atomic_open(path, "w") as f:
-        f.write(text)
-
-
-def atomic_write_bytes(path, data: bytes) -> None:
-    """Writes `data` to `path` atomically."""
-    with atomic_open(path, "wb") as f:
-        f.write(data)
-
-
-def atomic_savez(path, **arrays) -> None:
-    """np.savez to `path` atomically (the name is kept as given)."""
-    with atomic_open(path, "wb") as f:
-        np.savez(f, **arrays)
-
-
-def atomic_save_npy(path, array) -> None:
-    """np.save to `path` atomically."""
-    with atomic_open(path, "wb") as f:
-        np.save(f, array)
