@@ -30,13 +30,14 @@ import numpy as np
 from .datasets import Query
 from .errors import DevilocError
 from .io import ImageReadError, atomic_savez, atomic_write_text, read_rgb
-from .lifting import METHODS, PIN_BELOW, TRIANGULATES, USES_PIN, TriangulationConfig
+from .lifting import METHODS, PIN_BELOW, TRIANGULATES, USES_PIN
 from .cameras import camera_center
 from .maps import SceneMap
 from .matching import MatchSet
 from .pnp import PnPError, PnPOptions, estimate_pose
 from .subpixel import SubpixelConfig, SubpixelRefiner, grey
 from .trust import TrustConfig, assess
+from .triangulation import TriangulationConfig
 
 
 # fewest geometric 2D-3D matches whose pose gates PIN's points (LocalizeConfig.gate_inferred)

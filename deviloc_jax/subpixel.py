@@ -94,7 +94,7 @@ def local_affine(src, dst):
     src, dst: [k, M, 2] the neighbours' reference and query keypoints, neighbour-major
     (`neighbours` transposed; k >= 3).
     """
-    from .lifting import _local_jacobian
+    from .triangulation import _local_jacobian
 
     # about each match's first neighbour: small numbers, so float32 keeps the fit's precision
     src, dst = src - src[:1], dst - dst[:1]

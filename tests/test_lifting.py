@@ -316,7 +316,7 @@ def _backproject_to_surface(cam, T, kq, iters=30):
 
 
 def test_triangulation_recovers_exact_points():
-    from deviloc_jax.lifting import triangulate_matches
+    from deviloc_jax.triangulation import triangulate_matches
 
     poses, cam, q_T = _three_references()
     X = _facade()
@@ -332,7 +332,7 @@ def test_triangulation_recovers_exact_points():
 def test_triangulation_moves_linked_keypoints_along_the_local_affine_map():
     """Query keypoints a few px apart per pair still link, and the moved keypoints triangulate
     the point of the anchor's own query keypoint (reprojection well under the 2 px check)."""
-    from deviloc_jax.lifting import triangulate_matches
+    from deviloc_jax.triangulation import triangulate_matches
 
     poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0)], [6, -6])
     q_T, _ = _rig([(0.0, 0.0, 0.5)], [0])
@@ -347,7 +347,7 @@ def test_triangulation_moves_linked_keypoints_along_the_local_affine_map():
 
 
 def test_triangulation_edge_cases():
-    from deviloc_jax.lifting import TriangulationConfig, triangulate_matches
+    from deviloc_jax.triangulation import TriangulationConfig, triangulate_matches
 
     X = _facade(200)
     q_T, _ = _rig([(0.0, 0.0, 0.5)], [0])
@@ -383,7 +383,7 @@ def test_triangulation_drops_the_worst_view():
     """A wrong match in one of three references: that view is dropped, the point survives from
     the other two. With only two references the same error (across the epipolar lines; two
     views cannot see an error along them) rejects the point."""
-    from deviloc_jax.lifting import triangulate_matches
+    from deviloc_jax.triangulation import triangulate_matches
 
     poses, cam, q_T = _three_references()
     X = _facade()
@@ -398,7 +398,7 @@ def test_triangulation_drops_the_worst_view():
     two = triangulate_matches(kq[:2], kr[:2], valid[:2], [cam] * 2, poses[:2])
     assert not two.ok.any()
     # not even without an angle bound: two views are never cut to one
-    from deviloc_jax.lifting import TriangulationConfig
+    from deviloc_jax.triangulation import TriangulationConfig
 
     assert not triangulate_matches(kq[:2], kr[:2], valid[:2], [cam] * 2, poses[:2],
                                    TriangulationConfig(min_angle_deg=0.0)).ok.any()
@@ -433,8 +433,8 @@ def _fake_pin(calls):
 
 def test_lift_query_methods_by_hand():
     from deviloc_jax.cpa import aggregate
-    from deviloc_jax.lifting import (INFERRED, METHODS, OBSERVED, TRIANGULATED, TriangulationConfig, lift_query,
-                                     triangulate_matches)
+    from deviloc_jax.lifting import INFERRED, METHODS, OBSERVED, TRIANGULATED, lift_query
+    from deviloc_jax.triangulation import TriangulationConfig, triangulate_matches
 
     s, X = _query_scene()
     kq, valid = s["kq"].astype(np.float32), s["valid"]
@@ -539,7 +539,8 @@ def test_deviloc_keeps_pin_points_only_in_cells_without_geometry():
 
 
 def test_combine_and_counts_by_hand():
-    from deviloc_jax.lifting import INFERRED, OBSERVED, TRIANGULATED, LiftedMatches, Triangulated, combine
+    from deviloc_jax.lifting import INFERRED, OBSERVED, TRIANGULATED, LiftedMatches, combine
+    from deviloc_jax.triangulation import Triangulated
 
     valid = np.array([[True, True, True, False]])
     obs3d = np.array([[[1.0, 1, 1], [0, 0, 0], [0, 0, 0], [0, 0, 0]]])
@@ -571,7 +572,7 @@ def test_combine_and_counts_by_hand():
     (dict(affine_k=2), "affine_k must be >= 3 (an affine map has 6 unknowns), got 2"),
 ])
 def test_triangulation_config_is_checked(kw, message):
-    from deviloc_jax.lifting import TriangulationConfig
+    from deviloc_jax.triangulation import TriangulationConfig
 
     with pytest.raises(ValueError) as e:
         TriangulationConfig(**kw)
@@ -607,7 +608,7 @@ def test_triangulation_refines_to_the_least_squares_point():
     """With noisy keypoints the DLT is only close; three Gauss-Newton steps reach the least-squares
     point (scipy) of the views used, the reported reprojection error is that point's worst, and a
     view that does not see the point plays no part."""
-    from deviloc_jax.lifting import TriangulationConfig, triangulate_matches
+    from deviloc_jax.triangulation import TriangulationConfig, triangulate_matches
 
     kq, kr, valid, cam, poses, X = _noisy_rig()
     tri = triangulate_matches(kq, kr, valid, [cam] * 4, poses)
@@ -635,7 +636,7 @@ def test_triangulation_refines_to_the_least_squares_point():
 def test_triangulation_thresholds_are_inclusive():
     """A point whose worst error is exactly max_reproj_px keeps all its views; one whose largest
     ray angle is exactly min_angle_deg is kept; a hair more is refused (angles computed here)."""
-    from deviloc_jax.lifting import TriangulationConfig, triangulate_matches
+    from deviloc_jax.triangulation import TriangulationConfig, triangulate_matches
 
     kq, kr, valid, cam, poses, X = _noisy_rig(sigma=0.6)
     tri = triangulate_matches(kq, kr, valid, [cam] * 4, poses)
@@ -649,7 +650,7 @@ def test_triangulation_thresholds_are_inclusive():
     for delta, kept in ((-1e-6, True), (1e-6, False)):
         got = triangulate_matches(kq, kr, valid, [cam] * 4, poses, TriangulationConfig(min_angle_deg=angle + delta))
         assert got.ok[0, i] == kept
-    from deviloc_jax.lifting import _max_ray_angle
+    from deviloc_jax.triangulation import _max_ray_angle
 
     exact = float(_max_ray_angle(tri.pts3d[0, i][None], centres, np.ones((1, 4), bool))[0])
     assert exact == pytest.approx(angle, abs=1e-9)
@@ -659,7 +660,7 @@ def test_triangulation_thresholds_are_inclusive():
 def test_triangulation_with_the_query_ray():
     """A known query pose adds its ray (counted in n_views, never dropped): one reference is then
     enough, and with a wrong query keypoint references are dropped, never the query."""
-    from deviloc_jax.lifting import TriangulationConfig, triangulate_matches
+    from deviloc_jax.triangulation import TriangulationConfig, triangulate_matches
 
     poses, cam, q_T = _three_references()
     X = _facade(50)
@@ -678,7 +679,7 @@ def test_triangulation_with_the_query_ray():
 
 
 def test_triangulation_views_with_few_or_no_matches():
-    from deviloc_jax.lifting import triangulate_matches
+    from deviloc_jax.triangulation import triangulate_matches
 
     poses, cam, q_T = _three_references()
     X = _facade(12, seed=3)
@@ -715,7 +716,7 @@ def test_triangulation_views_with_few_or_no_matches():
 def test_triangulation_drops_a_view_for_a_single_point():
     """Only point 5 is wrong in view 2: its anchors (the one row that needs a drop) are
     re-triangulated from the two good views; every other point keeps three."""
-    from deviloc_jax.lifting import triangulate_matches
+    from deviloc_jax.triangulation import triangulate_matches
 
     poses, cam, q_T = _three_references()
     X = _facade(12, seed=3)
@@ -730,7 +731,7 @@ def test_triangulation_drops_a_view_for_a_single_point():
 def test_triangulation_of_a_close_scene_links_at_the_strict_radius():
     """The same rig scaled to a 0.4 m scene (depths below 1) triangulates as well; query keypoints
     exactly link_px apart do not link (strictly closer), a hair closer they do."""
-    from deviloc_jax.lifting import triangulate_matches
+    from deviloc_jax.triangulation import triangulate_matches
 
     poses, cam = _rig([(-0.05, 0, 0), (0.05, 0, 0)], [6, -6])
     q_T, _ = _rig([(0.0, 0.0, 0.025)], [0])
@@ -750,7 +751,7 @@ def test_triangulation_of_a_close_scene_links_at_the_strict_radius():
 
 
 def test_triangulation_of_float32_keypoints_is_float64():
-    from deviloc_jax.lifting import triangulate_matches
+    from deviloc_jax.triangulation import triangulate_matches
 
     poses, cam = _rig([(-1.0, 0, 0), (1.0, 0, 0)], [6, -6])
     q_T, _ = _rig([(0.0, 0.0, 0.5)], [0])
@@ -790,7 +791,7 @@ class _BlindCamera:
 def test_triangulation_ignores_keypoints_its_camera_cannot_unproject():
     import warnings
 
-    from deviloc_jax.lifting import triangulate_matches
+    from deviloc_jax.triangulation import triangulate_matches
 
     poses, cam, q_T = _three_references()
     X = _facade(100)
@@ -809,7 +810,7 @@ def test_degenerate_triangulation_raises_no_warnings():
     floating-point warnings (they are rejected, not computed with inf / NaN noise)."""
     import warnings
 
-    from deviloc_jax.lifting import _max_ray_angle, _reprojection, triangulate_matches
+    from deviloc_jax.triangulation import _max_ray_angle, _reprojection, triangulate_matches
 
     X = _facade(50)
     q_T, _ = _rig([(0.0, 0.0, 0.5)], [0])
@@ -833,7 +834,7 @@ def test_degenerate_triangulation_raises_no_warnings():
 def test_max_ray_angle_by_hand():
     """Only pairs of used views count; opposite rays are 180 deg and identical rays 0 deg (never
     NaN from a cosine rounded past +-1)."""
-    from deviloc_jax.lifting import _max_ray_angle
+    from deviloc_jax.triangulation import _max_ray_angle
 
     centres = np.array([[0.0, 0, 0], [1.0, 0, 0], [-50.0, 0, 0], [2.0, 0, 0]])
     X = np.array([[0.0, 0, 1.0]])
@@ -854,7 +855,7 @@ def test_max_ray_angle_by_hand():
 
 
 def test_local_jacobian_of_exact_affine_neighbourhoods():
-    from deviloc_jax.lifting import _local_jacobian
+    from deviloc_jax.triangulation import _local_jacobian
 
     rng = np.random.default_rng(0)
     J = np.array([[1.1, 0.2], [-0.3, 0.9]])
@@ -868,7 +869,7 @@ def test_local_jacobian_of_exact_affine_neighbourhoods():
 def test_gauss_newton_on_an_exactly_singular_system_keeps_the_point():
     # Two cameras whose centres and the point lie on one line: both rays are (1, 1), the normal
     # matrix J^T J has the exact null direction (1, 1, 1) and an undamped solve raises.
-    from deviloc_jax.lifting import _gauss_newton
+    from deviloc_jax.triangulation import _gauss_newton
 
     e = 2.0 ** -20
     P = np.stack([np.c_[np.eye(3), np.zeros(3)], np.c_[np.eye(3), np.full(3, e)]])
@@ -889,7 +890,7 @@ def test_gauss_newton_on_an_exactly_singular_system_keeps_the_point():
 
 def test_damped_solve_never_raises():
     # Gauss-Newton's right side J^T r lies in the range of H = J^T J: no step along H's null space.
-    from deviloc_jax.lifting import damped_solve
+    from deviloc_jax.triangulation import damped_solve
 
     H = np.stack([np.zeros((3, 3)), np.diag([1.0, 1.0, 0.0]), np.diag([np.nan, 1, 1]), np.diag([2.0, 4, 8])])
     b = np.array([[0.0, 0, 0], [1, 1, 0], [1, 1, 1], [1, 1, 1]])

@@ -178,7 +178,7 @@ def test_deviloc_triangulates_what_the_map_lacks(world, pin):
 
 
 def test_deviloc_runs_pin_only_where_geometry_is_short(world, pin):
-    from deviloc_jax.lifting import TriangulationConfig
+    from deviloc_jax.triangulation import TriangulationConfig
 
     q = world.queries()[0]
     no_tri = TriangulationConfig(min_angle_deg=89.0)      # no point triangulates: the rest is PIN's

@@ -69,13 +69,13 @@ def _pinhole(K: np.ndarray, image: np.ndarray) -> Camera:
 def triangulated_depth(sample: QuerySample, kq, kr, valid) -> np.ndarray:
     """Sparse query depth labels where the query has none measured: each match triangulated
     with the query's known pose and the references it links (at least 3 views: the query ray
-    and 2 references; `lifting.triangulate_matches` with its checks), its camera-frame z
+    and 2 references; `triangulation.triangulate_matches` with its checks), its camera-frame z
     written at the match's query pixel (rounded half to even, as the loss samples it).
 
     kq, kr: [V, N, 2] (query / reference pixels of the sample's images); valid: [V, N].
     Returns [H, W] float32, 0 where no label.
     """
-    from deviloc_jax.lifting import TriangulationConfig, triangulate_matches
+    from deviloc_jax.triangulation import TriangulationConfig, triangulate_matches
 
     H, W = sample.image.shape[:2]
     tri = triangulate_matches(kq, kr, valid, [_pinhole(r.K, r.image) for r in sample.refs],
