@@ -8,35 +8,34 @@ The methods (`lifting.METHODS`) are described in deviloc_jax/lifting.py: "devilo
 (observed + triangulated + PIN, CPA; the default), "pin-cpa" (the paper's), "pin-only",
 "triangulation" and the hloc-style "baseline".
 
-Every image's features are extracted once per run (kept in a bounded in-memory cache),
-matches are cached on disk per pair (npz), and `run_queries` writes a per-query JSONL log
-that makes runs resumable and shardable (`--shard K/N`, then `merge_shards`).
+Every image's features are extracted once per run (kept in a bounded in-memory cache) and
+matches are cached on disk per pair (npz; both in `caches`). Runs of many queries (settings,
+resume, shards, the merged results) are `runstore`'s.
 """
 from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import os
 import time
 import traceback
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
+from .caches import LRU, load_matches, match_cache_name, save_matches
 from .datasets import Query
 from .errors import DevilocError
-from .io import ImageReadError, atomic_savez, atomic_write_text, read_rgb
+from .io import ImageReadError, read_rgb
 from .lifting import METHODS, PIN_BELOW, TRIANGULATES, USES_PIN
 from .cameras import camera_center
 from .maps import SceneMap
 from .matching import MatchSet
 from .pnp import PnPError, PnPOptions, estimate_pose
 from .subpixel import SubpixelConfig, SubpixelRefiner, grey
-from .trust import TrustConfig, assess
+from .trust import TrustConfig, assess, centre_sigma_text
 from .triangulation import TriangulationConfig
 
 
@@ -168,7 +167,7 @@ class QueryResult:
             return f"{head}: failed: {self.failure}"
         extra = f", second pass: {self.second['chosen']}" if self.second.get("chosen") else ""
         verdict = f"uncertain ({self.trust['reason']})" if self.uncertain else "ok"
-        return f"{head}, centre sigma {_sigma(self.trust)}{extra}: {verdict}"
+        return f"{head}, centre sigma {centre_sigma_text(self.trust)}{extra}: {verdict}"
 
 
 # ----------------------------------------------------------------- 2D-3D steps
@@ -182,44 +181,6 @@ def _lift_fn(pin_cfg, qt_size: float):
 def _add(timings: dict, stage: str, t0: float) -> None:
     """Adds the seconds since t0 to timings[stage]."""
     timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
-
-
-class _LRU(OrderedDict):
-    def __init__(self, size: int):
-        super().__init__()
-        self.size = size
-
-    def get_or(self, key, make: Callable[[], Any]):
-        if key in self:
-            self.move_to_end(key)
-            return self[key]
-        val = make()
-        self[key] = val
-        if len(self) > self.size:
-            self.popitem(last=False)
-        return val
-
-
-def _load_matches(path: Path | None, key: str) -> MatchSet | None:
-    """The MatchSet cached at `path` for pair `key` (None: not there)."""
-    if path is None or not path.exists():
-        return None
-    with np.load(path) as f:
-        return MatchSet(f["kq"], f["kr"], f["conf"], f["valid"]) if str(f["pair"]) == key else None
-
-
-def _save_matches(path: Path | None, key: str, m: MatchSet) -> None:
-    if path is not None:
-        atomic_savez(path, kq=m.kq, kr=m.kr, conf=m.conf, valid=m.valid, pair=np.array(key))
-
-
-def match_cache_name(matcher) -> str:
-    """The match-cache folder of a matcher: its name, image size and match count, readable,
-    then a hash of its whole config and weights (every setting that changes matches)."""
-    c = matcher.config
-    size = getattr(c, "image_size", None)
-    tag = hashlib.sha256(f"{c!r}|{matcher.weights_digest}".encode()).hexdigest()[:10]
-    return f"{matcher.name}-s{size}-n{matcher.n_matches}-{tag}"
 
 
 class Localizer:
@@ -247,14 +208,14 @@ class Localizer:
         self.read_image = read_image or getattr(matcher, "read_image", read_rgb)
         self.cache_dir = None if cache_dir is None else Path(cache_dir) / "matches" / match_cache_name(matcher)
         self._digests: dict[Path, str] = {}
-        self._feats = _LRU(max(feature_cache_size, cfg.topk + 1))
-        self._grey = _LRU(max(feature_cache_size, cfg.topk + 1))
+        self._feats = LRU(max(feature_cache_size, cfg.topk + 1))
+        self._grey = LRU(max(feature_cache_size, cfg.topk + 1))
         self._subpixel = (None if cfg.subpixel is None else
                           SubpixelRefiner(cfg.subpixel, getattr(matcher.config, "image_size", None)))
         # refined matches beside the matcher's own, keyed by the refinement's settings too
         self.subpixel_dir = (None if self.cache_dir is None or cfg.subpixel is None else self.cache_dir /
                              f"subpixel-{hashlib.sha256(repr(cfg.subpixel).encode()).hexdigest()[:10]}")
-        self._obs = _LRU(256)
+        self._obs = LRU(256)
         self._lift = _lift_fn(pin_cfg, cfg.qt_size) if uses_pin else None
 
     # ------------------------------------------------------------ features, matches
@@ -311,10 +272,10 @@ class Localizer:
         cache when there."""
         key = self._pair_key(query, rname)
         path = None if self.subpixel_dir is None else self.subpixel_dir / f"{key}.npz"
-        m = None if self._subpixel is None else _load_matches(path, key)
+        m = None if self._subpixel is None else load_matches(path, key)
         if m is not None:
             return m
-        m = _load_matches(self._match_path(key), key)
+        m = load_matches(self._match_path(key), key)
         if m is None:
             fq = self.features(query.image_path, timings)
             fr = self.features(self.smap.image_path(rname), timings)
@@ -322,14 +283,14 @@ class Localizer:
             m = self.matcher.match(fq, fr)
             m = MatchSet(*(np.asarray(x) for x in m))
             _add(timings, "match", t0)
-            _save_matches(self._match_path(key), key, m)
+            save_matches(self._match_path(key), key, m)
         if self._subpixel is None:
             return m
         gq, gr = self.grey(query.image_path, timings), self.grey(self.smap.image_path(rname), timings)
         t0 = time.perf_counter()
         m = self._subpixel(gq, gr, m)
         _add(timings, "subpixel", t0)
-        _save_matches(path, key, m)
+        save_matches(path, key, m)
         return m
 
     def observed(self, rname: str, size: int):
@@ -602,198 +563,3 @@ class SecondPass:
         if self._localizer is None:
             self._localizer = self._make()
         return self._localizer
-
-
-# ------------------------------------------------------------------ batch runs
-def shard_queries(queries: list[Query], k: int, n: int) -> list[Query]:
-    """Every n-th query starting at k-1 (round-robin, so shards get similar work)."""
-    return queries[k - 1::n]
-
-
-def _read_log(path: Path) -> dict[str, dict]:
-    done = {}
-    if path.exists():
-        for line in path.read_text().splitlines():
-            if line.strip():
-                try:
-                    rec = json.loads(line)
-                except json.JSONDecodeError:
-                    continue  # a line cut by an interrupted run: redo that query
-                done[rec["name"]] = rec
-    return done
-
-
-class RunMismatch(DevilocError):
-    """A run folder holds results made with other settings or inputs."""
-
-
-def _json_digest(obj) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:20]
-
-
-def run_settings(localizer: Localizer, queries: list[Query]) -> dict:
-    """Everything a run's results depend on: the localization config, matcher (config and
-    weights), PIN weights, the map, the queries (names, image contents, cameras,
-    references) and the match cache folder. `run_queries` resumes only under equal settings."""
-    import dataclasses
-
-    smap = localizer.smap
-    pin = None
-    if localizer.pin_params is not None:
-        from .matching import params_digest
-
-        pin = {"config": repr(localizer.pin_cfg), "weights": params_digest(localizer.pin_params)}
-    return {
-        "localize": json.loads(json.dumps(dataclasses.asdict(localizer.cfg), default=str)),
-        "matcher": {"name": localizer.matcher.name, "config": repr(localizer.matcher.config),
-                    "weights": localizer.matcher.weights_digest},
-        "pin": pin,
-        "map": _json_digest([smap.names, [smap.cameras[n].to_line(n) for n in smap.names],
-                             [np.round(smap.poses[n], 12).tolist() for n in smap.names],
-                             hashlib.sha256(np.ascontiguousarray(smap.points3d).tobytes()).hexdigest(),
-                             [hashlib.sha256(np.ascontiguousarray(smap.obs_ids[n]).tobytes()).hexdigest()
-                              for n in smap.names]]),
-        "queries": _json_digest([(q.name, localizer.digest(q.image_path), q.camera.to_line(q.name), q.refs)
-                                 for q in queries]),
-        "match_cache": str(localizer.cache_dir),
-        "second_pass": None if localizer.second is None else localizer.second.key,
-    }
-
-
-def _check_run_folder(out: Path, settings: dict, restart: bool) -> None:
-    """Records `settings` in out/run.json, or checks them against the recorded ones: a folder
-    made with other settings is refused (RunMismatch naming what changed) or, with restart,
-    emptied of its logs first."""
-    run_file = out / "run.json"
-    logs = sorted(out.glob("log_*-of-*.jsonl"))
-    saved = json.loads(run_file.read_text()) if run_file.is_file() else None
-    if (saved is not None and saved != settings) or (saved is None and logs):
-        if not restart:
-            what = (sorted(k for k in set(saved) | set(settings) if saved.get(k) != settings.get(k))
-                    if saved is not None else ["no record of the settings (made by an older version)"])
-            raise RunMismatch(f"{out} holds results made with other settings ({', '.join(what)}); pass --overwrite "
-                              "to start over there, or choose another --out-dir")
-        for p in logs:
-            p.unlink()
-    atomic_write_text(run_file, json.dumps(settings, indent=1, sort_keys=True))
-
-
-def run_queries(localizer: Localizer, queries: list[Query], out_dir: str | os.PathLike,
-                shard: tuple[int, int] = (1, 1), progress: bool = True,
-                on_result: Callable[[QueryResult], None] | None = None, restart: bool = False) -> dict[str, dict]:
-    """Localizes this shard's queries, appending one JSON line per query to
-    out_dir/log_K-of-N.jsonl; queries already logged are skipped (resume).
-
-    The run's settings (`run_settings`) are recorded in out_dir/run.json; a folder holding a
-    run with other settings raises RunMismatch, unless restart (then its logs are deleted).
-    on_result: called with each new QueryResult (e.g. to draw pictures).
-    Returns name -> log record for all of this shard's queries.
-    """
-    from tqdm import tqdm
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    _check_run_folder(out, run_settings(localizer, queries), restart)
-    log_path = out / f"log_{shard[0]}-of-{shard[1]}.jsonl"
-    done = _read_log(log_path)
-    mine = shard_queries(queries, *shard)
-    todo = [q for q in mine if q.name not in done]
-    with open(log_path, "a") as log:
-        for q in tqdm(todo, desc=f"localize {shard[0]}/{shard[1]}", disable=not progress, unit="query"):
-            res = localizer.localize(q)
-            rec = res.log_record()
-            log.write(json.dumps(rec) + "\n")
-            log.flush()
-            done[q.name] = rec
-            if progress:
-                tqdm.write(res.progress_line())
-            elif res.failure:
-                tqdm.write(f"{q.name}: failed: {res.failure}")
-            for w in res.warnings:
-                tqdm.write(f"{q.name}: warning: {w}")
-            if on_result is not None:
-                try:
-                    on_result(res)
-                except Exception as e:     # pictures and diagnostics never end a run either
-                    tqdm.write(f"{q.name}: its pictures / diagnostics failed: {type(e).__name__}: {e}")
-    return {q.name: done[q.name] for q in mine}
-
-
-class ShardsUnfinished(RuntimeError):
-    """Some queries have no record yet: a shard has not run or not finished."""
-
-
-def merge_shards(out_dir: str | os.PathLike, queries: list[Query] | None = None) -> dict[str, dict]:
-    """All shard logs in out_dir -> name -> record, in query order (queries given) or by name.
-
-    Raises ShardsUnfinished if `queries` is given and some have no record.
-    """
-    recs: dict[str, dict] = {}
-    logs = sorted(Path(out_dir).glob("log_*-of-*.jsonl"))
-    if not logs:
-        raise FileNotFoundError(f"no shard logs (log_K-of-N.jsonl) in {out_dir}")
-    for p in logs:
-        recs.update(_read_log(p))
-    if queries is None:
-        return dict(sorted(recs.items()))
-    missing = [q.name for q in queries if q.name not in recs]
-    if missing:
-        raise ShardsUnfinished(f"{len(missing)} queries have no result in {out_dir} (unfinished shards?), "
-                               f"e.g. {missing[:3]}")
-    return {q.name: recs[q.name] for q in queries}
-
-
-def poses_of(records: dict[str, dict]) -> dict[str, np.ndarray]:
-    """Localized poses (failed queries left out) from log records."""
-    return {n: np.array(r["T"]) for n, r in records.items() if r["T"] is not None}
-
-
-def localize_and_merge(localizer: Localizer, queries: list[Query], log_dir, results_path, *,
-                       shard: tuple[int, int] = (1, 1), progress: bool = True,
-                       on_result: Callable[[QueryResult], None] | None = None, restart: bool = False,
-                       result_names: dict[str, str] | None = None) -> dict[str, dict] | None:
-    """`run_queries` for this shard into log_dir; once every shard is done, the merged poses go to
-    results_path (`results.write_results`; result_names renames queries for benchmarks).
-
-    Returns name -> log record of every query, or None while other shards are unfinished.
-    """
-    from .metrics import failure_counts
-    from .results import write_results
-
-    run_queries(localizer, queries, log_dir, shard=shard, progress=progress, on_result=on_result, restart=restart)
-    try:
-        records = merge_shards(log_dir, queries)
-    except ShardsUnfinished as e:
-        print(f"shard {shard[0]}/{shard[1]} done; the results file is written once every shard is ({e})")
-        return None
-    poses = poses_of(records)
-    names = result_names or {}
-    write_results(results_path, {names.get(n, n): T for n, T in poses.items()})
-    print(summary_line(records) + f" -> {results_path}")
-    failures = failure_counts(r.get("failure") for r in records.values() if r["T"] is None)
-    if failures:
-        print(f"{sum(failures.values())} failed: " + "; ".join(f"{n} x {why}" for why, n in failures.items()))
-    return records
-
-
-def _sigma(trust: dict) -> str:
-    """A trust record's centre sigma as printed (None, an unfixed pose, as inf)."""
-    return "inf" if trust.get("centre_sigma") is None else f"{trust['centre_sigma']:.3g}"
-
-
-def uncertain_names(records: dict[str, dict]) -> list[str]:
-    """The localized queries whose pose fails the reliability rule (`trust`), in record order."""
-    return [n for n, r in records.items() if r["T"] is not None and (r.get("trust") or {}).get("uncertain")]
-
-
-def summary_line(records: dict[str, dict], show: int = 3) -> str:
-    """"9/10 queries localized, 1 uncertain: q.jpg (37 inliers, centre sigma 3.1)" from log records; the
-    uncertain ones are not counted as localized."""
-    unc = uncertain_names(records)
-    good = sum(r["T"] is not None for r in records.values()) - len(unc)
-    line = f"{good}/{len(records)} queries localized"
-    if unc:
-        def one(n):
-            return f"{n} ({records[n]['trust']['n_inliers']} inliers, centre sigma {_sigma(records[n]['trust'])})"
-        line += f", {len(unc)} uncertain: " + ", ".join(one(n) for n in unc[:show]) + (", ..." if len(unc) > show else "")
-    return line

@@ -76,6 +76,11 @@ class Trust(NamedTuple):
                 "baseline": num(self.baseline)}
 
 
+def centre_sigma_text(record: dict) -> str:
+    """The centre sigma of a trust record (`Trust.record`) as printed (None, an unfixed pose, as inf)."""
+    return "inf" if record.get("centre_sigma") is None else f"{record['centre_sigma']:.3g}"
+
+
 def residual_jacobian(T, pts3d, focal: float):
     """Reprojection of world points and its Jacobian in normalised-plane pixels.
 

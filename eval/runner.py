@@ -13,10 +13,11 @@ import numpy as np
 
 from deviloc_jax.datasets.evalset import Preset
 from deviloc_jax.io import atomic_savez
-from deviloc_jax.localize import Localizer, SecondPass, localize_and_merge, uncertain_names
+from deviloc_jax.localize import Localizer, SecondPass
 from deviloc_jax.metrics import (build_report, evaluate, format_lifting, format_table, lifting_report,
                                  stage_seconds, write_report)
 from deviloc_jax.pose_errors import reprojection_errors
+from deviloc_jax.runstore import localize_and_merge, uncertain_names
 
 
 def _diag_name(query: str) -> str:
@@ -48,7 +49,7 @@ def run_evaluation(evset, *, method: str, matcher, matcher_name: str, preset: Pr
 
     pin: (params, PINConfig) for the methods with PIN. pictures: draw the first n queries'
     2D-3D matches and, with ground truth, the camera-position plot. restart: start over in
-    an out_dir that holds a run with other settings (see `localize.run_queries`). results_path,
+    an out_dir that holds a run with other settings (see `runstore.run_queries`). results_path,
     pictures_dir: where the results file and pictures go (default out_dir/results.txt, out_dir/pictures).
     Returns the metrics report (None while other shards are unfinished or without ground truth).
     """

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from deviloc_jax.datasets.evalset import Query
-from deviloc_jax.localize import (LocalizeConfig, Localizer, merge_shards,
-                                  poses_of, run_queries)
+from deviloc_jax.localize import LocalizeConfig, Localizer
+from deviloc_jax.runstore import merge_shards, poses_of, run_queries
 from deviloc_jax.cameras import Camera, qvec_to_rotmat
 from deviloc_jax.maps import SceneMap
 from deviloc_jax.matching import MatchSet
@@ -325,7 +325,7 @@ def test_features_extracted_once_with_many_references(world, pin):
 
 
 def test_resume_only_with_the_same_settings(world, tmp_path):
-    from deviloc_jax.localize import RunMismatch
+    from deviloc_jax.runstore import RunMismatch
 
     def run(cfg, cache="cache", restart=False):
         loc = Localizer(world.smap, ExactMatcher(world), cfg, cache_dir=tmp_path / cache, read_image=world.read_image)
@@ -352,7 +352,7 @@ def test_resume_only_with_the_same_settings(world, tmp_path):
 
 
 def test_match_cache_keys_on_content_and_matcher_settings(world, tmp_path):
-    from deviloc_jax.localize import match_cache_name
+    from deviloc_jax.caches import match_cache_name
 
     class Configured(ExactMatcher):
         def __init__(self, world, config=("exact", N_MATCHES), weights="w0"):

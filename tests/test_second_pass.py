@@ -3,7 +3,8 @@ geometric consensus, the second pass pooled in only for uncertain or failed firs
 summary that names uncertain poses."""
 import numpy as np
 
-from deviloc_jax.localize import LocalizeConfig, Localizer, SecondPass, gated_pose, summary_line, uncertain_names
+from deviloc_jax.localize import LocalizeConfig, Localizer, SecondPass, gated_pose
+from deviloc_jax.runstore import summary_line, uncertain_names
 from deviloc_jax.pose_errors import pose_error
 from deviloc_jax.pnp import PnPOptions
 from deviloc_jax.trust import TrustConfig
