@@ -124,6 +124,80 @@ def test_compare_ranked_lets_tied_rows_swap_and_nothing_else():
     assert compare_ranked("f", "q", want, want, key, 0.0).note.startswith("0 rows")
 
 
+def _tie_pair():
+    """A topicfm_pair-like dict on a 2 x 4 grid of cells (16 x 32 px, scale 1) whose TopicFormer
+    outputs tie image0 cell 2 with image1 cells 2 and 3 (relative 1.3e-4; cell 3 wins), every other
+    cell i matching cell i outright; fine keypoints 1.5 px right of their cells."""
+    import numpy as np
+
+    from deviloc_jax.crosscheck.topicfm import dual_softmax64
+
+    f0, f1 = 6 * np.eye(8), 6 * np.eye(8)
+    f1[3] = f1[2] * (1 + 1e-5)
+    conf = dual_softmax64(f0, f1)
+    j = conf.argmax(1)
+    i = np.flatnonzero((conf.max(0)[j] == conf.max(1)) & (conf.max(1) > 1e-4))
+    xy = lambda c: np.stack([c % 4 * 8 + 1.5, c // 4 * 8], -1)  # noqa: E731
+    return {"transformer_coarse0": f0, "transformer_coarse1": f1, "match_thr": np.float64(1e-4),
+            "image0": np.zeros((1, 16, 32)), "image1": np.zeros((1, 16, 32)), "scale0": np.ones(2),
+            "scale1": np.ones(2), "i_ids": i, "j_ids": j[i], "mkpts0_f": xy(i), "mkpts1_f": xy(j[i]),
+            "mconf": np.linspace(0.9, 0.3, len(i))}
+
+
+def test_ranked_matches_excuse_only_cells_that_rounding_decides():
+    import numpy as np
+
+    from deviloc_jax.crosscheck.compare import compare_ranked
+    from deviloc_jax.crosscheck.topicfm import DECISION_RTOL, _ranked_match_checks
+
+    ref = _tie_pair()
+    order = np.arange(len(ref["mconf"]))
+    kq, kr, conf = ref["mkpts0_f"] + 1e-4, ref["mkpts1_f"].copy(), ref["mconf"] + 1e-5
+    checks, kept, ref_kept = _ranked_match_checks("f", "v", kq, kr, conf, ref, order)
+    assert all(c.passed for c in checks) and kept.all() and ref_kept.all() and checks[0].max_abs_err == 0
+    # the port took cell 2 of image1 for image0 cell 2 (match 2): one cell, 8 px, off
+    flip = kr.copy()
+    flip[2, 0] -= 8
+    assert not compare_ranked("f", "v", np.c_[kq, flip], np.c_[kq, kr], conf, 0.0, atol=6e-3, rtol=0).passed
+    checks, kept, ref_kept = _ranked_match_checks("f", "v", kq, flip, conf, ref, order)
+    assert all(c.passed for c in checks), checks
+    assert np.isclose(checks[0].max_abs_err, 1.27e-4, rtol=0.01) and checks[0].atol == DECISION_RTOL
+    assert list(np.flatnonzero(~kept)) == [2] and list(np.flatnonzero(~ref_kept)) == [2]
+    # dropping it is rounding's choice too; another cell of no tie, or losing match 0, is not
+    assert all(c.passed for c in _ranked_match_checks("f", "v", kq[[0, 1, 3, 4, 5, 6]], kr[[0, 1, 3, 4, 5, 6]],
+                                                      conf[[0, 1, 3, 4, 5, 6]], ref, order)[0])
+    far = kr.copy()
+    far[2] = [3 * 8 + 1.5, 8]                          # image1 cell 7
+    assert not _ranked_match_checks("f", "v", kq, far, conf, ref, order)[0][0].passed
+    assert not _ranked_match_checks("f", "v", kq[1:], kr[1:], conf[1:], ref, order)[0][0].passed
+
+
+def test_coarse_match_list_excuses_only_cells_that_rounding_decides():
+    import numpy as np
+
+    from deviloc_jax.crosscheck.topicfm import _match_list_checks, dual_softmax64
+
+    ref = _tie_pair()
+    feats = (ref["transformer_coarse0"], ref["transformer_coarse1"])
+    conf = dual_softmax64(*feats)
+
+    def port(j2):          # the port's coarse output with image0 cell 2 matched to image1 cell j2
+        j = conf.argmax(1)
+        j[2] = j2
+        valid = np.isin(np.arange(8), ref["i_ids"])
+        return {"valid": valid[None], "j_ids": j[None], "conf_c": conf[np.arange(8), j][None]}
+
+    c = conf[ref["i_ids"], ref["j_ids"]]
+    by_conf = np.argsort(-c, kind="stable")                  # the original lists them so
+    args = (ref["i_ids"][by_conf], ref["j_ids"][by_conf], c[by_conf], 1e-4)
+    same, shared = _match_list_checks("f", port(3), feats, *args)
+    assert all(c.passed for c in same) and shared.all() and same[0].max_abs_err == 0
+    tie, shared = _match_list_checks("f", port(2), feats, *args)
+    assert all(c.passed for c in tie) and list(args[0][~shared]) == [2]
+    assert np.isclose(tie[0].max_abs_err, 1.27e-4, rtol=0.01) and "2 in one only" in tie[0].note
+    assert not _match_list_checks("f", port(6), feats, *args)[0][0].passed
+
+
 def test_match_set_check_excuses_only_cells_that_rounding_decides():
     import numpy as np
 

@@ -483,22 +483,19 @@ def topicfm_pair_checks(torch, TopicFM, cfg: dict, sd: dict, g0: np.ndarray, g1:
 def _match_set_check(fx, cp, c32, c64, conf64, row_max32, row_max64, thr: float = 1e-4) -> Check:
     """The coarse match set (mutual maxima of the dual-softmax above thr) of the port against
     float64. A cell may be in one set and not the other only where its membership is decided by a
-    relative difference of dual-softmax values (its float64 value c against thr, or against the
-    best other cell of its row or column: |c - other| / c) no larger than the tolerance the port's
+    relative difference of dual-softmax values (`topicfm.decision_gaps`: its float64 value against
+    thr and the best other cells of its row and column) no larger than the tolerance the port's
     values are held to: 4x the float32 original's largest relative error on the row maxima above
     thr (floor one float32 rounding)."""
     from deviloc_jax.crosscheck.compare import F32_FLOOR, F64_FACTOR
+    from deviloc_jax.crosscheck.topicfm import decision_gaps
 
     above = row_max64 > thr
     rel = float(np.max(np.abs(row_max32 - row_max64)[above] / row_max64[above], initial=0.0))
     tol = F64_FACTOR * max(rel, F32_FLOOR)
-    gaps = []
-    for i, j in set(cp) ^ set(c64):
-        c = conf64[i, j]
-        row, col = conf64[i].copy(), conf64[:, j].copy()
-        row[j] = col[i] = -np.inf
-        gaps.append(min(abs(c - thr), abs(c - row.max()), abs(c - col.max())) / c)
-    worst = float(max(gaps, default=0.0))
+    cells = np.array(sorted(set(cp) ^ set(c64)), int).reshape(-1, 2)
+    gaps = decision_gaps(conf64, cells[:, 0], cells[:, 1], thr)
+    worst = float(gaps.max(initial=0.0))
     return Check(fx, "coarse match set", worst, worst, tol, 0.0, worst <= tol,
                  f"{len(c64)} cells in float64; float32 original differs in {len(set(c32) ^ set(c64))}, port in "
                  f"{len(gaps)}, decided by relative differences up to {worst:.2g} (tolerance {tol:.2g})")
