@@ -13,7 +13,8 @@ view, C feature width; all padded with validity masks):
      confidence for every keypoint from the view's observed points.
   4. CPA  `cpa.cpa`: the 2D-3D matches of all views pooled per s-pixel query cell.
 
-Methods built from them (`METHODS`; `lift_query` runs one on a query's stacked views):
+Methods built from them (`METHODS`, what each needs in a `MethodSpec`; `lift_query` runs one on a
+query's stacked views):
 
   "deviloc"        triangulation, then observed assignment where no point triangulates (the
                    more precise kind first, `combine`), then PIN for the rest (keypoints seen
@@ -37,6 +38,7 @@ Methods built from them (`METHODS`; `lift_query` runs one on a query's stacked v
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
@@ -310,18 +312,52 @@ def lift_by_identity(kq, obs3d, is_obs):
     return _unpooled(LiftedMatches(kq[keep], obs3d[keep], ones, np.full(len(keep), OBSERVED, np.int8)))
 
 
-METHODS = ("deviloc", "pin-cpa", "pin-only", "triangulation", "baseline", "sparse")
-# the methods that triangulate from the reference cameras: they need no map points in a reference
-TRIANGULATES = ("deviloc", "triangulation")
+@dataclass(frozen=True)
+class MethodSpec:
+    """What a lifting method needs from the rest of the pipeline: the one table every caller reads
+    (argparse choices and help, PIN weights, map checks, sub-pixel refinement, the matcher, the map,
+    the second pass); `lift_query` runs it.
+
+    name; help: one line for --help. pin: runs PIN (needs its weights, and a matcher with features
+    at every keypoint). triangulates: triangulates from the references' cameras (needs no map points
+    in a reference). subpixel: the matches' query keypoints are sub-pixel refined (unless turned
+    off). matcher: the one matcher it runs with (None: any). sparse_map: runs on the map of the
+    same images and poses triangulated from the matcher's own keypoints (`sparse.sparse_map_like`),
+    not the map as given. second_pass: a weak or missing pose gets the second pass (`localize.SecondPass`).
+    """
+
+    name: str
+    help: str
+    pin: bool = False
+    triangulates: bool = False
+    subpixel: bool = True
+    matcher: str | None = None
+    sparse_map: bool = False
+    second_pass: bool = False
+
+    @property
+    def needs_observations(self) -> bool:
+        """Lifts onto the given map's observed points only: a map without per-image observations gives it nothing."""
+        return not self.triangulates and not self.sparse_map
+
+
+# the first is the default. "baseline" never refines (its snap onto map points discards the query
+# keypoint's precision and would only lose the dropped matches), nor does "sparse" (hloc's pipeline
+# as users run it)
+METHODS: dict[str, MethodSpec] = {s.name: s for s in (
+    MethodSpec("deviloc", "multi-view triangulation, else observed map points, PIN for the rest when those are "
+               "fewer than --pin-below (cells without either), CPA (default)", pin=True, triangulates=True,
+               second_pass=True),
+    MethodSpec("pin-cpa", "the paper's observed + PIN + CPA", pin=True),
+    MethodSpec("pin-only", "observed + PIN without CPA", pin=True),
+    MethodSpec("triangulation", "triangulated points only, CPA", triangulates=True),
+    MethodSpec("baseline", "hloc-style snap onto map points", subpixel=False),
+    MethodSpec("sparse", "hloc's pipeline, XFeat + LighterGlue keypoints and a map triangulated from them",
+               subpixel=False, matcher="xfeat-lg", sparse_map=True),
+)}
 # "deviloc" runs PIN below this many observed + triangulated matches per query (the default of
 # LocalizeConfig.pin_below and --pin-below; docs/results.md)
 PIN_BELOW = 500
-USES_PIN = ("deviloc", "pin-cpa", "pin-only")
-METHODS_HELP = ("deviloc: multi-view triangulation, else observed map points, PIN for the rest when those are fewer "
-                "than --pin-below (cells without either), CPA (default); "
-                "pin-cpa: the paper's observed + PIN + CPA; pin-only: observed + PIN without CPA; "
-                "triangulation: triangulated points only, CPA; baseline: hloc-style snap onto map points; "
-                "sparse: hloc's pipeline, XFeat + LighterGlue keypoints and a map triangulated from them")
 
 
 KIND_NAMES = {OBSERVED: "observed", TRIANGULATED: "triangulated", INFERRED: "inferred"}
@@ -384,7 +420,7 @@ def lift_query(method: str, kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, came
     [V, No]; cameras: the V' <= V reference `maps.Camera`s (views beyond are padding);
     poses: [V', 4, 4] world-to-camera.
     pin: mask [V, N] bool -> (pts3d [V, N, 3], conf [V, N]), PIN's points for the masked
-      keypoints (only called by the methods in USES_PIN).
+      keypoints (only called by the methods whose MethodSpec.pin is set).
     qt_size: observed radius ("sparse": KEYPOINT_IDENTITY_PX) and CPA cell (px); conf_thr:
       PIN points with conf <= it are dropped.
     pin_below: "deviloc" calls PIN only when observed + triangulated matches number fewer (0: always).
@@ -399,7 +435,7 @@ def lift_query(method: str, kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, came
     from deviloc_jax.cpa import aggregate, valid_cells
 
     if method not in METHODS:
-        raise ValueError(f"lifting method must be one of {METHODS}, got {method!r}")
+        raise ValueError(f"lifting method must be one of {tuple(METHODS)}, got {method!r}")
     timings = {} if timings is None else timings
 
     def timed(stage, fn, *args, **kw):
@@ -431,7 +467,7 @@ def lift_query(method: str, kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, came
         ones = np.ones(int(is_obs.sum()), np.float32)
         return _unpooled(LiftedMatches(kq[is_obs], obs3d[is_obs], ones, np.full(len(ones), OBSERVED, np.int8)))
     tri = (timed("triangulate", triangulate_matches, kq, kr, valid, cameras, poses, triangulation)
-           if method in TRIANGULATES else Triangulated.none(valid.shape))
+           if METHODS[method].triangulates else Triangulated.none(valid.shape))
     if method == "triangulation":
         return pooled(tri.pts3d.astype(np.float32), tri.ok.astype(np.float32), tri.ok,
                       np.full(valid.shape, TRIANGULATED, np.int8))

@@ -28,7 +28,7 @@ import numpy as np
 from .caches import LRU, load_matches, match_cache_name, save_matches
 from .errors import DevilocError
 from .images import ImageReadError, read_rgb
-from .lifting import METHODS, PIN_BELOW, TRIANGULATES, USES_PIN
+from .lifting import METHODS, PIN_BELOW
 from .cameras import camera_center
 from .maps import SceneMap
 from .matching import MatchSet
@@ -81,10 +81,10 @@ class LocalizeConfig:
     second_pass: where the first pass gives no pose or a weak one (`trust.Trust.weak`), the query's robust sparse
       matches (XFeat + LighterGlue on the same references, lifted on their own map) are pooled with its
       geometric matches and compete with the first pose (needs the Localizer's `second`, which
-      `eval.runner` gives "deviloc").
+      `assembly.assemble` gives the methods with `lifting.MethodSpec.second_pass`).
     """
 
-    method: str = "deviloc"
+    method: str = next(iter(METHODS))
     topk: int = 10
     qt_size: float = 4.0
     conf_thr: float = 0.1
@@ -103,7 +103,7 @@ class LocalizeConfig:
 
     def __post_init__(self):
         if self.method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+            raise ValueError(f"method must be one of {tuple(METHODS)}, got {self.method!r}")
         if self.topk < 1:
             raise ValueError(f"topk must be >= 1, got {self.topk}")
 
@@ -197,7 +197,7 @@ class Localizer:
     def __init__(self, smap: SceneMap, matcher, cfg: LocalizeConfig, pin_params=None, pin_cfg=None,
                  cache_dir: str | os.PathLike | None = None, feature_cache_size: int = 32,
                  read_image: Callable[[Path], np.ndarray] | None = None, second: "SecondPass | None" = None):
-        uses_pin = cfg.method in USES_PIN
+        uses_pin = METHODS[cfg.method].pin
         if uses_pin and (pin_params is None or pin_cfg is None):
             raise ValueError(f"method {cfg.method!r} needs PIN weights (pin_params, pin_cfg)")
         if pin_cfg is not None and uses_pin and pin_cfg.dim_feat != matcher.dim_feat:
@@ -407,7 +407,7 @@ class Localizer:
         in the map, its image missing, or (methods that need map points) observing min_obs points or
         fewer. "deviloc" and "triangulation" keep references without map points: triangulation needs
         only their cameras (PIN skips them)."""
-        needs_points = self.cfg.method not in TRIANGULATES
+        needs_points = not METHODS[self.cfg.method].triangulates
         refs, warnings = [], []
         for r in query.refs:
             if len(refs) == self.cfg.topk:

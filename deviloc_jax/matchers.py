@@ -4,7 +4,12 @@ from __future__ import annotations
 
 from .matching import Matcher
 
-MATCHERS = ("xfeat", "topicfm", "xfeat-lg")
+# name -> what it is, for --help
+MATCHERS = {"xfeat": "XFeat*", "topicfm": "TopicFM", "xfeat-lg": "XFeat + LighterGlue"}
+# the matcher of a run that names none (and whose lifting method has none of its own)
+DEFAULT_MATCHER = "xfeat"
+# matchers of sparse keypoints without features (dim_feat 0): nothing for PIN, no dense descriptors for retrieval
+KEYPOINTS_ONLY = ("xfeat-lg",)
 
 
 def make_matcher(name: str, image_size: int | None = None, n_matches: int | None = None,
@@ -14,7 +19,7 @@ def make_matcher(name: str, image_size: int | None = None, n_matches: int | None
     (None: each its config's default).
 
     weights: the TopicFM checkpoint (topicfm_fast.ckpt or the DeViLoc .ckpt; required for
-    topicfm), or xfeat-lighterglue.pt for xfeat-lg (default: fetched with XFeat's); XFeat*
+    topicfm: `assembly.check_matcher` refuses a run without it), or xfeat-lighterglue.pt for xfeat-lg (default: fetched with XFeat's); XFeat*
     fetches its own (`models.xfeat.load_xfeat_params`). match_thr: TopicFM's
     coarse-matching threshold (None: its default); XFeat* has none.
     """
@@ -37,13 +42,10 @@ def make_matcher(name: str, image_size: int | None = None, n_matches: int | None
                                                   top_k=n_features or cfg.top_k), weights=weights)
     if name == "topicfm":
         from deviloc_jax.checkpoint import load_torch_checkpoint
-        from deviloc_jax.errors import UsageError
         from deviloc_jax.models.topicfm import TopicFMConfig, TopicFMMatcher
 
-        if weights is None:
-            raise UsageError("--matcher topicfm needs --matcher-weights (topicfm_fast.ckpt or the DeViLoc .ckpt)")
         cfg = TopicFMConfig.fast()
         cfg = dataclasses.replace(cfg, n_matches=n_matches or cfg.n_matches, image_size=image_size or cfg.image_size,
                                   match_thr=cfg.match_thr if match_thr is None else match_thr)
         return TopicFMMatcher.from_checkpoint(load_torch_checkpoint(weights), cfg)
-    raise ValueError(f"unknown matcher {name!r}; known: {MATCHERS}")
+    raise ValueError(f"unknown matcher {name!r}; known: {tuple(MATCHERS)}")

@@ -8,9 +8,9 @@ from pathlib import Path
 from deviloc_jax.datasets.evalset import EVAL_DATASETS, eval_dataset
 from deviloc_jax.cli_types import nonnegative_int, positive_float, positive_int, unit_interval
 from deviloc_jax.errors import UsageError
-from deviloc_jax.lifting import USES_PIN
+from deviloc_jax.lifting import METHODS
 
-from .cli_localize import NONE_LOCALIZED, add_run_arguments, resolve_matcher, run_switches
+from .cli_localize import NONE_LOCALIZED, add_run_arguments, run_switches
 
 # per-dataset options: flag -> (argparse type, metavar)
 OPTIONS = {"sfm": (str, "DIR"), "pairs": (str, "FILE"), "query_model": (str, "DIR"), "slice": (nonnegative_int, "N")}
@@ -56,10 +56,9 @@ def _check_args(args, ds) -> None:
     unused = sorted(given - set(ds.options))
     if unused:
         raise UsageError(f"{ds.name} takes no --{unused[0].replace('_', '-')}")
-    if args.sparse_pairs is not None and args.method != "sparse":
-        raise UsageError("--sparse-pairs sets the map of --method sparse only")
-    if args.matcher == "topicfm" and not args.matcher_weights:
-        raise UsageError("--matcher topicfm needs --matcher-weights (topicfm_fast.ckpt or the DeViLoc .ckpt)")
+    if args.sparse_pairs is not None and not METHODS[args.method].sparse_map:
+        raise UsageError("--sparse-pairs sets the map of --method "
+                         + " or ".join(s.name for s in METHODS.values() if s.sparse_map) + " only")
     for flag in ("matcher_weights", "weights", "sfm", "pairs", "query_model"):
         path = getattr(args, flag)
         if path is not None and not Path(path).exists():
@@ -67,37 +66,37 @@ def _check_args(args, ds) -> None:
 
 
 def run(args) -> int:
+    from deviloc_jax.assembly import Parts, assemble, check_matcher
     from deviloc_jax.paths import default_cache_dir
-    from deviloc_jax.weights import load_pin
+    from deviloc_jax.sparse import SparseMapOptions
 
     from .runner import run_evaluation
 
     ds = eval_dataset(args.dataset)
-    args.matcher = resolve_matcher(args)
+    args.matcher = check_matcher(args.method, args.matcher, args.matcher_weights)
     _check_args(args, ds)
     protocol = ds.protocol.replace(topk=args.topk, image_size=args.image_size, qt_size=args.qt_size, ransac=args.ransac,
                                n_matches=args.n_matches, n_features=args.n_features, pin_below=args.pin_below,
                                match_thr=args.match_thr, subpixel=False if args.no_subpixel else None,
                                **run_switches(args))
     cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
-    pin = load_pin(args.weights, args.matcher) if args.method in USES_PIN else None
-    matcher = protocol.matcher(args.matcher, args.matcher_weights)
+    parts = Parts()
+    if METHODS[args.method].pin:     # the weights and the matcher before the scene: its map takes seconds
+        parts.pin(args.weights, args.matcher)
+    parts.matcher(protocol, args.matcher, args.matcher_weights)
     evset = ds.load(args.scene, protocol, cache, **{o: getattr(args, o) for o in ds.options if getattr(args, o)
                                                    is not None})
     if not evset.queries:
         raise UsageError(f"{args.scene}: the {args.dataset} scene has no queries")
-    if args.method == "sparse":    # hloc's map: the same images and poses, points from the matcher's keypoints
-        from deviloc_jax.sparse import SparseMapOptions, sparse_map_like
-
-        options = (SparseMapOptions() if args.sparse_pairs is None
-                   else SparseMapOptions(exhaustive_max=0, pairs_per_image=args.sparse_pairs))
-        evset.smap = sparse_map_like(evset.smap, matcher, cache, progress=not args.no_progress, options=options)
-    if args.map_fraction != 1.0:
-        evset.smap = evset.smap.thinned(args.map_fraction, args.map_seed)
+    # --sparse-pairs: the sparse map matches each map image with its N pose-nearest ones only
+    options = (None if args.sparse_pairs is None
+               else SparseMapOptions(exhaustive_max=0, pairs_per_image=args.sparse_pairs))
+    pipe = assemble(protocol, args.method, args.matcher, evset.smap, cache, matcher_weights=args.matcher_weights,
+                    pin_weights=args.weights, map_fraction=args.map_fraction, map_seed=args.map_seed,
+                    sparse_options=options, covis_clustering=args.covis_clustering, parts=parts,
+                    progress=not args.no_progress)
     thin = "" if args.map_fraction == 1.0 else f"-map{args.map_fraction:g}"
     out = Path(args.out_dir or f"outputs/{args.dataset}-{evset.scene}-{args.method}-{args.matcher}{thin}")
-    report = run_evaluation(evset, method=args.method, matcher=matcher, matcher_name=args.matcher, protocol=protocol,
-                            out_dir=out, pin=pin, shard=args.shard, cache_dir=cache,
-                            covis_clustering=args.covis_clustering, json_path=args.json, pictures=args.pictures,
-                            progress=not args.no_progress, restart=args.overwrite)
+    report = run_evaluation(evset, pipeline=pipe, out_dir=out, shard=args.shard, json_path=args.json,
+                            pictures=args.pictures, progress=not args.no_progress, restart=args.overwrite)
     return NONE_LOCALIZED if report is not None and report["n_failed"] == report["n_queries"] else 0

@@ -6,21 +6,23 @@ import sys
 from pathlib import Path
 
 from deviloc_jax.cli_types import fraction, nonnegative_int, positive_float, positive_int, shard, unit_interval
-from deviloc_jax.lifting import METHODS, METHODS_HELP, PIN_BELOW, TRIANGULATES, USES_PIN
+from deviloc_jax.lifting import METHODS, PIN_BELOW
 from deviloc_jax.mapformats import FORMATS
-from deviloc_jax.matchers import MATCHERS
+from deviloc_jax.matchers import DEFAULT_MATCHER, MATCHERS
 from deviloc_jax.trust import TrustConfig
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
     """The options `localize` and `evaluate` share: method and weights, map thinning, caches,
     run folders, shards, pictures."""
-    p.add_argument("--method", default="deviloc", choices=METHODS, help=METHODS_HELP)
+    p.add_argument("--method", default=next(iter(METHODS)), choices=METHODS,
+                   help="; ".join(f"{s.name}: {s.help}" for s in METHODS.values()))
     p.add_argument("--pin-below", type=nonnegative_int, default=PIN_BELOW,
                    help="deviloc: run PIN only when observed + triangulated matches are fewer (0: always)")
     p.add_argument("--no-subpixel", action="store_true",
                    help="lift the matcher's keypoints as they are (default: Lucas-Kanade refinement of every "
-                        "match's query keypoint, the poorly placed matches dropped; never for baseline or sparse)")
+                        "match's query keypoint, the poorly placed matches dropped; never for "
+                        + " or ".join(s.name for s in METHODS.values() if not s.subpixel) + ")")
     p.add_argument("--no-second-pass", action="store_true",
                    help="deviloc: no second pass (the second pass: where the first pose is weak - uncertain, its centre "
                         "sigma above 0.1 %% of the depth, or its nearest reference beyond 0.4 of it - or missing, "
@@ -30,8 +32,11 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "of the observed and triangulated matches)")
     p.add_argument("--min-inliers", type=positive_int, default=TrustConfig.min_inliers,
                    help="a pose with fewer PnP inliers is uncertain (reported, and deviloc's second pass runs)")
+    own = [s for s in METHODS.values() if s.matcher]
     p.add_argument("--matcher", default=None, choices=MATCHERS,
-                   help="default: xfeat-lg (XFeat + LighterGlue) for --method sparse, else xfeat (XFeat*)")
+                   help="default: " + ", ".join(f"{s.matcher} ({MATCHERS[s.matcher]}) for --method {s.name}"
+                                                for s in own)
+                        + f", else {DEFAULT_MATCHER} ({MATCHERS[DEFAULT_MATCHER]})")
     p.add_argument("--weights", help="PIN weights: converted-params folder or DeViLoc .ckpt "
                                      "(default deviloc_jax/weights/pin_<matcher>)")
     p.add_argument("--matcher-weights", help="TopicFM checkpoint (required for --matcher topicfm); for xfeat-lg "
@@ -59,21 +64,6 @@ def run_switches(args) -> dict:
     """The Protocol fields of the switches `add_run_arguments` defines (None: the protocol's own)."""
     return {"second_pass": False if args.no_second_pass else None,
             "gate_inferred": False if args.no_pin_gate else None, "min_inliers": args.min_inliers}
-
-
-def resolve_matcher(args) -> str:
-    """The matcher of a run: --matcher, else xfeat-lg for --method sparse and xfeat otherwise. Refuses
-    (UsageError) what cannot work: sparse with another matcher, xfeat-lg with a method that runs PIN."""
-    from deviloc_jax.errors import UsageError
-
-    name = args.matcher or ("xfeat-lg" if args.method == "sparse" else "xfeat")
-    if args.method == "sparse" and name != "xfeat-lg":
-        raise UsageError("--method sparse matches the map's own XFeat keypoints with LighterGlue: "
-                         "--matcher xfeat-lg (the default for it)")
-    if name == "xfeat-lg" and args.method in USES_PIN:
-        raise UsageError(f"--method {args.method} runs PIN, and --matcher xfeat-lg has no features for it: use "
-                         "--method sparse, baseline or triangulation")
-    return name
 
 
 def register(sub) -> None:
@@ -119,6 +109,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from deviloc_jax.assembly import Parts, assemble, check_matcher
     from deviloc_jax.datasets.evalset import (EvalSet, Protocol, check_query_images, pair_references, queries_from_pairs,
                                               read_query_list)
     from deviloc_jax.errors import UsageError
@@ -126,23 +117,23 @@ def run(args) -> int:
     from deviloc_jax.mapformats import read_map, write_kapture
     from deviloc_jax.results import read_results
     from deviloc_jax.retrieval import read_pairs
-    from deviloc_jax.weights import load_pin
 
     from .runner import run_evaluation
 
-    args.matcher = resolve_matcher(args)
+    spec = METHODS[args.method]
+    args.matcher = check_matcher(args.method, args.matcher, args.matcher_weights)
     for flag in ("map", "images", "queries", "pairs", "weights", "matcher_weights", "query_images"):
         path = getattr(args, flag)
         if path is not None and not Path(path).exists():
             raise UsageError(f"--{flag.replace('_', '-')} {path}: not found")
-    if args.matcher == "topicfm" and not args.matcher_weights:
-        raise UsageError("--matcher topicfm needs --matcher-weights (topicfm_fast.ckpt or the DeViLoc .ckpt)")
     cams = read_query_list(args.queries)
     if not cams:
         raise UsageError(f"--queries {args.queries}: the query list is empty")
     check_query_images(list(cams), Path(args.query_images or args.images))  # before the weights, map, matching
     pairs = read_pairs(args.pairs) if args.pairs else None
-    pin = load_pin(args.weights, args.matcher) if args.method in USES_PIN else None
+    parts = Parts()
+    if spec.pin:                # the weights before the map: a bad file is named before the map takes seconds
+        parts.pin(args.weights, args.matcher)
     cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
     m = Path(args.map)
     smap = read_map(m, args.images, args.map_format, cache_dir=cache)
@@ -150,39 +141,35 @@ def run(args) -> int:
     if not any(len(ids) for ids in smap.obs_ids.values()):
         why = (f"--map {m}: the map has no per-image observations of its points (OpenSfM's reconstruction.json has "
                "none, nor a kapture without reconstruction/observations.txt)")
-        if args.method not in TRIANGULATES + ("sparse",):     # sparse triangulates its own map
-            raise UsageError(f"{why}: --method {args.method} needs them; use --method deviloc or triangulation "
-                             "(they triangulate from the map's cameras), --method sparse (it re-triangulates the map), or build "
-                             f"a map from its poses: deviloc-jax map --images {args.images} --poses {m} --out MODEL")
+        if spec.needs_observations:
+            tri = [s.name for s in METHODS.values() if s.triangulates]
+            own = [s.name for s in METHODS.values() if s.sparse_map]
+            raise UsageError(f"{why}: --method {args.method} needs them; use --method {' or '.join(tri)} "
+                             f"(they triangulate from the map's cameras), --method {' or '.join(own)} (it re-triangulates "
+                             f"the map), or build a map from its poses: deviloc-jax map --images {args.images} "
+                             f"--poses {m} --out MODEL")
         print(f"warning: {why}: {args.method} lifts by triangulation from the references' cameras only", file=sys.stderr)
-    if pairs is not None and args.method != "sparse":     # sparse re-triangulates every map image
+    if pairs is not None and not spec.sparse_map:     # a sparse map re-triangulates every map image
         smap = pair_references(smap, pairs, cams)
     qdir = Path(args.query_images or args.images)
     protocol = Protocol(image_size=args.image_size, qt_size=args.qt_size, topk=args.topk, ransac=args.ransac,
                     conf_thr=args.conf_thr, max_obs=args.max_obs, min_obs=args.min_obs, n_matches=args.n_matches,
                     n_features=args.n_features, pin_below=args.pin_below,
                     subpixel=False if args.no_subpixel else None, **run_switches(args))
-    matcher = protocol.matcher(args.matcher, args.matcher_weights)
-    if args.method == "sparse":    # the map's poses, its points triangulated from the matcher's keypoints (cached)
-        from deviloc_jax.sparse import sparse_map_like
-
-        smap = sparse_map_like(smap, matcher, cache, progress=not args.no_progress)
-    if args.map_fraction != 1.0:
-        smap = smap.thinned(args.map_fraction, args.map_seed)
+    pipe = assemble(protocol, args.method, args.matcher, smap, cache, matcher_weights=args.matcher_weights,
+                    pin_weights=args.weights, map_fraction=args.map_fraction, map_seed=args.map_seed,
+                    covis_clustering=args.covis_clustering, parts=parts, progress=not args.no_progress)
     if pairs is None:
         from deviloc_jax.retrieval import pairs_from_matcher
 
-        # retrieval by dense XFeat* descriptors (sparse keypoints have none)
-        retrieval = matcher if args.matcher != "xfeat-lg" else protocol.matcher("xfeat")
-        pairs = pairs_from_matcher(retrieval, {n: qdir / n for n in cams},
-                                   {n: smap.image_path(n) for n in smap.names}, args.topk)
-    evset = EvalSet("localize", m.name, smap, queries_from_pairs(cams, pairs, qdir))
+        pairs = pairs_from_matcher(pipe.retrieval_matcher(), {n: qdir / n for n in cams},
+                                   {n: pipe.smap.image_path(n) for n in pipe.smap.names}, args.topk)
+    evset = EvalSet("localize", m.name, pipe.smap, queries_from_pairs(cams, pairs, qdir))
     out = Path(args.out)
     before = out.stat().st_mtime_ns if out.is_file() else None     # a results file of an earlier run
-    run_evaluation(evset, method=args.method, matcher=matcher, matcher_name=args.matcher, protocol=protocol,
-                   out_dir=out.with_name(out.stem + "_logs"), pin=pin, shard=args.shard,
-                   cache_dir=cache, covis_clustering=args.covis_clustering, pictures=args.pictures, progress=not args.no_progress,
-                   restart=args.overwrite, results_path=out, pictures_dir=out.with_name(out.stem + "_pictures"))
+    run_evaluation(evset, pipeline=pipe, out_dir=out.with_name(out.stem + "_logs"), shard=args.shard,
+                   pictures=args.pictures, progress=not args.no_progress, restart=args.overwrite, results_path=out,
+                   pictures_dir=out.with_name(out.stem + "_pictures"))
     written = out.is_file() and out.stat().st_mtime_ns != before       # all shards done
     if args.out_format == "kapture" and written:
         write_kapture(out.with_name(out.stem + "_kapture"), cams, read_results(out))

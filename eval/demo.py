@@ -79,11 +79,12 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, *, seed: int = 0, n_mapping: int
              hw: tuple[int, int] = (480, 640), topk: int = 3, methods=METHODS, pictures: int = 2,
              progress: bool = True) -> dict[str, dict]:
     """Runs the demo. Returns {method: metrics report} for the methods that completed."""
+    from deviloc_jax.assembly import Parts, assemble
     from deviloc_jax.datasets.evalset import Protocol
     from deviloc_jax.datasets.synthetic_eval import load_eval
     from deviloc_jax.eval.runner import run_evaluation
+    from deviloc_jax.lifting import METHODS as LIFTING
     from deviloc_jax.metrics import format_table
-    from deviloc_jax.weights import load_pin
 
     out = Path(out_dir).resolve()
     print(f"[demo] output folder: {out}", flush=True)
@@ -94,9 +95,10 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, *, seed: int = 0, n_mapping: int
         return {}
     protocol = Protocol(image_size=max(hw), qt_size=2, topk=topk, ransac=8.0, min_obs=10)
 
+    parts = Parts()             # the matcher and PIN, loaded here so that a failure is reported as such
     print("[demo] loading XFeat* (weights are fetched and converted on first use)", flush=True)
     try:
-        matcher = protocol.matcher("xfeat")
+        parts.matcher(protocol, "xfeat")
     except Exception as e:  # no network, no disk, ...
         _fail("loading XFeat* weights", e)
         return {}
@@ -109,22 +111,20 @@ def run_demo(out_dir: str | Path = DEFAULT_OUT, *, seed: int = 0, n_mapping: int
         _fail("generating the scene", e)
         return {}
 
-    pin = None
-    if any(m != "baseline" for m in methods):
+    if any(LIFTING[m].pin for m in methods):
         try:
-            pin = load_pin()
+            parts.pin(None, "xfeat")
         except Exception as e:
             _fail("loading the shipped PIN weights (running the baseline only)", e)
-            methods = [m for m in methods if m == "baseline"]
+            methods = [m for m in methods if not LIFTING[m].pin]
 
     reports = {}
     for method in methods:
         print(f"[demo] localizing {len(evset.queries)} queries with {method}", flush=True)
         try:
-            rep = run_evaluation(evset, method=method, matcher=matcher, matcher_name="xfeat", protocol=protocol,
-                                 out_dir=out / method, pin=pin if method != "baseline" else None,
-                                 cache_dir=out / method / "cache",  # own matches: fair timings
-                                 pictures=pictures, progress=progress,
+            pipe = assemble(protocol, method, "xfeat", evset.smap, out / method / "cache",  # own matches: fair timings
+                            parts=parts, progress=progress)
+            rep = run_evaluation(evset, pipeline=pipe, out_dir=out / method, pictures=pictures, progress=progress,
                                  restart=True)  # the demo's own folder: other settings start it over
         except Exception as e:
             _fail(f"localization with {method}", e)

@@ -43,47 +43,37 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from deviloc_jax.assembly import Parts, assemble
     from deviloc_jax.datasets.evalset import eval_dataset
     from deviloc_jax.errors import UsageError
     from deviloc_jax.atomic import atomic_write_text
     from deviloc_jax.paths import default_cache_dir
-    from deviloc_jax.lifting import METHODS, USES_PIN
-    from deviloc_jax.weights import load_pin
+    from deviloc_jax.lifting import METHODS
 
     from .runner import run_evaluation
 
     methods = args.methods.split(",")
     bad = [m for m in methods if m not in METHODS]
     if bad:
-        raise UsageError(f"unknown methods {bad}; known: {METHODS}")
+        raise UsageError(f"unknown methods {bad}; known: {tuple(METHODS)}")
     for s in args.scene:
         if not Path(s).is_dir():
             raise UsageError(f"--scene {s}: not a folder")
     ds = eval_dataset(args.dataset)
     protocol = ds.protocol.replace(topk=args.topk, n_features=args.n_features)
     cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
-    pin = load_pin(args.weights) if any(m in USES_PIN for m in methods) else None
-    matchers = {"xfeat": protocol.matcher("xfeat")}
-    if "sparse" in methods:         # hloc's pipeline: its own matcher and map (`sparse.build_sparse_map`)
-        matchers["xfeat-lg"] = protocol.matcher("xfeat-lg")
+    parts = Parts()         # one matcher (and its match cache) and one PIN serve every run
     out = Path(args.out)
     rows = []
     for scene in args.scene:
         full = ds.load(scene, protocol, cache)
-        maps = {"xfeat": full.smap}
-        if "sparse" in methods:
-            from deviloc_jax.sparse import sparse_map_like
-
-            maps["xfeat-lg"] = sparse_map_like(full.smap, matchers["xfeat-lg"], cache, progress=not args.no_progress)
         for f in args.fractions:
             for m in methods:
-                name = "xfeat-lg" if m == "sparse" else "xfeat"
-                smap = maps[name].thinned(f, args.map_seed) if f < 1 else maps[name]
-                evset = type(full)(full.dataset, full.scene, smap, full.queries, full.gt, full.result_names)
-                rep = run_evaluation(evset, method=m, matcher=matchers[name], matcher_name=name, protocol=protocol,
-                                     out_dir=out / full.scene / f"{m}-{f:g}", pin=pin if m in USES_PIN else None,
-                                     cache_dir=cache, progress=not args.no_progress, restart=True)
-                rows.append({"scene": full.scene, "method": m, "fraction": f, "points": len(smap.points3d),
+                pipe = assemble(protocol, m, None, full.smap, cache, pin_weights=args.weights, map_fraction=f,
+                                map_seed=args.map_seed, parts=parts, progress=not args.no_progress)
+                rep = run_evaluation(full, pipeline=pipe, out_dir=out / full.scene / f"{m}-{f:g}",
+                                     progress=not args.no_progress, restart=True)
+                rows.append({"scene": full.scene, "method": m, "fraction": f, "points": len(pipe.smap.points3d),
                              "median_t_cm": rep["median_t_cm"], "median_R_deg": rep["median_R_deg"],
                              "recall_10cm_2deg": rep["recall"]["10cm_2deg"], "mean_2d3d": rep["mean_2d3d_matches"],
                              "seconds_per_query": rep["seconds_per_query"]})

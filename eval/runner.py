@@ -1,9 +1,9 @@
-"""Runs a localization evaluation: matcher + PIN weights + dataset protocol -> results file,
-metrics JSON, table, pictures, and the lifting errors under the true pose.
+"""Runs a localization evaluation: an assembled pipeline (`assembly.assemble`) on an EvalSet ->
+results file, metrics JSON, table, pictures, and the lifting errors under the true pose.
 
     ds = eval_dataset("strecha")
-    report = run_evaluation(ds.load(scene_dir, ds.protocol, cache), method="deviloc", matcher=matcher,
-                            matcher_name="xfeat", protocol=ds.protocol, out_dir=...)
+    evset = ds.load(scene_dir, ds.protocol, cache)
+    report = run_evaluation(evset, pipeline=assemble(ds.protocol, "deviloc", None, evset.smap, cache), out_dir=...)
 """
 from __future__ import annotations
 
@@ -11,9 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from deviloc_jax.datasets.evalset import Protocol
+from deviloc_jax.assembly import Pipeline
 from deviloc_jax.atomic import atomic_savez
-from deviloc_jax.localize import Localizer, SecondPass
 from deviloc_jax.metrics import (build_report, evaluate, format_lifting, format_table, lifting_report,
                                  stage_seconds, write_report)
 from deviloc_jax.pose_errors import reprojection_errors
@@ -24,43 +23,23 @@ def _diag_name(query: str) -> str:
     return query.replace("/", "__") + ".npz"
 
 
-def second_pass(smap, protocol: Protocol, cache_dir, progress: bool = True) -> SecondPass:
-    """The second pass of "deviloc": XFeat + LighterGlue at the protocol's image size and features, on the
-    map of the same images and poses triangulated from its keypoints (`sparse.sparse_map_like`, cached:
-    the one `--method sparse` uses), made on first use."""
-    def make():
-        from deviloc_jax.sparse import sparse_map_like
+def run_evaluation(evset, *, pipeline: Pipeline, out_dir, shard=(1, 1), json_path=None, pictures: int = 0,
+                   progress: bool = True, restart: bool = False, results_path=None, pictures_dir=None) -> dict | None:
+    """Localizes this shard of evset's queries with the pipeline (against its map, `Pipeline.smap`);
+    when every shard is done, merges them into out_dir/results.txt (+ metrics JSON and a table when
+    ground truth exists). `localize` runs here too, on an EvalSet without ground truth.
 
-        lg = protocol.matcher("xfeat-lg")
-        print("second pass: the sparse map (XFeat + LighterGlue on the map's pairs, cached)")
-        return Localizer(sparse_map_like(smap, lg, cache_dir, progress=progress), lg, protocol.localize_config("sparse"),
-                         cache_dir=cache_dir)
-
-    return SecondPass(f"xfeat-lg {protocol.image_size} {protocol.n_features} {protocol.n_matches}", make)
-
-
-def run_evaluation(evset, *, method: str, matcher, matcher_name: str, protocol: Protocol, out_dir,
-                   pin=None, shard=(1, 1), cache_dir=None, covis_clustering: bool = False,
-                   json_path=None, pictures: int = 0, progress: bool = True, restart: bool = False,
-                   results_path=None, pictures_dir=None) -> dict | None:
-    """Localizes this shard's queries; when every shard is done, merges them into
-    out_dir/results.txt (+ metrics JSON and a table when ground truth exists). `localize` runs
-    here too, on an EvalSet without ground truth.
-
-    pin: (params, PINConfig) for the methods with PIN. pictures: draw the first n queries'
-    2D-3D matches and, with ground truth, the camera-position plot. restart: start over in
-    an out_dir that holds a run with other settings (see `runstore.run_queries`). results_path,
-    pictures_dir: where the results file and pictures go (default out_dir/results.txt, out_dir/pictures).
+    pictures: draw the first n queries' 2D-3D matches and, with ground truth, the camera-position
+    plot. restart: start over in an out_dir that holds a run with other settings (see
+    `runstore.run_queries`). results_path, pictures_dir: where the results file and pictures go
+    (default out_dir/results.txt, out_dir/pictures).
     Returns the metrics report (None while other shards are unfinished or without ground truth).
     """
     out = Path(out_dir)
     results_path = Path(results_path) if results_path else out / "results.txt"
     pictures_dir = Path(pictures_dir) if pictures_dir else out / "pictures"
-    params, pin_cfg = pin if pin is not None else (None, None)
-    cfg = protocol.localize_config(method, covis_clustering)
-    second = (second_pass(evset.smap, protocol, cache_dir, progress)
-              if cfg.method == "deviloc" and cfg.second_pass else None)
-    loc = Localizer(evset.smap, matcher, cfg, params, pin_cfg, cache_dir=cache_dir, second=second)
+    method, matcher_name, smap = pipeline.method, pipeline.matcher.name, pipeline.smap
+    loc = pipeline.localizer()
     by_name = {q.name: q for q in evset.queries}
     drawn = []
     diag = out / "lifting"
@@ -91,7 +70,7 @@ def run_evaluation(evset, *, method: str, matcher, matcher_name: str, protocol: 
             from deviloc_jax.viz import plot_map_and_queries
 
             located = {n: np.array(r["T"]) for n, r in records.items() if r["T"] is not None}
-            plot_map_and_queries(evset.smap.poses, located, evset.smap.points3d, pictures_dir / "camera_positions.png",
+            plot_map_and_queries(smap.poses, located, smap.points3d, pictures_dir / "camera_positions.png",
                                  title=f"{len(located)}/{len(records)} queries localized ({method})")
             print(f"pictures in {pictures_dir}")
         print(f"no ground truth here: the poses are in {results_path} (for a benchmark: submit that file)")

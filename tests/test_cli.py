@@ -122,3 +122,40 @@ def test_localize_names_missing_query_images_before_loading_anything(tmp_path, c
         queries_from_pairs(cams, {"q1.jpg": ["r1.jpg"]}, tmp_path / "images")
     with pytest.raises(ValueError, match=r"1 queries have no pairs, e.g. \['q1.jpg'\]"):
         queries_from_pairs(cams, {"q2.jpg": ["r1.jpg"]}, tmp_path / "images", names=["q1.jpg"])
+
+
+def test_every_caller_reads_the_method_table(monkeypatch, capsys):
+    """A lifting method added to `lifting.METHODS` alone reaches argparse (choices, help), the matcher
+    checks, the LocalizeConfig and the assembly (its PIN, its second pass)."""
+    import types
+
+    from deviloc_jax import lifting
+    from deviloc_jax.assembly import Parts, assemble, check_matcher, localize_config
+    from deviloc_jax.cli import build_parser
+    from deviloc_jax.datasets.evalset import Protocol
+    from deviloc_jax.errors import UsageError
+    from deviloc_jax.localize import LocalizeConfig
+
+    monkeypatch.setitem(lifting.METHODS, "fake", lifting.MethodSpec("fake", "a stand-in", pin=True, subpixel=False))
+    for command in ("localize", "evaluate"):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        assert "fake: a stand-in" in text and "never for baseline or sparse or fake" in text, command
+    with pytest.raises(SystemExit):
+        main(["map-density", "--help"])
+    assert "fake" in capsys.readouterr().out
+    assert build_parser().parse_args(["evaluate", "strecha", "--scene", ".", "--method", "fake"]).method == "fake"
+    assert check_matcher("fake", None) == "xfeat"
+    with pytest.raises(UsageError, match="--method fake runs PIN, and --matcher xfeat-lg has no features for it: "
+                                         "use --method sparse, baseline or triangulation"):
+        check_matcher("fake", "xfeat-lg")
+    assert LocalizeConfig(method="fake").method == "fake"
+    assert localize_config(Protocol(), "fake").subpixel is None and localize_config(Protocol(), "deviloc").subpixel
+    pin = ({"p": 1}, "cfg")
+    monkeypatch.setattr(Parts, "pin", lambda self, weights, matcher: pin)
+    stub = types.SimpleNamespace(name="stub")
+    pipe = assemble(Protocol(), "fake", stub, "the map", None)
+    assert pipe.pin is pin and pipe.second is None and pipe.matcher is stub and pipe.smap == "the map"
+    assert assemble(Protocol(), "baseline", stub, "the map", None).pin is None
+    assert assemble(Protocol(), "deviloc", stub, "the map", None).second is not None

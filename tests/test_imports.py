@@ -8,7 +8,8 @@ crosscheck.FIXTURES: any string outside a docstring that spells a deviloc_jax mo
 - The library/app line: nothing in deviloc_jax/ imports or names the apps (train/, eval/)
   except the one CLI entry that dispatches to them (`cli.py`).
 - No arrow climbs back up: the localizer does not reach the dataset layer, nor the models the
-  shipped weights, even through other modules."""
+  shipped weights, nor the library or the dataset layer the pipeline's assembly (`assembly`, which
+  the apps and the crosscheck use), even through other modules."""
 import ast
 import re
 from pathlib import Path
@@ -122,7 +123,7 @@ def test_the_graph_is_read_from_every_module():
             "deviloc_jax.train.step", "deviloc_jax.models.topicfm"} <= set(mods)
     graph = {n: imports(n, f, set(mods)) for n, f in mods.items()}
     assert "deviloc_jax.query" in graph["deviloc_jax.localize"]             # from .query import Query
-    assert "deviloc_jax.localize" in graph["deviloc_jax.eval.runner"]       # absolute import
+    assert "deviloc_jax.runstore" in graph["deviloc_jax.eval.runner"]       # absolute import
     assert "deviloc_jax.models.pin" in graph["deviloc_jax.weights"]         # an import inside a function
 
 
@@ -171,3 +172,15 @@ def test_no_arrow_climbs_back_up():
                 if n.startswith("deviloc_jax.models")}
     assert {n: out for n, out in climbing.items() if out} == {}
     assert reach({"a": {"b"}, "b": {"c"}, "c": set()}, "a") == {"b", "c"}
+
+
+# the modules above the pipeline's assembly: the apps (is_app), the CLI and the tools that run whole pipelines
+ABOVE_ASSEMBLY = ("deviloc_jax.cli", "deviloc_jax.crosscheck", "deviloc_jax.bench")
+
+
+def test_only_the_apps_and_tools_reach_the_assembly():
+    graph = full_graph()
+    assert "deviloc_jax.assembly" in graph["deviloc_jax.eval.runner"]
+    above = {n for n in graph if is_app(n) or any(n == a or n.startswith(a + ".") for a in ABOVE_ASSEMBLY)}
+    below = {n: "deviloc_jax.assembly" in reach(graph, n) for n in graph if n not in above | {"deviloc_jax.assembly"}}
+    assert sorted(n for n, reaches in below.items() if reaches) == []

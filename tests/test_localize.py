@@ -270,17 +270,17 @@ def test_run_evaluation_writes_results_metrics_pictures(world, tmp_path):
     protocol = Protocol(image_size=None, qt_size=0.5, topk=3, ransac=2.0, min_obs=10, max_obs=300, n_matches=N_MATCHES,
                     subpixel=False)       # 4x4 stand-in images: no patches to refine
     m = ExactMatcher(world)
-    import deviloc_jax.eval.runner as runner
+    import deviloc_jax.assembly as assembly
 
-    orig = runner.Localizer
-    runner.Localizer = lambda *a, **k: orig(*a, **k, read_image=world.read_image)
+    orig = assembly.Localizer
+    assembly.Localizer = lambda *a, **k: orig(*a, **k, read_image=world.read_image)
     try:
         with pytest.MonkeyPatch.context() as mp:
             mp.setattr("deviloc_jax.images.read_rgb", lambda p: np.zeros((240, 320, 3), np.uint8))
-            rep = run_evaluation(ev, method="baseline", matcher=m, matcher_name="exact", protocol=protocol,
-                                 out_dir=tmp_path, pictures=1, progress=False)
+            rep = run_evaluation(ev, pipeline=assembly.assemble(protocol, "baseline", m, ev.smap), out_dir=tmp_path,
+                                 pictures=1, progress=False)
     finally:
-        runner.Localizer = orig
+        assembly.Localizer = orig
     assert rep["n_queries"] == 2 and rep["n_failed"] == 0 and rep["recall"]["5cm_1deg"] == 1.0
     assert read_report(tmp_path / "metrics.json")["median_t_cm"] < 0.1
     res = read_results(tmp_path / "results.txt")
@@ -398,18 +398,18 @@ class FailingMatcher(ExactMatcher):
 def test_one_failing_query_is_recorded_and_the_run_goes_on(world, tmp_path, capsys):
     from deviloc_jax.datasets.evalset import EvalSet, Protocol
     from deviloc_jax.eval.runner import run_evaluation
-    import deviloc_jax.eval.runner as runner
+    import deviloc_jax.assembly as assembly
 
     ev = EvalSet("synthetic", "toy", world.smap, world.queries(), {n: world.poses[n] for n in ("q0.png", "q1.png")})
     protocol = Protocol(image_size=None, qt_size=0.5, topk=3, ransac=2.0, min_obs=10, max_obs=300, n_matches=N_MATCHES,
                     subpixel=False)       # 4x4 stand-in images: no patches to refine
-    orig = runner.Localizer
-    runner.Localizer = lambda *a, **k: orig(*a, **k, read_image=world.read_image)
+    orig = assembly.Localizer
+    assembly.Localizer = lambda *a, **k: orig(*a, **k, read_image=world.read_image)
     try:
-        rep = run_evaluation(ev, method="triangulation", matcher=FailingMatcher(world, "q0.png"),
-                             matcher_name="exact", protocol=protocol, out_dir=tmp_path, pictures=0, progress=False)
+        pipe = assembly.assemble(protocol, "triangulation", FailingMatcher(world, "q0.png"), ev.smap)
+        rep = run_evaluation(ev, pipeline=pipe, out_dir=tmp_path, pictures=0, progress=False)
     finally:
-        runner.Localizer = orig
+        assembly.Localizer = orig
     out = capsys.readouterr().out
     assert "q0.png: failed: LinAlgError: Singular matrix" in out
     assert "1 failed: 1 x LinAlgError: Singular matrix" in out

@@ -78,14 +78,14 @@ def test_sparse_map_observations_are_the_keypoints(sparse_map, demo, matcher):
 
 def test_sparse_method_end_to_end_on_the_demo_scene(demo, sparse_map, matcher, tmp_path):
     """The same runner, protocols, metrics and stage breakdown as every other method."""
+    from deviloc_jax.assembly import assemble
     from deviloc_jax.datasets.evalset import Protocol
     from deviloc_jax.eval.runner import run_evaluation
 
     smap, cache = sparse_map
-    evset = dataclasses.replace(demo, smap=smap)
     protocol = Protocol(image_size=480, qt_size=2, topk=3, ransac=8.0, min_obs=10, n_matches=1024)
-    rep = run_evaluation(evset, method="sparse", matcher=matcher, matcher_name="xfeat-lg", protocol=protocol,
-                         out_dir=tmp_path / "run", cache_dir=cache, progress=False)
+    rep = run_evaluation(demo, pipeline=assemble(protocol, "sparse", matcher, demo.smap, cache, progress=False),
+                         out_dir=tmp_path / "run", progress=False)
     assert rep["method"] == "sparse" and rep["n_failed"] == 0
     assert rep["median_t_cm"] < 20 and rep["median_R_deg"] < 1, rep        # the scene spans ~20 m
     assert rep["mean_2d3d_matches"] >= 50 and rep["mean_inliers"] >= 30

@@ -179,35 +179,26 @@ def original_outputs(upstream_dir, ckpt, scene: MiniScene, work: Path, mapped: b
 def project_outputs(scene: MiniScene, ckpt, cache_dir, out_dir: Path,
                     match_thr: float = MATCH_THR) -> tuple[dict[str, QueryOutput], dict]:
     """The project on the scene as `deviloc-jax evaluate cambridge --matcher topicfm --method pin-cpa
-    --n-matches 5000 --match-thr MATCH_THR` builds it (the Localizer, for the matches PnP gets),
-    then the command itself (its results and log). Returns (query name -> QueryOutput, name -> the
-    command's log record)."""
-    import json
-
-    from deviloc_jax.cli import main
+    --n-matches N_MATCHES --match-thr MATCH_THR --no-subpixel` assembles it (`assembly.assemble`):
+    its Localizer, for the matches PnP gets, then the run store the command writes (its results and
+    log). Returns (query name -> QueryOutput, name -> the run's log record)."""
+    from deviloc_jax.assembly import assemble
     from deviloc_jax.datasets.evalset import eval_dataset
-    from deviloc_jax.localize import Localizer
-    from deviloc_jax.weights import load_pin
+    from deviloc_jax.runstore import localize_and_merge
 
     ds = eval_dataset(scene.dataset)
     protocol = ds.protocol.replace(n_matches=N_MATCHES, match_thr=match_thr, subpixel=False)
-    matcher = protocol.matcher("topicfm", str(ckpt))
     evset = ds.load(scene.scene, protocol, cache_dir, **scene.options)
-    loc = Localizer(evset.smap, matcher, protocol.localize_config("pin-cpa"), *load_pin(str(ckpt), "topicfm"),
-                    cache_dir=cache_dir)
+    pipe = assemble(protocol, "pin-cpa", "topicfm", evset.smap, cache_dir, matcher_weights=str(ckpt),
+                    pin_weights=str(ckpt), progress=False)
+    loc = pipe.localizer()
     out = {}
     for q in evset.queries:
         r = loc.localize(q)
         out[q.name] = QueryOutput(r.pts2d, r.pts3d, np.asarray(r.conf).reshape(-1), r.n_inliers, r.T)
-    argv = ["evaluate", "cambridge", "--scene", str(scene.scene), "--matcher", "topicfm", "--matcher-weights", str(ckpt),
-            "--weights", str(ckpt), "--method", "pin-cpa", "--n-matches", str(N_MATCHES), "--match-thr", str(match_thr), "--out-dir", str(out_dir),
-            "--cache-dir", str(cache_dir), "--pictures", "0", "--no-progress", "--overwrite", "--no-subpixel"]
-    for k, v in scene.options.items():
-        argv += [f"--{k.replace('_', '-')}", str(v)]
-    if main(argv) != 0:
-        raise RuntimeError(f"deviloc-jax {' '.join(argv)} failed")
-    log = [json.loads(line) for line in (out_dir / "log_1-of-1.jsonl").read_text().splitlines() if line.strip()]
-    return out, {r["name"]: r for r in log}
+    log = localize_and_merge(pipe.localizer(), evset.queries, out_dir, out_dir / "results.txt", progress=False,
+                             restart=True, result_names=evset.result_names)
+    return out, log
 
 
 def _rows(o: QueryOutput, qt: float) -> dict[tuple[int, int], int]:
@@ -281,10 +272,10 @@ def run_eval_path(datasets, cache_dir, upstream_dir, ckpt, work: Path | None = N
                              mapped=False, topicfm_dir=topicfm_dir)
     got, log = project_outputs(scene, ckpt, cache_dir, work / "project")
     checks = compare_outputs("eval path cambridge", got, mapped, qt, TOLERANCES)
-    for name, r in log.items():               # the command's own results are the Localizer's
+    for name, r in log.items():               # the run's own results are the Localizer's
         g = got[name]
         same = r["n_inliers"] == g.n_inliers and ((r["T"] is None and g.T is None) or np.allclose(r["T"], g.T, atol=1e-9))
-        checks.append(Check(f"eval path cambridge {name}", "evaluate command's result = its pipeline's", 0.0 if same
+        checks.append(Check(f"eval path cambridge {name}", "the run's result = its pipeline's", 0.0 if same
                             else 1.0, 0.0, 0, 0, bool(same)))
     info = []
     for name, w in as_is.items():

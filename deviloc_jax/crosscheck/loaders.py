@@ -114,6 +114,7 @@ def project_records(scene: MiniScene, cache_dir, max_obs: int | None = None,
     """This project's loader (`deviloc-jax evaluate DATASET` with the scene's options), the
     Localizer's reference choice and observed points, TopicFM's input images. Returns (records,
     the EvalSet)."""
+    from deviloc_jax.assembly import localize_config
     from deviloc_jax.datasets.evalset import eval_dataset
     from deviloc_jax.localize import Localizer
     from deviloc_jax.models.topicfm import TopicFMMatcher, preprocess
@@ -122,7 +123,7 @@ def project_records(scene: MiniScene, cache_dir, max_obs: int | None = None,
     protocol = protocol_of(scene, max_obs)
     evset = ds.load(scene.scene, protocol, cache_dir, **scene.options)
     no_matcher = types.SimpleNamespace(name="none", dim_feat=0, n_matches=0, config=None, weights_digest="")
-    loc = Localizer(evset.smap, no_matcher, protocol.localize_config("baseline"))
+    loc = Localizer(evset.smap, no_matcher, localize_config(protocol, "baseline"))
     read = TopicFMMatcher.read_image
     out = {}
     for q in evset.queries:
@@ -338,6 +339,7 @@ def protocol_checks(upstream_dir) -> list[Check]:
     asks TopicFM for 5000: reported, not failed (`evaluate --matcher topicfm --n-matches 5000`)."""
     from yacs.config import CfgNode
 
+    from deviloc_jax.assembly import localize_config
     from deviloc_jax.datasets.evalset import eval_dataset
 
     up = Path(upstream_dir).resolve()
@@ -355,7 +357,7 @@ def protocol_checks(upstream_dir) -> list[Check]:
         want = {"topk": test.topk_retrieval, "image_size": test.img_size, "min_obs": test.n_pts[0],
                 "max_obs": test.n_pts[1], "qt_size": model.qt_size, "conf_thr": model.conf_thr,
                 "ransac": cfg.trainer.ransac_thr, "match_thr": model.matcher.topicfm.match_coarse.thr}
-        loc = pre.localize_config("deviloc")
+        loc = localize_config(pre, "deviloc")
         got = {"topk": loc.topk, "image_size": pre.image_size, "min_obs": loc.min_obs, "max_obs": loc.max_obs,
                "qt_size": loc.qt_size, "conf_thr": loc.conf_thr, "ransac": loc.pnp.ransac, "match_thr": pre.match_thr}
         c = _same(got, want, "" if got == want else

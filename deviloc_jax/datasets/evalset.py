@@ -25,8 +25,8 @@ from ..query import Query
 class Protocol:
     """A dataset's evaluation protocol (the paper's supplementary and the upstream configs): the
     settings it fixes, None for the pipeline's own default (each setting has one default, where
-    it is used: `localize.LocalizeConfig`, `pnp.PnPOptions`, the matcher's config). `localize`
-    runs on `Protocol()`, the defaults.
+    it is used: `localize.LocalizeConfig`, `pnp.PnPOptions`, the matcher's config; a run's
+    `assembly.assemble` applies them). `localize` runs on `Protocol()`, the defaults.
 
     image_size: long side the matcher works at (matcher's config). qt_size: observed-assignment
     radius / CPA cell (px). topk: references per query. ransac: PnP-RANSAC inlier threshold (px).
@@ -35,9 +35,8 @@ class Protocol:
     features per image. pin_below: "deviloc" runs PIN only below this many observed +
     triangulated matches. match_thr: TopicFM's coarse-matching threshold (upstream
     match_coarse.thr); XFeat* has none. subpixel: False turns off the refinement of the
-    matches' query keypoints (`LocalizeConfig.subpixel`); "baseline" never refines (its snap
-    onto map points discards the query keypoint's precision and would only lose the dropped
-    matches), nor does "sparse" (hloc's pipeline as users run it). second_pass, gate_inferred: False
+    matches' query keypoints (`LocalizeConfig.subpixel`; the methods without it,
+    `lifting.MethodSpec.subpixel`, never refine). second_pass, gate_inferred: False
     turns off "deviloc"'s second pass and its gating of PIN's points (`LocalizeConfig`). min_inliers:
     fewer PnP inliers make a pose uncertain (`trust.TrustConfig`).
     """
@@ -61,30 +60,6 @@ class Protocol:
     def replace(self, **overrides) -> "Protocol":
         """The protocol with the non-None overrides applied."""
         return dataclasses.replace(self, **{k: v for k, v in overrides.items() if v is not None})
-
-    def localize_config(self, method: str, covis_clustering: bool = False):
-        """The `localize.LocalizeConfig` of this protocol for a lifting method."""
-        from ..localize import LocalizeConfig
-        from ..pnp import PnPOptions
-
-        given = {k: getattr(self, k) for k in ("topk", "qt_size", "conf_thr", "max_obs", "min_obs", "pin_below",
-                                                "second_pass", "gate_inferred")
-                 if getattr(self, k) is not None}
-        if self.subpixel is False or method in ("baseline", "sparse"):
-            given["subpixel"] = None
-        if self.min_inliers is not None:
-            from ..trust import TrustConfig
-
-            given["trust"] = TrustConfig(min_inliers=self.min_inliers)
-        return LocalizeConfig(method=method, covis_clustering=covis_clustering,
-                              pnp=PnPOptions() if self.ransac is None else PnPOptions(ransac=self.ransac), **given)
-
-    def matcher(self, name: str, weights: str | None = None):
-        """The matcher `name` at this protocol's image size, matches and features
-        (`matchers.make_matcher`; weights: TopicFM's checkpoint)."""
-        from ..matchers import make_matcher
-
-        return make_matcher(name, self.image_size, self.n_matches, self.n_features, weights, self.match_thr)
 
 
 @dataclass(frozen=True)
