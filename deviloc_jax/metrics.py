@@ -196,19 +196,6 @@ def write_report(path, report: dict) -> None:
     atomic_write_text(Path(path), json.dumps(_json_safe(report), indent=1) + "\n")
 
 
-def read_report(path) -> dict:
-    """Reads a metrics JSON; null errors (failed queries) become float inf again."""
-    rep = json.loads(Path(path).read_text())
-    for q in rep.get("per_query", []):
-        for k in ("t_cm", "R_deg"):
-            if k in q and q[k] is None:
-                q[k] = np.inf
-    for k in ("median_t_cm", "median_R_deg"):
-        if k in rep and rep[k] is None:
-            rep[k] = np.inf
-    return rep
-
-
 def format_table(reports: list[dict]) -> str:
     """A markdown table of reports (one row each)."""
     head = ("| dataset | scene | method | matcher | top-k | queries | failed | median t (cm) | median R (deg) | "

@@ -261,7 +261,7 @@ def test_covisibility_clustering_keeps_best_cluster(world):
 
 def test_run_evaluation_writes_results_metrics_pictures(world, tmp_path):
     from deviloc_jax.datasets.evalset import EvalSet
-    from deviloc_jax.metrics import read_report
+    from test_metrics import read_report
     from deviloc_jax.results import read_results
     from deviloc_jax.datasets.evalset import Protocol
     from deviloc_jax.eval.runner import run_evaluation
@@ -420,7 +420,7 @@ def test_one_failing_query_is_recorded_and_the_run_goes_on(world, tmp_path, caps
     assert q0["t_cm"] is None and q0["R_deg"] is None and q0["failure"] == "LinAlgError: Singular matrix"
     assert q1["t_cm"] < 0.1 and "failure" not in q1
     assert raw["median_t_cm"] is None and isinstance(raw["mean_inliers"], float) and q0["seconds"] >= 0  # 1 of 2 failed
-    from deviloc_jax.metrics import read_report
+    from test_metrics import read_report
 
     assert read_report(tmp_path / "metrics.json")["median_t_cm"] == np.inf
     log = [json.loads(x) for x in (tmp_path / "log_1-of-1.jsonl").read_text().splitlines()]

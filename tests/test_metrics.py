@@ -1,13 +1,27 @@
 """Results files, pose errors, recalls, the metrics JSON."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from deviloc_jax.cameras import qvec_to_rotmat
-from deviloc_jax.metrics import THRESHOLDS, build_report, evaluate, format_table, read_report, summarize, write_report
+from deviloc_jax.metrics import THRESHOLDS, build_report, evaluate, format_table, summarize, write_report
 from deviloc_jax.pose_errors import direction_error_deg, pose_error, rotation_error_deg
 from deviloc_jax.results import read_results, write_results
+
+
+def read_report(path) -> dict:
+    """A metrics JSON (`metrics.write_report`) with its null errors (failed queries) as float inf again."""
+    rep = json.loads(Path(path).read_text())
+    for q in rep.get("per_query", []):
+        for k in ("t_cm", "R_deg"):
+            if k in q and q[k] is None:
+                q[k] = np.inf
+    for k in ("median_t_cm", "median_R_deg"):
+        if k in rep and rep[k] is None:
+            rep[k] = np.inf
+    return rep
 
 
 def _pose(q, c):

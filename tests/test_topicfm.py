@@ -223,7 +223,7 @@ def test_batched_pairs_with_masks_equal_single_pairs(params):
     imgs[1, 1] = np.roll(imgs[1, 0], (8, 8), axis=(0, 1))
     pixel_mask = np.ones((2, 128, 128), bool)
     pixel_mask[1, :, 96:] = False
-    mask = np.asarray(tf.coarse_mask(pixel_mask))
+    mask = pixel_mask[:, ::8, ::8]                 # the coarse mask: nearest, as DeViLoc
     assert mask.shape == (2, 16, 16) and mask[1, :, :12].all() and not mask[1, :, 12:].any()
     imgs[1, :, :, 96:] = 0.0
     s = jnp.ones((2, 2))

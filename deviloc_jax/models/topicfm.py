@@ -717,11 +717,6 @@ def select_matches(out: Mapping[str, Any], n_matches: int) -> MatchSet:
     return MatchSet(kq, kr, conf, valid)
 
 
-def coarse_mask(pixel_mask, stride: int = 8):
-    """Image padding mask [B, H, W] -> coarse mask [B, H/stride, W/stride] (nearest, as DeViLoc)."""
-    return pixel_mask[:, ::stride, ::stride]
-
-
 # --------------------------------------------------------------------------- weights
 
 def key_map(cfg: TopicFMConfig) -> dict:
