@@ -41,11 +41,11 @@ def make_matcher(name: str, image_size: int | None = None, n_matches: int | None
                                                   image_size=image_size or cfg.image_size,
                                                   top_k=n_features or cfg.top_k), weights=weights)
     if name == "topicfm":
-        from deviloc_jax.checkpoint import load_torch_checkpoint
-        from deviloc_jax.models.topicfm import TopicFMConfig, TopicFMMatcher
+        from deviloc_jax.models.topicfm import CONFIGS as TOPICFM_CONFIGS
+        from deviloc_jax.models.topicfm import TopicFMMatcher, load_topicfm_params
 
-        cfg = TopicFMConfig.fast()
+        cfg = TOPICFM_CONFIGS["topicfm_fast"]
         cfg = dataclasses.replace(cfg, n_matches=n_matches or cfg.n_matches, image_size=image_size or cfg.image_size,
                                   match_thr=cfg.match_thr if match_thr is None else match_thr)
-        return TopicFMMatcher.from_checkpoint(load_torch_checkpoint(weights), cfg)
+        return TopicFMMatcher(load_topicfm_params(weights, cfg), cfg)
     raise ValueError(f"unknown matcher {name!r}; known: {tuple(MATCHERS)}")

@@ -76,7 +76,7 @@ def test_config_from_reference_json(reference):
     assert (cfg.match_thr, cfg.border_rm, cfg.n_topics, cfg.attention) == (1e-4, 0, 100, "full")
     assert TopicFMConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(ValueError, match="attention"):
-        TopicFMConfig.fast(attention="sparse")
+        TopicFMConfig(attention="sparse")
 
 
 # --------------------------------------------------------------------------- golden fixtures
@@ -167,7 +167,7 @@ def original_topk(params, cfg, feat0, feat1, fine0, fine1, scale, n):
 
 @pytest.mark.parametrize("n_matching,n_matches", [(900, 2048), (300, 2048), (900, 100)])
 def test_static_topk_equals_variable_list(params, stages, n_matching, n_matches):
-    cfg = TopicFMConfig.fast()  # the stages do not depend on n_matches: one compile for all cases
+    cfg = tf.CONFIGS["topicfm_fast"]  # the stages do not depend on n_matches: one compile for all cases
     f0, f1, g0, g1 = synthetic(0, n_matching)
     scale = np.array([1.5, 1.25], np.float32)
     s = jnp.asarray(scale)[None]
@@ -215,7 +215,7 @@ def test_coarse_masks_follow_original_and_ignore_padding():
 def test_batched_pairs_with_masks_equal_single_pairs(params):
     """A batch of 2 pairs of 128x128 images, one padded: each pair as if matched alone, and the
     padded region's content (features and TopicFormer input) does not change valid matches."""
-    cfg = TopicFMConfig.fast(match_thr=1e-3, border_rm=1)
+    cfg = TopicFMConfig(match_thr=1e-3, border_rm=1)
     model = TopicFM(cfg)
     run = jax.jit(lambda p, *a: model.apply({"params": p}, *a))
     rng = np.random.default_rng(2)
@@ -258,7 +258,7 @@ def test_resize_rule():
 
 
 def test_matcher_interface_and_no_retrace(params):
-    m = tf.TopicFMMatcher(params, TopicFMConfig.fast(n_matches=64, match_thr=1e-3, border_rm=0, image_size=160))
+    m = tf.TopicFMMatcher(params, TopicFMConfig(n_matches=64, match_thr=1e-3, border_rm=0, image_size=160))
     rng = np.random.default_rng(3)
     img = rng.integers(0, 255, (200, 300, 3), np.uint8)
     fq, fr = m.extract(img), m.extract(img[::-1].copy())

@@ -8,13 +8,13 @@ from deviloc_jax.cli_types import nonnegative_int
 
 
 def register(subparsers) -> None:
-    from .config import PRESETS
+    from .config import CONFIGS
 
     p = subparsers.add_parser(
         "train", help="train PIN (matcher frozen) with checkpoints, validation and resume",
         description="Train DeViLoc's PIN on cached frozen-matcher features: vmap(PIN) over reference "
                     "views, CPA, DevilocLoss, AdamW with upstream step decay. Data parallel over all "
-                    "local devices. Presets: " + ", ".join(sorted(PRESETS)) + ".")
+                    "local devices. Presets: " + ", ".join(sorted(CONFIGS)) + ".")
     p.add_argument("--config", required=True,
                    help="preset name or JSON file ({\"base\": preset, field: value, ...})")
     p.add_argument("--data", default=None, help="dataset root for source 'megadepth' (upstream layout)")

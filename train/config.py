@@ -172,7 +172,7 @@ _REAL = TrainConfig(
     lr_milestones=(6, 9), qt_size=2.0, val_every=200, ckpt_every=100, log_every=10, ransac=8.0,
     obs_dropout=0.1)
 
-PRESETS: dict[str, TrainConfig] = {
+CONFIGS: dict[str, TrainConfig] = {
     "megadepth": TrainConfig(
         source="megadepth", data="data/megadepth", matcher="topicfm", pin="topicfm", topk=2,
         random_topk=True, n_matches=2048, max_obs=8000, min_obs=50, image_size=864, depth_hw=(1600, 1600),
@@ -198,17 +198,17 @@ PRESETS: dict[str, TrainConfig] = {
 
 def load_config(name_or_path: str, **overrides) -> TrainConfig:
     """A preset name or a JSON file ({"base": preset, ...fields}); keyword overrides win."""
-    if name_or_path in PRESETS:
-        cfg = PRESETS[name_or_path]
+    if name_or_path in CONFIGS:
+        cfg = CONFIGS[name_or_path]
     else:
         path = Path(name_or_path)
         if not path.is_file():
-            raise ValueError(f"--config {name_or_path!r} is neither a preset ({sorted(PRESETS)}) nor a file")
+            raise ValueError(f"--config {name_or_path!r} is neither a preset ({sorted(CONFIGS)}) nor a file")
         d = json.loads(path.read_text())
         base = d.pop("base", "synthetic")
-        if base not in PRESETS:
-            raise ValueError(f"{path}: base {base!r} is not a preset ({sorted(PRESETS)})")
-        cfg = TrainConfig.from_dict(PRESETS[base].to_dict() | d)
+        if base not in CONFIGS:
+            raise ValueError(f"{path}: base {base!r} is not a preset ({sorted(CONFIGS)})")
+        cfg = TrainConfig.from_dict(CONFIGS[base].to_dict() | d)
     if overrides:
         cfg = TrainConfig.from_dict(cfg.to_dict() | {k: v for k, v in overrides.items() if v is not None})
     return cfg

@@ -23,7 +23,7 @@ def bench_pair(h: int, w: int, dtype=None):
     from deviloc_jax.models.topicfm import TopicFMConfig, TopicFMMatcher, init_params, params_from_checkpoint
 
     ref = reference_dir()
-    cfg = TopicFMConfig.fast(match_thr=1e-4, border_rm=0)  # the reference fixtures' thresholds
+    cfg = TopicFMConfig(match_thr=1e-4, border_rm=0)  # the reference fixtures' thresholds
     if (ref / "deviloc_random.ckpt").exists() and (ref / "topicfm_pair.npz").exists():
         from deviloc_jax.checkpoint import load_torch_checkpoint
 

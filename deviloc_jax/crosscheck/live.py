@@ -442,7 +442,7 @@ def topicfm_pair_checks(torch, TopicFM, cfg: dict, sd: dict, g0: np.ndarray, g1:
         return out, cells, m | {"conf_matrix": conf.numpy()} if dtype == np.float64 else m
 
     (o32, c32, m32), (o64, c64, m64) = original(np.float32), original(np.float64)
-    pcfg = TopicFMConfig.fast(match_thr=1e-4, border_rm=0)
+    pcfg = TopicFMConfig(match_thr=1e-4, border_rm=0)
     model = PortTopicFM(pcfg)
     matcher = TopicFMMatcher(params_from_checkpoint(sd, pcfg)[0], pcfg)
     f0, f1 = (matcher.extract_grey(g[..., None], np.asarray(scale, np.float32)) for g in (g0, g1))

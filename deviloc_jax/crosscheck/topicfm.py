@@ -63,7 +63,7 @@ def converted(ref_dir: str, thr: float, border_rm: int):
     from deviloc_jax.checkpoint import load_torch_checkpoint
     from deviloc_jax.models.topicfm import TopicFM, TopicFMConfig, TopicFMMatcher, params_from_checkpoint
 
-    cfg = TopicFMConfig.fast(match_thr=thr, border_rm=border_rm)
+    cfg = TopicFMConfig(match_thr=thr, border_rm=border_rm)
     params, _ = params_from_checkpoint(load_torch_checkpoint(Path(ref_dir) / "deviloc_random.ckpt"), cfg)
     matcher = TopicFMMatcher(params, cfg)
     model = TopicFM(cfg)

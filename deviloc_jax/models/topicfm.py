@@ -15,6 +15,7 @@ Keypoints are in original-image pixels as the original gives them: a coarse cell
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -38,7 +39,8 @@ INF = 1e9  # the original's masking constant
 
 @dataclass(frozen=True)
 class TopicFMConfig:
-    """TopicFM hyper-parameters (names follow the original's lower-cased yacs config).
+    """TopicFM hyper-parameters (names follow the original's lower-cased yacs config). The defaults
+    are TopicFM-fast as DeViLoc ships it (`CONFIGS["topicfm_fast"]`).
 
     resolution: (coarse, fine) strides of the backbone outputs w.r.t. the image.
     fine_window_size: side of the fine window around each coarse match (odd).
@@ -86,11 +88,6 @@ class TopicFMConfig:
             raise ValueError(f"n_samples {self.n_samples} > n_topics {self.n_topics}")
 
     @classmethod
-    def fast(cls, **overrides) -> "TopicFMConfig":
-        """TopicFM-fast as DeViLoc ships it (topicfm_fast.ckpt; upstream default thresholds)."""
-        return cls(**overrides)
-
-    @classmethod
     def from_dict(cls, d: Mapping[str, Any], **overrides) -> "TopicFMConfig":
         """From the original's nested lower-case config (e.g. configs.json's topicfm_config)
         or from a flat dict written by `to_dict`."""
@@ -116,6 +113,10 @@ class TopicFMConfig:
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+
+# named configs: TopicFM-fast as DeViLoc ships it (topicfm_fast.ckpt; upstream default thresholds)
+CONFIGS: dict[str, TopicFMConfig] = {"topicfm_fast": TopicFMConfig()}
 
 
 # --------------------------------------------------------------------------- backbone
@@ -803,13 +804,21 @@ def params_from_checkpoint(obj: Any, cfg: TopicFMConfig | None = None) -> tuple[
     Strict: raises CheckpointError listing missing / unexpected keys and shape mismatches
     (`num_batches_tracked` counters are ignored). Returns (params, config dict).
     """
-    cfg = cfg or TopicFMConfig.fast()
+    cfg = cfg or CONFIGS["topicfm_fast"]
     sd = state_dict_from_checkpoint(obj, ("model.matcher.", "matcher.", ""))
     if not any(k.startswith("backbone.") for k in sd):
         raise ModelNotInCheckpoint("no key starts with model.matcher., matcher. or backbone.: "
                                    f"not a TopicFM / DeViLoc checkpoint (first keys: {sorted(sd)[:5]})")
     params = convert_state_dict(sd, key_map(cfg), param_template(cfg))
     return params, cfg.to_dict()
+
+
+def load_topicfm_params(weights: str | os.PathLike, cfg: TopicFMConfig | None = None) -> dict:
+    """TopicFM params (nested dict of float32 arrays) from its torch checkpoint file: topicfm_fast.ckpt or
+    the DeViLoc .ckpt (`params_from_checkpoint`; cfg: the expected config, default TopicFM-fast)."""
+    from deviloc_jax.checkpoint import load_torch_checkpoint
+
+    return params_from_checkpoint(load_torch_checkpoint(weights), cfg)[0]
 
 
 # --------------------------------------------------------------------------- the Matcher
@@ -856,7 +865,7 @@ class TopicFMMatcher:
     read_image = staticmethod(read_grey)     # grey straight from the file, as the original reads it
 
     def __init__(self, params: Mapping, cfg: TopicFMConfig | None = None, dtype=None):
-        self.config = cfg or TopicFMConfig.fast()
+        self.config = cfg or CONFIGS["topicfm_fast"]
         self.params = jax.tree_util.tree_map(jnp.asarray, params)
         self.dim_feat = self.config.block_dims[0]
         self.n_matches = self.config.n_matches
@@ -884,11 +893,6 @@ class TopicFMMatcher:
         # reductions ("attention"): docs/benchmarks.md, "Compiler options"
         self._extract = xla_jit(_extract, options="conv")
         self._match, self._sample = (xla_jit(f, options="attention") for f in (_match, _sample))
-
-    @classmethod
-    def from_checkpoint(cls, obj: Any, cfg: TopicFMConfig | None = None, **kw) -> "TopicFMMatcher":
-        params, _ = params_from_checkpoint(obj, cfg)
-        return cls(params, cfg, **kw)
 
     def extract(self, image: np.ndarray) -> dict:
         grey, scale = preprocess(image, self.config.image_size)
