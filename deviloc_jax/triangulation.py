@@ -4,11 +4,12 @@
 of another reference within `link_px` of an anchor is the same query point, and its reference
 keypoint, moved to the anchor's query position along the local affine map kq -> kr
 (`_local_jacobian`), adds that reference's ray. The rays (distortion honoured) are triangulated
-linearly and refined by Gauss-Newton (`_triangulate`); while a point's worst reprojection error
+linearly and refined by Gauss-Newton (`triangulate_rays`); while a point's worst reprojection error
 exceeds `max_reproj_px`, its worst reference drops (down to `min_views`); a point is kept when its
 rays span at least `min_angle_deg`. No query pose, no map points.
 
     tri = triangulate_matches(kq, kr, valid, cameras, poses)             # [V, N] per match
+    X = triangulate_rays(rays, P, use, refine_iters)                      # [A, 3], rays already linked
 """
 from __future__ import annotations
 
@@ -84,7 +85,7 @@ def _local_jacobian(src, dst, w=None, xp=np, axis=1):
                      xp.stack([a * b10 - b * b00, a * b11 - b * b01], -1)], -2) / det[..., None, None]
 
 
-def _triangulate(rays, P, use, refine_iters: int):
+def triangulate_rays(rays, P, use, refine_iters: int):
     """Multi-view linear triangulation + Gauss-Newton on normalised-plane residuals.
 
     rays: [A, V, 2] normalised image coordinates; P: [V, 3, 4] world-to-camera [R | t];
@@ -232,7 +233,7 @@ def triangulate_matches(kq, kr, valid, cameras: Sequence, poses, cfg: Triangulat
             rows = np.flatnonzero(active)
             if len(rows) == 0:
                 break
-            X[rows] = _triangulate(rays[rows], P, use[rows], cfg.refine_iters)
+            X[rows] = triangulate_rays(rays[rows], P, use[rows], cfg.refine_iters)
             e, z = _reprojection(X[rows], rays[rows], P, focal)
             e = np.where(use[rows], np.where(z > 0, e, np.inf), -np.inf)
             worst_err[rows] = e.max(1)
