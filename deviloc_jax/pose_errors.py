@@ -1,5 +1,5 @@
 """Pose maths for evaluation: rotation, direction and pose errors, AUC of pose errors, similarity
-alignment of camera centres, reprojection errors under a pose."""
+alignment of camera centres, reprojection residuals and errors under a pose."""
 from __future__ import annotations
 
 import numpy as np
@@ -90,15 +90,21 @@ def pose_auc(errors, thresholds) -> dict[str, float]:
     return out
 
 
-def reprojection_errors(pts2d, pts3d, camera, T) -> np.ndarray:
-    """Pixel distance of each 2D-3D match under a (ground-truth) pose: pts2d [M, 2] in the
-    matcher convention, pts3d [M, 3], camera a maps.Camera (distortion applied), T [4, 4]
-    world-to-camera. Points behind the camera get inf. Returns [M] float64."""
+def reprojection_residuals(pts2d, pts3d, camera, T) -> np.ndarray:
+    """Projection minus observation of each 2D-3D match under a (ground-truth) pose: pts2d [M, 2]
+    in the matcher convention, pts3d [M, 3], camera a maps.Camera (distortion applied), T [4, 4]
+    world-to-camera. Points behind the camera get inf. Returns [M, 2] float64 pixels."""
     T = np.asarray(T, np.float64)          # the rest promotes to float64 from here
     cam = np.reshape(pts3d, (-1, 3)) @ T[:3, :3].T + T[:3, 3]
-    err = np.full(len(cam), np.inf)
+    res = np.full((len(cam), 2), np.inf)
     front = cam[:, 2] > 1e-9
     if front.any():
         uv = from_colmap(camera.to_pycolmap().img_from_cam(cam[front]))
-        err[front] = np.linalg.norm(uv - np.reshape(pts2d, (-1, 2))[front], axis=1)
-    return err
+        res[front] = uv - np.reshape(pts2d, (-1, 2))[front]
+    return res
+
+
+def reprojection_errors(pts2d, pts3d, camera, T) -> np.ndarray:
+    """Pixel distance of each 2D-3D match under a pose (`reprojection_residuals`' arguments); inf
+    behind the camera. Returns [M] float64."""
+    return np.linalg.norm(reprojection_residuals(pts2d, pts3d, camera, T), axis=1)

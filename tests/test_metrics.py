@@ -134,7 +134,7 @@ def test_lifting_report_and_reprojection_errors():
     from deviloc_jax.cameras import Camera
     from deviloc_jax.lifting import INFERRED, OBSERVED, TRIANGULATED
     from deviloc_jax.metrics import format_lifting, lifting_report
-    from deviloc_jax.pose_errors import reprojection_errors
+    from deviloc_jax.pose_errors import reprojection_errors, reprojection_residuals
 
     cam = Camera("SIMPLE_RADIAL", 200, 100, (100.0, 100.0, 50.0, 0.1))
     T = _pose([1, 0, 0, 0], [0, 0, -2])                           # camera 2 m behind the origin
@@ -143,6 +143,9 @@ def test_lifting_report_and_reprojection_errors():
     err = reprojection_errors(np.r_[uv + [[3.0, 4.0], [0.0, 0.0]], [[0.0, 0.0]]], X, cam, T)
     np.testing.assert_allclose(err[:2], [5.0, 0.0], atol=1e-9)
     assert np.isinf(err[2])
+    res = reprojection_residuals(np.r_[uv + [[3.0, 4.0], [0.0, 0.0]], [[0.0, 0.0]]], X, cam, T)
+    np.testing.assert_allclose(res[:2], [[-3.0, -4.0], [0.0, 0.0]], atol=1e-9)    # projection minus observation
+    assert np.isinf(res[2]).all()
     kind = np.array([OBSERVED] * 2 + [TRIANGULATED] * 3 + [INFERRED] * 5)
     conf = np.array([1, 1, 1, 1, 1, 0.05, 0.2, 0.2, 0.95, 1.0])
     e = np.array([1.0, 3.0, 0.5, 1.5, 9.0, 30.0, 10.0, 20.0, 2.5, 1.0])
