@@ -65,7 +65,6 @@ def keep_observations(smap, keep: dict[str, float], seed: int = 0):
 
 def load_case(case_dir, topk: int = 5, cache_dir=None) -> EvalSet:
     """The EvalSet of one hard-set case (module docstring)."""
-    from ..retrieval import pairs_from_poses
     from ..sfm import SiftMapOptions, build_sift_map
     from ..query import Query
     from .posed import read_posed
@@ -81,11 +80,21 @@ def load_case(case_dir, topk: int = 5, cache_dir=None) -> EvalSet:
     if case.get("map_keep"):
         smap = keep_observations(smap, case["map_keep"], int(case.get("seed", 0)))
     gt = {n: scene.poses[n] for n in case["queries"]}
-    skip = int(case.get("skip_nearest", 0))
-    pairs = pairs_from_poses(gt, smap.poses, topk + skip)
+    refs = case_refs(case, gt, smap.poses, topk)
     image_dir = case_dir / "images" if case.get("relit") else scene.image_dir
-    queries = [Query(n, image_dir / n, scene.cameras[n], pairs[n][skip:]) for n in case["queries"]]
+    queries = [Query(n, image_dir / n, scene.cameras[n], refs[n]) for n in case["queries"]]
     return EvalSet("hard", case_dir.name, smap, queries, gt)
+
+
+def case_refs(case: dict, query_poses: dict, map_poses: dict, topk: int) -> dict[str, list[str]]:
+    """Each query's references in a case (`read_case`): the topk pose-nearest map images (optical axes
+    within 60 deg) after the case's skip_nearest withheld. query_poses: the queries' world-to-camera
+    [4, 4]; map_poses: the map images' (name -> pose, the map's order)."""
+    from ..retrieval import pairs_from_poses
+
+    skip = int(case.get("skip_nearest", 0))
+    pairs = pairs_from_poses(query_poses, map_poses, topk + skip)
+    return {q: r[skip:] for q, r in pairs.items()}
 
 
 def _load(scene, protocol, cache_dir):
