@@ -1,8 +1,10 @@
-"""Strict JAX settings for every test, and the reference-fixture folder."""
+"""Strict JAX settings for every test, the reference-fixture and datasets folders, and a five-image
+Strecha scene at a quarter of its size."""
 import os
 from pathlib import Path
 
 import jax
+import numpy as np
 import pytest
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
@@ -52,3 +54,31 @@ def datasets() -> Path:
     if not (DATASETS / "README.md").exists():
         pytest.fail(f"datasets folder not found at {DATASETS}: set DEVILOC_DATASETS=DIR.", pytrace=False)
     return DATASETS
+
+
+@pytest.fixture(scope="session")
+def strecha(datasets, tmp_path_factory):
+    """fountain-P11 images 0000-0004 at a quarter size (384x256) with their cameras, in the
+    Strecha layout: 0000, 0002 and 0004 map, 0001 and 0003 query (pycolmap 4.2 triangulates
+    nothing from a two-image map)."""
+    import cv2
+
+    scale = 0.25
+    src = datasets / "strecha" / "fountain-P11"
+    root = tmp_path_factory.mktemp("strecha")
+    scene = root / "fountain-P11"
+    (scene / "images").mkdir(parents=True)
+    (scene / "gt_dense_cameras").mkdir()
+    for i in range(5):
+        name = f"{i:04d}.jpg"
+        img = cv2.imread(str(src / "images" / name))
+        cv2.imwrite(str(scene / "images" / name), cv2.resize(img, None, fx=scale, fy=scale,
+                                                              interpolation=cv2.INTER_AREA))
+        lines = (src / "gt_dense_cameras" / f"{name}.camera").read_text().splitlines()
+        K = np.array([list(map(float, ln.split())) for ln in lines[:3]])
+        K[:2] *= scale                                     # COLMAP-convention K scales with the image
+        w, h = (int(v) for v in lines[8].split())
+        text = "\n".join(" ".join(f"{v:.6f}" for v in row) for row in K)
+        (scene / "gt_dense_cameras" / f"{name}.camera").write_text(
+            text + "\n" + "\n".join(lines[3:8]) + f"\n{int(w * scale)} {int(h * scale)}\n")
+    return scene

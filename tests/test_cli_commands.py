@@ -1,8 +1,8 @@
 """The main path of the commands no other test runs end to end through `deviloc-jax` itself, on
 tiny inputs: evaluate, map-density and relpose on a five-image Strecha scene at a quarter of its
-size, fetch-data from a local git repository, bench on one record.
+size (the `strecha` fixture, conftest.py), fetch-data from a local git repository, bench on one record.
 (demo: test_demo; convert: test_convert; crosscheck: test_crosscheck_*; gpu-check: test_gpu_check;
-map and localize: test_sfm_map; train: test_train, which shares its compiled step.)"""
+map and localize: test_sfm_map; train: test_train, which shares its compiled step; gt-check: test_gt_check.)"""
 import json
 import re
 import subprocess
@@ -12,33 +12,6 @@ import numpy as np
 import pytest
 
 from deviloc_jax.cli import main
-
-SCALE = 0.25
-
-
-@pytest.fixture(scope="module")
-def strecha(datasets, tmp_path_factory):
-    """fountain-P11 images 0000-0004 at a quarter size (384x256) with their cameras, in the
-    Strecha layout: 0000, 0002 and 0004 map, 0001 and 0003 query (pycolmap 4.2 triangulates
-    nothing from a two-image map)."""
-    src = datasets / "strecha" / "fountain-P11"
-    root = tmp_path_factory.mktemp("strecha")
-    scene = root / "fountain-P11"
-    (scene / "images").mkdir(parents=True)
-    (scene / "gt_dense_cameras").mkdir()
-    for i in range(5):
-        name = f"{i:04d}.jpg"
-        img = cv2.imread(str(src / "images" / name))
-        cv2.imwrite(str(scene / "images" / name), cv2.resize(img, None, fx=SCALE, fy=SCALE,
-                                                              interpolation=cv2.INTER_AREA))
-        lines = (src / "gt_dense_cameras" / f"{name}.camera").read_text().splitlines()
-        K = np.array([list(map(float, ln.split())) for ln in lines[:3]])
-        K[:2] *= SCALE                                     # COLMAP-convention K scales with the image
-        w, h = (int(v) for v in lines[8].split())
-        text = "\n".join(" ".join(f"{v:.6f}" for v in row) for row in K)
-        (scene / "gt_dense_cameras" / f"{name}.camera").write_text(
-            text + "\n" + "\n".join(lines[3:8]) + f"\n{int(w * SCALE)} {int(h * SCALE)}\n")
-    return scene
 
 
 def test_evaluate_runs_a_scene_end_to_end(strecha, tmp_path, capsys):
