@@ -23,6 +23,7 @@ COMMANDS = [
     ("evaluate", "deviloc_jax.eval.cli_evaluate"),
     ("map-density", "deviloc_jax.eval.map_density"),
     ("hard-set", "deviloc_jax.eval.hard_set"),
+    ("gt-check", "deviloc_jax.eval.gt_check"),
     ("relpose", "deviloc_jax.eval.relpose"),
     ("train", "deviloc_jax.train.cli"),
     ("fetch-data", "deviloc_jax.train.public_data"),
