@@ -144,7 +144,7 @@ def _num(v, spec: str = "#.3g") -> str:
 
 
 def _centres(s: dict, depth) -> str:
-    """ "median / worst" centre distance of a summary, and as percentages of the depth."""
+    """A summary's median / worst centre distance, also as percentages of the depth."""
     text = f"centre {_num(s['median_centre'])} / {_num(s['worst_centre'])}"
     if s["worst_centre"] is None or not depth:
         return text
