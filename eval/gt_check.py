@@ -160,8 +160,8 @@ def format_leave_one_out(scene: str, loo: list[dict], depth) -> str:
     """The leave-one-out table: a row per image (points, centre distance, rotation at each of
     MIN_VIEWS), then the median and worst."""
     by = {r["min_views"]: r for r in loo}
-    lines = [f"{scene}: each image resected from the points of the other images (ground-truth poses); "
-             f"depth {_num(depth)} scene units",
+    lines = [(f"{scene}: each image resected from the points of the other images (ground-truth poses); "
+              f"depth {_num(depth)} scene units"),
              f"{'':<16}" + "".join(f" | {f'>= {m} other views':<25}" for m in MIN_VIEWS),
              f"{'image':<16}" + f" | {'points':>6} {'centre':>9} {'rot deg':>8}" * len(MIN_VIEWS)]
     for k, name in enumerate(r["name"] for r in by[MIN_VIEWS[0]]["images"]):
@@ -180,10 +180,10 @@ def format_leave_one_out(scene: str, loo: list[dict], depth) -> str:
 def format_case(check: dict, depth) -> str:
     """The case table: a row per query (points, inliers, centre distance, rotation, median
     residuals), then the median and worst."""
-    lines = [f"{check['case']} ({check['kind']}): each query resected from the points of its references only "
-             f"(top {check['topk']}, ground-truth poses)",
-             f"{'query':<16} | {'points':>6} {'inliers':>7} {'centre':>9} {'rot deg':>8} {'dx px':>7} {'dy px':>7}"
-             " | references"]
+    lines = [(f"{check['case']} ({check['kind']}): each query resected from the points of its references only "
+              f"(top {check['topk']}, ground-truth poses)"),
+             (f"{'query':<16} | {'points':>6} {'inliers':>7} {'centre':>9} {'rot deg':>8} {'dx px':>7} {'dy px':>7}"
+              " | references")]
     for r in check["queries"]:
         lines.append(f"{r['name']:<16} | {r['n_points']:>6} {_num(r['n_inliers'], 'd'):>7} {_num(r['centre']):>9} "
                      f"{_num(r['rotation_deg']):>8} {_num(r['dx_px'], '+.3f'):>7} {_num(r['dy_px'], '+.3f'):>7} | "
