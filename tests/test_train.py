@@ -1,6 +1,5 @@
 """PIN training: data sources and loaders, the jitted step, checkpoints/resume, sharding."""
 import dataclasses
-import gc
 import json
 import os
 import shutil
@@ -215,9 +214,6 @@ def _params(workdir: Path):
     return load_params(workdir / "pin_final")[0]
 
 
-# orbax's reads of the damaged checkpoint below end in exceptions; their coroutines are
-# collected at the test's end (gc.collect) so that the warnings they raise stay here
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_checkpoint_resume_equals_uninterrupted(cache, tmp_path):
     root, _ = cache
     cfg = dataclasses.replace(TINY, max_steps=4, val_every=100, ckpt_every=1, keep_checkpoints=2)
@@ -256,7 +252,6 @@ def test_checkpoint_resume_equals_uninterrupted(cache, tmp_path):
     assert again["step"] == 4
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(_params(tmp_path / "split"))):
         np.testing.assert_array_equal(x, y)
-    gc.collect()
 
 
 def test_train_command_runs_and_exports(cache, tmp_path, capsys):
