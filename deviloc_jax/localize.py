@@ -39,8 +39,6 @@ from .trust import TrustConfig, assess, centre_sigma_text
 from .triangulation import TriangulationConfig
 
 
-# fewest geometric 2D-3D matches whose pose gates PIN's points (LocalizeConfig.gate_inferred)
-MIN_GATE = 12
 # the second pass keeps the first pose only when it explains this many times the candidates the pooled
 # pose does: within a few percent the two explain the same (every candidate within the RANSAC threshold),
 # and the pooled one rests on more, independent evidence (docs/results.md, "Hard queries")
@@ -73,7 +71,7 @@ class LocalizeConfig:
       poorly placed matches dropped (`subpixel.SubpixelConfig`; None: matches as the matcher
       gives them).
     gate_inferred: "deviloc": PIN's points join the pose only where they agree with the pose of the
-      geometric matches alone (observed, triangulated), when those number at least MIN_GATE.
+      geometric matches alone (observed, triangulated), when those number at least trust.min_geometric.
     trust: the rule that calls a pose uncertain (`trust.TrustConfig`).
     snap_affine: "deviloc": an observed match's query keypoint moves to where its map point is seen
       (`lifting.snapped_query_keypoints`): the 4 px snap alone lifted them 2.8-3.3 px off, the moved
@@ -442,9 +440,12 @@ class Localizer:
         t0 = time.perf_counter()
         kw = dict(pts2d=pts2d, pts3d=pts3d, conf=conf, lifted=matches, inferred=inferred)
         try:
-            pnp = gated_pose(pts2d, pts3d, inferred if self.cfg.gate_inferred else None, query.camera, self.cfg.pnp)
+            pnp = gated_pose(pts2d, pts3d, inferred if self.cfg.gate_inferred else None, query.camera, self.cfg.pnp,
+                             self.cfg.trust.min_geometric)
+            # a method with geometry of its own ("deviloc") does not trust a pose of PIN's points alone
             trust = assess(pnp.T, pts2d, pts3d, query.camera, pnp.inliers, self.cfg.trust,
-                           [camera_center(self.smap.poses[r]) for r in group])
+                           [camera_center(self.smap.poses[r]) for r in group],
+                           inferred if METHODS[self.cfg.method].triangulates else None)
             res = QueryResult(query.name, pnp.T, group, n_matches, len(pts2d), pnp.num_inliers, timings,
                               matches.counts(), inliers=pnp.inliers, trust=trust.record(), **kw)
         except PnPError as e:
@@ -477,8 +478,8 @@ class Localizer:
     def _second_pass(self, query: Query, refs: list[str], first: QueryResult, timings: dict) -> QueryResult:
         """The query's sparse matches (the `second` Localizer on the same references) pooled with the
         first pass's geometric 2D-3D matches (PIN's left out); its pose competes with the first one on
-        every candidate of both (inliers at the RANSAC threshold): the first stays only when it explains
-        SECOND_MARGIN times as many."""
+        every geometric candidate of both (inliers at the RANSAC threshold; PIN's points left out too):
+        the first stays only when it explains SECOND_MARGIN times as many."""
         from .lifting import Lifted, LiftedMatches
         from .pose_errors import reprojection_errors
 
@@ -510,9 +511,10 @@ class Localizer:
         if pooled.T is None:
             first.second = {**info, "chosen": "first", "failure": pooled.failure}
             return first
-        if first.T is not None:    # both poses on every candidate: the first pass's (PIN's too) and the sparse ones
-            cand2d = np.concatenate([first.pts2d, sparse.pts2d])
-            cand3d = np.concatenate([first.pts3d, sparse.pts3d])
+        if first.T is not None:    # both poses on every geometric candidate: the first pass's and the sparse ones
+            # (PIN's points left out: they are what a pose of PIN's alone rests on, and they never outvote geometry)
+            cand2d = np.concatenate([kq, sparse.pts2d])
+            cand3d = np.concatenate([p3, sparse.pts3d])
             score = [int((reprojection_errors(cand2d, cand3d, query.camera, T) <= self.cfg.pnp.ransac).sum())
                      for T in (first.T, pooled.T)]
             info["scores"] = {"first": score[0], "pooled": score[1]}
@@ -524,18 +526,20 @@ class Localizer:
         return pooled
 
 
-def gated_pose(pts2d, pts3d, inferred, camera, options: PnPOptions = PnPOptions()):
+def gated_pose(pts2d, pts3d, inferred, camera, options: PnPOptions = PnPOptions(),
+               min_geometric: int = TrustConfig.min_geometric):
     """PnP where PIN's points never outvote the geometry they disagree with.
 
     pts2d: [M, 2], pts3d: [M, 3] 2D-3D matches; inferred: [M] bool, PIN's (None: no gating); camera:
-    the query's. With at least MIN_GATE other (observed, triangulated) matches that give a pose, it comes first;
+    the query's. With at least min_geometric other (observed, triangulated) matches that give a pose
+    (fewer, and `trust.assess` calls the ungated pose uncertain), it comes first;
     PIN's points that reproject within the RANSAC threshold under it join them, and PnP runs on both.
     Returns pnp.PnPResult, its inlier mask over all M matches.
     """
     from .pose_errors import reprojection_errors
 
     geo = None if inferred is None else ~np.asarray(inferred, bool)
-    if geo is None or geo.all() or geo.sum() < MIN_GATE:
+    if geo is None or geo.all() or geo.sum() < min_geometric:
         return estimate_pose(pts2d, pts3d, camera, options)
     try:
         first = estimate_pose(pts2d[geo], pts3d[geo], camera, options)

@@ -35,6 +35,10 @@ class TrustConfig:
       the depth (about 23 deg of parallax): there the semi-dense matches' triangulated points are
       biased by up to half a pixel towards the references' side while the pose's sigma stays small
       (docs/results.md, "Hard queries").
+    min_geometric: where PIN's points are in the pose (`assess`'s inferred), fewest inliers of the
+      others (observed, triangulated): with fewer the pose rests on PIN's regression alone, which can
+      be tight and wrong (a 55 cm pose with a centre sigma of 0.07 % of the depth, docs/results.md).
+      The localizer's gate (`localize.gated_pose`) needs as many to gate PIN's points at all.
     """
 
     min_inliers: int = 60
@@ -42,6 +46,7 @@ class TrustConfig:
     max_rotation_sigma_deg: float = 0.15
     weak_centre_sigma: float = 1e-3
     weak_baseline: float = 0.4
+    min_geometric: int = 12
 
 
 class Trust(NamedTuple):
@@ -133,14 +138,18 @@ def pose_covariance(T, pts2d, pts3d, camera: Camera):
     return sigma2 * np.linalg.inv(H), float(np.sqrt(sigma2))
 
 
-def assess(T, pts2d, pts3d, camera: Camera, inliers, cfg: TrustConfig = TrustConfig(), ref_centres=None) -> Trust:
+def assess(T, pts2d, pts3d, camera: Camera, inliers, cfg: TrustConfig = TrustConfig(), ref_centres=None,
+           inferred=None) -> Trust:
     """The Trust of a pose estimated from 2D-3D matches.
 
     T: [4, 4] world-to-camera; pts2d: [M, 2], pts3d: [M, 3] every match given to PnP; inliers: [M]
     bool, PnP's inlier mask; camera: the query's Camera; ref_centres: optional [R, 3] camera centres
-    of the references the matches came from (for `Trust.baseline`).
+    of the references the matches came from (for `Trust.baseline`); inferred: optional [M] bool,
+    PIN's points, for a method whose own geometry should carry the pose (TrustConfig.min_geometric).
     """
     inliers = np.asarray(inliers, bool)
+    geometric = None if inferred is None else (int((inliers & ~np.asarray(inferred, bool)).sum()),
+                                               int((inliers & np.asarray(inferred, bool)).sum()))
     pts2d = np.asarray(pts2d, np.float64).reshape(-1, 2)[inliers]
     pts3d = np.asarray(pts3d, np.float64).reshape(-1, 3)[inliers]
     n, m = int(inliers.sum()), len(inliers)
@@ -159,6 +168,8 @@ def assess(T, pts2d, pts3d, camera: Camera, inliers, cfg: TrustConfig = TrustCon
         reasons.append(f"centre sigma {centre:.3g}")
     if not rot <= cfg.max_rotation_sigma_deg:
         reasons.append(f"rotation sigma {rot:.2g} deg")
+    if geometric is not None and geometric[1] and geometric[0] < cfg.min_geometric:
+        reasons.append(f"{geometric[0]} geometric inliers (PIN's {geometric[1]})")
     baseline = (float(np.linalg.norm(np.asarray(ref_centres, np.float64).reshape(-1, 3) - c, axis=1).min()) / depth
                 if ref_centres is not None and len(ref_centres) and n else float("nan"))
     weak = bool(reasons) or not centre <= cfg.weak_centre_sigma * depth or baseline > cfg.weak_baseline

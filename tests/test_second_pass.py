@@ -54,6 +54,15 @@ def test_pin_points_never_outvote_the_geometry(world):
         loc = Localizer(world.smap, ExactMatcher(world), _cfg("baseline", gate_inferred=gate), read_image=world.read_image)
         res = loc._pose(q, lifted, 190, ["r0.png"], {})
         assert pose_error(res.T, truth)[0] < 1e-3, gate
+    # too few to gate by: a method with geometry of its own (one that triangulates, as "deviloc")
+    # calls the pose of PIN's points uncertain, however tight; one without is not judged so
+    alone = Lifted(*(a[30:] for a in lifted[:3]), LiftedMatches(*(a[30:] for a in lifted.matches)), inferred[30:])
+    for method, flagged in (("triangulation", True), ("baseline", False)):
+        res = Localizer(world.smap, ExactMatcher(world), _cfg(method), read_image=world.read_image)._pose(
+            q, alone, 160, ["r0.png"], {})
+        assert pose_error(res.T, wrong)[0] < 1e-3
+        assert res.trust["uncertain"] is flagged and res.trust["weak"] is flagged, method
+        assert ("0 geometric inliers (PIN's 150)" in res.trust["reason"]) is flagged   # the 10 are its outliers
 
 
 class FewMatcher(ExactMatcher):
@@ -124,6 +133,36 @@ def test_second_pass_keeps_a_first_pose_that_explains_more(world):
     assert made == [1] and r.second["chosen"] in ("first", "pooled")
     assert r.second["scores"]["first"] >= r.second["scores"]["pooled"] or r.second["chosen"] == "pooled"
     assert pose_error(r.T, world.poses[r.name])[0] < 1e-6
+
+
+def test_pins_points_never_score_the_competing_poses(world):
+    """A first pose of PIN's points alone (2000 of them consistent with a wrong pose, 10 geometric
+    matches of the true one) is uncertain; the second pass's pooled pose wins on the geometric
+    candidates, though PIN's points, had they been scored, would have kept the first."""
+    from deviloc_jax.lifting import INFERRED, Lifted, LiftedMatches
+
+    rng = np.random.default_rng(1)
+    T = world.poses["q0.png"]
+    X = world.sfm[:10]
+    uv, _ = _project(T, X)
+    wrong = _pose(10, [1.0, 0.3, 0.5])
+    Y = np.c_[rng.uniform(-3, 3, (2000, 2)), rng.uniform(6, 9, 2000)]
+    uw, _ = _project(wrong, Y)
+    pts2d, pts3d = np.concatenate([uv, uw]).astype(np.float32), np.concatenate([X, Y]).astype(np.float32)
+    inferred = np.r_[np.zeros(10, bool), np.ones(2000, bool)]
+    kind = np.where(inferred, INFERRED, 0).astype(np.int8)
+    lifted = Lifted(pts2d, pts3d, np.ones(2010, np.float32), LiftedMatches(pts2d, pts3d, np.ones(2010), kind),
+                    inferred)
+    made = []
+    loc = Localizer(world.smap, ExactMatcher(world), _cfg("triangulation"), read_image=world.read_image,
+                    second=_second(world, made))
+    q = world.queries()[0]
+    first = loc._pose(q, lifted, 2010, ["r0.png"], {})
+    assert pose_error(first.T, wrong)[0] < 1e-3 and first.trust["uncertain"] and first.trust["weak"]
+    r = loc._second_pass(q, ["r0.png"], first, {})
+    assert made == [1] and r.second["chosen"] == "pooled" and pose_error(r.T, T)[0] < 1e-6
+    assert r.second["scores"]["pooled"] > r.second["scores"]["first"]
+    assert 2000 > 1.05 * r.second["scores"]["pooled"]          # PIN's points would have outvoted it
 
 
 def test_references_without_map_points_still_triangulate(world):

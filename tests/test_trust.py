@@ -113,6 +113,27 @@ def test_a_far_nearest_reference_makes_the_pose_weak():
     assert json.loads(json.dumps(far.record()))["baseline"] == pytest.approx(0.3)
 
 
+def test_a_pose_of_pins_points_alone_is_uncertain():
+    """Given PIN's points (inferred), a pose whose other inliers number fewer than min_geometric rests
+    on PIN's regression alone: uncertain (and weak), however tight; min_geometric of them suffice, an
+    outlier among them does not count, and without inferred (methods without geometry) the rule is off."""
+    T, X, uv = _scene(300)
+    obs = uv + np.random.default_rng(3).normal(0, 1.0, uv.shape)
+    inl = np.ones(len(X), bool)
+    inferred = np.ones(len(X), bool)
+    inferred[:12] = False
+    enough = assess(T, obs, X, CAM, inl, inferred=inferred)
+    assert not enough.uncertain and enough.reason == ""
+    short = inl.copy()
+    short[0] = False                                   # one of the 12 is an outlier: 11 geometric inliers
+    alone = assess(T, obs, X, CAM, short, inferred=inferred)
+    assert alone.uncertain and alone.weak and alone.reason == "11 geometric inliers (PIN's 288)"
+    assert alone.centre_sigma == pytest.approx(enough.centre_sigma, rel=0.05)    # as tight as the other
+    assert not assess(T, obs, X, CAM, short).uncertain
+    assert not assess(T, obs, X, CAM, short, inferred=np.zeros(len(X), bool)).uncertain    # no PIN in it
+    assert assess(T, obs, X, CAM, inl, TrustConfig(min_geometric=13), inferred=inferred).uncertain
+
+
 def test_record_is_json_with_null_for_infinite_sigmas():
     T, X, uv = _scene(10)
     t = assess(T, uv[:3], X[:3], CAM, np.ones(3, bool))
