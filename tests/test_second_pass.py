@@ -23,18 +23,31 @@ def _cfg(method, **kw):
                              "subpixel": None, "pnp": PnPOptions(ransac=2.0), **kw})
 
 
+def _geometry_and_pin(world, n_geo: int, n_pin: int, seed: int):
+    """n_geo exact matches of q0's map points under its true pose T and n_pin 'PIN' points consistent
+    with another pose `wrong`. Returns (T, wrong, pts2d [M, 2], pts3d [M, 3], inferred [M] bool, the
+    same as a lifting.Lifted with PIN's points of kind INFERRED)."""
+    from deviloc_jax.lifting import INFERRED, Lifted, LiftedMatches
+
+    rng = np.random.default_rng(seed)
+    T = world.poses["q0.png"]
+    X = world.sfm[:n_geo]
+    uv, _ = _project(T, X)
+    wrong = _pose(10, [1.0, 0.3, 0.5])
+    Y = np.c_[rng.uniform(-3, 3, (n_pin, 2)), rng.uniform(6, 9, n_pin)]
+    uw, _ = _project(wrong, Y)
+    pts2d, pts3d = np.concatenate([uv, uw]), np.concatenate([X, Y])
+    inferred = np.r_[np.zeros(n_geo, bool), np.ones(n_pin, bool)]
+    kind = np.where(inferred, INFERRED, 0).astype(np.int8)
+    m = n_geo + n_pin
+    lifted = Lifted(pts2d, pts3d, np.ones(m, np.float32), LiftedMatches(pts2d, pts3d, np.ones(m), kind), inferred)
+    return T, wrong, pts2d, pts3d, inferred, lifted
+
+
 def test_pin_points_never_outvote_the_geometry(world):
     """40 exact geometric matches, 150 'PIN' points consistent with another pose: ungated RANSAC takes the
     other pose; gated, the geometry's pose stays and none of those points is an inlier."""
-    rng = np.random.default_rng(0)
-    T = world.poses["q0.png"]
-    X = world.sfm[:40]
-    uv, _ = _project(T, X)
-    wrong = _pose(10, [1.0, 0.3, 0.5])
-    Y = np.c_[rng.uniform(-3, 3, (150, 2)), rng.uniform(6, 9, 150)]
-    uw, _ = _project(wrong, Y)
-    pts2d, pts3d = np.concatenate([uv, uw]), np.concatenate([X, Y])
-    inferred = np.r_[np.zeros(40, bool), np.ones(150, bool)]
+    T, wrong, pts2d, pts3d, inferred, lifted = _geometry_and_pin(world, 40, 150, 0)
     opts = PnPOptions(ransac=2.0)
     ungated = gated_pose(pts2d, pts3d, None, CAM, opts)
     assert pose_error(ungated.T, wrong)[0] < 1e-3
@@ -45,10 +58,8 @@ def test_pin_points_never_outvote_the_geometry(world):
     few = gated_pose(pts2d[30:], pts3d[30:], inferred[30:], CAM, opts)
     assert pose_error(few.T, wrong)[0] < 1e-3
     # the localizer's PnP step gates by the matches' `inferred` flags, unless told not to
-    from deviloc_jax.lifting import INFERRED, Lifted, LiftedMatches
+    from deviloc_jax.lifting import Lifted, LiftedMatches
 
-    kind = np.where(inferred, INFERRED, 0).astype(np.int8)
-    lifted = Lifted(pts2d, pts3d, np.ones(190, np.float32), LiftedMatches(pts2d, pts3d, np.ones(190), kind), inferred)
     q = world.queries()[0]
     for gate, truth in ((True, T), (False, wrong)):
         loc = Localizer(world.smap, ExactMatcher(world), _cfg("baseline", gate_inferred=gate), read_image=world.read_image)
@@ -139,20 +150,7 @@ def test_pins_points_never_score_the_competing_poses(world):
     """A first pose of PIN's points alone (2000 of them consistent with a wrong pose, 10 geometric
     matches of the true one) is uncertain; the second pass's pooled pose wins on the geometric
     candidates, though PIN's points, had they been scored, would have kept the first."""
-    from deviloc_jax.lifting import INFERRED, Lifted, LiftedMatches
-
-    rng = np.random.default_rng(1)
-    T = world.poses["q0.png"]
-    X = world.sfm[:10]
-    uv, _ = _project(T, X)
-    wrong = _pose(10, [1.0, 0.3, 0.5])
-    Y = np.c_[rng.uniform(-3, 3, (2000, 2)), rng.uniform(6, 9, 2000)]
-    uw, _ = _project(wrong, Y)
-    pts2d, pts3d = np.concatenate([uv, uw]).astype(np.float32), np.concatenate([X, Y]).astype(np.float32)
-    inferred = np.r_[np.zeros(10, bool), np.ones(2000, bool)]
-    kind = np.where(inferred, INFERRED, 0).astype(np.int8)
-    lifted = Lifted(pts2d, pts3d, np.ones(2010, np.float32), LiftedMatches(pts2d, pts3d, np.ones(2010), kind),
-                    inferred)
+    T, wrong, _, _, _, lifted = _geometry_and_pin(world, 10, 2000, 1)
     made = []
     loc = Localizer(world.smap, ExactMatcher(world), _cfg("triangulation"), read_image=world.read_image,
                     second=_second(world, made))
