@@ -355,6 +355,7 @@ METHODS: dict[str, MethodSpec] = {s.name: s for s in (
     MethodSpec("sparse", "hloc's pipeline, XFeat + LighterGlue keypoints and a map triangulated from them",
                subpixel=False, matcher="xfeat-lg", sparse_map=True),
 )}
+DEFAULT_METHOD = next(iter(METHODS))
 # "deviloc" runs PIN below this many observed + triangulated matches per query (the default of
 # LocalizeConfig.pin_below and --pin-below; docs/results.md)
 PIN_BELOW = 500

@@ -28,7 +28,7 @@ import numpy as np
 from .caches import LRU, load_matches, match_cache_name, save_matches
 from .errors import DevilocError
 from .images import ImageReadError, read_rgb
-from .lifting import METHODS, PIN_BELOW
+from .lifting import DEFAULT_METHOD, METHODS, PIN_BELOW
 from .cameras import camera_center
 from .maps import SceneMap
 from .matching import MatchSet
@@ -82,7 +82,7 @@ class LocalizeConfig:
       `assembly.assemble` gives the methods with `lifting.MethodSpec.second_pass`).
     """
 
-    method: str = next(iter(METHODS))
+    method: str = DEFAULT_METHOD
     topk: int = 10
     qt_size: float = 4.0
     conf_thr: float = 0.1
@@ -532,7 +532,7 @@ def gated_pose(pts2d, pts3d, inferred, camera, options: PnPOptions = PnPOptions(
 
     pts2d: [M, 2], pts3d: [M, 3] 2D-3D matches; inferred: [M] bool, PIN's (None: no gating); camera:
     the query's. With at least min_geometric other (observed, triangulated) matches that give a pose
-    (fewer, and `trust.assess` calls the ungated pose uncertain), it comes first;
+    (fewer: no gate, and for a method that triangulates `trust.assess` calls such a pose uncertain), it comes first;
     PIN's points that reproject within the RANSAC threshold under it join them, and PnP runs on both.
     Returns pnp.PnPResult, its inlier mask over all M matches.
     """

@@ -148,8 +148,6 @@ def assess(T, pts2d, pts3d, camera: Camera, inliers, cfg: TrustConfig = TrustCon
     PIN's points, for a method whose own geometry should carry the pose (TrustConfig.min_geometric).
     """
     inliers = np.asarray(inliers, bool)
-    geometric = None if inferred is None else (int((inliers & ~np.asarray(inferred, bool)).sum()),
-                                               int((inliers & np.asarray(inferred, bool)).sum()))
     pts2d = np.asarray(pts2d, np.float64).reshape(-1, 2)[inliers]
     pts3d = np.asarray(pts3d, np.float64).reshape(-1, 3)[inliers]
     n, m = int(inliers.sum()), len(inliers)
@@ -168,8 +166,9 @@ def assess(T, pts2d, pts3d, camera: Camera, inliers, cfg: TrustConfig = TrustCon
         reasons.append(f"centre sigma {centre:.3g}")
     if not rot <= cfg.max_rotation_sigma_deg:
         reasons.append(f"rotation sigma {rot:.2g} deg")
-    if geometric is not None and geometric[1] and geometric[0] < cfg.min_geometric:
-        reasons.append(f"{geometric[0]} geometric inliers (PIN's {geometric[1]})")
+    pin = 0 if inferred is None else int((inliers & np.asarray(inferred, bool)).sum())
+    if pin and n - pin < cfg.min_geometric:
+        reasons.append(f"{n - pin} geometric inliers (PIN's {pin})")
     baseline = (float(np.linalg.norm(np.asarray(ref_centres, np.float64).reshape(-1, 3) - c, axis=1).min()) / depth
                 if ref_centres is not None and len(ref_centres) and n else float("nan"))
     weak = bool(reasons) or not centre <= cfg.weak_centre_sigma * depth or baseline > cfg.weak_baseline

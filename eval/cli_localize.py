@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from deviloc_jax.cli_types import fraction, nonnegative_int, positive_float, positive_int, shard, unit_interval
-from deviloc_jax.lifting import METHODS, PIN_BELOW
+from deviloc_jax.lifting import DEFAULT_METHOD, METHODS, PIN_BELOW
 from deviloc_jax.mapformats import FORMATS
 from deviloc_jax.matchers import DEFAULT_MATCHER, MATCHERS
 from deviloc_jax.trust import TrustConfig
@@ -15,7 +15,7 @@ from deviloc_jax.trust import TrustConfig
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
     """The options `localize` and `evaluate` share: method and weights, map thinning, caches,
     run folders, shards, pictures."""
-    p.add_argument("--method", default=next(iter(METHODS)), choices=METHODS,
+    p.add_argument("--method", default=DEFAULT_METHOD, choices=METHODS,
                    help="; ".join(f"{s.name}: {s.help}" for s in METHODS.values()))
     p.add_argument("--pin-below", type=nonnegative_int, default=PIN_BELOW,
                    help="deviloc: run PIN only when observed + triangulated matches are fewer (0: always)")
