@@ -443,9 +443,10 @@ class Localizer:
             pnp = gated_pose(pts2d, pts3d, inferred if self.cfg.gate_inferred else None, query.camera, self.cfg.pnp,
                              self.cfg.trust.min_geometric)
             # a method with geometry of its own ("deviloc") does not trust a pose of PIN's points alone
+            own = METHODS[self.cfg.method].triangulates
             trust = assess(pnp.T, pts2d, pts3d, query.camera, pnp.inliers, self.cfg.trust,
-                           [camera_center(self.smap.poses[r]) for r in group],
-                           inferred if METHODS[self.cfg.method].triangulates else None)
+                           [camera_center(self.smap.poses[r]) for r in group], inferred if own else None,
+                           matches.counts()["triangulated"] if own else None)
             res = QueryResult(query.name, pnp.T, group, n_matches, len(pts2d), pnp.num_inliers, timings,
                               matches.counts(), inliers=pnp.inliers, trust=trust.record(), **kw)
         except PnPError as e:

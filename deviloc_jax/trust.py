@@ -38,7 +38,10 @@ class TrustConfig:
     min_geometric: where PIN's points are in the pose (`assess`'s inferred), fewest inliers of the
       others (observed, triangulated): with fewer the pose rests on PIN's regression alone, which can
       be tight and wrong (a 55 cm pose with a centre sigma of 0.07 % of the depth, docs/results.md).
-      The localizer's gate (`localize.gated_pose`) needs as many to gate PIN's points at all.
+      The localizer's gate (`localize.gated_pose`) needs as many to gate PIN's points at all. With
+      fewer triangulated matches (`assess`'s triangulated: one usable reference) the pose is weak:
+      it then rests on the map's points and PIN alone (herzjesus-ends with one reference: 2.78 /
+      5.87 cm, 0.96 / 1.54 with the second pass; docs/results.md).
     """
 
     min_inliers: int = 60
@@ -57,7 +60,8 @@ class Trust(NamedTuple):
     the covariance (inf when the inliers do not fix the pose); depth: the inliers' median distance
     from the camera centre; uncertain: the rule of TrustConfig failed; reason: which part ("" if none);
     weak: uncertain, or the centre sigma above TrustConfig.weak_centre_sigma of the depth, or the
-    nearest reference beyond TrustConfig.weak_baseline of it; baseline: the nearest reference's
+    nearest reference beyond TrustConfig.weak_baseline of it, or (a method that triangulates) fewer
+    than TrustConfig.min_geometric triangulated matches; baseline: the nearest reference's
     distance from the camera centre over the depth (nan when no reference was given).
     """
 
@@ -139,13 +143,15 @@ def pose_covariance(T, pts2d, pts3d, camera: Camera):
 
 
 def assess(T, pts2d, pts3d, camera: Camera, inliers, cfg: TrustConfig = TrustConfig(), ref_centres=None,
-           inferred=None) -> Trust:
+           inferred=None, triangulated: int | None = None) -> Trust:
     """The Trust of a pose estimated from 2D-3D matches.
 
     T: [4, 4] world-to-camera; pts2d: [M, 2], pts3d: [M, 3] every match given to PnP; inliers: [M]
     bool, PnP's inlier mask; camera: the query's Camera; ref_centres: optional [R, 3] camera centres
     of the references the matches came from (for `Trust.baseline`); inferred: optional [M] bool,
-    PIN's points, for a method whose own geometry should carry the pose (TrustConfig.min_geometric).
+    PIN's points, for a method whose own geometry should carry the pose (TrustConfig.min_geometric);
+    triangulated: optional, that method's triangulated matches: with fewer than min_geometric (one
+    usable reference) the pose is weak.
     """
     inliers = np.asarray(inliers, bool)
     pts2d = np.asarray(pts2d, np.float64).reshape(-1, 2)[inliers]
@@ -171,5 +177,6 @@ def assess(T, pts2d, pts3d, camera: Camera, inliers, cfg: TrustConfig = TrustCon
         reasons.append(f"{n - pin} geometric inliers (PIN's {pin})")
     baseline = (float(np.linalg.norm(np.asarray(ref_centres, np.float64).reshape(-1, 3) - c, axis=1).min()) / depth
                 if ref_centres is not None and len(ref_centres) and n else float("nan"))
-    weak = bool(reasons) or not centre <= cfg.weak_centre_sigma * depth or baseline > cfg.weak_baseline
+    weak = (bool(reasons) or not centre <= cfg.weak_centre_sigma * depth or baseline > cfg.weak_baseline
+            or (triangulated is not None and triangulated < cfg.min_geometric))
     return Trust(n, n / m if m else 0.0, centre, rot, depth, bool(reasons), ", ".join(reasons), weak, baseline)

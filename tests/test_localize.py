@@ -439,3 +439,27 @@ def test_a_query_without_usable_geometry_fails_with_its_reason(world):
         res = Localizer(world.smap, Collapsed(world), _cfg(method), read_image=world.read_image).localize(
             world.queries()[0])
         assert res.T is None and res.failure and not res.traceback, (method, res.failure, res.traceback)
+
+
+def test_deviloc_with_one_reference_is_weak_and_gets_the_second_pass(world, pin):
+    """With one usable reference nothing triangulates: the pose rests on the map's points and PIN
+    alone, so it is weak (not uncertain) and the second pass runs; with several it is not."""
+    from deviloc_jax.localize import SecondPass
+
+    q = world.queries()[0]
+    made = []
+
+    def make():
+        made.append(1)
+        return Localizer(world.smap, ExactMatcher(world), _cfg("baseline"), read_image=world.read_image)
+
+    def run(topk, second=None):
+        return Localizer(world.smap, ExactMatcher(world), _cfg("deviloc", topk=topk), *pin,
+                         read_image=world.read_image, second=second).localize(q)
+
+    many, one = run(4), run(1)
+    assert many.counts["triangulated"] >= 12 and not many.trust["weak"]
+    assert one.counts["triangulated"] == 0 and one.trust["weak"] and not one.trust["uncertain"]
+    rescued = run(1, SecondPass("exact baseline", make))
+    assert made == [1] and rescued.second["first_trust"]["weak"] and rescued.second["chosen"] in ("first", "pooled")
+    assert pose_error(rescued.T, world.poses[q.name])[0] < 1e-3

@@ -140,3 +140,16 @@ def test_record_is_json_with_null_for_infinite_sigmas():
     rec = json.loads(json.dumps(t.record(), allow_nan=False))
     assert rec["centre_sigma"] is None and rec["rotation_sigma_deg"] is None and rec["uncertain"] is True
     assert rec["n_inliers"] == 3
+
+
+def test_too_few_triangulated_points_make_the_pose_weak():
+    """For a method that triangulates, a pose with fewer than min_geometric triangulated matches (one
+    usable reference) is weak, though not uncertain; min_geometric of them, or no count given, are not."""
+    T, X, uv = _scene(300)
+    obs = uv + np.random.default_rng(3).normal(0, 1.0, uv.shape)
+    inl = np.ones(len(X), bool)
+    none = assess(T, obs, X, CAM, inl, triangulated=0)
+    assert none.weak and not none.uncertain and none.reason == ""
+    assert assess(T, obs, X, CAM, inl, triangulated=11).weak
+    assert not assess(T, obs, X, CAM, inl, triangulated=12).weak
+    assert not assess(T, obs, X, CAM, inl).weak
