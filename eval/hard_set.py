@@ -4,7 +4,8 @@ pipeline is weak, from the posed scenes at hand (`datasets/hard.py` reads a case
 
   light         the queries relit as night photos (`relight`: darkened in linear light under an
                 uneven lamp-like illumination with a colour cast, photon and read noise, brightened
-                back by the camera's gain, JPEG); the references stay day
+                back by the camera's gain, JPEG; "dark": a third of the night's light); the
+                references stay day
   extrapolated  queries at the ends of the sequence, every reference on one side
   wide          the two pose-nearest references withheld
   poor-map      most references keep none or 3 % of their map observations ("poormap"), or every
@@ -24,12 +25,18 @@ from pathlib import Path
 import numpy as np
 
 
-def relight(rgb: np.ndarray, seed: int) -> np.ndarray:
+# light reaching the sensor at night, and on a darker night, as a fraction of day's
+NIGHT_EXPOSURE = 0.06
+DARK_EXPOSURE = 0.02
+
+
+def relight(rgb: np.ndarray, seed: int, exposure: float = NIGHT_EXPOSURE) -> np.ndarray:
     """A day photo [H, W, 3] uint8 as the same camera would take it at night (deterministic in seed).
 
-    In linear light: x 0.06 exposure under a smooth lamp-like illumination field (0.1 to 1, one
+    In linear light: x exposure under a smooth lamp-like illumination field (0.1 to 1, one
     seeded light centre), a sodium-lamp colour cast, photon noise at ~300 electrons of full well and
-    read noise, then the camera's gain brings the mean back to about a third of day, gamma 2.2.
+    read noise, then the camera's gain brings the mean back to about a third of day, gamma 2.2 (so a
+    smaller exposure is a noisier image of the same brightness).
     Returns [H, W, 3] uint8.
     """
     rng = np.random.default_rng(seed)
@@ -39,11 +46,11 @@ def relight(rgb: np.ndarray, seed: int) -> np.ndarray:
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     field = 0.1 + 0.9 * np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / (2 * (0.35 * max(h, w)) ** 2))
     cast = np.array([1.0, 0.75, 0.45], np.float32)
-    lin = lin * (0.06 * field)[..., None] * cast
+    lin = lin * (exposure * field)[..., None] * cast
     full_well = 300.0
     lin = rng.poisson(lin * full_well).astype(np.float32) / full_well
     lin = lin + rng.normal(0.0, 0.002, lin.shape).astype(np.float32)
-    lin = np.clip(lin * 0.35 / 0.06 / 0.6, 0.0, 1.0)
+    lin = np.clip(lin * 0.35 / exposure / 0.6, 0.0, 1.0)
     return np.round(255.0 * lin ** (1 / 2.2)).astype(np.uint8)
 
 
@@ -65,6 +72,9 @@ def cases(strecha: Path) -> dict[str, dict]:
         base = {"source": str(src.resolve()), "layout": "strecha", "map": even, "queries": odd, "seed": 0}
         out[f"{tag}-night"] = {**base, "kind": "light", "relit": True,
                                "about": f"{scene}'s odd images relit as night photos, day references"}
+        out[f"{tag}-dark"] = {**base, "kind": "light", "relit": True, "exposure": DARK_EXPOSURE,
+                              "about": f"{scene}'s odd images relit as photos of a darker night (a third of the "
+                                       "night's light, the same brightness: stronger noise), day references"}
         if have_ends:
             out[f"{tag}-ends"] = {**base, "kind": "extrapolated", "map": [num[i] for i in ends[0]],
                                   "queries": [num[i] for i in ends[1]],
@@ -94,7 +104,7 @@ def write_case(out: Path, name: str, case: dict) -> Path:
         scene = read_posed(case["source"], case["layout"])
         (folder / "images").mkdir(parents=True, exist_ok=True)
         for k, n in enumerate(case["queries"]):
-            night = relight(read_rgb(scene.image_dir / n), case["seed"] + k)
+            night = relight(read_rgb(scene.image_dir / n), case["seed"] + k, case.get("exposure", NIGHT_EXPOSURE))
             tmp = folder / "images" / f".{n}.tmp.jpg"
             if not cv2.imwrite(str(tmp), cv2.cvtColor(night, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90]):
                 raise OSError(f"cannot write {tmp}")

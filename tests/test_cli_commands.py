@@ -33,10 +33,15 @@ def test_hard_set_case_evaluates_and_names_uncertain_poses(strecha, tmp_path, ca
     the second pass runs, the summary names every pose as uncertain and the JSON says why."""
     out = tmp_path / "hard"
     assert main(["hard-set", "--strecha", str(strecha.parent), "--out", str(out)]) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["fountain-night", "fountain-nomap", "fountain-poormap",
-                                                     "fountain-wide"]      # no ends: images 0005-0010 are missing
-    night = out / "fountain-night" / "images" / "0001.jpg"
-    assert cv2.imread(str(night)).mean() < 0.7 * cv2.imread(str(strecha / "images" / "0001.jpg")).mean()
+    assert sorted(p.name for p in out.iterdir()) == ["fountain-dark", "fountain-night", "fountain-nomap",
+                                                     "fountain-poormap", "fountain-wide"]  # no ends: 0005-0010 missing
+    day, night, dark = (cv2.imread(str(p)).astype(np.float32) for p in (
+        strecha / "images" / "0001.jpg", out / "fountain-night" / "images" / "0001.jpg",
+        out / "fountain-dark" / "images" / "0001.jpg"))
+    assert night.mean() < 0.7 * day.mean()
+    noise = lambda im: np.std(im - cv2.GaussianBlur(im, (0, 0), 2))      # noqa: E731
+    # the darker night: a third of the light at the same brightness, so the gain shows more noise
+    assert abs(dark.mean() - night.mean()) < 0.1 * night.mean() and noise(dark) > 1.3 * noise(night)
     capsys.readouterr()
     run = tmp_path / "run"
     assert main(["evaluate", "hard", "--scene", str(out / "fountain-nomap"), "--topk", "2", "--image-size", "384",
