@@ -26,6 +26,10 @@ class TrustConfig:
     queries", measured them).
 
     min_inliers: fewest PnP inliers.
+    min_inlier_ratio: fewest PnP inliers per 2D-3D match given to it: below, most of the evidence
+      disagrees with the pose (PIN's points rejected by the gate count too). Every pose of the hard
+      set below 0.2 is on its darkest case (0.11-0.16), one of them 128 cm off with a centre sigma
+      of 0.09 % of the depth; the lowest elsewhere, over 1180 poses, is 0.44 (docs/results.md).
     max_centre_sigma: largest centre sigma as a fraction of the inliers' median distance from the
       camera (scale-free: metres for metres).
     max_rotation_sigma_deg: largest rotation sigma (degrees).
@@ -45,6 +49,7 @@ class TrustConfig:
     """
 
     min_inliers: int = 60
+    min_inlier_ratio: float = 0.2
     max_centre_sigma: float = 0.002
     max_rotation_sigma_deg: float = 0.15
     weak_centre_sigma: float = 1e-3
@@ -168,6 +173,8 @@ def assess(T, pts2d, pts3d, camera: Camera, inliers, cfg: TrustConfig = TrustCon
     reasons = []
     if n < cfg.min_inliers:
         reasons.append(f"{n} inliers")
+    if m and n / m < cfg.min_inlier_ratio:
+        reasons.append(f"inlier ratio {n / m:.2f}")
     if not centre <= cfg.max_centre_sigma * depth:
         reasons.append(f"centre sigma {centre:.3g}")
     if not rot <= cfg.max_rotation_sigma_deg:

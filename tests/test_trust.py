@@ -91,7 +91,13 @@ def test_the_rule_names_what_failed():
     assert not assess(T, obs, X, CAM, inl, TrustConfig(weak_centre_sigma=1.0)).weak and few.weak
     half = inl.copy()
     half[::2] = False
-    assert assess(T, obs, X, CAM, half).inlier_ratio == 0.5
+    assert assess(T, obs, X, CAM, half).inlier_ratio == 0.5 and not assess(T, obs, X, CAM, half).uncertain
+    # most of the evidence disagrees (the same 75 inliers of 300 matches, then of 500): uncertain, and says so
+    quarter = np.arange(len(X)) % 4 == 0
+    assert not assess(T, obs, X, CAM, quarter).uncertain
+    more = np.r_[quarter, np.zeros(200, bool)]
+    crowd = assess(T, np.r_[obs, obs[:200]], np.r_[X, X[:200] + 1.0], CAM, more)
+    assert crowd.inlier_ratio == 0.15 and crowd.uncertain and crowd.reason == "inlier ratio 0.15"
 
 
 def test_a_far_nearest_reference_makes_the_pose_weak():
