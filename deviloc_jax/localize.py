@@ -442,7 +442,8 @@ class Localizer:
         try:
             pnp = gated_pose(pts2d, pts3d, inferred if self.cfg.gate_inferred else None, query.camera, self.cfg.pnp,
                              self.cfg.trust.min_geometric)
-            # a method with geometry of its own ("deviloc") does not trust a pose of PIN's points alone
+            # a method with geometry of its own ("deviloc") does not trust a pose of PIN's points alone,
+            # and calls one without triangulated points (a single usable reference) weak
             own = METHODS[self.cfg.method].triangulates
             trust = assess(pnp.T, pts2d, pts3d, query.camera, pnp.inliers, self.cfg.trust,
                            [camera_center(self.smap.poses[r]) for r in group], inferred if own else None,
