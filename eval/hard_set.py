@@ -115,7 +115,8 @@ def write_case(out: Path, name: str, case: dict) -> Path:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("hard-set", help="write the hard-query set (night, extrapolated, wide baseline, poor maps)",
+    p = sub.add_parser("hard-set",
+                       help="write the hard-query set (night and darker night, extrapolated, wide baseline, poor maps)",
                        description=__doc__.split("\n\n")[0] + " Then: deviloc-jax evaluate hard --scene OUT/CASE.")
     p.add_argument("--strecha", help="folder with fountain-P11 and Herz-Jesus-P8 (default ../shared/datasets/strecha)")
     p.add_argument("--out", help="where the cases go (default $DEVILOC_CACHE/hard_set)")
