@@ -439,6 +439,7 @@ class Localizer:
         pts2d, pts3d, conf, matches, inferred = lifted
         t0 = time.perf_counter()
         kw = dict(pts2d=pts2d, pts3d=pts3d, conf=conf, lifted=matches, inferred=inferred)
+        counts = matches.counts()
         try:
             pnp = gated_pose(pts2d, pts3d, inferred if self.cfg.gate_inferred else None, query.camera, self.cfg.pnp,
                              self.cfg.trust.min_geometric)
@@ -447,11 +448,11 @@ class Localizer:
             own = METHODS[self.cfg.method].triangulates
             trust = assess(pnp.T, pts2d, pts3d, query.camera, pnp.inliers, self.cfg.trust,
                            [camera_center(self.smap.poses[r]) for r in group], inferred if own else None,
-                           matches.counts()["triangulated"] if own else None)
+                           counts["triangulated"] if own else None)
             res = QueryResult(query.name, pnp.T, group, n_matches, len(pts2d), pnp.num_inliers, timings,
-                              matches.counts(), inliers=pnp.inliers, trust=trust.record(), **kw)
+                              counts, inliers=pnp.inliers, trust=trust.record(), **kw)
         except PnPError as e:
-            res = QueryResult(query.name, None, group, n_matches, len(pts2d), 0, timings, matches.counts(),
+            res = QueryResult(query.name, None, group, n_matches, len(pts2d), 0, timings, counts,
                               failure=str(e), **kw)
         _add(timings, "pnp", t0)
         return res
