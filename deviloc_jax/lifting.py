@@ -385,6 +385,8 @@ class Lifted(NamedTuple):
     matches: the LiftedMatches they were pooled from;
     inferred: [M] bool, True where only PIN's points made the match (its CPA cell holds no observed or
       triangulated point): what `localize` gates by the geometric consensus.
+    observed: [M] bool, True where an observed map point is in the match (its CPA cell holds one):
+      what `localize`'s second pass keeps of a pose whose references are far (no triangulation in it).
     """
 
     pts2d: np.ndarray
@@ -392,22 +394,23 @@ class Lifted(NamedTuple):
     conf: np.ndarray
     matches: LiftedMatches
     inferred: np.ndarray
+    observed: np.ndarray
 
 
 def _unpooled(raw: LiftedMatches) -> Lifted:
     """Lifted of matches that go to PnP as they are (no CPA)."""
-    return Lifted(raw.kq, raw.pts3d, raw.conf, raw, raw.kind == INFERRED)
+    return Lifted(raw.kq, raw.pts3d, raw.conf, raw, raw.kind == INFERRED, raw.kind == OBSERVED)
 
 
-def inferred_cells(kq, conf, kind, qt_size: float, conf_thr: float) -> np.ndarray:
+def cells_holding(kq, conf, kind, kinds, qt_size: float, conf_thr: float) -> np.ndarray:
     """[C] bool over the cells `cpa.cpa` makes of matches kq [M, 2], conf [M], kind [M] (the kept ones):
-    True where no OBSERVED or TRIANGULATED match falls in the cell. Cells in cpa's order (sorted by
-    the quantized x, then y; the matches with conf <= conf_thr left out first, as cpa does)."""
+    True where a match of one of `kinds` falls in the cell. Cells in cpa's order (sorted by the
+    quantized x, then y; the matches with conf <= conf_thr left out first, as cpa does)."""
     keep = np.asarray(conf) > conf_thr
     q = np.round(np.asarray(kq, np.float32)[keep] / np.float32(qt_size)).astype(np.int32)
     cells, cell = np.unique(q.reshape(-1, 2), axis=0, return_inverse=True)
-    out = np.ones(len(cells), bool)
-    out[cell.reshape(-1)[np.asarray(kind)[keep] != INFERRED]] = False
+    out = np.zeros(len(cells), bool)
+    out[cell.reshape(-1)[np.isin(np.asarray(kind)[keep], kinds)]] = True
     return out
 
 
@@ -451,10 +454,11 @@ def lift_query(method: str, kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, came
                     qt_size=qt_size, conf_thr=conf_thr, max_cells=n)
         raw = LiftedMatches(kq[keep], pts3d[keep], conf[keep], kind[keep])
         pts2d_, pts3d_, conf_ = valid_cells(res)
-        inferred = inferred_cells(raw.kq, raw.conf, raw.kind, qt_size, conf_thr)
+        inferred = ~cells_holding(raw.kq, raw.conf, raw.kind, (OBSERVED, TRIANGULATED), qt_size, conf_thr)
         if len(inferred) != len(pts2d_):
             raise AssertionError(f"{len(inferred)} cells on the host but {len(pts2d_)} from CPA")
-        return Lifted(pts2d_, pts3d_, conf_, raw, inferred)
+        return Lifted(pts2d_, pts3d_, conf_, raw, inferred,
+                      cells_holding(raw.kq, raw.conf, raw.kind, (OBSERVED,), qt_size, conf_thr))
 
     kq = np.asarray(kq, np.float32)
     valid = np.asarray(valid, bool)

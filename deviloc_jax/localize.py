@@ -78,7 +78,8 @@ class LocalizeConfig:
       ones 0.6 px (fountain-wide, docs/results.md "Hard queries").
     second_pass: where the first pass gives no pose or a weak one (`trust.Trust.weak`), the query's robust sparse
       matches (XFeat + LighterGlue on the same references, lifted on their own map) are pooled with its
-      geometric matches and compete with the first pose (needs the Localizer's `second`, which
+      geometric matches (its observed ones only, where its nearest reference is farther than
+      trust.weak_baseline) and compete with the first pose (needs the Localizer's `second`, which
       `assembly.assemble` gives the methods with `lifting.MethodSpec.second_pass`).
     """
 
@@ -114,13 +115,15 @@ class QueryResult:
       observed, triangulate, sample (PIN's features), pin, cpa, pnp; second_* the second pass's
       (second_map: making its map, paid by the first query that needs it).
     counts: matches lifted by each kind before CPA (observed, triangulated, inferred).
-    pts2d/pts3d/conf/inliers: the final 2D-3D matches given to PnP (for pictures; not logged).
+    pts2d/pts3d/conf/inliers: the final 2D-3D matches given to PnP (for pictures; not logged);
+      inferred/observed: their `lifting.Lifted` flags (for the second pass; not logged).
     lifted: lifting.LiftedMatches before CPA (for diagnostics; not logged).
     traceback: of an unexpected error (not a DevilocError), for bug reports; logged.
     trust: `trust.Trust.record()` of the pose (empty when failed): inliers, inlier ratio, centre and
       rotation sigmas, uncertain and why.
     second: what the second pass did ({} when it did not run): n_2d3d (its sparse matches), pooled
-      (matches given to its PnP), chosen ("first" or "pooled"), first_trust, or failure.
+      (matches given to its PnP), from_first (those of the first pass), chosen ("first" or "pooled"),
+      first_trust, or failure.
     warnings: problems of this query that did not stop it (e.g. a reference dropped).
     """
 
@@ -140,6 +143,7 @@ class QueryResult:
     inliers: np.ndarray | None = None
     lifted: Any = None
     inferred: np.ndarray | None = None
+    observed: np.ndarray | None = None
     trust: dict = field(default_factory=dict)
     second: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
@@ -436,9 +440,9 @@ class Localizer:
     def _pose(self, query: Query, lifted, n_matches: int, group: list[str], timings: dict) -> QueryResult:
         """PnP on one set of 2D-3D matches (`lifting.Lifted`), PIN's points gated (cfg.gate_inferred),
         and the pose's trust."""
-        pts2d, pts3d, conf, matches, inferred = lifted
+        pts2d, pts3d, conf, matches, inferred, observed = lifted
         t0 = time.perf_counter()
-        kw = dict(pts2d=pts2d, pts3d=pts3d, conf=conf, lifted=matches, inferred=inferred)
+        kw = dict(pts2d=pts2d, pts3d=pts3d, conf=conf, lifted=matches, inferred=inferred, observed=observed)
         counts = matches.counts()
         try:
             pnp = gated_pose(pts2d, pts3d, inferred if self.cfg.gate_inferred else None, query.camera, self.cfg.pnp,
@@ -480,7 +484,9 @@ class Localizer:
 
     def _second_pass(self, query: Query, refs: list[str], first: QueryResult, timings: dict) -> QueryResult:
         """The query's sparse matches (the `second` Localizer on the same references) pooled with the
-        first pass's geometric 2D-3D matches (PIN's left out); its pose competes with the first one on
+        first pass's geometric 2D-3D matches (PIN's left out; where the first pose's nearest reference is
+        farther than TrustConfig.weak_baseline of the depth, its observed ones only: the triangulated
+        points are biased there, docs/results.md "Hard queries"); its pose competes with the first one on
         every geometric candidate of both (inliers at the RANSAC threshold; PIN's points left out too):
         the first stays only when it explains SECOND_MARGIN times as many."""
         from .lifting import Lifted, LiftedMatches
@@ -498,19 +504,26 @@ class Localizer:
         finally:
             for k, v in sub.items():
                 timings[f"second_{k}"] = timings.get(f"second_{k}", 0.0) + v
+        none2, none3 = np.zeros((0, 2), np.float32), np.zeros((0, 3), np.float32)
+        kq, p3, pk, pp, pobs = none2, none3, none2, none3, np.zeros(0, bool)
         if first.pts2d is not None:
             geo = ~first.inferred
-            kq, p3 = first.pts2d[geo], first.pts3d[geo]
-        else:
-            kq, p3 = np.zeros((0, 2), np.float32), np.zeros((0, 3), np.float32)
-        pts2d = np.concatenate([kq, sparse.pts2d]).astype(np.float32)
-        pts3d = np.concatenate([p3, sparse.pts3d]).astype(np.float32)
+            # where the nearest reference is far (TrustConfig.weak_baseline) the first pass's triangulated points
+            # are biased towards the references' side: only its observed ones are pooled
+            far = (first.trust.get("baseline") or 0.0) > self.cfg.trust.weak_baseline
+            pool = geo & first.observed if far else geo
+            kq, p3, pk, pp, pobs = first.pts2d[geo], first.pts3d[geo], first.pts2d[pool], first.pts3d[pool], \
+                first.observed[pool]
+        pts2d = np.concatenate([pk, sparse.pts2d]).astype(np.float32)
+        pts3d = np.concatenate([pp, sparse.pts3d]).astype(np.float32)
         # for diagnostics: every match lifted before pooling, of both passes, with its kind
         raw = sparse.matches if first.lifted is None else LiftedMatches(
             *(np.concatenate([a, b]) for a, b in zip(first.lifted, sparse.matches)))
         pooled = self._pose(query, Lifted(pts2d, pts3d, np.ones(len(pts2d), np.float32), raw,
-                                          np.zeros(len(pts2d), bool)), first.n_matches + n_sparse, refs, timings)
-        info = {"n_2d3d": int(len(sparse.pts2d)), "pooled": int(len(pts2d)), "first_trust": first.trust}
+                                          np.zeros(len(pts2d), bool), np.concatenate([pobs, sparse.observed])),
+                            first.n_matches + n_sparse, refs, timings)
+        info = {"n_2d3d": int(len(sparse.pts2d)), "pooled": int(len(pts2d)), "from_first": int(len(pk)),
+                "first_trust": first.trust}
         if pooled.T is None:
             first.second = {**info, "chosen": "first", "failure": pooled.failure}
             return first

@@ -38,7 +38,8 @@ class TrustConfig:
     weak_baseline: a pose is also weak when its nearest reference lies farther than this fraction of
       the depth (about 23 deg of parallax): there the semi-dense matches' triangulated points are
       biased by up to half a pixel towards the references' side while the pose's sigma stays small
-      (docs/results.md, "Hard queries").
+      (docs/results.md, "Hard queries"); the second pass then pools only the first pass's observed
+      points (`localize.Localizer._second_pass`).
     min_geometric: where PIN's points are in the pose (`assess`'s inferred), fewest inliers of the
       others (observed, triangulated): with fewer the pose rests on PIN's regression alone, which can
       be tight and wrong (a 55 cm pose with a centre sigma of 0.07 % of the depth, docs/results.md).

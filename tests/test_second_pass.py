@@ -40,7 +40,8 @@ def _geometry_and_pin(world, n_geo: int, n_pin: int, seed: int):
     inferred = np.r_[np.zeros(n_geo, bool), np.ones(n_pin, bool)]
     kind = np.where(inferred, INFERRED, 0).astype(np.int8)
     m = n_geo + n_pin
-    lifted = Lifted(pts2d, pts3d, np.ones(m, np.float32), LiftedMatches(pts2d, pts3d, np.ones(m), kind), inferred)
+    lifted = Lifted(pts2d, pts3d, np.ones(m, np.float32), LiftedMatches(pts2d, pts3d, np.ones(m), kind), inferred,
+                    np.zeros(m, bool))
     return T, wrong, pts2d, pts3d, inferred, lifted
 
 
@@ -67,7 +68,8 @@ def test_pin_points_never_outvote_the_geometry(world):
         assert pose_error(res.T, truth)[0] < 1e-3, gate
     # too few to gate by: a method with geometry of its own (one that triangulates, as "deviloc")
     # calls the pose of PIN's points uncertain, however tight; one without is not judged so
-    alone = Lifted(*(a[30:] for a in lifted[:3]), LiftedMatches(*(a[30:] for a in lifted.matches)), inferred[30:])
+    alone = Lifted(*(a[30:] for a in lifted[:3]), LiftedMatches(*(a[30:] for a in lifted.matches)), inferred[30:],
+                   lifted.observed[30:])
     for method, flagged in (("triangulation", True), ("baseline", False)):
         res = Localizer(world.smap, ExactMatcher(world), _cfg(method), read_image=world.read_image)._pose(
             q, alone, 160, ["r0.png"], {})
@@ -161,6 +163,30 @@ def test_pins_points_never_score_the_competing_poses(world):
     assert made == [1] and r.second["chosen"] == "pooled" and pose_error(r.T, T)[0] < 1e-6
     assert r.second["scores"]["pooled"] > r.second["scores"]["first"]
     assert 2000 > 1.05 * r.second["scores"]["pooled"]          # PIN's points would have outvoted it
+
+
+def test_a_far_first_pose_pools_only_its_observed_points(world):
+    """Where the first pose's nearest reference is farther than TrustConfig.weak_baseline of the depth, its
+    triangulated points (biased there) stay out of the second pass's pool and only its observed ones
+    join the sparse matches; nearer, all its geometric matches do."""
+    from deviloc_jax.lifting import OBSERVED, TRIANGULATED, Lifted, LiftedMatches
+
+    T = world.poses["q0.png"]
+    X = world.sfm[:100]
+    uv, _ = _project(T, X)
+    uv[40:] += 4.0                                   # 60 'triangulated' matches, all 4 px off the same way
+    kind = np.r_[np.full(40, OBSERVED), np.full(60, TRIANGULATED)].astype(np.int8)
+    ones = np.ones(100, np.float32)
+    lifted = Lifted(uv, X, ones, LiftedMatches(uv, X, ones, kind), np.zeros(100, bool), kind == OBSERVED)
+    q = world.queries()[0]
+    for weak_baseline, n_first in ((1e-9, 40), (1e9, 100)):
+        loc = Localizer(world.smap, ExactMatcher(world), _cfg("triangulation", trust=TrustConfig(weak_baseline=weak_baseline)),
+                        read_image=world.read_image, second=_second(world, []))
+        first = loc._pose(q, lifted, 100, ["r0.png"], {})
+        assert (first.trust["baseline"] > weak_baseline) is (n_first == 40)
+        r = loc._second_pass(q, ["r0.png"], first, {})
+        assert r.second["from_first"] == n_first and r.second["pooled"] == n_first + r.second["n_2d3d"]
+        assert r.second["chosen"] == "pooled" and pose_error(r.T, T)[0] < 1e-6
 
 
 def test_references_without_map_points_still_triangulate(world):
