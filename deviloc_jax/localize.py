@@ -504,25 +504,25 @@ class Localizer:
         finally:
             for k, v in sub.items():
                 timings[f"second_{k}"] = timings.get(f"second_{k}", 0.0) + v
-        none2, none3 = np.zeros((0, 2), np.float32), np.zeros((0, 3), np.float32)
-        kq, p3, pk, pp, pobs = none2, none3, none2, none3, np.zeros(0, bool)
-        if first.pts2d is not None:
+        # the first pass's geometric matches (PIN's left out) with their observed flags
+        if first.pts2d is None:
+            kq, p3, obs = np.zeros((0, 2), np.float32), np.zeros((0, 3), np.float32), np.zeros(0, bool)
+        else:
             geo = ~first.inferred
-            # where the nearest reference is far (TrustConfig.weak_baseline) the first pass's triangulated points
-            # are biased towards the references' side: only its observed ones are pooled
-            far = (first.trust.get("baseline") or 0.0) > self.cfg.trust.weak_baseline
-            pool = geo & first.observed if far else geo
-            kq, p3, pk, pp, pobs = first.pts2d[geo], first.pts3d[geo], first.pts2d[pool], first.pts3d[pool], \
-                first.observed[pool]
-        pts2d = np.concatenate([pk, sparse.pts2d]).astype(np.float32)
-        pts3d = np.concatenate([pp, sparse.pts3d]).astype(np.float32)
+            kq, p3, obs = first.pts2d[geo], first.pts3d[geo], first.observed[geo]
+        # where the nearest reference is far (TrustConfig.weak_baseline) their triangulated points are biased
+        # towards the references' side: only the observed ones are pooled
+        far = (first.trust.get("baseline") or 0.0) > self.cfg.trust.weak_baseline
+        pool = obs if far else np.ones(len(kq), bool)
+        pts2d = np.concatenate([kq[pool], sparse.pts2d]).astype(np.float32)
+        pts3d = np.concatenate([p3[pool], sparse.pts3d]).astype(np.float32)
         # for diagnostics: every match lifted before pooling, of both passes, with its kind
         raw = sparse.matches if first.lifted is None else LiftedMatches(
             *(np.concatenate([a, b]) for a, b in zip(first.lifted, sparse.matches)))
         pooled = self._pose(query, Lifted(pts2d, pts3d, np.ones(len(pts2d), np.float32), raw,
-                                          np.zeros(len(pts2d), bool), np.concatenate([pobs, sparse.observed])),
+                                          np.zeros(len(pts2d), bool), np.concatenate([obs[pool], sparse.observed])),
                             first.n_matches + n_sparse, refs, timings)
-        info = {"n_2d3d": int(len(sparse.pts2d)), "pooled": int(len(pts2d)), "from_first": int(len(pk)),
+        info = {"n_2d3d": int(len(sparse.pts2d)), "pooled": int(len(pts2d)), "from_first": int(pool.sum()),
                 "first_trust": first.trust}
         if pooled.T is None:
             first.second = {**info, "chosen": "first", "failure": pooled.failure}
