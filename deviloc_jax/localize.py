@@ -512,8 +512,7 @@ class Localizer:
             kq, p3, obs = first.pts2d[geo], first.pts3d[geo], first.observed[geo]
         # where the nearest reference is far (TrustConfig.weak_baseline) their triangulated points are biased
         # towards the references' side: only the observed ones are pooled
-        far = (first.trust.get("baseline") or 0.0) > self.cfg.trust.weak_baseline
-        pool = obs if far else np.ones(len(kq), bool)
+        pool = obs if self.cfg.trust.far(first.trust.get("baseline")) else np.ones(len(kq), bool)
         pts2d = np.concatenate([kq[pool], sparse.pts2d]).astype(np.float32)
         pts3d = np.concatenate([p3[pool], sparse.pts3d]).astype(np.float32)
         # for diagnostics: every match lifted before pooling, of both passes, with its kind

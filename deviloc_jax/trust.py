@@ -57,6 +57,11 @@ class TrustConfig:
     weak_baseline: float = 0.4
     min_geometric: int = 12
 
+    def far(self, baseline: float | None) -> bool:
+        """Whether a pose's nearest reference (`Trust.baseline`; None or nan: unknown) lies beyond
+        weak_baseline of the depth: the one place that decides it, for `assess` and the second pass."""
+        return baseline is not None and baseline > self.weak_baseline
+
 
 class Trust(NamedTuple):
     """The reliability of one pose.
@@ -185,6 +190,6 @@ def assess(T, pts2d, pts3d, camera: Camera, inliers, cfg: TrustConfig = TrustCon
         reasons.append(f"{n - pin} geometric inliers (PIN's {pin})")
     baseline = (float(np.linalg.norm(np.asarray(ref_centres, np.float64).reshape(-1, 3) - c, axis=1).min()) / depth
                 if ref_centres is not None and len(ref_centres) and n else float("nan"))
-    weak = (bool(reasons) or not centre <= cfg.weak_centre_sigma * depth or baseline > cfg.weak_baseline
+    weak = (bool(reasons) or not centre <= cfg.weak_centre_sigma * depth or cfg.far(baseline)
             or (triangulated is not None and triangulated < cfg.min_geometric))
     return Trust(n, n / m if m else 0.0, centre, rot, depth, bool(reasons), ", ".join(reasons), weak, baseline)
