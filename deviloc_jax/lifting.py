@@ -402,15 +402,16 @@ def _unpooled(raw: LiftedMatches) -> Lifted:
     return Lifted(raw.kq, raw.pts3d, raw.conf, raw, raw.kind == INFERRED, raw.kind == OBSERVED)
 
 
-def cells_holding(kq, conf, kind, kinds, qt_size: float, conf_thr: float) -> np.ndarray:
-    """[C] bool over the cells `cpa.cpa` makes of matches kq [M, 2], conf [M], kind [M] (the kept ones):
-    True where a match of one of `kinds` falls in the cell. Cells in cpa's order (sorted by the
-    quantized x, then y; the matches with conf <= conf_thr left out first, as cpa does)."""
+def cell_kinds(kq, conf, kind, qt_size: float, conf_thr: float) -> np.ndarray:
+    """[C, INFERRED + 1] bool over the cells `cpa.cpa` makes of matches kq [M, 2], conf [M], kind [M] (the
+    kept ones): [c, k] is True where a match of kind k (OBSERVED, TRIANGULATED, INFERRED) falls in cell c.
+    Cells in cpa's order (sorted by the quantized x, then y; the matches with conf <= conf_thr left out
+    first, as cpa does)."""
     keep = np.asarray(conf) > conf_thr
     q = np.round(np.asarray(kq, np.float32)[keep] / np.float32(qt_size)).astype(np.int32)
     cells, cell = np.unique(q.reshape(-1, 2), axis=0, return_inverse=True)
-    out = np.zeros(len(cells), bool)
-    out[cell.reshape(-1)[np.isin(np.asarray(kind)[keep], kinds)]] = True
+    out = np.zeros((len(cells), INFERRED + 1), bool)
+    out[cell.reshape(-1), np.asarray(kind)[keep]] = True
     return out
 
 
@@ -454,11 +455,10 @@ def lift_query(method: str, kq, kr, valid, obs_pts2d, obs_pts3d, obs_valid, came
                     qt_size=qt_size, conf_thr=conf_thr, max_cells=n)
         raw = LiftedMatches(kq[keep], pts3d[keep], conf[keep], kind[keep])
         pts2d_, pts3d_, conf_ = valid_cells(res)
-        inferred = ~cells_holding(raw.kq, raw.conf, raw.kind, (OBSERVED, TRIANGULATED), qt_size, conf_thr)
-        if len(inferred) != len(pts2d_):
-            raise AssertionError(f"{len(inferred)} cells on the host but {len(pts2d_)} from CPA")
-        return Lifted(pts2d_, pts3d_, conf_, raw, inferred,
-                      cells_holding(raw.kq, raw.conf, raw.kind, (OBSERVED,), qt_size, conf_thr))
+        holds = cell_kinds(raw.kq, raw.conf, raw.kind, qt_size, conf_thr)
+        if len(holds) != len(pts2d_):
+            raise AssertionError(f"{len(holds)} cells on the host but {len(pts2d_)} from CPA")
+        return Lifted(pts2d_, pts3d_, conf_, raw, ~(holds[:, OBSERVED] | holds[:, TRIANGULATED]), holds[:, OBSERVED])
 
     kq = np.asarray(kq, np.float32)
     valid = np.asarray(valid, bool)

@@ -901,11 +901,11 @@ def test_damped_solve_never_raises():
     np.testing.assert_allclose(x[3], [0.5, 0.25, 0.125], rtol=1e-8)
 
 
-def test_cells_holding_follow_cpa_cells():
-    """`cells_holding` flags, in CPA's order, the cells that hold a match of the kinds asked for:
-    checked against the cells `cpa.aggregate` returns (each pooled keypoint lies in its members' cell)."""
+def test_cell_kinds_follow_cpa_cells():
+    """`cell_kinds` says, in CPA's order, which kinds of match each cell holds: checked against the
+    cells `cpa.aggregate` returns (each pooled keypoint lies in its members' cell)."""
     from deviloc_jax.cpa import aggregate, valid_cells
-    from deviloc_jax.lifting import INFERRED, OBSERVED, TRIANGULATED, cells_holding
+    from deviloc_jax.lifting import INFERRED, OBSERVED, TRIANGULATED, cell_kinds
 
     rng = np.random.default_rng(7)
     n, qt = 600, 4.0
@@ -914,15 +914,16 @@ def test_cells_holding_follow_cpa_cells():
     conf = np.where(kind == INFERRED, rng.uniform(0, 1, n), 1.0).astype(np.float32)
     pts3d = rng.normal(size=(n, 3)).astype(np.float32)
     m2d, _, _ = valid_cells(aggregate(kq, pts3d, conf, np.ones(n, bool), qt_size=qt, conf_thr=0.1, max_cells=n))
-    geometric = cells_holding(kq, conf, kind, (OBSERVED, TRIANGULATED), qt, 0.1)
-    observed = cells_holding(kq, conf, kind, (OBSERVED,), qt, 0.1)
-    assert len(geometric) == len(observed) == len(m2d)
+    holds = cell_kinds(kq, conf, kind, qt, 0.1)
+    geometric, observed = holds[:, OBSERVED] | holds[:, TRIANGULATED], holds[:, OBSERVED]
+    assert len(holds) == len(m2d)
     assert 0 < observed.sum() < geometric.sum() < len(m2d)
     cell_of = np.round(kq / qt).astype(int)
     for j, c in enumerate(np.round(m2d / qt).astype(int)):
         members = (cell_of == c).all(1) & (conf > 0.1)
         assert members.any() and geometric[j] == (kind[members] != INFERRED).any()
         assert observed[j] == (kind[members] == OBSERVED).any()
+        assert holds[j, INFERRED] == (kind[members] == INFERRED).any()
 
 
 def test_snapped_query_keypoints_follow_the_local_affine_map():
