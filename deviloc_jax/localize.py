@@ -498,8 +498,11 @@ class Localizer:
             second = self.second()           # its map is made on the first call: that query pays for it
             _add(sub, "map", t0)
             sparse, n_sparse = second.matches_2d3d(query, refs, sub)
-        except Exception as e:     # the second pass's trouble never costs the first pose
-            first.second = {"failure": str(e) if isinstance(e, DevilocError) else f"{type(e).__name__}: {e}"}
+        except Exception as e:     # the second pass's trouble never costs the first pose, and is said
+            why = str(e) if isinstance(e, DevilocError) else f"{type(e).__name__}: {e}"
+            first.second = {"failure": why}
+            first.warnings.append(f"the second pass failed ({why})" + ("" if first.T is None else
+                                                                        ": the first pass's weak pose is kept"))
             return first
         finally:
             for k, v in sub.items():
@@ -572,13 +575,20 @@ class SecondPass:
     the map's image pairs, so runs whose queries never need it never pay).
 
     key: what identifies it in a run's settings (its matcher and map); make: () -> Localizer (method
-    "sparse", on a map of the same images and poses).
+    "sparse", on a map of the same images and poses). A failed make is not retried: every later call
+    raises the same error (a map or a weights fetch that failed once would cost every weak query again).
     """
 
     def __init__(self, key: str, make: Callable[[], "Localizer"]):
-        self.key, self._make, self._localizer = key, make, None
+        self.key, self._make, self._localizer, self._error = key, make, None, None
 
     def __call__(self) -> "Localizer":
+        if self._error is not None:
+            raise self._error
         if self._localizer is None:
-            self._localizer = self._make()
+            try:
+                self._localizer = self._make()
+            except Exception as e:
+                self._error = e
+                raise
         return self._localizer

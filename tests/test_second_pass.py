@@ -221,11 +221,18 @@ def test_summary_counts_uncertain_poses_apart():
     assert summary_line({"a.jpg": recs["a.jpg"]}) == "1/1 queries localized"
 
 
-def test_a_failing_second_pass_keeps_the_first_pose(world):
+def test_a_failing_second_pass_keeps_the_first_pose_says_so_and_is_not_retried(world):
+    calls = []
+
     def make():
+        calls.append(1)
         raise RuntimeError("no LighterGlue here")
 
     loc = Localizer(world.smap, FewMatcher(world, 12), _cfg("baseline", trust=TrustConfig(min_inliers=40)),
                     read_image=world.read_image, second=SecondPass("broken", make))
-    r = loc.localize(world.queries()[0])
-    assert r.T is not None and r.uncertain and r.second == {"failure": "RuntimeError: no LighterGlue here"}
+    for q in world.queries()[:2]:
+        r = loc.localize(q)
+        assert r.T is not None and r.uncertain and r.second == {"failure": "RuntimeError: no LighterGlue here"}
+        assert r.warnings == ["the second pass failed (RuntimeError: no LighterGlue here): "
+                              "the first pass's weak pose is kept"]
+    assert len(calls) == 1        # the second query got the first one's error, without a second try
