@@ -47,6 +47,12 @@ class TrustConfig:
       fewer triangulated matches (`assess`'s triangulated: one usable reference) the pose is weak:
       it then rests on the map's points and PIN alone (herzjesus-ends with one reference: 2.78 /
       5.87 cm, 0.96 / 1.54 with the second pass; docs/results.md).
+    min_geometric_ratio: where PIN's points are in the pose, fewest inliers per geometric match
+      (observed, triangulated) given to PnP: below, the geometry disagrees with what PIN's points carried.
+      Ungated (`--no-pin-gate`), PIN's points took three hard-set poses 128-130 cm off (0.00-0.25 of
+      their geometric matches agreeing), one of them flagged by nothing else; the other 94 poses with
+      PIN's inliers, at every top-k, have 0.30 or more (the gated default's 0.56), so the threshold is
+      about the midpoint (docs/results.md, "How far to trust a pose").
     """
 
     min_inliers: int = 60
@@ -56,6 +62,7 @@ class TrustConfig:
     weak_centre_sigma: float = 1e-3
     weak_baseline: float = 0.4
     min_geometric: int = 12
+    min_geometric_ratio: float = 0.27
 
     def far(self, baseline: float | None) -> bool:
         """Whether a pose's nearest reference (`Trust.baseline`; None or nan: unknown) lies beyond
@@ -73,7 +80,9 @@ class Trust(NamedTuple):
     weak: uncertain, or the centre sigma above TrustConfig.weak_centre_sigma of the depth, or the
     nearest reference beyond TrustConfig.weak_baseline of it, or (a method that triangulates) fewer
     than TrustConfig.min_geometric triangulated matches; baseline: the nearest reference's
-    distance from the camera centre over the depth (nan when no reference was given).
+    distance from the camera centre over the depth (nan when no reference was given);
+    geometric_inlier_ratio: inliers per geometric match (not PIN's; nan when `assess` got no inferred
+    or no geometric match).
     """
 
     n_inliers: int
@@ -85,6 +94,7 @@ class Trust(NamedTuple):
     reason: str
     weak: bool
     baseline: float = float("nan")
+    geometric_inlier_ratio: float = float("nan")
 
     def record(self) -> dict:
         """JSON-safe fields (non-finite numbers as None)."""
@@ -93,7 +103,7 @@ class Trust(NamedTuple):
         return {"n_inliers": self.n_inliers, "inlier_ratio": num(self.inlier_ratio),
                 "centre_sigma": num(self.centre_sigma), "rotation_sigma_deg": num(self.rotation_sigma_deg),
                 "depth": num(self.depth), "uncertain": self.uncertain, "reason": self.reason, "weak": self.weak,
-                "baseline": num(self.baseline)}
+                "baseline": num(self.baseline), "geometric_inlier_ratio": num(self.geometric_inlier_ratio)}
 
 
 def centre_sigma_text(record: dict) -> str:
@@ -160,7 +170,8 @@ def assess(T, pts2d, pts3d, camera: Camera, inliers, cfg: TrustConfig = TrustCon
     T: [4, 4] world-to-camera; pts2d: [M, 2], pts3d: [M, 3] every match given to PnP; inliers: [M]
     bool, PnP's inlier mask; camera: the query's Camera; ref_centres: optional [R, 3] camera centres
     of the references the matches came from (for `Trust.baseline`); inferred: optional [M] bool,
-    PIN's points, for a method whose own geometry should carry the pose (TrustConfig.min_geometric);
+    PIN's points, for a method whose own geometry should carry the pose (TrustConfig.min_geometric,
+    min_geometric_ratio);
     triangulated: optional, that method's triangulated matches: with fewer than min_geometric (one
     usable reference) the pose is weak.
     """
@@ -185,11 +196,19 @@ def assess(T, pts2d, pts3d, camera: Camera, inliers, cfg: TrustConfig = TrustCon
         reasons.append(f"centre sigma {centre:.3g}")
     if not rot <= cfg.max_rotation_sigma_deg:
         reasons.append(f"rotation sigma {rot:.2g} deg")
-    pin = 0 if inferred is None else int((inliers & np.asarray(inferred, bool)).sum())
+    pin, geo_ratio = 0, float("nan")
+    if inferred is not None:
+        geo = ~np.asarray(inferred, bool)
+        pin = int((inliers & ~geo).sum())
+        if geo.any():
+            geo_ratio = float((inliers & geo).sum() / geo.sum())
     if pin and n - pin < cfg.min_geometric:
         reasons.append(f"{n - pin} geometric inliers (PIN's {pin})")
+    if pin and geo_ratio < cfg.min_geometric_ratio:
+        reasons.append(f"geometric inlier ratio {geo_ratio:.2f} (PIN's {pin} inliers)")
     baseline = (float(np.linalg.norm(np.asarray(ref_centres, np.float64).reshape(-1, 3) - c, axis=1).min()) / depth
                 if ref_centres is not None and len(ref_centres) and n else float("nan"))
     weak = (bool(reasons) or not centre <= cfg.weak_centre_sigma * depth or cfg.far(baseline)
             or (triangulated is not None and triangulated < cfg.min_geometric))
-    return Trust(n, n / m if m else 0.0, centre, rot, depth, bool(reasons), ", ".join(reasons), weak, baseline)
+    return Trust(n, n / m if m else 0.0, centre, rot, depth, bool(reasons), ", ".join(reasons), weak, baseline,
+                 geo_ratio)

@@ -229,7 +229,7 @@ def test_cache_features_once_resume_and_shards(world, tmp_path):
     assert set(log[0]) == {"name", "T", "refs", "n_matches", "n_2d3d", "n_inliers", "timings", "counts", "seconds",
                            "failure", "trust", "second", "warnings"}
     assert set(log[0]["trust"]) == {"n_inliers", "inlier_ratio", "centre_sigma", "rotation_sigma_deg", "depth",
-                                    "uncertain", "reason", "weak", "baseline"}
+                                    "uncertain", "reason", "weak", "baseline", "geometric_inlier_ratio"}
     assert log[0]["trust"]["n_inliers"] == log[0]["n_inliers"]
     from argparse import ArgumentTypeError
 

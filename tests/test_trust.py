@@ -140,6 +140,28 @@ def test_a_pose_of_pins_points_alone_is_uncertain():
     assert assess(T, obs, X, CAM, inl, TrustConfig(min_geometric=13), inferred=inferred).uncertain
 
 
+def test_a_pose_most_of_its_geometry_disagrees_with_is_uncertain():
+    """Given PIN's points, a pose that fewer than min_geometric_ratio of its geometric matches agree
+    with is what PIN's points carried, however many of the geometric ones agree and however tight:
+    uncertain. At the ratio it is not, nor where no PIN point is an inlier (nothing outvoted them)."""
+    T, X, uv = _scene(400)
+    obs = uv + np.random.default_rng(3).normal(0, 1.0, uv.shape)
+    inferred = np.zeros(len(X), bool)
+    inferred[100:] = True                              # 100 geometric matches, 300 of PIN's
+    inl = np.ones(len(X), bool)
+    inl[26:100] = False                                # 26 of the geometric ones agree
+    carried = assess(T, obs, X, CAM, inl, inferred=inferred)
+    assert carried.geometric_inlier_ratio == pytest.approx(0.26) and carried.inlier_ratio > 0.8
+    assert carried.uncertain and carried.weak and carried.reason == "geometric inlier ratio 0.26 (PIN's 300 inliers)"
+    inl[26] = True                                     # 27 of 100: at the ratio
+    assert not assess(T, obs, X, CAM, inl, inferred=inferred).uncertain
+    only_geo = np.arange(len(X)) < 26                  # PIN's points all outliers (the other rules relaxed)
+    low = assess(T, obs, X, CAM, only_geo, TrustConfig(min_inliers=1, min_inlier_ratio=0.0), inferred=inferred)
+    assert low.reason == "" and low.geometric_inlier_ratio == pytest.approx(0.26)
+    assert np.isnan(assess(T, obs, X, CAM, inl).geometric_inlier_ratio)
+    assert json.loads(json.dumps(carried.record()))["geometric_inlier_ratio"] == pytest.approx(0.26)
+
+
 def test_record_is_json_with_null_for_infinite_sigmas():
     T, X, uv = _scene(10)
     t = assess(T, uv[:3], X[:3], CAM, np.ones(3, bool))
