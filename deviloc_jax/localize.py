@@ -583,8 +583,8 @@ class SecondPass:
         self.key, self._make, self._localizer, self._error = key, make, None, None
 
     def __call__(self) -> "Localizer":
-        if self._error is not None:
-            raise self._error
+        if self._error is not None:      # afresh: re-raising the kept error would lengthen its traceback each time
+            raise self._error.with_traceback(None)
         if self._localizer is None:
             try:
                 self._localizer = self._make()
