@@ -495,7 +495,7 @@ class Localizer:
         sub: dict[str, float] = {}
         try:
             t0 = time.perf_counter()
-            second = self.second()           # its map is made on the first call: that query pays for it
+            second = self.second(refs)       # the map of these references: made (or read) here
             _add(sub, "map", t0)
             sparse, n_sparse = second.matches_2d3d(query, refs, sub)
         except Exception as e:     # the second pass's trouble never costs the first pose, and is said
@@ -571,24 +571,26 @@ def gated_pose(pts2d, pts3d, inferred, camera, options: PnPOptions = PnPOptions(
 
 
 class SecondPass:
-    """The sparse Localizer of "deviloc"'s second pass, made on first use (its map costs the matcher on
-    the map's image pairs, so runs whose queries never need it never pay).
+    """The sparse Localizers of "deviloc"'s second pass, made on first use (runs whose queries never need
+    it never pay).
 
-    key: what identifies it in a run's settings (its matcher and map); make: () -> Localizer (method
-    "sparse", on a map of the same images and poses). A failed make is not retried: every later call
-    raises the same error (a map or a weights fetch that failed once would cost every weak query again).
+    key: what identifies it in a run's settings (its matcher and maps); make: () -> (refs -> Localizer),
+    the Localizer (method "sparse") for a weak query's references, on a map of their images and poses
+    (`assembly.second_pass`: their neighbourhood's). A failed make (the matcher, its weights) is not
+    retried: every later call raises the same error (a weights fetch that failed once would cost every
+    weak query again); a failed map of one query's references fails that query's second pass only.
     """
 
-    def __init__(self, key: str, make: Callable[[], "Localizer"]):
-        self.key, self._make, self._localizer, self._error = key, make, None, None
+    def __init__(self, key: str, make: Callable[[], Callable[[list[str]], "Localizer"]]):
+        self.key, self._make, self._for_refs, self._error = key, make, None, None
 
-    def __call__(self) -> "Localizer":
+    def __call__(self, refs: list[str]) -> "Localizer":
         if self._error is not None:      # afresh: re-raising the kept error would lengthen its traceback each time
             raise self._error.with_traceback(None)
-        if self._localizer is None:
+        if self._for_refs is None:
             try:
-                self._localizer = self._make()
+                self._for_refs = self._make()
             except Exception as e:
                 self._error = e
                 raise
-        return self._localizer
+        return self._for_refs(refs)

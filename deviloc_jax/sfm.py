@@ -209,17 +209,19 @@ def build_sift_map(image_dir: str | os.PathLike, names: list[str], cameras: dict
 MIN_KEYPOINTS = 15
 
 
-def sparse_features(matcher, image_dir: Path, names: list[str], progress: bool = False) -> dict:
+def sparse_features(matcher, image_dir: Path, names: list[str], progress: bool = False, memo=None) -> dict:
     """XFeat sparse features of every image: name -> (keypoints [n, 2] float32 in original pixels
-    (matcher convention), the matcher's features). Raises MapError for an image with fewer than
-    MIN_KEYPOINTS keypoints (no pair of it could be verified)."""
+    (matcher convention), the matcher's features). memo: a `caches.LRU` keeping them between calls,
+    keyed by the image's path. Raises MapError for an image with fewer than MIN_KEYPOINTS keypoints
+    (no pair of it could be verified)."""
     from tqdm import tqdm
 
+    from .caches import LRU
     from .images import read_rgb
 
-    out = {}
+    out, memo = {}, LRU(0) if memo is None else memo
     for n in tqdm(names, desc="features", disable=not progress, unit="image"):
-        f = matcher.extract(read_rgb(image_dir / n))
+        f = memo.get_or(str(image_dir / n), lambda n=n: matcher.extract(read_rgb(image_dir / n)))
         kpts = np.asarray(f.original_keypoints())[np.asarray(f.valid)]
         if len(kpts) < MIN_KEYPOINTS:
             raise MapError(f"{image_dir / n}: XFeat finds {len(kpts)} keypoints, fewer than the {MIN_KEYPOINTS} needed "
@@ -229,15 +231,17 @@ def sparse_features(matcher, image_dir: Path, names: list[str], progress: bool =
 
 
 def import_sparse(db_path: Path, work: Path, image_dir: Path, feats: dict, pairs: list[tuple[str, str]], matcher,
-                  camera_model: str, single_camera: bool, progress: bool = False) -> dict:
+                  camera_model: str, single_camera: bool, progress: bool = False, memo=None) -> dict:
     """A new database with the images, their keypoints (`sparse_features`) and the matcher's matches of
-    `pairs`, geometrically verified by pycolmap (hloc's import). Returns {name: database image}."""
+    `pairs`, geometrically verified by pycolmap (hloc's import). memo: a `caches.LRU` keeping each pair's
+    matches between calls (keyed by the two images' paths). Returns {name: database image}."""
     import pycolmap
     from tqdm import tqdm
 
+    from .caches import LRU
     from .retrieval import write_pairs
 
-    names = list(feats)
+    names, memo = list(feats), LRU(0) if memo is None else memo
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model
     mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.PER_IMAGE
@@ -248,8 +252,9 @@ def import_sparse(db_path: Path, work: Path, image_dir: Path, feats: dict, pairs
         for n in names:
             db.write_keypoints(db_images[n].image_id, to_colmap(feats[n][0]).astype(np.float32))
         for a, b in tqdm(pairs, desc="matches", disable=not progress, unit="pair"):
-            idx, _ = matcher.match_indices(feats[a][1], feats[b][1])
-            idx = np.asarray(idx)[: len(feats[a][0])]
+            idx = memo.get_or((str(image_dir / a), str(image_dir / b)),
+                              lambda a=a, b=b: np.asarray(matcher.match_indices(feats[a][1], feats[b][1])[0]))
+            idx = idx[: len(feats[a][0])]
             rows = np.flatnonzero(idx >= 0)
             db.write_matches(db_images[a].image_id, db_images[b].image_id,
                              np.stack([rows, idx[rows]], axis=1).astype(np.uint32))

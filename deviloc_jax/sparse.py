@@ -9,7 +9,8 @@ database import is `sfm.import_sparse`), and lifting by keypoint identity
 
 The map's observations are the extracted keypoints themselves (matcher convention), so a
 query-to-reference match lands on an observation exactly, up to the float32 rounding of the
-COLMAP round trip (`lifting.KEYPOINT_IDENTITY_PX`).
+COLMAP round trip (`lifting.KEYPOINT_IDENTITY_PX`). "deviloc"'s second pass builds the same kind of
+map on each weak query's `neighbourhood` only, sharing features and pair matches (`SparseMemo`).
 """
 from __future__ import annotations
 
@@ -18,11 +19,12 @@ import json
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .caches import LRU
 from .cameras import Camera
 from .errors import MapError
 from .maps import SceneMap
@@ -42,19 +44,49 @@ class SparseMapOptions:
     num_threads: int = -1
 
 
+@dataclass
+class SparseMemo:
+    """What the sparse maps of one run share (the second pass's neighbourhoods overlap): each image's
+    features and each pair's matches, made once while they are among the 64 images and 1024 pairs
+    (about 32 MiB of matches) most recently used."""
+
+    features: LRU = field(default_factory=lambda: LRU(64))
+    matches: LRU = field(default_factory=lambda: LRU(1024))
+
+
 def _pose_pairs(names: list[str], poses: dict, options: SparseMapOptions) -> list[tuple[str, str]]:
     """Every pair up to options.exhaustive_max images, else each image with its pose-nearest; each once."""
     if len(names) <= options.exhaustive_max:
         return [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+    return _nearest_pairs(names, poses, options.pairs_per_image)
+
+
+def _nearest_pairs(names: list[str], poses: dict, n: int) -> list[tuple[str, str]]:
+    """Each image of `names` with its n pose-nearest among them (optical axes within 90 deg); sorted, each once."""
     from .retrieval import pairs_from_poses
 
-    sel = {n: poses[n] for n in names}
-    near = pairs_from_poses(sel, sel, options.pairs_per_image, max_angle_deg=90.0)
+    sel = {x: poses[x] for x in names}
+    near = pairs_from_poses(sel, sel, n, max_angle_deg=90.0)
     return sorted({tuple(sorted((a, b))) for a, refs in near.items() for b in refs})
 
 
-def _sparse_cache_key(image_dir: Path, names, cameras, poses, options: SparseMapOptions, matcher) -> str:
-    h = hashlib.sha256(json.dumps([options.__dict__, matcher.name, repr(matcher.config), matcher.weights_digest],
+def neighbourhood(names: list[str], poses: dict, refs: list[str], n: int) -> tuple[list[str], list[tuple[str, str]]]:
+    """The images and pairs of a query's own sparse map (the second pass's, `localize.SecondPass`): its
+    references and each one's n pose-nearest images of `names` (optical axes within 90 deg), each of those
+    matched with its n pose-nearest among them. Its size follows the query's references, not the map's; on a
+    map of few images it is the whole map. Returns (images in `names`' order, pairs sorted, each once)."""
+    from .retrieval import pairs_from_poses
+
+    near = pairs_from_poses({r: poses[r] for r in refs}, {x: poses[x] for x in names}, n, max_angle_deg=90.0)
+    keep = set(refs).union(*near.values())
+    local = [x for x in names if x in keep]
+    return local, _nearest_pairs(local, poses, n)
+
+
+def _sparse_cache_key(image_dir: Path, names, cameras, poses, options: SparseMapOptions, matcher, pairs=None) -> str:
+    # pairs: only where given (maps of `_pose_pairs` keep the keys they had)
+    h = hashlib.sha256(json.dumps([options.__dict__, matcher.name, repr(matcher.config), matcher.weights_digest]
+                                  + ([] if pairs is None else [[list(p) for p in pairs]]),
                                   sort_keys=True, default=str).encode())
     for n in names:
         h.update(f"{n}|{hashlib.sha256((image_dir / n).read_bytes()).hexdigest()}|{cameras[n].to_line(n)}|".encode())
@@ -65,13 +97,15 @@ def _sparse_cache_key(image_dir: Path, names, cameras, poses, options: SparseMap
 def build_sparse_map(image_dir: str | os.PathLike, names: list[str], cameras: dict[str, Camera],
                      poses: dict[str, np.ndarray], matcher, options: SparseMapOptions = SparseMapOptions(),
                      cache_dir: str | os.PathLike | None = None, progress: bool = False,
-                     verbose: bool = False) -> SceneMap:
+                     verbose: bool = False, pairs: list[tuple[str, str]] | None = None,
+                     memo: "SparseMemo | None" = None) -> SceneMap:
     """The hloc-style twin of `sfm.build_sift_map`: a point cloud triangulated from the matcher's own sparse
     keypoints (XFeat + LighterGlue, `models.lighterglue.XFeatLGMatcher`) with the known cameras and
     world-to-camera poses held fixed.
 
-    Every image's keypoints and the pairs' matches (`_pose_pairs`) go into a pycolmap database, pairs
-    are verified geometrically, then `pycolmap.triangulate_points`. The map's observations are the
+    Every image's keypoints and the pairs' matches (`pairs`, default `_pose_pairs`) go into a pycolmap
+    database, pairs are verified geometrically, then `pycolmap.triangulate_points`. memo: features and pair
+    matches kept between the maps of one run (`SparseMemo`). The map's observations are the
     keypoints themselves, bit for bit (`matcher.extract`'s, in the matcher convention), so a
     localization match to a reference keypoint finds its 3D point by identity (lifting method
     "sparse"). Cached in cache_dir/sparse_maps/<key>.npz; the key covers the image contents,
@@ -84,16 +118,18 @@ def build_sparse_map(image_dir: str | os.PathLike, names: list[str], cameras: di
 
     image_dir = Path(image_dir)
     path, smap = cached_map(image_dir, names, "sparse", cache_dir, "sparse_maps",
-                            lambda: _sparse_cache_key(image_dir, names, cameras, poses, options, matcher))
+                            lambda: _sparse_cache_key(image_dir, names, cameras, poses, options, matcher, pairs))
     if smap is not None:
         return smap
-    feats = sparse_features(matcher, image_dir, names, progress)
+    memo = SparseMemo() if memo is None else memo
+    feats = sparse_features(matcher, image_dir, names, progress, memo.features)
+    pairs = _pose_pairs(names, poses, options) if pairs is None else pairs
     work = Path(tempfile.mkdtemp(prefix="sparse_map_"))
     try:
         with pycolmap_log(verbose):
             db_path = work / "database.db"
-            db_images = import_sparse(db_path, work, image_dir, feats, _pose_pairs(names, poses, options), matcher,
-                                      "PINHOLE", single_camera=False, progress=progress)
+            db_images = import_sparse(db_path, work, image_dir, feats, pairs, matcher, "PINHOLE", single_camera=False,
+                                      progress=progress, memo=memo.matches)
             set_known_cameras(db_path, names, cameras, db_images)
             rec = triangulate_known(db_path, image_dir, names, cameras, poses, db_images, work)
     finally:

@@ -451,7 +451,8 @@ def test_deviloc_with_one_reference_is_weak_and_gets_the_second_pass(world, pin)
 
     def make():
         made.append(1)
-        return Localizer(world.smap, ExactMatcher(world), _cfg("baseline"), read_image=world.read_image)
+        loc = Localizer(world.smap, ExactMatcher(world), _cfg("baseline"), read_image=world.read_image)
+        return lambda refs: loc
 
     def run(topk, second=None):
         return Localizer(world.smap, ExactMatcher(world), _cfg("deviloc", topk=topk), *pin,

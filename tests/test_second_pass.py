@@ -94,7 +94,8 @@ class FewMatcher(ExactMatcher):
 def _second(world, made):
     def make():
         made.append(1)
-        return Localizer(world.smap, ExactMatcher(world), _cfg("baseline"), read_image=world.read_image)
+        loc = Localizer(world.smap, ExactMatcher(world), _cfg("baseline"), read_image=world.read_image)
+        return lambda refs: loc
     return SecondPass("exact baseline", make)
 
 
@@ -138,7 +139,8 @@ def test_second_pass_keeps_a_first_pose_that_explains_more(world):
 
     def make():
         made.append(1)
-        return Localizer(world.smap, FewMatcher(world, 8), _cfg("baseline"), read_image=world.read_image)
+        loc = Localizer(world.smap, FewMatcher(world, 8), _cfg("baseline"), read_image=world.read_image)
+        return lambda refs: loc
 
     loc = Localizer(world.smap, ExactMatcher(world), _cfg("baseline", trust=TrustConfig(min_inliers=10_000)),
                     read_image=world.read_image, second=SecondPass("few", make))

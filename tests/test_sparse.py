@@ -195,3 +195,85 @@ def test_map_with_xfeat_lg_features_then_localize(datasets, tmp_path, capsys):
                                       [camera_center(gt.poses[n]) for n in smap.names])
     t_err, r_err = pose_error(transform_pose(est, s, R, t), gt.poses["0003.jpg"])
     assert t_err < 0.05 and r_err < 0.5, (t_err, r_err)
+
+
+def _line_of_cameras(n: int, away: tuple[int, ...] = ()):
+    """World-to-camera poses of n cameras at x = 0..n-1 looking along +z (those in `away` along -z)."""
+    poses = {}
+    for i in range(n):
+        T = np.eye(4)
+        if i in away:
+            T[:3, :3] = np.diag([-1.0, 1.0, -1.0])
+        T[:3, 3] = -T[:3, :3] @ np.array([float(i), 0.0, 0.0])
+        poses[f"c{i:02d}"] = T
+    return list(poses), poses
+
+
+def test_neighbourhood_follows_the_references_not_the_map():
+    """The second pass's map (`sparse.neighbourhood`): the references and their n pose-nearest, each of those
+    with its n pose-nearest among them; a camera looking away never joins; a map of few images is whole."""
+    from deviloc_jax.sparse import neighbourhood
+
+    names, poses = _line_of_cameras(40, away=(11,))
+    local, pairs = neighbourhood(names, poses, ["c10"], 3)
+    assert local == ["c08", "c09", "c10", "c12"]           # c11 looks the other way
+    assert pairs == [("c08", "c09"), ("c08", "c10"), ("c08", "c12"), ("c09", "c10"), ("c09", "c12"),
+                     ("c10", "c12")]
+    local, pairs = neighbourhood(names, poses, ["c00", "c39"], 2)
+    assert local == ["c00", "c01", "c02", "c37", "c38", "c39"]
+    assert all(int(a[1:]) < 20 and int(b[1:]) < 20 or int(a[1:]) > 20 and int(b[1:]) > 20 for a, b in pairs)
+    assert len(pairs) == 6                                   # each end's three images, each pair once
+    few_names, few = _line_of_cameras(4)
+    local, pairs = neighbourhood(few_names, few, ["c01"], 3)
+    assert local == few_names and len(pairs) == 6
+
+
+def test_neighbourhood_maps_share_features_and_pair_matches(demo, matcher, tmp_path):
+    """Two weak queries' maps that overlap (`SparseMemo`): each image is extracted and each pair matched
+    once; each map has its own images only, cached apart."""
+    from deviloc_jax.sparse import SparseMemo, build_sparse_map, neighbourhood
+
+    class Counting:
+        def __init__(self, inner):
+            self.inner, self.extracted, self.matched = inner, [], []
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+        def extract(self, image):
+            self.extracted.append(image.shape)
+            return self.inner.extract(image)
+
+        def match_indices(self, a, b):
+            self.matched.append(1)
+            return self.inner.match_indices(a, b)
+
+    smap, counting, memo = demo.smap, Counting(matcher), SparseMemo()
+    names = smap.names
+    maps, each = [], []
+    for refs in ([names[1]], [names[2]]):       # map000-002 and map001-003 along the street
+        local, pairs = neighbourhood(names, smap.poses, refs, 2)
+        maps.append(build_sparse_map(smap.image_dir, local, smap.cameras, smap.poses, counting, cache_dir=tmp_path,
+                                     pairs=pairs, memo=memo))
+        assert maps[-1].names == local and len(local) == 3 and len(maps[-1].obs_ids[refs[0]]) >= 20
+        each.append(set(pairs))
+    assert len(counting.matched) == len(each[0] | each[1]) == 5       # the shared pair matched once
+    assert len(counting.extracted) == 4
+    assert len(list((tmp_path / "sparse_maps").glob("*.npz"))) == 2
+
+
+def test_the_second_pass_maps_each_weak_querys_neighbourhood_only(demo, tmp_path, monkeypatch):
+    """`assembly.second_pass`: the Localizer for a query's references stands on their neighbourhood's map
+    (here 2 pose-nearest: 3 of the 5 map images), the same one again for the same references."""
+    from deviloc_jax import assembly
+    from deviloc_jax.datasets.evalset import Protocol
+    from deviloc_jax.sparse import neighbourhood
+
+    monkeypatch.setattr(assembly, "SECOND_MAP_NEIGHBOURS", 2)
+    sp = assembly.second_pass(demo.smap, Protocol(image_size=480, n_features=1024, topk=3), tmp_path,
+                              assembly.Parts(), progress=False)
+    names = demo.smap.names
+    loc = sp([names[1]])
+    assert loc.smap.names == neighbourhood(names, demo.smap.poses, [names[1]], 2)[0] == names[:3]
+    assert loc.cfg.method == assembly.SECOND_PASS_METHOD and sp([names[1]]) is loc
+    assert "neighbours 2" in sp.key
