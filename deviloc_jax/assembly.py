@@ -24,8 +24,9 @@ from .matching import Matcher
 
 # the lifting method of "deviloc"'s second pass (on its own matcher and map, `second_pass`)
 SECOND_PASS_METHOD = "sparse"
-# its map per weak query: the references and each one's 3 pose-nearest images (`sparse.neighbourhood`);
-# measured against the whole map and 2 in docs/results.md "The second pass's map"
+# its map per weak query (`sparse.neighbourhood`): the references and the images nearest them, 20 in all,
+# each matched with its 3 pose-nearest among them (at most 60 pairs); docs/results.md "The second pass's map"
+SECOND_MAP_IMAGES = 20
 SECOND_MAP_NEIGHBOURS = 3
 
 
@@ -150,9 +151,10 @@ def _sparse_map(smap: SceneMap, matcher: Matcher, cache_dir, options=None, progr
 def second_pass(smap: SceneMap, protocol: Protocol, cache_dir, parts: Parts, progress: bool = True) -> SecondPass:
     """The second pass of the methods with MethodSpec.second_pass: SECOND_PASS_METHOD's matcher at the
     protocol's image size and features, made on first use, on each weak query's own map: its references and
-    their SECOND_MAP_NEIGHBOURS pose-nearest images of smap, triangulated from the matcher's keypoints
-    (`sparse.neighbourhood`, `sparse.build_sparse_map`; cached per images and pairs, features and pair
-    matches shared between queries). So a weak query costs its neighbourhood, never the whole map."""
+    the images of smap nearest them, SECOND_MAP_IMAGES in all, each matched with its SECOND_MAP_NEIGHBOURS
+    pose-nearest among them, triangulated from the matcher's keypoints (`sparse.neighbourhood`,
+    `sparse.build_sparse_map`; cached per images and pairs, features and pair matches shared between
+    queries). So a weak query costs its neighbourhood, never the whole map."""
     from .caches import LRU
     from .sparse import SparseMemo, build_sparse_map, neighbourhood
 
@@ -162,11 +164,11 @@ def second_pass(smap: SceneMap, protocol: Protocol, cache_dir, parts: Parts, pro
         lg = parts.matcher(protocol, name)
         cfg = localize_config(protocol, SECOND_PASS_METHOD)
         memo, localizers = SparseMemo(), LRU(8)
-        print(f"second pass: XFeat + LighterGlue maps of each weak query's references and their "
-              f"{SECOND_MAP_NEIGHBOURS} pose-nearest images (cached)")
+        print(f"second pass: XFeat + LighterGlue maps of each weak query's references and the images nearest "
+              f"them ({SECOND_MAP_IMAGES} in all, cached)")
 
         def for_refs(refs: list[str]) -> Localizer:
-            names, pairs = neighbourhood(smap.names, smap.poses, refs, SECOND_MAP_NEIGHBOURS)
+            names, pairs = neighbourhood(smap.names, smap.poses, refs, SECOND_MAP_IMAGES, SECOND_MAP_NEIGHBOURS)
             return localizers.get_or((tuple(names), tuple(pairs)), lambda: Localizer(
                 build_sparse_map(smap.image_dir, names, smap.cameras, smap.poses, lg, cache_dir=cache_dir,
                                  progress=progress, pairs=pairs, memo=memo), lg, cfg, cache_dir=cache_dir))
@@ -174,7 +176,7 @@ def second_pass(smap: SceneMap, protocol: Protocol, cache_dir, parts: Parts, pro
         return for_refs
 
     return SecondPass(f"{name} {protocol.image_size} {protocol.n_features} {protocol.n_matches} "
-                      f"neighbours {SECOND_MAP_NEIGHBOURS}", make)
+                      f"map {SECOND_MAP_IMAGES} images x {SECOND_MAP_NEIGHBOURS} pairs", make)
 
 
 def assemble(protocol: Protocol, method: str, matcher: str | Matcher | None, smap: SceneMap, cache_dir=None, *,

@@ -70,15 +70,24 @@ def _nearest_pairs(names: list[str], poses: dict, n: int) -> list[tuple[str, str
     return sorted({tuple(sorted((a, b))) for a, refs in near.items() for b in refs})
 
 
-def neighbourhood(names: list[str], poses: dict, refs: list[str], n: int) -> tuple[list[str], list[tuple[str, str]]]:
-    """The images and pairs of a query's own sparse map (the second pass's, `localize.SecondPass`): its
-    references and each one's n pose-nearest images of `names` (optical axes within 90 deg), each of those
-    matched with its n pose-nearest among them. Its size follows the query's references, not the map's; on a
-    map of few images it is the whole map. Returns (images in `names`' order, pairs sorted, each once)."""
+def neighbourhood(names: list[str], poses: dict, refs: list[str], size: int,
+                  n: int) -> tuple[list[str], list[tuple[str, str]]]:
+    """The images and pairs of a query's own sparse map (the second pass's, `assembly.second_pass`): its
+    references, then the images of `names` nearest to them taken in turn (each reference's nearest, then
+    each one's second nearest, ...; optical axes within 90 deg), `size` images in all; each of those matched
+    with its n pose-nearest among them. Its cost follows `size`, not the map's; a map of up to `size`
+    images is whole. Returns (images in `names`' order, pairs sorted, each once)."""
+    from itertools import zip_longest
+
     from .retrieval import pairs_from_poses
 
-    near = pairs_from_poses({r: poses[r] for r in refs}, {x: poses[x] for x in names}, n, max_angle_deg=90.0)
-    keep = set(refs).union(*near.values())
+    near = pairs_from_poses({r: poses[r] for r in refs}, {x: poses[x] for x in names}, len(names),
+                            max_angle_deg=90.0)
+    keep = dict.fromkeys(refs)
+    for x in (x for layer in zip_longest(*near.values()) for x in layer if x is not None):
+        if len(keep) >= size:
+            break
+        keep.setdefault(x)
     local = [x for x in names if x in keep]
     return local, _nearest_pairs(local, poses, n)
 

@@ -58,17 +58,6 @@ def test_hard_set_case_evaluates_and_names_uncertain_poses(strecha, tmp_path, ca
         assert q["trust"]["n_inliers"] == q["n_inliers"] and 0 < q["trust"]["inlier_ratio"] <= 1
         assert q["second"]["chosen"] in ("first", "pooled") and q["second"]["n_2d3d"] > 0
         assert q["t_cm"] < 100, q
-    # the second pass's maps: each weak query's references and their pose-nearest images (here the whole map)
-    from deviloc_jax.assembly import SECOND_MAP_NEIGHBOURS
-    from deviloc_jax.maps import SceneMap
-    from deviloc_jax.sparse import neighbourhood
-
-    smap = SceneMap.load(next((tmp_path / "cache" / "sift_maps").glob("*.npz")))
-    built = sorted(SceneMap.load(p).names for p in (tmp_path / "cache" / "sparse_maps").glob("*.npz"))
-    logged = [json.loads(ln) for ln in (run / "log_1-of-1.jsonl").read_text().splitlines()]
-    wanted = sorted({tuple(neighbourhood(smap.names, smap.poses, q["refs"], SECOND_MAP_NEIGHBOURS)[0])
-                     for q in logged})
-    assert [tuple(b) for b in built] == wanted
 
 
 def test_evaluate_exits_3_when_no_query_is_localized(strecha, tmp_path, capsys):

@@ -210,21 +210,24 @@ def _line_of_cameras(n: int, away: tuple[int, ...] = ()):
 
 
 def test_neighbourhood_follows_the_references_not_the_map():
-    """The second pass's map (`sparse.neighbourhood`): the references and their n pose-nearest, each of those
-    with its n pose-nearest among them; a camera looking away never joins; a map of few images is whole."""
+    """The second pass's map (`sparse.neighbourhood`): the references, then the images nearest them in turn,
+    `size` in all, each with its n pose-nearest among them; a camera looking away never joins; a map of up
+    to `size` images is whole."""
     from deviloc_jax.sparse import neighbourhood
 
     names, poses = _line_of_cameras(40, away=(11,))
-    local, pairs = neighbourhood(names, poses, ["c10"], 3)
+    local, pairs = neighbourhood(names, poses, ["c10"], 4, 3)
     assert local == ["c08", "c09", "c10", "c12"]           # c11 looks the other way
     assert pairs == [("c08", "c09"), ("c08", "c10"), ("c08", "c12"), ("c09", "c10"), ("c09", "c12"),
                      ("c10", "c12")]
-    local, pairs = neighbourhood(names, poses, ["c00", "c39"], 2)
-    assert local == ["c00", "c01", "c02", "c37", "c38", "c39"]
+    local, pairs = neighbourhood(names, poses, ["c00", "c39"], 6, 2)
+    assert local == ["c00", "c01", "c02", "c37", "c38", "c39"]   # each end in turn
     assert all(int(a[1:]) < 20 and int(b[1:]) < 20 or int(a[1:]) > 20 and int(b[1:]) > 20 for a, b in pairs)
     assert len(pairs) == 6                                   # each end's three images, each pair once
+    local, pairs = neighbourhood(names, poses, ["c20"], 20, 3)
+    assert len(local) == 20 and len(pairs) <= 60 and {"c20", "c10", "c30"} <= set(local)
     few_names, few = _line_of_cameras(4)
-    local, pairs = neighbourhood(few_names, few, ["c01"], 3)
+    local, pairs = neighbourhood(few_names, few, ["c01"], 20, 3)
     assert local == few_names and len(pairs) == 6
 
 
@@ -252,7 +255,7 @@ def test_neighbourhood_maps_share_features_and_pair_matches(demo, matcher, tmp_p
     names = smap.names
     maps, each = [], []
     for refs in ([names[1]], [names[2]]):       # map000-002 and map001-003 along the street
-        local, pairs = neighbourhood(names, smap.poses, refs, 2)
+        local, pairs = neighbourhood(names, smap.poses, refs, 3, 2)
         maps.append(build_sparse_map(smap.image_dir, local, smap.cameras, smap.poses, counting, cache_dir=tmp_path,
                                      pairs=pairs, memo=memo))
         assert maps[-1].names == local and len(local) == 3 and len(maps[-1].obs_ids[refs[0]]) >= 20
@@ -264,16 +267,18 @@ def test_neighbourhood_maps_share_features_and_pair_matches(demo, matcher, tmp_p
 
 def test_the_second_pass_maps_each_weak_querys_neighbourhood_only(demo, tmp_path, monkeypatch):
     """`assembly.second_pass`: the Localizer for a query's references stands on their neighbourhood's map
-    (here 2 pose-nearest: 3 of the 5 map images), the same one again for the same references."""
+    (here 3 of the 5 map images, each matched with its 2 pose-nearest), the same one again for the same
+    references."""
     from deviloc_jax import assembly
     from deviloc_jax.datasets.evalset import Protocol
     from deviloc_jax.sparse import neighbourhood
 
+    monkeypatch.setattr(assembly, "SECOND_MAP_IMAGES", 3)
     monkeypatch.setattr(assembly, "SECOND_MAP_NEIGHBOURS", 2)
     sp = assembly.second_pass(demo.smap, Protocol(image_size=480, n_features=1024, topk=3), tmp_path,
                               assembly.Parts(), progress=False)
     names = demo.smap.names
     loc = sp([names[1]])
-    assert loc.smap.names == neighbourhood(names, demo.smap.poses, [names[1]], 2)[0] == names[:3]
+    assert loc.smap.names == neighbourhood(names, demo.smap.poses, [names[1]], 3, 2)[0] == names[:3]
     assert loc.cfg.method == assembly.SECOND_PASS_METHOD and sp([names[1]]) is loc
-    assert "neighbours 2" in sp.key
+    assert "map 3 images x 2 pairs" in sp.key
