@@ -77,7 +77,8 @@ class LocalizeConfig:
       (`lifting.snapped_query_keypoints`): the 4 px snap alone lifted them 2.8-3.3 px off, the moved
       ones 0.6 px (fountain-wide, docs/results.md "Hard queries").
     second_pass: where the first pass gives no pose or a weak one (`trust.Trust.weak`), the query's robust sparse
-      matches (XFeat + LighterGlue on the same references, lifted on their own map) are pooled with its
+      matches (XFeat + LighterGlue on the same references, lifted on a map of their neighbourhood,
+      `assembly.second_pass`) are pooled with its
       geometric matches (its observed ones only, where its nearest reference is farther than
       trust.weak_baseline) and compete with the first pose (needs the Localizer's `second`, which
       `assembly.assemble` gives the methods with `lifting.MethodSpec.second_pass`).

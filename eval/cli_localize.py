@@ -26,7 +26,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-second-pass", action="store_true",
                    help="deviloc: no second pass (the second pass: where the first pose is weak - uncertain, its centre "
                         "sigma above 0.1 %% of the depth, or its nearest reference beyond 0.4 of it - or missing, "
-                        "XFeat + LighterGlue matches on the same references are pooled in and compete with it)")
+                        "XFeat + LighterGlue matches on the same references, lifted on a map of them and the images "
+                        "nearest them, 20 in all, are pooled in and compete with it)")
     p.add_argument("--no-pin-gate", action="store_true",
                    help="deviloc: PIN's points go to PnP as they are (else only those that agree with the pose "
                         "of the observed and triangulated matches)")
