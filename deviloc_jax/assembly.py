@@ -171,7 +171,8 @@ def second_pass(smap: SceneMap, protocol: Protocol, cache_dir, parts: Parts, pro
             names, pairs = neighbourhood(smap.names, smap.poses, refs, SECOND_MAP_IMAGES, SECOND_MAP_NEIGHBOURS)
             return localizers.get_or((tuple(names), tuple(pairs)), lambda: Localizer(
                 build_sparse_map(smap.image_dir, names, smap.cameras, smap.poses, lg, cache_dir=cache_dir,
-                                 progress=progress, pairs=pairs, memo=memo), lg, cfg, cache_dir=cache_dir))
+                                 progress=progress, pairs=pairs, memo=memo), lg, cfg, cache_dir=cache_dir,
+                features=memo.features))      # the references' features, extracted for the map
 
         return for_refs
 

@@ -193,12 +193,14 @@ class Localizer:
     cache_dir: folder for per-pair match caches (None: no disk cache).
     feature_cache_size: images whose features stay in memory (at least topk + 1, so that a
       query's references are still there when PIN samples them after matching).
+    features: an LRU to keep them in instead, shared with whoever extracted them with this matcher
+      (`sfm.sparse_features`: the second pass's maps), keyed by the image's resolved path.
     read_image: path -> image for matcher.extract (default: the matcher's own `read_image`).
     second: the sparse Localizer of cfg.second_pass (`SecondPass`; None: no second pass).
     """
 
     def __init__(self, smap: SceneMap, matcher, cfg: LocalizeConfig, pin_params=None, pin_cfg=None,
-                 cache_dir: str | os.PathLike | None = None, feature_cache_size: int = 32,
+                 cache_dir: str | os.PathLike | None = None, feature_cache_size: int = 32, features: LRU | None = None,
                  read_image: Callable[[Path], np.ndarray] | None = None, second: "SecondPass | None" = None):
         uses_pin = METHODS[cfg.method].pin
         if uses_pin and (pin_params is None or pin_cfg is None):
@@ -211,7 +213,7 @@ class Localizer:
         self.read_image = read_image or getattr(matcher, "read_image", read_rgb)
         self.cache_dir = None if cache_dir is None else Path(cache_dir) / "matches" / match_cache_name(matcher)
         self._digests: dict[Path, str] = {}
-        self._feats = LRU(max(feature_cache_size, cfg.topk + 1))
+        self._feats = LRU(max(feature_cache_size, cfg.topk + 1)) if features is None else features
         self._grey = LRU(max(feature_cache_size, cfg.topk + 1))
         self._subpixel = (None if cfg.subpixel is None else
                           SubpixelRefiner(cfg.subpixel, getattr(matcher.config, "image_size", None)))

@@ -212,8 +212,8 @@ MIN_KEYPOINTS = 15
 def sparse_features(matcher, image_dir: Path, names: list[str], progress: bool = False, memo=None) -> dict:
     """XFeat sparse features of every image: name -> (keypoints [n, 2] float32 in original pixels
     (matcher convention), the matcher's features). memo: a `caches.LRU` keeping them between calls,
-    keyed by the image's path. Raises MapError for an image with fewer than MIN_KEYPOINTS keypoints
-    (no pair of it could be verified)."""
+    keyed by the image's resolved path (as `localize.Localizer` keys its features). Raises MapError for
+    an image with fewer than MIN_KEYPOINTS keypoints (no pair of it could be verified)."""
     from tqdm import tqdm
 
     from .caches import LRU
@@ -221,10 +221,11 @@ def sparse_features(matcher, image_dir: Path, names: list[str], progress: bool =
 
     out, memo = {}, LRU(0) if memo is None else memo
     for n in tqdm(names, desc="features", disable=not progress, unit="image"):
-        f = memo.get_or(str(image_dir / n), lambda n=n: matcher.extract(read_rgb(image_dir / n)))
+        path = image_dir / n
+        f = memo.get_or(str(path.resolve()), lambda path=path: matcher.extract(read_rgb(path)))
         kpts = np.asarray(f.original_keypoints())[np.asarray(f.valid)]
         if len(kpts) < MIN_KEYPOINTS:
-            raise MapError(f"{image_dir / n}: XFeat finds {len(kpts)} keypoints, fewer than the {MIN_KEYPOINTS} needed "
+            raise MapError(f"{path}: XFeat finds {len(kpts)} keypoints, fewer than the {MIN_KEYPOINTS} needed "
                            "to verify a pair (a blank, tiny or textureless image?)")
         out[n] = (kpts, f)
     return out

@@ -268,13 +268,18 @@ def test_neighbourhood_maps_share_features_and_pair_matches(demo, matcher, tmp_p
 def test_the_second_pass_maps_each_weak_querys_neighbourhood_only(demo, tmp_path, monkeypatch):
     """`assembly.second_pass`: the Localizer for a query's references stands on their neighbourhood's map
     (here 3 of the 5 map images, each matched with its 2 pose-nearest), the same one again for the same
-    references."""
+    references, with the features extracted for the map."""
     from deviloc_jax import assembly
     from deviloc_jax.datasets.evalset import Protocol
     from deviloc_jax.sparse import neighbourhood
 
+    from deviloc_jax.models.lighterglue import XFeatLGMatcher
+
     monkeypatch.setattr(assembly, "SECOND_MAP_IMAGES", 3)
     monkeypatch.setattr(assembly, "SECOND_MAP_NEIGHBOURS", 2)
+    extracted = []
+    extract = XFeatLGMatcher.extract
+    monkeypatch.setattr(XFeatLGMatcher, "extract", lambda self, image: extracted.append(1) or extract(self, image))
     sp = assembly.second_pass(demo.smap, Protocol(image_size=480, n_features=1024, topk=3), tmp_path,
                               assembly.Parts(), progress=False)
     names = demo.smap.names
@@ -282,3 +287,6 @@ def test_the_second_pass_maps_each_weak_querys_neighbourhood_only(demo, tmp_path
     assert loc.smap.names == neighbourhood(names, demo.smap.poses, [names[1]], 3, 2)[0] == names[:3]
     assert loc.cfg.method == assembly.SECOND_PASS_METHOD and sp([names[1]]) is loc
     assert "map 3 images x 2 pairs" in sp.key
+    assert len(extracted) == 3
+    loc.features(loc.smap.image_path(names[1]), {})     # the reference's, kept from the map: not again
+    assert len(extracted) == 3
